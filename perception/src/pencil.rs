@@ -1,0 +1,526 @@
+//! The pencil filter of PencilNet (REFERENCE §1) and the bilinear resize in front of it.
+//!
+//! `P = floor(255 * G / D)`, with `G` the BT.601 integer gray image and `D` its grey-scale
+//! dilation over the 5x5 elliptical element. Everything works on caller-owned buffers: the
+//! hot path of the onboard stage allocates nothing.
+
+use thiserror::Error;
+
+/// Layout of the pixels of an 8-bit input frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum PixelFormat {
+    Rgb8,
+    Bgr8,
+    Mono8,
+}
+
+impl PixelFormat {
+    pub const fn channels(self) -> usize {
+        match self {
+            PixelFormat::Rgb8 | PixelFormat::Bgr8 => 3,
+            PixelFormat::Mono8 => 1,
+        }
+    }
+}
+
+/// A borrowed, tightly packed 8-bit frame.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameView<'a> {
+    pub data: &'a [u8],
+    pub width: usize,
+    pub height: usize,
+    pub format: PixelFormat,
+}
+
+impl<'a> FrameView<'a> {
+    /// Checks that `data` holds exactly `width * height` pixels of `format`.
+    pub fn new(
+        data: &'a [u8],
+        width: usize,
+        height: usize,
+        format: PixelFormat,
+    ) -> Result<Self, PencilError> {
+        if width == 0 || height == 0 {
+            return Err(PencilError::EmptyFrame { width, height });
+        }
+        let expected = width * height * format.channels();
+        if data.len() != expected {
+            return Err(PencilError::BufferSize {
+                what: "input frame",
+                expected,
+                got: data.len(),
+            });
+        }
+        Ok(Self {
+            data,
+            width,
+            height,
+            format,
+        })
+    }
+}
+
+#[derive(Debug, Error, PartialEq, Eq)]
+pub enum PencilError {
+    #[error("{what} buffer holds {got} bytes, expected {expected}")]
+    BufferSize {
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error("frame of {width}x{height} pixels has no pixels")]
+    EmptyFrame { width: usize, height: usize },
+}
+
+/// ITU-R BT.601 luma with OpenCV's integer rounding.
+#[inline(always)]
+pub fn gray_of(r: u8, g: u8, b: u8) -> u8 {
+    ((r as u32 * 4899 + g as u32 * 9617 + b as u32 * 1868 + 8192) >> 14) as u8
+}
+
+/// Writes the gray image of `src` (same size) into `gray`.
+pub fn to_gray(src: &FrameView<'_>, gray: &mut [u8]) -> Result<(), PencilError> {
+    check_len("gray output", src.width * src.height, gray.len())?;
+    match src.format {
+        PixelFormat::Mono8 => gray.copy_from_slice(src.data),
+        PixelFormat::Rgb8 => {
+            for (out, px) in gray.iter_mut().zip(src.data.chunks_exact(3)) {
+                *out = gray_of(px[0], px[1], px[2]);
+            }
+        }
+        PixelFormat::Bgr8 => {
+            for (out, px) in gray.iter_mut().zip(src.data.chunks_exact(3)) {
+                *out = gray_of(px[2], px[1], px[0]);
+            }
+        }
+    }
+    Ok(())
+}
+
+const RESIZE_BITS: u32 = 11;
+const RESIZE_ONE: i32 = 1 << RESIZE_BITS;
+
+/// Source index and fixed-point weight of the left/top tap for each output coordinate,
+/// with half-pixel centres and edge clamping as OpenCV's `INTER_LINEAR`.
+fn linear_taps(src: usize, dst: usize, out: &mut [(u32, i32)]) {
+    let scale = src as f64 / dst as f64;
+    for (d, tap) in out.iter_mut().enumerate().take(dst) {
+        let f = (d as f64 + 0.5) * scale - 0.5;
+        let mut i = f.floor() as i64;
+        let mut frac = f - i as f64;
+        if i < 0 {
+            i = 0;
+            frac = 0.0;
+        }
+        if i as usize >= src - 1 {
+            i = src as i64 - 1;
+            frac = 0.0;
+        }
+        let w_next = (frac * RESIZE_ONE as f64).round() as i32;
+        *tap = (i as u32, RESIZE_ONE - w_next);
+    }
+}
+
+/// Bilinear resize of any supported frame straight to a gray image of `dst_w x dst_h`.
+///
+/// Each output pixel interpolates R, G and B (rounded to 8 bits, as a colour resize does)
+/// and converts the result to gray, so the output equals "resize the colour frame, then
+/// convert" without the intermediate colour image.
+pub struct GrayResizer {
+    dst_w: usize,
+    dst_h: usize,
+    src_w: usize,
+    src_h: usize,
+    x_taps: Vec<(u32, i32)>,
+    y_taps: Vec<(u32, i32)>,
+}
+
+impl GrayResizer {
+    pub fn new(dst_w: usize, dst_h: usize) -> Self {
+        Self {
+            dst_w,
+            dst_h,
+            src_w: 0,
+            src_h: 0,
+            x_taps: vec![(0, 0); dst_w],
+            y_taps: vec![(0, 0); dst_h],
+        }
+    }
+
+    fn prepare(&mut self, src_w: usize, src_h: usize) {
+        if (src_w, src_h) != (self.src_w, self.src_h) {
+            linear_taps(src_w, self.dst_w, &mut self.x_taps);
+            linear_taps(src_h, self.dst_h, &mut self.y_taps);
+            self.src_w = src_w;
+            self.src_h = src_h;
+        }
+    }
+
+    /// Resizes `src` into `gray` (`dst_w * dst_h` bytes). Allocates only when the source
+    /// size changes.
+    pub fn resize(&mut self, src: &FrameView<'_>, gray: &mut [u8]) -> Result<(), PencilError> {
+        check_len("gray output", self.dst_w * self.dst_h, gray.len())?;
+        if (src.width, src.height) == (self.dst_w, self.dst_h) {
+            return to_gray(src, gray);
+        }
+        self.prepare(src.width, src.height);
+        let ch = src.format.channels();
+        let stride = src.width * ch;
+        let last_x = src.width - 1;
+        let last_y = src.height - 1;
+        let round = 1i32 << (2 * RESIZE_BITS - 1);
+        for (row_out, &(y0, wy0)) in gray.chunks_exact_mut(self.dst_w).zip(&self.y_taps) {
+            let y0 = y0 as usize;
+            let y1 = (y0 + 1).min(last_y);
+            let wy1 = RESIZE_ONE - wy0;
+            let r0 = &src.data[y0 * stride..(y0 + 1) * stride];
+            let r1 = &src.data[y1 * stride..(y1 + 1) * stride];
+            for (out, &(x0, wx0)) in row_out.iter_mut().zip(&self.x_taps) {
+                let x0 = x0 as usize;
+                let x1 = (x0 + 1).min(last_x);
+                let wx1 = RESIZE_ONE - wx0;
+                let mut c = [0u8; 3];
+                for (k, c) in c.iter_mut().enumerate().take(ch) {
+                    let top = r0[x0 * ch + k] as i32 * wx0 + r0[x1 * ch + k] as i32 * wx1;
+                    let bottom = r1[x0 * ch + k] as i32 * wx0 + r1[x1 * ch + k] as i32 * wx1;
+                    *c = ((top * wy0 + bottom * wy1 + round) >> (2 * RESIZE_BITS)) as u8;
+                }
+                *out = match src.format {
+                    PixelFormat::Mono8 => c[0],
+                    PixelFormat::Rgb8 => gray_of(c[0], c[1], c[2]),
+                    PixelFormat::Bgr8 => gray_of(c[2], c[1], c[0]),
+                };
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The pencil filter on a gray image, with its scratch buffer.
+pub struct PencilFilter {
+    width: usize,
+    height: usize,
+    row_max: Vec<u8>,
+}
+
+impl PencilFilter {
+    pub fn new(width: usize, height: usize) -> Self {
+        Self {
+            width,
+            height,
+            row_max: vec![0; width * height],
+        }
+    }
+
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    /// Filters `gray` into `out`, both `width * height` bytes.
+    pub fn apply(&mut self, gray: &[u8], out: &mut [u8]) -> Result<(), PencilError> {
+        let (w, h) = (self.width, self.height);
+        check_len("gray input", w * h, gray.len())?;
+        check_len("pencil output", w * h, out.len())?;
+        // The ellipse is the 3x5 rectangle (rows -1..=1) united with the 5-tall centre
+        // column, so D = max(vertical-3 of horizontal-5, vertical-5). Clamping an index to
+        // the border keeps it inside the window, which equals ignoring outside taps.
+        for (src, dst) in gray.chunks_exact(w).zip(self.row_max.chunks_exact_mut(w)) {
+            horizontal_max5(src, dst);
+        }
+        let rows = |y: isize| y.clamp(0, h as isize - 1) as usize * w;
+        for y in 0..h as isize {
+            let (m0, m1, m2) = (rows(y - 1), rows(y), rows(y + 1));
+            let (c0, c4) = (rows(y - 2), rows(y + 2));
+            let hm = &self.row_max;
+            let g_row = &gray[m1..m1 + w];
+            let out_row = &mut out[m1..m1 + w];
+            let iter = out_row
+                .iter_mut()
+                .zip(g_row)
+                .zip(&hm[m0..m0 + w])
+                .zip(&hm[m1..m1 + w])
+                .zip(&hm[m2..m2 + w])
+                .zip(&gray[c0..c0 + w])
+                .zip(&gray[c4..c4 + w])
+                .zip(&gray[m0..m0 + w])
+                .zip(&gray[m2..m2 + w]);
+            for ((((((((o, &g), &a), &b), &c), &u2), &d2), &u1), &d1) in iter {
+                let d = a.max(b).max(c).max(u2).max(d2).max(u1).max(d1);
+                *o = pencil_ratio(g, d);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `floor(255 * g / d)`, and 0 when `d == 0`.
+///
+/// Done in f32 so that it vectorises: the quotient is exact when it is an integer, and
+/// otherwise lies at least 1/255 from one, far more than f32's rounding. With `d == 0`
+/// (hence `g == 0`) the quotient is NaN, which `as u8` turns into 0.
+#[inline(always)]
+fn pencil_ratio(g: u8, d: u8) -> u8 {
+    (g as f32 * 255.0 / d as f32) as u8
+}
+
+fn horizontal_max5(src: &[u8], dst: &mut [u8]) {
+    let w = src.len();
+    let at = |x: isize| src[x.clamp(0, w as isize - 1) as usize];
+    if w < 5 {
+        for (x, d) in dst.iter_mut().enumerate() {
+            let x = x as isize;
+            *d = (x - 2..=x + 2).map(at).max().unwrap_or(0);
+        }
+        return;
+    }
+    for (i, d) in dst[2..w - 2].iter_mut().enumerate() {
+        *d = src[i]
+            .max(src[i + 1])
+            .max(src[i + 2])
+            .max(src[i + 3])
+            .max(src[i + 4]);
+    }
+    for x in [0, 1, w - 2, w - 1] {
+        let xi = x as isize;
+        dst[x] = (xi - 2..=xi + 2).map(at).max().unwrap_or(0);
+    }
+}
+
+/// Resize to the model input, then filter (REFERENCE §1, order as flown onboard).
+pub struct PencilPipeline {
+    resizer: GrayResizer,
+    filter: PencilFilter,
+    gray: Vec<u8>,
+}
+
+impl PencilPipeline {
+    /// A pipeline producing `width x height` pencil images (the model input: 160x120).
+    pub fn new(width: usize, height: usize) -> Self {
+        Self {
+            resizer: GrayResizer::new(width, height),
+            filter: PencilFilter::new(width, height),
+            gray: vec![0; width * height],
+        }
+    }
+
+    pub fn output_len(&self) -> usize {
+        self.gray.len()
+    }
+
+    /// The gray image of the last processed frame, after the resize.
+    pub fn gray(&self) -> &[u8] {
+        &self.gray
+    }
+
+    pub fn process(&mut self, src: &FrameView<'_>, out: &mut [u8]) -> Result<(), PencilError> {
+        self.resizer.resize(src, &mut self.gray)?;
+        self.filter.apply(&self.gray, out)
+    }
+}
+
+/// Pencil-filters a frame at its own size (allocating; for tools, not the hot path).
+pub fn pencil_filter_frame(src: &FrameView<'_>) -> Result<Vec<u8>, PencilError> {
+    let mut gray = vec![0; src.width * src.height];
+    to_gray(src, &mut gray)?;
+    let mut out = vec![0; gray.len()];
+    PencilFilter::new(src.width, src.height).apply(&gray, &mut out)?;
+    Ok(out)
+}
+
+fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), PencilError> {
+    if expected == got {
+        Ok(())
+    } else {
+        Err(PencilError::BufferSize {
+            what,
+            expected,
+            got,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    const GOLDEN_G: [u8; 48] = [
+        0, 0, 0, 191, 144, 185, 120, 83, //
+        0, 0, 0, 153, 100, 78, 141, 180, //
+        0, 0, 0, 168, 111, 171, 189, 67, //
+        165, 90, 174, 27, 191, 170, 153, 119, //
+        240, 188, 152, 195, 68, 135, 140, 195, //
+        97, 126, 58, 150, 125, 88, 87, 139,
+    ];
+    const GOLDEN_P: [u8; 48] = [
+        0, 0, 0, 255, 192, 246, 161, 114, //
+        0, 0, 0, 204, 133, 104, 190, 242, //
+        0, 0, 0, 219, 148, 228, 252, 87, //
+        175, 95, 184, 35, 249, 222, 200, 155, //
+        255, 199, 161, 255, 88, 176, 183, 255, //
+        103, 133, 61, 196, 163, 115, 113, 181,
+    ];
+
+    const ELLIPSE: [[u8; 5]; 5] = [
+        [0, 0, 1, 0, 0],
+        [1, 1, 1, 1, 1],
+        [1, 1, 1, 1, 1],
+        [1, 1, 1, 1, 1],
+        [0, 0, 1, 0, 0],
+    ];
+
+    /// The definition, tap by tap, to check the separable version against.
+    fn naive_pencil(g: &[u8], w: usize, h: usize) -> Vec<u8> {
+        let mut out = vec![0; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let mut d = 0u8;
+                for (dy, row) in ELLIPSE.iter().enumerate() {
+                    for (dx, &on) in row.iter().enumerate() {
+                        let (yy, xx) = (y as isize + dy as isize - 2, x as isize + dx as isize - 2);
+                        if on == 1 && yy >= 0 && xx >= 0 && (yy as usize) < h && (xx as usize) < w
+                        {
+                            d = d.max(g[yy as usize * w + xx as usize]);
+                        }
+                    }
+                }
+                let gv = g[y * w + x] as u32;
+                out[y * w + x] = if d == 0 { 0 } else { (255 * gv / d as u32) as u8 };
+            }
+        }
+        out
+    }
+
+    fn filter(g: &[u8], w: usize, h: usize) -> Vec<u8> {
+        let mut out = vec![0; w * h];
+        PencilFilter::new(w, h).apply(g, &mut out).unwrap();
+        out
+    }
+
+    #[test]
+    fn golden_vector() {
+        assert_eq!(filter(&GOLDEN_G, 8, 6), GOLDEN_P);
+        assert_eq!(naive_pencil(&GOLDEN_G, 8, 6), GOLDEN_P);
+    }
+
+    #[test]
+    fn bt601_matches_opencv_fixed_point() {
+        assert_eq!(gray_of(255, 255, 255), 255);
+        assert_eq!(gray_of(0, 0, 0), 0);
+        // 0.299 * 255 = 76.245 -> 76; 0.587 * 255 = 149.685 -> 150; 0.114 * 255 -> 29
+        assert_eq!(gray_of(255, 0, 0), 76);
+        assert_eq!(gray_of(0, 255, 0), 150);
+        assert_eq!(gray_of(0, 0, 255), 29);
+    }
+
+    #[test]
+    fn wrong_buffer_sizes_are_errors() {
+        let mut f = PencilFilter::new(8, 6);
+        let mut out = vec![0; 47];
+        assert!(matches!(
+            f.apply(&GOLDEN_G, &mut out),
+            Err(PencilError::BufferSize { got: 47, .. })
+        ));
+        assert!(FrameView::new(&[0; 10], 2, 2, PixelFormat::Rgb8).is_err());
+        assert!(FrameView::new(&[], 0, 2, PixelFormat::Mono8).is_err());
+    }
+
+    #[test]
+    fn resize_to_same_size_is_plain_gray() {
+        let rgb: Vec<u8> = (0..8 * 6 * 3).map(|i| (i * 37 % 256) as u8).collect();
+        let frame = FrameView::new(&rgb, 8, 6, PixelFormat::Rgb8).unwrap();
+        let mut a = vec![0; 48];
+        let mut b = vec![0; 48];
+        GrayResizer::new(8, 6).resize(&frame, &mut a).unwrap();
+        to_gray(&frame, &mut b).unwrap();
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn integer_factor_downscale_samples_centres() {
+        // With an odd integer factor the half-pixel centres land exactly on source pixels.
+        let (w, h) = (27, 9);
+        let mono: Vec<u8> = (0..w * h).map(|i| (i * 13 % 251) as u8).collect();
+        let frame = FrameView::new(&mono, w, h, PixelFormat::Mono8).unwrap();
+        let mut out = vec![0; 3 * 1];
+        GrayResizer::new(3, 1).resize(&frame, &mut out).unwrap();
+        let expect: Vec<u8> = (0..3).map(|x| mono[4 * w + 9 * x + 4]).collect();
+        assert_eq!(out, expect);
+    }
+
+    #[test]
+    fn bilinear_halfway_averages() {
+        let mono = [0u8, 100, 200, 250];
+        let frame = FrameView::new(&mono, 4, 1, PixelFormat::Mono8).unwrap();
+        let mut out = [0u8; 2];
+        GrayResizer::new(2, 1).resize(&frame, &mut out).unwrap();
+        assert_eq!(out, [50, 225]);
+    }
+
+    proptest! {
+        #[test]
+        fn separable_equals_definition(w in 1usize..24, h in 1usize..24, seed in any::<u64>()) {
+            let g: Vec<u8> = (0..w * h)
+                .map(|i| ((i as u64).wrapping_mul(6364136223846793005).wrapping_add(seed) >> 33) as u8)
+                .collect();
+            prop_assert_eq!(filter(&g, w, h), naive_pencil(&g, w, h));
+        }
+
+        #[test]
+        fn local_maxima_are_255_and_dark_is_0(w in 1usize..20, h in 1usize..20, seed in any::<u64>()) {
+            let g: Vec<u8> = (0..w * h)
+                .map(|i| {
+                    let v = ((i as u64 ^ seed).wrapping_mul(0x9E3779B97F4A7C15) >> 56) as u8;
+                    if v < 40 { 0 } else { v }
+                })
+                .collect();
+            let p = filter(&g, w, h);
+            for y in 0..h {
+                for x in 0..w {
+                    let mut d = 0;
+                    for (dy, row) in ELLIPSE.iter().enumerate() {
+                        for (dx, &on) in row.iter().enumerate() {
+                            let (yy, xx) = (y as isize + dy as isize - 2, x as isize + dx as isize - 2);
+                            if on == 1 && yy >= 0 && xx >= 0 && (yy as usize) < h && (xx as usize) < w {
+                                d = d.max(g[yy as usize * w + xx as usize]);
+                            }
+                        }
+                    }
+                    let i = y * w + x;
+                    if d == 0 {
+                        prop_assert_eq!(p[i], 0);
+                    } else if g[i] == d {
+                        prop_assert_eq!(p[i], 255);
+                    }
+                }
+            }
+        }
+
+        #[test]
+        fn gray_input_equals_equal_channel_rgb(w in 1usize..20, h in 1usize..20, seed in any::<u64>()) {
+            let g: Vec<u8> = (0..w * h)
+                .map(|i| ((i as u64 + seed).wrapping_mul(2862933555777941757) >> 40) as u8)
+                .collect();
+            let rgb: Vec<u8> = g.iter().flat_map(|&v| [v, v, v]).collect();
+            let from_rgb = pencil_filter_frame(&FrameView::new(&rgb, w, h, PixelFormat::Rgb8).unwrap()).unwrap();
+            let from_bgr = pencil_filter_frame(&FrameView::new(&rgb, w, h, PixelFormat::Bgr8).unwrap()).unwrap();
+            let from_mono = pencil_filter_frame(&FrameView::new(&g, w, h, PixelFormat::Mono8).unwrap()).unwrap();
+            prop_assert_eq!(&from_rgb, &from_mono);
+            prop_assert_eq!(&from_bgr, &from_mono);
+        }
+    }
+
+    #[test]
+    fn ratio_is_exact_exhaustively() {
+        for d in 0..=255u8 {
+            for g in 0..=d {
+                let expect = if d == 0 { 0 } else { (255 * g as u32 / d as u32) as u8 };
+                assert_eq!(pencil_ratio(g, d), expect, "g={g} d={d}");
+            }
+        }
+    }
+}

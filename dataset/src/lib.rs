@@ -1,1 +1,13 @@
-//! stub
+//! gatelight-dataset: recorded sequences and where they come from.
+//!
+//! - [`sequence`]: the recorded-sequence format shared by real and synthetic recordings
+//!   (docs/DATA.md), its validation and its labelling from poses;
+//! - [`collection`]: a dataset of sequences tagged by light level, its seeded split and
+//!   a sample loader that skips and counts bad frames;
+//! - [`import`]: the PencilNet dataset layout (`images/` + `annotations.json`);
+//! - [`synth`]: the synthetic arena renderer behind `gatelight synth`.
+
+pub mod collection;
+pub mod import;
+pub mod sequence;
+pub mod synth;

@@ -6,6 +6,38 @@
 
 use thiserror::Error;
 
+/// Defines a kernel that runs compiled for the widest vector unit this CPU has.
+///
+/// The kernels are plain loops that LLVM vectorises; compiling them once more under
+/// `target_feature` lets the same source use AVX2 or AVX-512 where the CPU has them,
+/// while the binary still runs on any x86-64 (and on aarch64, where NEON is the baseline).
+/// No well-kept crate does just this without pulling in a proc-macro stack.
+macro_rules! simd_kernel {
+    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$meta])*
+        fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn kernel($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+                fn wide($($arg: $ty),*) { kernel($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                fn medium($($arg: $ty),*) { kernel($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512bw") {
+                    // SAFETY: the CPU has every feature `wide` is compiled for.
+                    return unsafe { wide($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has every feature `medium` is compiled for.
+                    return unsafe { medium($($arg),*) };
+                }
+            }
+            kernel($($arg),*)
+        }
+    };
+}
+
 /// Layout of the pixels of an 8-bit input frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum PixelFormat {
@@ -83,18 +115,22 @@ pub fn to_gray(src: &FrameView<'_>, gray: &mut [u8]) -> Result<(), PencilError> 
     check_len("gray output", src.width * src.height, gray.len())?;
     match src.format {
         PixelFormat::Mono8 => gray.copy_from_slice(src.data),
-        PixelFormat::Rgb8 => {
-            for (out, px) in gray.iter_mut().zip(src.data.chunks_exact(3)) {
-                *out = gray_of(px[0], px[1], px[2]);
-            }
-        }
-        PixelFormat::Bgr8 => {
-            for (out, px) in gray.iter_mut().zip(src.data.chunks_exact(3)) {
-                *out = gray_of(px[2], px[1], px[0]);
-            }
-        }
+        PixelFormat::Rgb8 => colour_to_gray(src.data, gray, false),
+        PixelFormat::Bgr8 => colour_to_gray(src.data, gray, true),
     }
     Ok(())
+}
+
+simd_kernel! {
+fn colour_to_gray(data: &[u8], gray: &mut [u8], bgr: bool) {
+    for (out, px) in gray.iter_mut().zip(data.chunks_exact(3)) {
+        *out = if bgr {
+            gray_of(px[2], px[1], px[0])
+        } else {
+            gray_of(px[0], px[1], px[2])
+        };
+    }
+}
 }
 
 const RESIZE_BITS: u32 = 11;
@@ -169,38 +205,72 @@ impl GrayResizer {
         let last_x = src.width - 1;
         let last_y = src.height - 1;
         let round = 1i32 << (2 * RESIZE_BITS - 1);
+        let format = src.format;
         for (row_out, &(y0, wy0)) in gray.chunks_exact_mut(self.dst_w).zip(&self.y_taps) {
             let y0 = y0 as usize;
             let y1 = (y0 + 1).min(last_y);
-            let wy1 = RESIZE_ONE - wy0;
             let r0 = &src.data[y0 * stride..(y0 + 1) * stride];
             let r1 = &src.data[y1 * stride..(y1 + 1) * stride];
+            // Integer scale factors land on pixel centres: zero-weight taps are skipped so
+            // that the second row is never read (half the memory traffic of a full frame).
+            if wy0 == RESIZE_ONE {
+                for (out, &(x0, wx0)) in row_out.iter_mut().zip(&self.x_taps) {
+                    let x0 = x0 as usize * ch;
+                    let x1 = (x0 / ch + 1).min(last_x) * ch;
+                    *out = if wx0 == RESIZE_ONE {
+                        pixel_gray(format, &r0[x0..x0 + ch])
+                    } else {
+                        let c = lerp_pixel(r0, x0, x1, wx0, ch, |top| {
+                            ((top * RESIZE_ONE + round) >> (2 * RESIZE_BITS)) as u8
+                        });
+                        pixel_gray(format, &c[..ch])
+                    };
+                }
+                continue;
+            }
+            let wy1 = RESIZE_ONE - wy0;
             for (out, &(x0, wx0)) in row_out.iter_mut().zip(&self.x_taps) {
-                let x0 = x0 as usize;
-                let x1 = (x0 + 1).min(last_x);
+                let x0 = x0 as usize * ch;
+                let x1 = (x0 / ch + 1).min(last_x) * ch;
                 let wx1 = RESIZE_ONE - wx0;
                 let mut c = [0u8; 3];
                 for (k, c) in c.iter_mut().enumerate().take(ch) {
-                    let top = r0[x0 * ch + k] as i32 * wx0 + r0[x1 * ch + k] as i32 * wx1;
-                    let bottom = r1[x0 * ch + k] as i32 * wx0 + r1[x1 * ch + k] as i32 * wx1;
+                    let top = r0[x0 + k] as i32 * wx0 + r0[x1 + k] as i32 * wx1;
+                    let bottom = r1[x0 + k] as i32 * wx0 + r1[x1 + k] as i32 * wx1;
                     *c = ((top * wy0 + bottom * wy1 + round) >> (2 * RESIZE_BITS)) as u8;
                 }
-                *out = match src.format {
-                    PixelFormat::Mono8 => c[0],
-                    PixelFormat::Rgb8 => gray_of(c[0], c[1], c[2]),
-                    PixelFormat::Bgr8 => gray_of(c[2], c[1], c[0]),
-                };
+                *out = pixel_gray(format, &c[..ch]);
             }
         }
         Ok(())
     }
 }
 
-/// The pencil filter on a gray image, with its scratch buffer.
+#[inline(always)]
+fn pixel_gray(format: PixelFormat, c: &[u8]) -> u8 {
+    match format {
+        PixelFormat::Mono8 => c[0],
+        PixelFormat::Rgb8 => gray_of(c[0], c[1], c[2]),
+        PixelFormat::Bgr8 => gray_of(c[2], c[1], c[0]),
+    }
+}
+
+/// Horizontal interpolation of one pixel's channels within a row.
+#[inline(always)]
+fn lerp_pixel(row: &[u8], x0: usize, x1: usize, wx0: i32, ch: usize, finish: impl Fn(i32) -> u8) -> [u8; 3] {
+    let mut c = [0u8; 3];
+    for (k, c) in c.iter_mut().enumerate().take(ch) {
+        *c = finish(row[x0 + k] as i32 * wx0 + row[x1 + k] as i32 * (RESIZE_ONE - wx0));
+    }
+    c
+}
+
+/// The pencil filter on a gray image, with its scratch buffers.
 pub struct PencilFilter {
     width: usize,
     height: usize,
     row_max: Vec<u8>,
+    dilated_row: Vec<u8>,
 }
 
 impl PencilFilter {
@@ -209,6 +279,7 @@ impl PencilFilter {
             width,
             height,
             row_max: vec![0; width * height],
+            dilated_row: vec![0; width],
         }
     }
 
@@ -225,48 +296,58 @@ impl PencilFilter {
         let (w, h) = (self.width, self.height);
         check_len("gray input", w * h, gray.len())?;
         check_len("pencil output", w * h, out.len())?;
+        dilate_divide(w, h, gray, &mut self.row_max, &mut self.dilated_row, out);
+        Ok(())
+    }
+}
+
+simd_kernel! {
+/// D = dilation of `gray`, then `out = floor(255 * gray / D)`.
+fn dilate_divide(w: usize, h: usize, gray: &[u8], row_max: &mut [u8], dilated_row: &mut [u8], out: &mut [u8]) {
         // The ellipse is the 3x5 rectangle (rows -1..=1) united with the 5-tall centre
         // column, so D = max(vertical-3 of horizontal-5, vertical-5). Clamping an index to
         // the border keeps it inside the window, which equals ignoring outside taps.
-        for (src, dst) in gray.chunks_exact(w).zip(self.row_max.chunks_exact_mut(w)) {
+        for (src, dst) in gray.chunks_exact(w).zip(row_max.chunks_exact_mut(w)) {
             horizontal_max5(src, dst);
         }
         let rows = |y: isize| y.clamp(0, h as isize - 1) as usize * w;
         for y in 0..h as isize {
             let (m0, m1, m2) = (rows(y - 1), rows(y), rows(y + 1));
             let (c0, c4) = (rows(y - 2), rows(y + 2));
-            let hm = &self.row_max;
-            let g_row = &gray[m1..m1 + w];
-            let out_row = &mut out[m1..m1 + w];
-            let iter = out_row
-                .iter_mut()
-                .zip(g_row)
-                .zip(&hm[m0..m0 + w])
+            let hm = &*row_max;
+            let dil = &mut *dilated_row;
+            // The 3x5 rectangle already holds rows y-1..=y+1 of the centre column.
+            let rows5 = hm[m0..m0 + w]
+                .iter()
                 .zip(&hm[m1..m1 + w])
                 .zip(&hm[m2..m2 + w])
                 .zip(&gray[c0..c0 + w])
-                .zip(&gray[c4..c4 + w])
-                .zip(&gray[m0..m0 + w])
-                .zip(&gray[m2..m2 + w]);
-            for ((((((((o, &g), &a), &b), &c), &u2), &d2), &u1), &d1) in iter {
-                let d = a.max(b).max(c).max(u2).max(d2).max(u1).max(d1);
+                .zip(&gray[c4..c4 + w]);
+            for (d, ((((&a, &b), &c), &u), &l)) in dil.iter_mut().zip(rows5) {
+                *d = a.max(b).max(c).max(u).max(l);
+            }
+            let out_row = &mut out[m1..m1 + w];
+            for ((o, &g), &d) in out_row.iter_mut().zip(&gray[m1..m1 + w]).zip(dil.iter()) {
                 *o = pencil_ratio(g, d);
             }
         }
-        Ok(())
-    }
+}
 }
 
 /// `floor(255 * g / d)`, and 0 when `d == 0`.
 ///
 /// Done in f32 so that it vectorises: the quotient is exact when it is an integer, and
-/// otherwise lies at least 1/255 from one, far more than f32's rounding. With `d == 0`
-/// (hence `g == 0`) the quotient is NaN, which `as u8` turns into 0.
+/// otherwise lies at least 1/255 from one, far more than f32's rounding. `d == 0` implies
+/// `g == 0`, so dividing by `max(d, 1)` gives 0 there. Adding 2^23 to the floored value
+/// puts the integer in the low mantissa bits, which avoids the saturating float-to-int
+/// conversion that keeps LLVM from vectorising the loop.
 #[inline(always)]
 fn pencil_ratio(g: u8, d: u8) -> u8 {
-    (g as f32 * 255.0 / d as f32) as u8
+    let q = (g as f32 * 255.0 / d.max(1) as f32).floor();
+    (q + 8_388_608.0).to_bits() as u8
 }
 
+#[inline(always)]
 fn horizontal_max5(src: &[u8], dst: &mut [u8]) {
     let w = src.len();
     let at = |x: isize| src[x.clamp(0, w as isize - 1) as usize];
@@ -277,12 +358,15 @@ fn horizontal_max5(src: &[u8], dst: &mut [u8]) {
         }
         return;
     }
-    for (i, d) in dst[2..w - 2].iter_mut().enumerate() {
-        *d = src[i]
-            .max(src[i + 1])
-            .max(src[i + 2])
-            .max(src[i + 3])
-            .max(src[i + 4]);
+    let n = w - 4;
+    let taps = src[..n]
+        .iter()
+        .zip(&src[1..n + 1])
+        .zip(&src[2..n + 2])
+        .zip(&src[3..n + 3])
+        .zip(&src[4..n + 4]);
+    for (d, ((((&a, &b), &c), &e), &f)) in dst[2..w - 2].iter_mut().zip(taps) {
+        *d = a.max(b).max(c).max(e).max(f);
     }
     for x in [0, 1, w - 2, w - 1] {
         let xi = x as isize;

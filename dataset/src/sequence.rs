@@ -1,0 +1,703 @@
+//! The recorded-sequence format shared by real and synthetic recordings (docs/DATA.md).
+//!
+//! ```text
+//! DIR/sequence.toml   calibration, extrinsics, light level, gate geometry, rate, provenance
+//! DIR/frames/         000000.png, 000001.png, ... (frame i belongs to row i of poses.csv)
+//! DIR/poses.csv       t_ns,x,y,z,qw,qx,qy,qz       (drone body -> world)
+//! DIR/gates.csv       id,x,y,z,yaw  or  t_ns,id,x,y,z,yaw  (gate sets from t_ns on)
+//! DIR/labels.jsonl    {"frame": N, "gates": [{"id", "u", "v", "distance", "orientation"}]}
+//! ```
+//!
+//! Opening a sequence is strict about `sequence.toml` (a bad config stops everything) and
+//! lenient about rows: a bad pose or label line marks its frame bad, is reported with file
+//! and line, and the rest loads.
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::io::{BufRead, Write};
+use std::path::{Path, PathBuf};
+
+use gatelight_perception::camera::{
+    CalibrationError, Extrinsics, ExtrinsicsFile, KannalaBrandt,
+};
+use gatelight_perception::labels::{GateLabel, GatePose, LabelConfig, Pose};
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+pub const FORMAT: &str = "gatelight-sequence/1";
+pub const META_FILE: &str = "sequence.toml";
+pub const FRAMES_DIR: &str = "frames";
+pub const POSES_FILE: &str = "poses.csv";
+pub const GATES_FILE: &str = "gates.csv";
+pub const LABELS_FILE: &str = "labels.jsonl";
+
+/// `sequence.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SequenceMeta {
+    /// Always [`FORMAT`].
+    pub format: String,
+    pub name: String,
+    /// Light level of the arena, percent of full (the paper: 100, 50, 40, 20, 10).
+    pub light_percent: f64,
+    pub frame_rate_hz: f64,
+    pub camera: KannalaBrandt,
+    pub extrinsics: ExtrinsicsFile,
+    #[serde(default)]
+    pub gate: GateGeometry,
+    #[serde(default)]
+    pub label: LabelConfig,
+    pub provenance: Provenance,
+}
+
+/// The square gates of the arena.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GateGeometry {
+    pub inner_size_m: f64,
+    pub outer_size_m: f64,
+}
+
+impl Default for GateGeometry {
+    fn default() -> Self {
+        Self {
+            inner_size_m: 1.5,
+            outer_size_m: 2.1,
+        }
+    }
+}
+
+/// Where a recording came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Provenance {
+    /// `synthetic`, `recorded` or `imported`.
+    pub source: String,
+    /// The tool and version that wrote it.
+    pub tool: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub notes: Option<String>,
+}
+
+/// A drone pose at a capture time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimedPose {
+    pub t_ns: u64,
+    pub pose: Pose,
+}
+
+/// The gates of a recording: one static set, or sets that take effect at given times.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct GateTrack {
+    /// `(from t_ns, gates)`, sorted by time; a static track has one set at t = 0.
+    pub sets: Vec<(u64, Vec<GatePose>)>,
+}
+
+impl GateTrack {
+    pub fn fixed(gates: Vec<GatePose>) -> Self {
+        Self {
+            sets: vec![(0, gates)],
+        }
+    }
+
+    /// The gates standing at time `t_ns` (the last set that started at or before it).
+    pub fn at(&self, t_ns: u64) -> &[GatePose] {
+        let i = self.sets.partition_point(|(t, _)| *t <= t_ns);
+        if i == 0 {
+            self.sets.first().map(|(_, g)| g.as_slice()).unwrap_or(&[])
+        } else {
+            &self.sets[i - 1].1
+        }
+    }
+
+    pub fn is_static(&self) -> bool {
+        self.sets.len() <= 1
+    }
+}
+
+/// The labels of one frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrameLabels {
+    pub frame: usize,
+    pub gates: Vec<GateLabel>,
+}
+
+/// A problem found in one line of one file; its frame (if known) is skipped.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Issue {
+    pub path: PathBuf,
+    pub line: Option<usize>,
+    pub frame: Option<usize>,
+    pub message: String,
+}
+
+impl fmt::Display for Issue {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.path.display())?;
+        if let Some(line) = self.line {
+            write!(f, ":{line}")?;
+        }
+        if let Some(frame) = self.frame {
+            write!(f, " (frame {frame})")?;
+        }
+        write!(f, ": {}", self.message)
+    }
+}
+
+/// What stops a sequence from opening at all.
+#[derive(Debug, Error)]
+pub enum OpenError {
+    #[error("{path}: not a recorded sequence (no {META_FILE})", path = .0.display())]
+    NotASequence(PathBuf),
+    #[error("reading {path}: {source}", path = path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}", path = path.display())]
+    Meta { path: PathBuf, message: String },
+    #[error("{path}: {message}", path = path.display())]
+    Calibration {
+        path: PathBuf,
+        message: String,
+    },
+    #[error("{path}:{line}: {message}", path = path.display())]
+    Header {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
+    #[error("{dir}: has neither {POSES_FILE} nor {LABELS_FILE}: nothing says which frames exist", dir = .0.display())]
+    NoFrames(PathBuf),
+}
+
+/// A recorded sequence, opened.
+#[derive(Debug, Clone)]
+pub struct Sequence {
+    pub dir: PathBuf,
+    pub meta: SequenceMeta,
+    pub extrinsics: Extrinsics,
+    /// Drone poses, one per frame (absent in imports that only have labels).
+    pub poses: Option<Vec<TimedPose>>,
+    pub gates: GateTrack,
+    /// Labels per frame index (absent until `gatelight label` wrote them).
+    pub labels: Option<BTreeMap<usize, Vec<GateLabel>>>,
+    /// Number of frames: rows of poses.csv, else the highest labelled frame + 1.
+    pub frame_count: usize,
+    /// Problems found while opening; their frames are in `bad_frames`.
+    pub issues: Vec<Issue>,
+    pub bad_frames: std::collections::BTreeSet<usize>,
+}
+
+impl Sequence {
+    pub fn frame_path(&self, frame: usize) -> PathBuf {
+        frame_path(&self.dir, frame)
+    }
+
+    pub fn meta_path(&self) -> PathBuf {
+        self.dir.join(META_FILE)
+    }
+
+    /// Opens `dir`, reading every file but the frames.
+    pub fn open(dir: &Path) -> Result<Self, OpenError> {
+        let meta_path = dir.join(META_FILE);
+        if !meta_path.is_file() {
+            return Err(OpenError::NotASequence(dir.to_path_buf()));
+        }
+        let meta = read_meta(&meta_path)?;
+        let extrinsics = Extrinsics::from_file(&meta.extrinsics, Some(&meta_path))
+            .map_err(|e| calibration_error(&meta_path, e))?;
+        let mut issues = Vec::new();
+
+        let poses_path = dir.join(POSES_FILE);
+        let poses = if poses_path.is_file() {
+            Some(read_poses(&poses_path, &mut issues)?)
+        } else {
+            None
+        };
+        let gates_path = dir.join(GATES_FILE);
+        let gates = if gates_path.is_file() {
+            read_gates(&gates_path, &mut issues)?
+        } else {
+            GateTrack::default()
+        };
+        let labels_path = dir.join(LABELS_FILE);
+        let labels = if labels_path.is_file() {
+            Some(read_labels(&labels_path, &meta.camera, &mut issues)?)
+        } else {
+            None
+        };
+        let frame_count = match (&poses, &labels) {
+            (Some(p), _) => p.len(),
+            (None, Some(l)) => l.keys().next_back().map_or(0, |k| k + 1),
+            (None, None) => return Err(OpenError::NoFrames(dir.to_path_buf())),
+        };
+        if let (Some(_), Some(l)) = (&poses, &labels) {
+            for &frame in l.keys().filter(|&&f| f >= frame_count) {
+                issues.push(Issue {
+                    path: labels_path.clone(),
+                    line: None,
+                    frame: Some(frame),
+                    message: format!("frame {frame} has labels but no pose ({frame_count} poses)"),
+                });
+            }
+        }
+        let bad_frames = issues.iter().filter_map(|i| i.frame).collect();
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            meta,
+            extrinsics,
+            poses,
+            gates,
+            labels,
+            frame_count,
+            issues,
+            bad_frames,
+        })
+    }
+
+    /// The labels of a frame: the recorded ones, or an empty list when the frame has none.
+    pub fn frame_labels(&self, frame: usize) -> Option<&[GateLabel]> {
+        let labels = self.labels.as_ref()?;
+        Some(labels.get(&frame).map(Vec::as_slice).unwrap_or(&[]))
+    }
+
+    /// Checks every frame image (exists, decodes, has the calibrated size), adding an
+    /// issue for each bad one.
+    pub fn check_frames(&mut self) {
+        for frame in 0..self.frame_count {
+            if let Err(e) = load_frame(&self.frame_path(frame), &self.meta.camera) {
+                self.issues.push(Issue {
+                    path: self.frame_path(frame),
+                    line: None,
+                    frame: Some(frame),
+                    message: e.to_string(),
+                });
+                self.bad_frames.insert(frame);
+            }
+        }
+    }
+
+    /// Labels of every frame from the poses and gates, as the recording's truth.
+    pub fn derive_labels(&self) -> Result<Vec<FrameLabels>, DeriveError> {
+        let poses = self
+            .poses
+            .as_ref()
+            .ok_or_else(|| DeriveError::NoPoses(self.dir.join(POSES_FILE)))?;
+        if self.gates.sets.is_empty() {
+            return Err(DeriveError::NoGates(self.dir.join(GATES_FILE)));
+        }
+        Ok(poses
+            .iter()
+            .enumerate()
+            .map(|(frame, p)| FrameLabels {
+                frame,
+                gates: gatelight_perception::labels::label_frame(
+                    &self.meta.camera,
+                    &self.extrinsics,
+                    &p.pose,
+                    self.gates.at(p.t_ns),
+                    &self.meta.label,
+                ),
+            })
+            .collect())
+    }
+}
+
+#[derive(Debug, Error)]
+pub enum DeriveError {
+    #[error("{}: needed to derive labels, but missing", .0.display())]
+    NoPoses(PathBuf),
+    #[error("{}: needed to derive labels, but missing or empty", .0.display())]
+    NoGates(PathBuf),
+    #[error("writing {path}: {source}", path = path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+/// Why one frame image cannot be used.
+#[derive(Debug, Error)]
+pub enum FrameError {
+    #[error("missing frame image")]
+    Missing,
+    #[error("cannot decode: {0}")]
+    Decode(String),
+    #[error("is {got_w}x{got_h}, the calibration says {want_w}x{want_h}")]
+    Size {
+        got_w: u32,
+        got_h: u32,
+        want_w: u32,
+        want_h: u32,
+    },
+}
+
+pub fn frame_path(dir: &Path, frame: usize) -> PathBuf {
+    dir.join(FRAMES_DIR).join(format!("{frame:06}.png"))
+}
+
+/// Loads a frame as RGB8 and checks its size against the calibration.
+pub fn load_frame(path: &Path, camera: &KannalaBrandt) -> Result<image::RgbImage, FrameError> {
+    if !path.is_file() {
+        return Err(FrameError::Missing);
+    }
+    let img = image::open(path)
+        .map_err(|e| FrameError::Decode(e.to_string()))?
+        .into_rgb8();
+    if img.dimensions() != (camera.width, camera.height) {
+        return Err(FrameError::Size {
+            got_w: img.width(),
+            got_h: img.height(),
+            want_w: camera.width,
+            want_h: camera.height,
+        });
+    }
+    Ok(img)
+}
+
+fn calibration_error(path: &Path, e: CalibrationError) -> OpenError {
+    OpenError::Calibration {
+        path: path.to_path_buf(),
+        message: match e {
+            CalibrationError::Invalid { key, reason, .. } => format!("key `{key}`: {reason}"),
+            other => other.to_string(),
+        },
+    }
+}
+
+fn read_meta(path: &Path) -> Result<SequenceMeta, OpenError> {
+    let text = std::fs::read_to_string(path).map_err(|source| OpenError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let meta: SequenceMeta = toml::from_str(&text).map_err(|e| OpenError::Meta {
+        path: path.to_path_buf(),
+        message: e.to_string().trim_end().to_string(),
+    })?;
+    let bad = |message: String| OpenError::Meta {
+        path: path.to_path_buf(),
+        message,
+    };
+    if meta.format != FORMAT {
+        return Err(bad(format!(
+            "key `format`: `{}` is not a format this version reads (`{FORMAT}`)",
+            meta.format
+        )));
+    }
+    if !(meta.light_percent.is_finite() && meta.light_percent > 0.0 && meta.light_percent <= 100.0)
+    {
+        return Err(bad(format!(
+            "key `light_percent`: {} is not in (0, 100]",
+            meta.light_percent
+        )));
+    }
+    if !(meta.frame_rate_hz.is_finite() && meta.frame_rate_hz > 0.0) {
+        return Err(bad("key `frame_rate_hz`: must be positive".into()));
+    }
+    meta.camera
+        .validate(Some(path))
+        .map_err(|e| calibration_error(path, e))?;
+    Ok(meta)
+}
+
+/// Writes `sequence.toml`.
+pub fn write_meta(dir: &Path, meta: &SequenceMeta) -> std::io::Result<()> {
+    let text = toml::to_string(meta).map_err(std::io::Error::other)?;
+    write_atomic(&dir.join(META_FILE), text.as_bytes())
+}
+
+/// Writes a file whole or not at all: a crash never leaves half a file behind.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let tmp = path.with_extension("tmp");
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)
+}
+
+/// CSV reading with the line of each record; header checked exactly.
+fn csv_records(
+    path: &Path,
+    headers: &[&[&str]],
+) -> Result<(usize, Vec<(usize, csv::StringRecord)>, Vec<Issue>), OpenError> {
+    let mut reader = csv::ReaderBuilder::new()
+        .has_headers(true)
+        .trim(csv::Trim::All)
+        .flexible(true)
+        .from_path(path)
+        .map_err(|e| OpenError::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::other(e.to_string()),
+        })?;
+    let header = reader.headers().map_err(|e| OpenError::Header {
+        path: path.to_path_buf(),
+        line: 1,
+        message: e.to_string(),
+    })?;
+    let names: Vec<&str> = header.iter().collect();
+    let which = headers.iter().position(|h| *h == names.as_slice()).ok_or_else(|| {
+        OpenError::Header {
+            path: path.to_path_buf(),
+            line: 1,
+            message: format!(
+                "header `{}` is not one of: {}",
+                names.join(","),
+                headers
+                    .iter()
+                    .map(|h| format!("`{}`", h.join(",")))
+                    .collect::<Vec<_>>()
+                    .join(" or ")
+            ),
+        }
+    })?;
+    let mut rows = Vec::new();
+    let mut issues = Vec::new();
+    for (i, rec) in reader.records().enumerate() {
+        let line = i + 2;
+        match rec {
+            Ok(r) => rows.push((line, r)),
+            Err(e) => issues.push(Issue {
+                path: path.to_path_buf(),
+                line: Some(line),
+                frame: None,
+                message: e.to_string(),
+            }),
+        }
+    }
+    Ok((which, rows, issues))
+}
+
+fn parse_fields<const N: usize>(rec: &csv::StringRecord, names: &[&str]) -> Result<[f64; N], String> {
+    if rec.len() != N {
+        return Err(format!("expected {N} fields, found {}", rec.len()));
+    }
+    let mut out = [0.0; N];
+    for (i, field) in rec.iter().enumerate() {
+        let v: f64 = field
+            .parse()
+            .map_err(|_| format!("`{}` = `{field}` is not a number", names[i]))?;
+        if !v.is_finite() {
+            return Err(format!("`{}` = `{field}` is not finite", names[i]));
+        }
+        out[i] = v;
+    }
+    Ok(out)
+}
+
+const POSE_HEADER: [&str; 8] = ["t_ns", "x", "y", "z", "qw", "qx", "qy", "qz"];
+
+fn read_poses(path: &Path, issues: &mut Vec<Issue>) -> Result<Vec<TimedPose>, OpenError> {
+    let (_, rows, mut row_issues) = csv_records(path, &[&POSE_HEADER])?;
+    let mut poses = Vec::with_capacity(rows.len());
+    let mut last_t = None;
+    for (frame, (line, rec)) in rows.iter().enumerate() {
+        let issue = |message: String| Issue {
+            path: path.to_path_buf(),
+            line: Some(*line),
+            frame: Some(frame),
+            message,
+        };
+        // A bad row still holds its frame's place so later frames keep their numbers.
+        let parsed = parse_fields::<8>(rec, &POSE_HEADER).and_then(|v| {
+            if v[0] < 0.0 || v[0].fract() != 0.0 {
+                return Err(format!("`t_ns` = {} is not a non-negative integer", v[0]));
+            }
+            let q = Quaternion::new(v[4], v[5], v[6], v[7]);
+            let norm = q.norm();
+            if (norm - 1.0).abs() > 1e-3 {
+                return Err(format!("quaternion (qw, qx, qy, qz) has norm {norm:.6}, not 1"));
+            }
+            Ok(TimedPose {
+                t_ns: v[0] as u64,
+                pose: Pose {
+                    position: Vector3::new(v[1], v[2], v[3]),
+                    orientation: UnitQuaternion::from_quaternion(q),
+                },
+            })
+        });
+        match parsed {
+            Ok(p) => {
+                if let Some(prev) = last_t
+                    && p.t_ns <= prev
+                {
+                    issues.push(issue(format!(
+                        "t_ns {} does not increase (previous {prev})",
+                        p.t_ns
+                    )));
+                }
+                last_t = Some(p.t_ns);
+                poses.push(p);
+            }
+            Err(message) => {
+                issues.push(issue(message));
+                poses.push(TimedPose {
+                    t_ns: last_t.unwrap_or(0),
+                    pose: Pose::identity(),
+                });
+            }
+        }
+    }
+    issues.append(&mut row_issues);
+    Ok(poses)
+}
+
+const GATE_HEADER: [&str; 5] = ["id", "x", "y", "z", "yaw"];
+const TIMED_GATE_HEADER: [&str; 6] = ["t_ns", "id", "x", "y", "z", "yaw"];
+
+fn read_gates(path: &Path, issues: &mut Vec<Issue>) -> Result<GateTrack, OpenError> {
+    let (which, rows, row_issues) = csv_records(path, &[&GATE_HEADER, &TIMED_GATE_HEADER])?;
+    issues.extend(row_issues);
+    let mut sets: BTreeMap<u64, Vec<GatePose>> = BTreeMap::new();
+    for (line, rec) in rows {
+        let parsed = if which == 0 {
+            parse_fields::<5>(&rec, &GATE_HEADER).map(|v| (0.0, v[0], [v[1], v[2], v[3], v[4]]))
+        } else {
+            parse_fields::<6>(&rec, &TIMED_GATE_HEADER).map(|v| (v[0], v[1], [v[2], v[3], v[4], v[5]]))
+        };
+        match parsed {
+            Ok((t, id, [x, y, z, yaw])) if id >= 0.0 && id.fract() == 0.0 && t >= 0.0 => {
+                sets.entry(t as u64).or_default().push(GatePose {
+                    id: id as u32,
+                    position: Vector3::new(x, y, z),
+                    yaw,
+                });
+            }
+            Ok(_) => issues.push(Issue {
+                path: path.to_path_buf(),
+                line: Some(line),
+                frame: None,
+                message: "`id` and `t_ns` must be non-negative integers".into(),
+            }),
+            Err(message) => issues.push(Issue {
+                path: path.to_path_buf(),
+                line: Some(line),
+                frame: None,
+                message,
+            }),
+        }
+    }
+    Ok(GateTrack {
+        sets: sets.into_iter().collect(),
+    })
+}
+
+fn read_labels(
+    path: &Path,
+    camera: &KannalaBrandt,
+    issues: &mut Vec<Issue>,
+) -> Result<BTreeMap<usize, Vec<GateLabel>>, OpenError> {
+    let file = std::fs::File::open(path).map_err(|source| OpenError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut out = BTreeMap::new();
+    for (i, line) in std::io::BufReader::new(file).lines().enumerate() {
+        let line_no = i + 1;
+        let issue = |frame: Option<usize>, message: String| Issue {
+            path: path.to_path_buf(),
+            line: Some(line_no),
+            frame,
+            message,
+        };
+        let text = match line {
+            Ok(t) => t,
+            Err(e) => {
+                issues.push(issue(None, e.to_string()));
+                break;
+            }
+        };
+        if text.trim().is_empty() {
+            continue;
+        }
+        let parsed: FrameLabels = match serde_json::from_str(&text) {
+            Ok(p) => p,
+            Err(e) => {
+                issues.push(issue(None, e.to_string()));
+                continue;
+            }
+        };
+        let frame = parsed.frame;
+        let problem = parsed.gates.iter().find_map(|g| {
+            let values = [g.u, g.v, g.distance, g.orientation];
+            if values.iter().any(|v| !v.is_finite()) {
+                Some(format!("gate {}: non-finite value", g.id))
+            } else if g.u < 0.0
+                || g.v < 0.0
+                || g.u >= camera.width as f64
+                || g.v >= camera.height as f64
+            {
+                Some(format!(
+                    "gate {}: centre ({:.2}, {:.2}) is outside the {}x{} image",
+                    g.id, g.u, g.v, camera.width, camera.height
+                ))
+            } else if g.distance <= 0.0 {
+                Some(format!("gate {}: distance {} is not positive", g.id, g.distance))
+            } else {
+                None
+            }
+        });
+        if let Some(message) = problem {
+            issues.push(issue(Some(frame), message));
+        }
+        if out.insert(frame, parsed.gates).is_some() {
+            issues.push(issue(Some(frame), format!("frame {frame} is labelled twice")));
+        }
+    }
+    Ok(out)
+}
+
+/// Writes `labels.jsonl` (atomically).
+pub fn write_labels(dir: &Path, labels: &[FrameLabels]) -> std::io::Result<()> {
+    let mut text = Vec::new();
+    for l in labels {
+        serde_json::to_writer(&mut text, l).map_err(std::io::Error::other)?;
+        text.push(b'\n');
+    }
+    write_atomic(&dir.join(LABELS_FILE), &text)
+}
+
+/// Writes `poses.csv`.
+pub fn write_poses(dir: &Path, poses: &[TimedPose]) -> std::io::Result<()> {
+    let mut text = String::from("t_ns,x,y,z,qw,qx,qy,qz\n");
+    for p in poses {
+        let t = p.pose.position;
+        let q = p.pose.orientation.quaternion();
+        // 17 significant digits: the file round-trips the f64 pose exactly.
+        text.push_str(&format!(
+            "{},{:.17e},{:.17e},{:.17e},{:.17e},{:.17e},{:.17e},{:.17e}\n",
+            p.t_ns, t.x, t.y, t.z, q.w, q.i, q.j, q.k
+        ));
+    }
+    write_atomic(&dir.join(POSES_FILE), text.as_bytes())
+}
+
+/// Writes `gates.csv`: the static form for one set, the timed form otherwise.
+pub fn write_gates(dir: &Path, track: &GateTrack) -> std::io::Result<()> {
+    let mut text = String::new();
+    let timed = !track.is_static();
+    text.push_str(if timed {
+        "t_ns,id,x,y,z,yaw\n"
+    } else {
+        "id,x,y,z,yaw\n"
+    });
+    for (t, gates) in &track.sets {
+        for g in gates {
+            if timed {
+                text.push_str(&format!("{t},"));
+            }
+            let p = g.position;
+            text.push_str(&format!(
+                "{},{:.17e},{:.17e},{:.17e},{:.17e}\n",
+                g.id, p.x, p.y, p.z, g.yaw
+            ));
+        }
+    }
+    write_atomic(&dir.join(GATES_FILE), text.as_bytes())
+}

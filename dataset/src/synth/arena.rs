@@ -1,0 +1,599 @@
+//! The synthetic arena: a large indoor hall (pale concrete floor, block walls, corrugated
+//! roof with skylights, strip lights and a roof truss), a net cage around the flight area,
+//! clutter along the walls, and the racing gates on their stands.
+//!
+//! A hand-written ray caster: the scene is a few dozen boxes and planes, and a general
+//! renderer (or a GPU) would be far heavier than the few hundred lines this takes.
+
+use nalgebra::Vector3;
+use rand::Rng;
+
+pub type V3 = Vector3<f32>;
+
+/// Hall interior, metres: x in [-HALL_X, HALL_X], y in [-HALL_Y, HALL_Y], z in [0, HALL_Z].
+pub const HALL_X: f32 = 14.0;
+pub const HALL_Y: f32 = 10.0;
+pub const HALL_Z: f32 = 8.0;
+/// The net cage around the flight area.
+pub const CAGE_X: f32 = 10.0;
+pub const CAGE_Y: f32 = 7.0;
+pub const CAGE_Z: f32 = 6.0;
+const TRUSS_Z: f32 = 6.6;
+const LAMP_Z: f32 = 6.2;
+
+/// A gate as the renderer sees it.
+#[derive(Debug, Clone, Copy)]
+pub struct GateShape {
+    pub centre: V3,
+    pub yaw: f32,
+    pub inner_half: f32,
+    pub outer_half: f32,
+}
+
+/// An axis-aligned box (after an optional yaw about its centre).
+#[derive(Debug, Clone, Copy)]
+struct Boxy {
+    centre: V3,
+    half: V3,
+    cos: f32,
+    sin: f32,
+    material: Material,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Material {
+    Floor,
+    Wall,
+    Ceiling,
+    Diffuse([f32; 3]),
+    Lamp,
+    GateFrame,
+    Metal,
+}
+
+/// A bounding box around a group of boxes, to skip the group in one test.
+#[derive(Debug, Clone)]
+struct Group {
+    min: V3,
+    max: V3,
+    boxes: Vec<Boxy>,
+}
+
+impl Group {
+    fn new(boxes: Vec<Boxy>) -> Self {
+        let mut min = V3::repeat(f32::INFINITY);
+        let mut max = V3::repeat(f32::NEG_INFINITY);
+        for b in &boxes {
+            // A yawed box fits in a square of its half-diagonal.
+            let r = (b.half.x * b.half.x + b.half.y * b.half.y).sqrt();
+            let h = V3::new(r, r, b.half.z);
+            min = min.inf(&(b.centre - h));
+            max = max.sup(&(b.centre + h));
+        }
+        Self { min, max, boxes }
+    }
+}
+
+/// What a ray hit.
+#[derive(Debug, Clone, Copy)]
+struct Hit {
+    t: f32,
+    normal: V3,
+    material: Material,
+    /// Surface coordinates for textures (metres in the surface's own frame).
+    uv: (f32, f32),
+}
+
+/// A point light (the hall's lamps), radiant intensity at 100 % light.
+#[derive(Debug, Clone, Copy)]
+struct PointLight {
+    position: V3,
+    intensity: f32,
+}
+
+/// The hall with its fixed furniture; gates are added per layout.
+#[derive(Debug, Clone)]
+pub struct Arena {
+    groups: Vec<Group>,
+    lights: Vec<PointLight>,
+    skylights: Vec<(f32, f32, f32, f32)>,
+    windows: Vec<(f32, f32, f32, f32)>,
+    gates: Vec<GateShape>,
+    stands: Group,
+}
+
+impl Arena {
+    /// The hall; `rng` places the clutter (one arrangement per seed).
+    pub fn new(rng: &mut impl Rng) -> Self {
+        let mut truss = Vec::new();
+        // Two trusses along x and four across y: top and bottom chords with posts.
+        for &y in &[-4.0f32, 4.0] {
+            for &z in &[TRUSS_Z, TRUSS_Z + 0.8] {
+                truss.push(beam(V3::new(0.0, y, z), V3::new(HALL_X, 0.06, 0.06)));
+            }
+            let mut x = -HALL_X + 0.5;
+            while x < HALL_X {
+                truss.push(beam(V3::new(x, y, TRUSS_Z + 0.4), V3::new(0.03, 0.03, 0.4)));
+                x += 1.4;
+            }
+        }
+        for &x in &[-9.0f32, -3.0, 3.0, 9.0] {
+            for &z in &[TRUSS_Z + 0.1, TRUSS_Z + 0.9] {
+                truss.push(beam(V3::new(x, 0.0, z), V3::new(0.06, HALL_Y, 0.06)));
+            }
+            let mut y = -HALL_Y + 0.5;
+            while y < HALL_Y {
+                truss.push(beam(V3::new(x, y, TRUSS_Z + 0.5), V3::new(0.03, 0.03, 0.4)));
+                y += 1.4;
+            }
+        }
+        let mut lamps = Vec::new();
+        let mut lights = Vec::new();
+        for &x in &[-10.0f32, -5.0, 0.0, 5.0, 10.0] {
+            for &y in &[-6.0f32, 0.0, 6.0] {
+                lamps.push(Boxy {
+                    centre: V3::new(x, y, LAMP_Z),
+                    half: V3::new(0.7, 0.06, 0.03),
+                    cos: 1.0,
+                    sin: 0.0,
+                    material: Material::Lamp,
+                });
+                lights.push(PointLight {
+                    position: V3::new(x, y, LAMP_Z - 0.1),
+                    intensity: 2.4,
+                });
+            }
+        }
+        // Tables, chairs, crates and shelves along the walls, outside the cage.
+        let palette = [
+            [0.55, 0.12, 0.08],
+            [0.10, 0.12, 0.30],
+            [0.25, 0.22, 0.18],
+            [0.60, 0.58, 0.52],
+            [0.08, 0.08, 0.09],
+            [0.40, 0.30, 0.12],
+        ];
+        let mut clutter = Vec::new();
+        for _ in 0..28 {
+            let side = rng.random_range(0..4);
+            let along = rng.random_range(-0.9f32..0.9);
+            let depth = rng.random_range(0.4f32..1.8);
+            let (x, y) = match side {
+                0 => (along * HALL_X, HALL_Y - depth),
+                1 => (along * HALL_X, -HALL_Y + depth),
+                2 => (HALL_X - depth, along * HALL_Y),
+                _ => (-HALL_X + depth, along * HALL_Y),
+            };
+            let h = rng.random_range(0.25f32..1.1);
+            let yaw: f32 = rng.random_range(-0.4f32..0.4);
+            clutter.push(Boxy {
+                centre: V3::new(x, y, h),
+                half: V3::new(rng.random_range(0.2..0.9), rng.random_range(0.2..0.6), h),
+                cos: yaw.cos(),
+                sin: yaw.sin(),
+                material: Material::Diffuse(palette[rng.random_range(0..palette.len())]),
+            });
+        }
+        let skylights = [-9.0f32, -3.0, 3.0, 9.0]
+            .iter()
+            .flat_map(|&x| [(x - 1.2, -7.0, x + 1.2, -5.2), (x - 1.2, 2.2, x + 1.2, 4.0)])
+            .collect();
+        let windows = vec![(-12.0, 4.2, -6.0, 5.2), (2.0, 4.2, 8.0, 5.2)];
+        Self {
+            groups: vec![Group::new(truss), Group::new(lamps), Group::new(clutter)],
+            lights,
+            skylights,
+            windows,
+            gates: Vec::new(),
+            stands: Group::new(Vec::new()),
+        }
+    }
+
+    /// Stands the gates of a layout in the hall (replacing any before).
+    pub fn set_gates(&mut self, gates: &[GateShape]) {
+        self.gates = gates.to_vec();
+        let mut stands = Vec::new();
+        for g in gates {
+            let bottom = g.centre.z - g.outer_half;
+            let (c, s) = (g.yaw.cos(), g.yaw.sin());
+            if bottom > 0.0 {
+                stands.push(Boxy {
+                    centre: V3::new(g.centre.x, g.centre.y, bottom / 2.0),
+                    half: V3::new(0.025, 0.025, bottom / 2.0),
+                    cos: c,
+                    sin: s,
+                    material: Material::Metal,
+                });
+            }
+            // Two crossed feet on the floor.
+            for (fc, fs) in [(c, s), (-s, c)] {
+                stands.push(Boxy {
+                    centre: V3::new(g.centre.x, g.centre.y, 0.02),
+                    half: V3::new(0.45, 0.03, 0.02),
+                    cos: fc,
+                    sin: fs,
+                    material: Material::Metal,
+                });
+            }
+        }
+        self.stands = Group::new(stands);
+    }
+
+    fn trace(&self, o: &V3, d: &V3) -> Hit {
+        let mut hit = self.hall(o, d);
+        let inv = V3::new(1.0 / d.x, 1.0 / d.y, 1.0 / d.z);
+        for group in self.groups.iter().chain(std::iter::once(&self.stands)) {
+            if group.boxes.is_empty() || !aabb_hit(o, &inv, &group.min, &group.max, hit.t) {
+                continue;
+            }
+            for b in &group.boxes {
+                if let Some(h) = box_hit(b, o, d, hit.t) {
+                    hit = h;
+                }
+            }
+        }
+        for g in &self.gates {
+            if let Some(h) = gate_hit(g, o, d, hit.t) {
+                hit = h;
+            }
+        }
+        hit
+    }
+
+    /// The interior of the hall box: floor, walls or ceiling.
+    fn hall(&self, o: &V3, d: &V3) -> Hit {
+        let exit = |o: f32, d: f32, lim: f32, low: f32| {
+            if d > 0.0 {
+                (lim - o) / d
+            } else if d < 0.0 {
+                (low - o) / d
+            } else {
+                f32::INFINITY
+            }
+        };
+        let tx = exit(o.x, d.x, HALL_X, -HALL_X);
+        let ty = exit(o.y, d.y, HALL_Y, -HALL_Y);
+        let tz = exit(o.z, d.z, HALL_Z, 0.0);
+        let t = tx.min(ty).min(tz).max(0.0);
+        let p = o + d * t;
+        if tz <= tx && tz <= ty {
+            if d.z < 0.0 {
+                Hit { t, normal: V3::z(), material: Material::Floor, uv: (p.x, p.y) }
+            } else {
+                Hit { t, normal: -V3::z(), material: Material::Ceiling, uv: (p.x, p.y) }
+            }
+        } else if tx <= ty {
+            let n = V3::new(-d.x.signum(), 0.0, 0.0);
+            Hit { t, normal: n, material: Material::Wall, uv: (p.y + 50.0 * n.x, p.z) }
+        } else {
+            let n = V3::new(0.0, -d.y.signum(), 0.0);
+            Hit { t, normal: n, material: Material::Wall, uv: (p.x + 50.0 * n.y, p.z) }
+        }
+    }
+
+    /// Scene radiance along a ray at full light (linear RGB, 1.0 = a white wall under
+    /// the hall's lamps).
+    pub fn radiance(&self, o: &V3, d: &V3) -> [f32; 3] {
+        let hit = self.trace(o, d);
+        let p = o + d * hit.t;
+        let mut rgb = match self.emission(&hit, &p) {
+            Some(e) => e,
+            None => {
+                let albedo = self.albedo(&hit, &p);
+                let e = self.irradiance(&p, &hit.normal);
+                [albedo[0] * e, albedo[1] * e, albedo[2] * e]
+            }
+        };
+        // The cage's net: each crossing lets 85 % through and adds a little dark thread.
+        for (axis, lim, span) in [(0usize, CAGE_X, CAGE_Y), (1, CAGE_Y, CAGE_X)] {
+            for side in [-lim, lim] {
+                let dd = d[axis];
+                if dd.abs() < 1e-6 {
+                    continue;
+                }
+                let t = (side - o[axis]) / dd;
+                if t <= 0.0 || t >= hit.t {
+                    continue;
+                }
+                let q = o + d * t;
+                let other = q[1 - axis];
+                if q.z < CAGE_Z && other.abs() < span {
+                    let e = self.irradiance(&q, &V3::z()) * 0.5;
+                    for c in &mut rgb {
+                        *c = *c * 0.85 + 0.15 * 0.08 * e;
+                    }
+                }
+            }
+        }
+        rgb
+    }
+
+    fn emission(&self, hit: &Hit, p: &V3) -> Option<[f32; 3]> {
+        match hit.material {
+            Material::Lamp => Some([6.0, 6.0, 5.6]),
+            Material::Ceiling => self
+                .skylights
+                .iter()
+                .any(|&(x0, y0, x1, y1)| p.x > x0 && p.x < x1 && p.y > y0 && p.y < y1)
+                .then_some([3.0, 3.2, 3.6]),
+            Material::Wall => {
+                let (a, z) = hit.uv;
+                let a = a.rem_euclid(100.0) - 50.0;
+                self.windows
+                    .iter()
+                    .any(|&(a0, z0, a1, z1)| a > a0 && a < a1 && z > z0 && z < z1)
+                    .then(|| {
+                        // Mullions every 1.5 m.
+                        if (a.rem_euclid(1.5)) < 0.08 {
+                            [0.05, 0.05, 0.05]
+                        } else {
+                            [1.6, 1.7, 1.9]
+                        }
+                    })
+            }
+            _ => None,
+        }
+    }
+
+    fn albedo(&self, hit: &Hit, p: &V3) -> [f32; 3] {
+        let (u, v) = hit.uv;
+        match hit.material {
+            Material::Floor => {
+                let stain = 0.82 + 0.18 * fbm(u * 0.35, v * 0.35);
+                let grain = 0.96 + 0.08 * value_noise(u * 9.0, v * 9.0);
+                let seam = if u.rem_euclid(4.0) < 0.02 || v.rem_euclid(4.0) < 0.02 { 0.6 } else { 1.0 };
+                // Tape lines of an old court.
+                let tape = (u.abs() - 6.0).abs() < 0.04 || (v.abs() - 4.5).abs() < 0.04;
+                if tape {
+                    [0.55, 0.50, 0.20]
+                } else {
+                    let g = 0.62 * stain * grain * seam;
+                    [g, g * 0.98, g * 0.94]
+                }
+            }
+            Material::Wall => {
+                let a = u.rem_euclid(100.0);
+                if v < 3.2 {
+                    // Concrete blocks, staggered rows.
+                    let row = (v / 0.2).floor();
+                    let shift = if row as i32 % 2 == 0 { 0.0 } else { 0.2 };
+                    let joint = (v.rem_euclid(0.2) < 0.015) || ((a + shift).rem_euclid(0.4) < 0.015);
+                    let g = if joint { 0.35 } else { 0.55 * (0.9 + 0.1 * value_noise(a * 2.5, v * 5.0)) };
+                    // Doors every 12 m.
+                    if a.rem_euclid(12.0) < 1.8 && v < 2.4 {
+                        [0.20, 0.22, 0.25]
+                    } else {
+                        [g, g, g * 1.02]
+                    }
+                } else {
+                    // Corrugated cladding.
+                    let rib = 0.5 + 0.5 * (a * std::f32::consts::TAU / 0.25).sin();
+                    let g = 0.32 + 0.08 * rib;
+                    [g * 0.95, g, g * 1.05]
+                }
+            }
+            Material::Ceiling => {
+                let rib = 0.5 + 0.5 * (u * std::f32::consts::TAU / 0.3).sin();
+                let g = 0.45 + 0.1 * rib;
+                [g, g, g]
+            }
+            Material::Diffuse(c) => {
+                let n = 0.9 + 0.1 * value_noise(p.x * 3.0 + p.z, p.y * 3.0);
+                [c[0] * n, c[1] * n, c[2] * n]
+            }
+            Material::Metal => [0.35, 0.36, 0.38],
+            Material::Lamp => [0.9, 0.9, 0.9],
+            Material::GateFrame => gate_albedo(u, v),
+        }
+    }
+
+    /// Light falling on a surface at full light: a dim sky-like term from the roof
+    /// plus the lamps (no shadows).
+    fn irradiance(&self, p: &V3, n: &V3) -> f32 {
+        let mut e = 0.22 + 0.18 * n.z;
+        for l in &self.lights {
+            let to = l.position - p;
+            let d2 = to.norm_squared();
+            let cos = n.dot(&to) / d2.sqrt();
+            if cos > 0.0 {
+                e += l.intensity * cos / d2;
+            }
+        }
+        e
+    }
+}
+
+/// Black frame with white chequered corners and a white badge on the top bar.
+fn gate_albedo(a: f32, b: f32) -> [f32; 3] {
+    const BLACK: [f32; 3] = [0.035, 0.035, 0.04];
+    const WHITE: [f32; 3] = [0.85, 0.85, 0.85];
+    let (aa, ba) = (a.abs(), b.abs());
+    // Corner squares of the 0.3 m border: 4 x 4 checks.
+    if aa > 0.75 && ba > 0.75 {
+        let ci = ((a + 1.05) / 0.075).floor() as i32;
+        let cj = ((b + 1.05) / 0.075).floor() as i32;
+        return if (ci + cj) % 2 == 0 { WHITE } else { BLACK };
+    }
+    // Badge on the top bar, and thin white rules along the inner edge.
+    if b > 0.82 && b < 0.98 && aa < 0.35 {
+        return WHITE;
+    }
+    if (aa < 0.75 && (ba - 0.78).abs() < 0.012) || (ba < 0.75 && (aa - 0.78).abs() < 0.012) {
+        return WHITE;
+    }
+    BLACK
+}
+
+fn beam(centre: V3, half: V3) -> Boxy {
+    Boxy {
+        centre,
+        half,
+        cos: 1.0,
+        sin: 0.0,
+        material: Material::Metal,
+    }
+}
+
+fn aabb_hit(o: &V3, inv: &V3, min: &V3, max: &V3, t_max: f32) -> bool {
+    let mut t0 = 0.0f32;
+    let mut t1 = t_max;
+    for i in 0..3 {
+        let a = (min[i] - o[i]) * inv[i];
+        let b = (max[i] - o[i]) * inv[i];
+        t0 = t0.max(a.min(b));
+        t1 = t1.min(a.max(b));
+    }
+    t0 <= t1
+}
+
+fn box_hit(b: &Boxy, o: &V3, d: &V3, t_max: f32) -> Option<Hit> {
+    // Into the box's frame (yaw about z).
+    let rel = o - b.centre;
+    let lo = V3::new(b.cos * rel.x + b.sin * rel.y, -b.sin * rel.x + b.cos * rel.y, rel.z);
+    let ld = V3::new(b.cos * d.x + b.sin * d.y, -b.sin * d.x + b.cos * d.y, d.z);
+    let mut t0 = 1e-4f32;
+    let mut t1 = t_max;
+    let mut axis = 0;
+    let mut sign = 1.0f32;
+    for i in 0..3 {
+        let inv = 1.0 / ld[i];
+        let mut a = (-b.half[i] - lo[i]) * inv;
+        let mut c = (b.half[i] - lo[i]) * inv;
+        let mut s = -1.0;
+        if a > c {
+            std::mem::swap(&mut a, &mut c);
+            s = 1.0;
+        }
+        if a > t0 {
+            t0 = a;
+            axis = i;
+            sign = s;
+        }
+        t1 = t1.min(c);
+        if t0 > t1 {
+            return None;
+        }
+    }
+    if t0 >= t_max || t0 <= 1e-4 {
+        return None;
+    }
+    let mut ln = V3::zeros();
+    ln[axis] = sign;
+    let normal = V3::new(b.cos * ln.x - b.sin * ln.y, b.sin * ln.x + b.cos * ln.y, ln.z);
+    let p = lo + ld * t0;
+    Some(Hit {
+        t: t0,
+        normal,
+        material: b.material,
+        uv: (p.x + p.y, p.z),
+    })
+}
+
+fn gate_hit(g: &GateShape, o: &V3, d: &V3, t_max: f32) -> Option<Hit> {
+    let (c, s) = (g.yaw.cos(), g.yaw.sin());
+    let n = V3::new(c, s, 0.0);
+    let dn = d.dot(&n);
+    if dn.abs() < 1e-6 {
+        return None;
+    }
+    let t = (g.centre - o).dot(&n) / dn;
+    if t <= 1e-4 || t >= t_max {
+        return None;
+    }
+    let q = o + d * t - g.centre;
+    let a = -s * q.x + c * q.y;
+    let b = q.z;
+    let (aa, ba) = (a.abs(), b.abs());
+    if aa > g.outer_half || ba > g.outer_half || (aa < g.inner_half && ba < g.inner_half) {
+        return None;
+    }
+    Some(Hit {
+        t,
+        normal: if dn > 0.0 { -n } else { n },
+        material: Material::GateFrame,
+        // Seen from behind the pattern is mirrored, as on a real gate.
+        uv: (a * 1.05 / g.outer_half, b * 1.05 / g.outer_half),
+    })
+}
+
+/// Integer-lattice value noise in [0, 1].
+fn value_noise(x: f32, y: f32) -> f32 {
+    let (xi, yi) = (x.floor(), y.floor());
+    let (fx, fy) = (x - xi, y - yi);
+    let (sx, sy) = (fx * fx * (3.0 - 2.0 * fx), fy * fy * (3.0 - 2.0 * fy));
+    let (xi, yi) = (xi as i32, yi as i32);
+    let h = |i: i32, j: i32| lattice(i, j);
+    let top = h(xi, yi) * (1.0 - sx) + h(xi + 1, yi) * sx;
+    let bottom = h(xi, yi + 1) * (1.0 - sx) + h(xi + 1, yi + 1) * sx;
+    top * (1.0 - sy) + bottom * sy
+}
+
+fn lattice(i: i32, j: i32) -> f32 {
+    let mut h = (i as u32).wrapping_mul(0x8da6_b343) ^ (j as u32).wrapping_mul(0xd816_3841);
+    h ^= h >> 13;
+    h = h.wrapping_mul(0x85eb_ca6b);
+    h ^= h >> 16;
+    (h & 0xffff) as f32 / 65535.0
+}
+
+fn fbm(x: f32, y: f32) -> f32 {
+    0.5 * value_noise(x, y) + 0.3 * value_noise(x * 2.1 + 7.0, y * 2.1) + 0.2 * value_noise(x * 4.3, y * 4.3 + 3.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn arena_with_gate() -> Arena {
+        let mut a = Arena::new(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
+        a.set_gates(&[GateShape {
+            centre: V3::new(5.0, 0.0, 2.0),
+            yaw: 0.0,
+            inner_half: 0.75,
+            outer_half: 1.05,
+        }]);
+        a
+    }
+
+    #[test]
+    fn rays_hit_frame_not_opening() {
+        let a = arena_with_gate();
+        let o = V3::new(0.0, 0.0, 2.0);
+        // Through the opening: whatever stands beyond the gate.
+        let through = a.trace(&o, &V3::x());
+        assert_ne!(through.material, Material::GateFrame);
+        assert!(through.t > 5.0 && through.t <= HALL_X + 1e-3);
+        // At the border (0.9 m to the side).
+        let d = V3::new(5.0, 0.9, 0.0).normalize();
+        let h = a.trace(&o, &d);
+        assert_eq!(h.material, Material::GateFrame);
+        assert!(h.normal.x < 0.0, "normal faces the camera");
+    }
+
+    #[test]
+    fn floor_and_ceiling() {
+        let a = arena_with_gate();
+        let o = V3::new(-3.0, 2.0, 1.5);
+        assert_eq!(a.trace(&o, &-V3::z()).material, Material::Floor);
+        let up = a.trace(&o, &V3::new(0.01, 0.013, 1.0).normalize());
+        assert!(matches!(up.material, Material::Ceiling | Material::Metal | Material::Lamp));
+    }
+
+    #[test]
+    fn gate_is_dark_and_markings_are_bright() {
+        assert!(gate_albedo(0.0, -0.9)[0] < 0.1);
+        assert!(gate_albedo(0.0, 0.9)[0] > 0.8);
+        let corner: Vec<f32> = (0..4).map(|i| gate_albedo(0.8 + 0.075 * i as f32, 0.8)[0]).collect();
+        assert!(corner.iter().any(|&c| c > 0.8) && corner.iter().any(|&c| c < 0.1));
+    }
+
+    #[test]
+    fn lamps_light_the_floor_below_them() {
+        let a = arena_with_gate();
+        let below = a.irradiance(&V3::new(0.0, 0.0, 0.0), &V3::z());
+        let corner = a.irradiance(&V3::new(13.5, 9.5, 0.0), &V3::z());
+        assert!(below > corner);
+        assert!(below > 0.5 && below < 2.0, "{below}");
+    }
+}

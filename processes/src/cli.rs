@@ -1,0 +1,133 @@
+//! The command line: parse, set up logging, dispatch to a command's `run`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+
+use crate::commands;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "gatelight",
+    version,
+    about = "Onboard gate perception for autonomous drone racing under changing light",
+    long_about = "gatelight detects drone-racing gates in pencil-filtered fisheye frames with \
+PencilNet and keeps learning as the light changes (DER++ and the other methods of \
+\"Continual Learning for Robust Gate Detection under Dynamic Lighting in Autonomous Drone \
+Racing\").\n\nLogs go to stderr; set RUST_LOG (e.g. RUST_LOG=debug) for more."
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the perception path end to end on a synthetic recording and report what it
+    /// produced (render, pencil-filter, label, check).
+    Run(commands::run::RunArgs),
+    /// Render a synthetic dataset: one recorded sequence per light level.
+    Synth(commands::synth::SynthArgs),
+    /// (Re)write a recording's labels.jsonl from its poses and gates.
+    Label(commands::label::LabelArgs),
+    /// Validate a recording or dataset: every file, line and frame.
+    Check(commands::check::CheckArgs),
+    /// Pencil-filter image files (PNG or JPEG).
+    Filter(commands::filter::FilterArgs),
+    /// Import data from other layouts.
+    #[command(subcommand)]
+    Import(ImportCommand),
+    /// Show or convert a camera calibration (gatelight TOML, Kalibr camchain, OpenCV K/D).
+    Calib(commands::calib::CalibArgs),
+    /// Benchmarks against their peers.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ImportCommand {
+    /// The PencilNet dataset layout: images/ and annotations.json.
+    Pencilnet(commands::import::PencilnetArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Pencil filter frames per second, against OpenCV in the same run.
+    Filter(commands::bench::FilterBenchArgs),
+    /// Set up the peers' Python venv ($GATELIGHT_PEERS_VENV or .venv-peers) and print
+    /// its python.
+    Peers,
+}
+
+/// Options shared by commands that write machine-readable output.
+#[derive(Debug, Args, Clone)]
+pub struct JsonOut {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A `WxH` size such as `160x120`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Size {
+    pub width: u32,
+    pub height: u32,
+}
+
+impl std::str::FromStr for Size {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (w, h) = s
+            .split_once(['x', 'X'])
+            .ok_or_else(|| format!("`{s}` is not WIDTHxHEIGHT, e.g. 160x120"))?;
+        let parse = |v: &str| {
+            v.trim()
+                .parse::<u32>()
+                .ok()
+                .filter(|&n| n > 0)
+                .ok_or_else(|| format!("`{v}` in `{s}` is not a positive integer"))
+        };
+        Ok(Size {
+            width: parse(w)?,
+            height: parse(h)?,
+        })
+    }
+}
+
+pub fn default_out(name: &str) -> PathBuf {
+    PathBuf::from("out").join(name)
+}
+
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging();
+    let result = match cli.command {
+        Command::Run(a) => commands::run::run(&a),
+        Command::Synth(a) => commands::synth::run(&a),
+        Command::Label(a) => commands::label::run(&a),
+        Command::Check(a) => commands::check::run(&a),
+        Command::Filter(a) => commands::filter::run(&a),
+        Command::Import(ImportCommand::Pencilnet(a)) => commands::import::run(&a),
+        Command::Calib(a) => commands::calib::run(&a),
+        Command::Bench(BenchCommand::Filter(a)) => commands::bench::run_filter(&a),
+        Command::Bench(BenchCommand::Peers) => commands::bench::run_setup(),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn init_logging() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}

@@ -1,0 +1,81 @@
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Args;
+use gatelight_perception::pencil::{FrameView, PencilPipeline, PixelFormat};
+
+use crate::cli::Size;
+
+#[derive(Debug, Args)]
+pub struct FilterArgs {
+    /// Image files (PNG or JPEG; colour or gray).
+    #[arg(required = true)]
+    pub inputs: Vec<PathBuf>,
+    /// Folder for the filtered images (8-bit gray PNG, same file stem).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Resize (bilinear) to WxH before filtering, as the onboard stage does (160x120).
+    #[arg(long)]
+    pub resize: Option<Size>,
+}
+
+pub fn run(args: &FilterArgs) -> anyhow::Result<ExitCode> {
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let mut written = 0;
+    let mut failed = 0;
+    let mut used = std::collections::HashSet::new();
+    for input in &args.inputs {
+        match filter_file(input, &args.out, args.resize, &mut used) {
+            Ok(out) => {
+                tracing::debug!("{} -> {}", input.display(), out.display());
+                written += 1;
+            }
+            Err(e) => {
+                eprintln!("error: {}: {e:#}", input.display());
+                failed += 1;
+            }
+        }
+    }
+    println!("filtered {written} images into {}; {failed} failed", args.out.display());
+    Ok(if failed == 0 { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+}
+
+fn filter_file(
+    input: &Path,
+    out_dir: &Path,
+    resize: Option<Size>,
+    used: &mut std::collections::HashSet<PathBuf>,
+) -> anyhow::Result<PathBuf> {
+    let img = image::open(input).context("cannot read as an image")?;
+    let (data, format, w, h) = if img.color().has_color() {
+        let rgb = img.into_rgb8();
+        let (w, h) = rgb.dimensions();
+        (rgb.into_raw(), PixelFormat::Rgb8, w, h)
+    } else {
+        let gray = img.into_luma8();
+        let (w, h) = gray.dimensions();
+        (gray.into_raw(), PixelFormat::Mono8, w, h)
+    };
+    let frame = FrameView::new(&data, w as usize, h as usize, format)?;
+    let size = resize.unwrap_or(Size { width: w, height: h });
+    let mut pipeline = PencilPipeline::new(size.width as usize, size.height as usize);
+    let mut out = vec![0; pipeline.output_len()];
+    pipeline.process(&frame, &mut out)?;
+    let stem = input
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "image".into());
+    let mut path = out_dir.join(format!("{stem}.png"));
+    let mut k = 1;
+    while !used.insert(path.clone()) {
+        path = out_dir.join(format!("{stem}-{k}.png"));
+        k += 1;
+    }
+    image::GrayImage::from_raw(size.width, size.height, out)
+        .context("output buffer size")?
+        .save(&path)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}

@@ -1,0 +1,10 @@
+//! One module per command; each exposes `run(&Args) -> anyhow::Result<ExitCode>`.
+
+pub mod bench;
+pub mod calib;
+pub mod check;
+pub mod filter;
+pub mod import;
+pub mod label;
+pub mod run;
+pub mod synth;

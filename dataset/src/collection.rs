@@ -66,7 +66,11 @@ impl Dataset {
 
     /// The distinct light levels, brightest first.
     pub fn light_levels(&self) -> Vec<f64> {
-        let mut levels: Vec<f64> = self.sequences.iter().map(|s| s.meta.light_percent).collect();
+        let mut levels: Vec<f64> = self
+            .sequences
+            .iter()
+            .map(|s| s.meta.light_percent)
+            .collect();
         levels.sort_by(|a, b| b.total_cmp(a));
         levels.dedup();
         levels
@@ -90,7 +94,10 @@ impl Dataset {
                 .flat_map(|(si, s)| {
                     (0..s.frame_count)
                         .filter(|f| !s.bad_frames.contains(f))
-                        .map(move |frame| SampleRef { sequence: si, frame })
+                        .map(move |frame| SampleRef {
+                            sequence: si,
+                            frame,
+                        })
                 })
                 .collect();
             // The level enters the seed so that levels are shuffled independently.

@@ -17,9 +17,7 @@ use std::fmt;
 use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 
-use gatelight_perception::camera::{
-    CalibrationError, Extrinsics, ExtrinsicsFile, KannalaBrandt,
-};
+use gatelight_perception::camera::{CalibrationError, Extrinsics, ExtrinsicsFile, KannalaBrandt};
 use gatelight_perception::labels::{GateLabel, GatePose, LabelConfig, Pose};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
@@ -161,10 +159,7 @@ pub enum OpenError {
     #[error("{path}: {message}", path = path.display())]
     Meta { path: PathBuf, message: String },
     #[error("{path}: {message}", path = path.display())]
-    Calibration {
-        path: PathBuf,
-        message: String,
-    },
+    Calibration { path: PathBuf, message: String },
     #[error("{path}:{line}: {message}", path = path.display())]
     Header {
         path: PathBuf,
@@ -422,11 +417,16 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     std::fs::rename(&tmp, path)
 }
 
+/// The rows of a CSV file: which of the accepted headers it has, each record with its
+/// line number, and the lines that could not be read.
+struct CsvRows {
+    header: usize,
+    rows: Vec<(usize, csv::StringRecord)>,
+    issues: Vec<Issue>,
+}
+
 /// CSV reading with the line of each record; header checked exactly.
-fn csv_records(
-    path: &Path,
-    headers: &[&[&str]],
-) -> Result<(usize, Vec<(usize, csv::StringRecord)>, Vec<Issue>), OpenError> {
+fn csv_records(path: &Path, headers: &[&[&str]]) -> Result<CsvRows, OpenError> {
     let mut reader = csv::ReaderBuilder::new()
         .has_headers(true)
         .trim(csv::Trim::All)
@@ -442,8 +442,10 @@ fn csv_records(
         message: e.to_string(),
     })?;
     let names: Vec<&str> = header.iter().collect();
-    let which = headers.iter().position(|h| *h == names.as_slice()).ok_or_else(|| {
-        OpenError::Header {
+    let which = headers
+        .iter()
+        .position(|h| *h == names.as_slice())
+        .ok_or_else(|| OpenError::Header {
             path: path.to_path_buf(),
             line: 1,
             message: format!(
@@ -455,8 +457,7 @@ fn csv_records(
                     .collect::<Vec<_>>()
                     .join(" or ")
             ),
-        }
-    })?;
+        })?;
     let mut rows = Vec::new();
     let mut issues = Vec::new();
     for (i, rec) in reader.records().enumerate() {
@@ -471,10 +472,17 @@ fn csv_records(
             }),
         }
     }
-    Ok((which, rows, issues))
+    Ok(CsvRows {
+        header: which,
+        rows,
+        issues,
+    })
 }
 
-fn parse_fields<const N: usize>(rec: &csv::StringRecord, names: &[&str]) -> Result<[f64; N], String> {
+fn parse_fields<const N: usize>(
+    rec: &csv::StringRecord,
+    names: &[&str],
+) -> Result<[f64; N], String> {
     if rec.len() != N {
         return Err(format!("expected {N} fields, found {}", rec.len()));
     }
@@ -494,7 +502,11 @@ fn parse_fields<const N: usize>(rec: &csv::StringRecord, names: &[&str]) -> Resu
 const POSE_HEADER: [&str; 8] = ["t_ns", "x", "y", "z", "qw", "qx", "qy", "qz"];
 
 fn read_poses(path: &Path, issues: &mut Vec<Issue>) -> Result<Vec<TimedPose>, OpenError> {
-    let (_, rows, mut row_issues) = csv_records(path, &[&POSE_HEADER])?;
+    let CsvRows {
+        rows,
+        issues: mut row_issues,
+        ..
+    } = csv_records(path, &[&POSE_HEADER])?;
     let mut poses = Vec::with_capacity(rows.len());
     let mut last_t = None;
     for (frame, (line, rec)) in rows.iter().enumerate() {
@@ -512,7 +524,9 @@ fn read_poses(path: &Path, issues: &mut Vec<Issue>) -> Result<Vec<TimedPose>, Op
             let q = Quaternion::new(v[4], v[5], v[6], v[7]);
             let norm = q.norm();
             if (norm - 1.0).abs() > 1e-3 {
-                return Err(format!("quaternion (qw, qx, qy, qz) has norm {norm:.6}, not 1"));
+                return Err(format!(
+                    "quaternion (qw, qx, qy, qz) has norm {norm:.6}, not 1"
+                ));
             }
             Ok(TimedPose {
                 t_ns: v[0] as u64,
@@ -552,14 +566,19 @@ const GATE_HEADER: [&str; 5] = ["id", "x", "y", "z", "yaw"];
 const TIMED_GATE_HEADER: [&str; 6] = ["t_ns", "id", "x", "y", "z", "yaw"];
 
 fn read_gates(path: &Path, issues: &mut Vec<Issue>) -> Result<GateTrack, OpenError> {
-    let (which, rows, row_issues) = csv_records(path, &[&GATE_HEADER, &TIMED_GATE_HEADER])?;
+    let CsvRows {
+        header: which,
+        rows,
+        issues: row_issues,
+    } = csv_records(path, &[&GATE_HEADER, &TIMED_GATE_HEADER])?;
     issues.extend(row_issues);
     let mut sets: BTreeMap<u64, Vec<GatePose>> = BTreeMap::new();
     for (line, rec) in rows {
         let parsed = if which == 0 {
             parse_fields::<5>(&rec, &GATE_HEADER).map(|v| (0.0, v[0], [v[1], v[2], v[3], v[4]]))
         } else {
-            parse_fields::<6>(&rec, &TIMED_GATE_HEADER).map(|v| (v[0], v[1], [v[2], v[3], v[4], v[5]]))
+            parse_fields::<6>(&rec, &TIMED_GATE_HEADER)
+                .map(|v| (v[0], v[1], [v[2], v[3], v[4], v[5]]))
         };
         match parsed {
             Ok((t, id, [x, y, z, yaw])) if id >= 0.0 && id.fract() == 0.0 && t >= 0.0 => {
@@ -638,7 +657,10 @@ fn read_labels(
                     g.id, g.u, g.v, camera.width, camera.height
                 ))
             } else if g.distance <= 0.0 {
-                Some(format!("gate {}: distance {} is not positive", g.id, g.distance))
+                Some(format!(
+                    "gate {}: distance {} is not positive",
+                    g.id, g.distance
+                ))
             } else {
                 None
             }
@@ -647,7 +669,10 @@ fn read_labels(
             issues.push(issue(Some(frame), message));
         }
         if out.insert(frame, parsed.gates).is_some() {
-            issues.push(issue(Some(frame), format!("frame {frame} is labelled twice")));
+            issues.push(issue(
+                Some(frame),
+                format!("frame {frame} is labelled twice"),
+            ));
         }
     }
     Ok(out)

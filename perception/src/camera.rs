@@ -390,7 +390,8 @@ impl Calibration {
             key: key.into(),
             reason,
         };
-        let doc: serde_yaml::Value = serde_yaml::from_str(text).map_err(|e| parse_err(e.to_string()))?;
+        let doc: serde_yaml::Value =
+            serde_yaml::from_str(text).map_err(|e| parse_err(e.to_string()))?;
         let cam = doc
             .get("cam0")
             .ok_or_else(|| invalid("cam0", "no camera `cam0` in the camchain".into()))?;
@@ -413,7 +414,10 @@ impl Calibration {
             let out: Option<Vec<f64>> = v.iter().map(serde_yaml::Value::as_f64).collect();
             match out {
                 Some(out) if out.len() == n => Ok(out),
-                _ => Err(invalid(&format!("cam0.{key}"), format!("expected {n} numbers"))),
+                _ => Err(invalid(
+                    &format!("cam0.{key}"),
+                    format!("expected {n} numbers"),
+                )),
             }
         };
         let intr = numbers("intrinsics", 4)?;
@@ -552,8 +556,9 @@ mod tests {
         let c = lab();
         let theta: f64 = 0.5590169943749474f64.atan();
         let t2 = theta * theta;
-        let td = theta * (1.0 + 0.0082426 * t2 - 0.0038525 * t2 * t2 + 0.0045159 * t2.powi(3)
-            - 0.0014883 * t2.powi(4));
+        let td = theta
+            * (1.0 + 0.0082426 * t2 - 0.0038525 * t2 * t2 + 0.0045159 * t2.powi(3)
+                - 0.0014883 * t2.powi(4));
         let s = td / 0.5590169943749474;
         let px = c.project(&Vector3::new(1.0, 0.5, 2.0)).unwrap();
         assert!((px.x - (636.6533 * s * 0.5 + 718.9655)).abs() < 1e-9);
@@ -642,7 +647,10 @@ mod tests {
     fn negative_focal_length_is_rejected_by_key() {
         let mut c = lab();
         c.fy = -1.0;
-        let err = c.validate(Some(Path::new("x.toml"))).unwrap_err().to_string();
+        let err = c
+            .validate(Some(Path::new("x.toml")))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("x.toml") && err.contains("fy"), "{err}");
     }
 
@@ -674,8 +682,13 @@ cam0:
     #[test]
     fn kalibr_other_model_is_rejected() {
         let text = KALIBR.replace("equidistant", "radtan");
-        let err = Calibration::from_kalibr(&text, Path::new("c.yaml")).unwrap_err().to_string();
-        assert!(err.contains("camera_model") && err.contains("radtan"), "{err}");
+        let err = Calibration::from_kalibr(&text, Path::new("c.yaml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("camera_model") && err.contains("radtan"),
+            "{err}"
+        );
     }
 
     #[test]

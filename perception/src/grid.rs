@@ -178,7 +178,8 @@ mod tests {
         let spec = GridSpec::default();
         let mut grid = vec![0.0; spec.len()];
         // At 320x240 the pixel (250, 130) is (125, 65) at 160x120: row 1, col 3.
-        spec.encode(&[label(1, 250.0, 130.0, 3.5)], 320, 240, &mut grid).unwrap();
+        spec.encode(&[label(1, 250.0, 130.0, 3.5)], 320, 240, &mut grid)
+            .unwrap();
         let cell = 4 + 3;
         let c = &grid[cell * CHANNELS..cell * CHANNELS + CHANNELS];
         assert_eq!(c[0], 1.0);
@@ -192,7 +193,11 @@ mod tests {
     fn nearest_gate_wins_a_shared_cell() {
         let spec = GridSpec::default();
         let mut grid = vec![0.0; spec.len()];
-        let labels = [label(1, 10.0, 10.0, 6.0), label(2, 30.0, 30.0, 2.0), label(3, 20.0, 5.0, 4.0)];
+        let labels = [
+            label(1, 10.0, 10.0, 6.0),
+            label(2, 30.0, 30.0, 2.0),
+            label(3, 20.0, 5.0, 4.0),
+        ];
         spec.encode(&labels, 160, 120, &mut grid).unwrap();
         assert_eq!(grid[3], 2.0);
         assert!((grid[4] - 0.2).abs() < 1e-6);
@@ -203,7 +208,14 @@ mod tests {
         let spec = GridSpec::default();
         let mut grid = vec![0.0; spec.len()];
         let labels: Vec<GateLabel> = (0..12)
-            .map(|i| label(i, (i % 4) as f64 * 40.0 + 13.0, (i / 4) as f64 * 40.0 + 27.0, 1.0 + i as f64))
+            .map(|i| {
+                label(
+                    i,
+                    (i % 4) as f64 * 40.0 + 13.0,
+                    (i / 4) as f64 * 40.0 + 27.0,
+                    1.0 + i as f64,
+                )
+            })
             .collect();
         spec.encode(&labels, 160, 120, &mut grid).unwrap();
         let dets = spec.decode(&grid, 0.7).unwrap();
@@ -225,15 +237,23 @@ mod tests {
         let dets = spec.decode(&grid, 0.7).unwrap();
         assert_eq!(dets.len(), 1);
         assert_eq!((dets[0].row, dets[0].col), (0, 1));
-        assert!(matches!(spec.decode(&grid[1..], 0.7), Err(GridError::Size { got: 59, .. })));
+        assert!(matches!(
+            spec.decode(&grid[1..], 0.7),
+            Err(GridError::Size { got: 59, .. })
+        ));
     }
 
     #[test]
     fn outside_gates_are_skipped() {
         let spec = GridSpec::default();
         let mut grid = vec![1.0; spec.len()];
-        spec.encode(&[label(0, -1.0, 5.0, 1.0), label(1, 160.0, 5.0, 1.0)], 160, 120, &mut grid)
-            .unwrap();
+        spec.encode(
+            &[label(0, -1.0, 5.0, 1.0), label(1, 160.0, 5.0, 1.0)],
+            160,
+            120,
+            &mut grid,
+        )
+        .unwrap();
         assert!(grid.iter().all(|&x| x == 0.0));
     }
 }

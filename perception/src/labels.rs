@@ -39,6 +39,7 @@ pub struct GatePose {
 
 /// One visible gate in one frame.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct GateLabel {
     pub id: u32,
     /// Pixel centre (projection of the gate's 3D centre) in the frame's own resolution.
@@ -82,7 +83,9 @@ pub fn camera_pose(drone: &Pose, extrinsics: &Extrinsics) -> Pose {
 
 /// A world point in the camera's optical frame.
 pub fn world_to_camera(camera: &Pose, p_world: &Vector3<f64>) -> Vector3<f64> {
-    camera.orientation.inverse_transform_vector(&(p_world - camera.position))
+    camera
+        .orientation
+        .inverse_transform_vector(&(p_world - camera.position))
 }
 
 /// The labels of every visible gate, nearest first.
@@ -172,11 +175,32 @@ mod tests {
             position: Vector3::new(4.0, y, z),
             yaw: 0.0,
         };
-        let l = label_frame(&cam, &ext, &drone, &[gate(1.0, 1.3)], &LabelConfig::default());
-        let r = label_frame(&cam, &ext, &drone, &[gate(-1.0, 1.3)], &LabelConfig::default());
-        let high = label_frame(&cam, &ext, &drone, &[gate(0.0, 3.0)], &LabelConfig::default());
+        let l = label_frame(
+            &cam,
+            &ext,
+            &drone,
+            &[gate(1.0, 1.3)],
+            &LabelConfig::default(),
+        );
+        let r = label_frame(
+            &cam,
+            &ext,
+            &drone,
+            &[gate(-1.0, 1.3)],
+            &LabelConfig::default(),
+        );
+        let high = label_frame(
+            &cam,
+            &ext,
+            &drone,
+            &[gate(0.0, 3.0)],
+            &LabelConfig::default(),
+        );
         assert!(l[0].u < r[0].u, "world +y (left) must be image left");
-        assert!(high[0].v < l[0].v, "higher gates appear higher in the image");
+        assert!(
+            high[0].v < l[0].v,
+            "higher gates appear higher in the image"
+        );
     }
 
     #[test]
@@ -185,11 +209,31 @@ mod tests {
         let ext = Extrinsics::lab_default();
         let mut drone = level_drone_at_origin();
         let gates = [
-            GatePose { id: 0, position: Vector3::new(-4.0, 0.0, 1.0), yaw: 0.0 }, // behind
-            GatePose { id: 1, position: Vector3::new(11.0, 0.0, 3.0), yaw: 0.0 }, // too far
-            GatePose { id: 2, position: Vector3::new(3.0, 0.0, 1.0), yaw: 0.0 },
-            GatePose { id: 3, position: Vector3::new(6.0, 0.5, 2.0), yaw: 0.0 },
-            GatePose { id: 4, position: Vector3::new(0.2, 5.0, 1.0), yaw: 0.0 }, // off to the side
+            GatePose {
+                id: 0,
+                position: Vector3::new(-4.0, 0.0, 1.0),
+                yaw: 0.0,
+            }, // behind
+            GatePose {
+                id: 1,
+                position: Vector3::new(11.0, 0.0, 3.0),
+                yaw: 0.0,
+            }, // too far
+            GatePose {
+                id: 2,
+                position: Vector3::new(3.0, 0.0, 1.0),
+                yaw: 0.0,
+            },
+            GatePose {
+                id: 3,
+                position: Vector3::new(6.0, 0.5, 2.0),
+                yaw: 0.0,
+            },
+            GatePose {
+                id: 4,
+                position: Vector3::new(0.2, 5.0, 1.0),
+                yaw: 0.0,
+            }, // off to the side
         ];
         let labels = label_frame(&cam, &ext, &drone, &gates, &LabelConfig::default());
         let ids: Vec<u32> = labels.iter().map(|l| l.id).collect();
@@ -200,6 +244,9 @@ mod tests {
         drone.orientation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), PI);
         let labels = label_frame(&cam, &ext, &drone, &gates, &LabelConfig::default());
         assert_eq!(labels.iter().map(|l| l.id).collect::<Vec<_>>(), vec![0]);
-        assert!(labels[0].orientation.abs() < 1e-12, "gate yaw 0 minus heading pi wraps to 0");
+        assert!(
+            labels[0].orientation.abs() < 1e-12,
+            "gate yaw 0 minus heading pi wraps to 0"
+        );
     }
 }

@@ -257,7 +257,14 @@ fn pixel_gray(format: PixelFormat, c: &[u8]) -> u8 {
 
 /// Horizontal interpolation of one pixel's channels within a row.
 #[inline(always)]
-fn lerp_pixel(row: &[u8], x0: usize, x1: usize, wx0: i32, ch: usize, finish: impl Fn(i32) -> u8) -> [u8; 3] {
+fn lerp_pixel(
+    row: &[u8],
+    x0: usize,
+    x1: usize,
+    wx0: i32,
+    ch: usize,
+    finish: impl Fn(i32) -> u8,
+) -> [u8; 3] {
     let mut c = [0u8; 3];
     for (k, c) in c.iter_mut().enumerate().take(ch) {
         *c = finish(row[x0 + k] as i32 * wx0 + row[x1 + k] as i32 * (RESIZE_ONE - wx0));
@@ -466,14 +473,17 @@ mod tests {
                 for (dy, row) in ELLIPSE.iter().enumerate() {
                     for (dx, &on) in row.iter().enumerate() {
                         let (yy, xx) = (y as isize + dy as isize - 2, x as isize + dx as isize - 2);
-                        if on == 1 && yy >= 0 && xx >= 0 && (yy as usize) < h && (xx as usize) < w
-                        {
+                        if on == 1 && yy >= 0 && xx >= 0 && (yy as usize) < h && (xx as usize) < w {
                             d = d.max(g[yy as usize * w + xx as usize]);
                         }
                     }
                 }
                 let gv = g[y * w + x] as u32;
-                out[y * w + x] = if d == 0 { 0 } else { (255 * gv / d as u32) as u8 };
+                out[y * w + x] = if d == 0 {
+                    0
+                } else {
+                    (255 * gv / d as u32) as u8
+                };
             }
         }
         out
@@ -530,7 +540,7 @@ mod tests {
         let (w, h) = (27, 9);
         let mono: Vec<u8> = (0..w * h).map(|i| (i * 13 % 251) as u8).collect();
         let frame = FrameView::new(&mono, w, h, PixelFormat::Mono8).unwrap();
-        let mut out = vec![0; 3 * 1];
+        let mut out = vec![0; 3];
         GrayResizer::new(3, 1).resize(&frame, &mut out).unwrap();
         let expect: Vec<u8> = (0..3).map(|x| mono[4 * w + 9 * x + 4]).collect();
         assert_eq!(out, expect);
@@ -602,7 +612,11 @@ mod tests {
     fn ratio_is_exact_exhaustively() {
         for d in 0..=255u8 {
             for g in 0..=d {
-                let expect = if d == 0 { 0 } else { (255 * g as u32 / d as u32) as u8 };
+                let expect = if d == 0 {
+                    0
+                } else {
+                    (255 * g as u32 / d as u32) as u8
+                };
                 assert_eq!(pencil_ratio(g, d), expect, "g={g} d={d}");
             }
         }

@@ -54,7 +54,13 @@ pub fn python_with(packages: &[&str], imports: &[&str]) -> Result<PathBuf, PeerE
     if run(Command::new(&python).args(["-c", &probe])).is_err() {
         tracing::info!("installing {} into {}", packages.join(" "), dir.display());
         run(Command::new(&python)
-            .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"])
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "--quiet",
+                "--disable-pip-version-check",
+            ])
             .args(packages))?;
         run(Command::new(&python).args(["-c", &probe]))?;
     }

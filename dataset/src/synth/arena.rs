@@ -258,16 +258,36 @@ impl Arena {
         let p = o + d * t;
         if tz <= tx && tz <= ty {
             if d.z < 0.0 {
-                Hit { t, normal: V3::z(), material: Material::Floor, uv: (p.x, p.y) }
+                Hit {
+                    t,
+                    normal: V3::z(),
+                    material: Material::Floor,
+                    uv: (p.x, p.y),
+                }
             } else {
-                Hit { t, normal: -V3::z(), material: Material::Ceiling, uv: (p.x, p.y) }
+                Hit {
+                    t,
+                    normal: -V3::z(),
+                    material: Material::Ceiling,
+                    uv: (p.x, p.y),
+                }
             }
         } else if tx <= ty {
             let n = V3::new(-d.x.signum(), 0.0, 0.0);
-            Hit { t, normal: n, material: Material::Wall, uv: (p.y + 50.0 * n.x, p.z) }
+            Hit {
+                t,
+                normal: n,
+                material: Material::Wall,
+                uv: (p.y + 50.0 * n.x, p.z),
+            }
         } else {
             let n = V3::new(0.0, -d.y.signum(), 0.0);
-            Hit { t, normal: n, material: Material::Wall, uv: (p.x + 50.0 * n.y, p.z) }
+            Hit {
+                t,
+                normal: n,
+                material: Material::Wall,
+                uv: (p.x + 50.0 * n.y, p.z),
+            }
         }
     }
 
@@ -341,7 +361,11 @@ impl Arena {
             Material::Floor => {
                 let stain = 0.82 + 0.18 * fbm(u * 0.35, v * 0.35);
                 let grain = 0.96 + 0.08 * value_noise(u * 9.0, v * 9.0);
-                let seam = if u.rem_euclid(4.0) < 0.02 || v.rem_euclid(4.0) < 0.02 { 0.6 } else { 1.0 };
+                let seam = if u.rem_euclid(4.0) < 0.02 || v.rem_euclid(4.0) < 0.02 {
+                    0.6
+                } else {
+                    1.0
+                };
                 // Tape lines of an old court.
                 let tape = (u.abs() - 6.0).abs() < 0.04 || (v.abs() - 4.5).abs() < 0.04;
                 if tape {
@@ -357,8 +381,13 @@ impl Arena {
                     // Concrete blocks, staggered rows.
                     let row = (v / 0.2).floor();
                     let shift = if row as i32 % 2 == 0 { 0.0 } else { 0.2 };
-                    let joint = (v.rem_euclid(0.2) < 0.015) || ((a + shift).rem_euclid(0.4) < 0.015);
-                    let g = if joint { 0.35 } else { 0.55 * (0.9 + 0.1 * value_noise(a * 2.5, v * 5.0)) };
+                    let joint =
+                        (v.rem_euclid(0.2) < 0.015) || ((a + shift).rem_euclid(0.4) < 0.015);
+                    let g = if joint {
+                        0.35
+                    } else {
+                        0.55 * (0.9 + 0.1 * value_noise(a * 2.5, v * 5.0))
+                    };
                     // Doors every 12 m.
                     if a.rem_euclid(12.0) < 1.8 && v < 2.4 {
                         [0.20, 0.22, 0.25]
@@ -449,7 +478,11 @@ fn aabb_hit(o: &V3, inv: &V3, min: &V3, max: &V3, t_max: f32) -> bool {
 fn box_hit(b: &Boxy, o: &V3, d: &V3, t_max: f32) -> Option<Hit> {
     // Into the box's frame (yaw about z).
     let rel = o - b.centre;
-    let lo = V3::new(b.cos * rel.x + b.sin * rel.y, -b.sin * rel.x + b.cos * rel.y, rel.z);
+    let lo = V3::new(
+        b.cos * rel.x + b.sin * rel.y,
+        -b.sin * rel.x + b.cos * rel.y,
+        rel.z,
+    );
     let ld = V3::new(b.cos * d.x + b.sin * d.y, -b.sin * d.x + b.cos * d.y, d.z);
     let mut t0 = 1e-4f32;
     let mut t1 = t_max;
@@ -479,7 +512,11 @@ fn box_hit(b: &Boxy, o: &V3, d: &V3, t_max: f32) -> Option<Hit> {
     }
     let mut ln = V3::zeros();
     ln[axis] = sign;
-    let normal = V3::new(b.cos * ln.x - b.sin * ln.y, b.sin * ln.x + b.cos * ln.y, ln.z);
+    let normal = V3::new(
+        b.cos * ln.x - b.sin * ln.y,
+        b.sin * ln.x + b.cos * ln.y,
+        ln.z,
+    );
     let p = lo + ld * t0;
     Some(Hit {
         t: t0,
@@ -537,7 +574,9 @@ fn lattice(i: i32, j: i32) -> f32 {
 }
 
 fn fbm(x: f32, y: f32) -> f32 {
-    0.5 * value_noise(x, y) + 0.3 * value_noise(x * 2.1 + 7.0, y * 2.1) + 0.2 * value_noise(x * 4.3, y * 4.3 + 3.0)
+    0.5 * value_noise(x, y)
+        + 0.3 * value_noise(x * 2.1 + 7.0, y * 2.1)
+        + 0.2 * value_noise(x * 4.3, y * 4.3 + 3.0)
 }
 
 #[cfg(test)]
@@ -577,14 +616,19 @@ mod tests {
         let o = V3::new(-3.0, 2.0, 1.5);
         assert_eq!(a.trace(&o, &-V3::z()).material, Material::Floor);
         let up = a.trace(&o, &V3::new(0.01, 0.013, 1.0).normalize());
-        assert!(matches!(up.material, Material::Ceiling | Material::Metal | Material::Lamp));
+        assert!(matches!(
+            up.material,
+            Material::Ceiling | Material::Metal | Material::Lamp
+        ));
     }
 
     #[test]
     fn gate_is_dark_and_markings_are_bright() {
         assert!(gate_albedo(0.0, -0.9)[0] < 0.1);
         assert!(gate_albedo(0.0, 0.9)[0] > 0.8);
-        let corner: Vec<f32> = (0..4).map(|i| gate_albedo(0.8 + 0.075 * i as f32, 0.8)[0]).collect();
+        let corner: Vec<f32> = (0..4)
+            .map(|i| gate_albedo(0.8 + 0.075 * i as f32, 0.8)[0])
+            .collect();
         assert!(corner.iter().any(|&c| c > 0.8) && corner.iter().any(|&c| c < 0.1));
     }
 

@@ -57,17 +57,28 @@ impl ClosedPath {
     /// Position at arc length `s` (wrapped).
     pub fn at(&self, s: f64) -> Vector3<f64> {
         let s = s.rem_euclid(self.length());
-        let i = self.cumulative.partition_point(|&c| c <= s).saturating_sub(1);
+        let i = self
+            .cumulative
+            .partition_point(|&c| c <= s)
+            .saturating_sub(1);
         let i = i.min(self.points.len() - 1);
         let seg = self.cumulative[i + 1] - self.cumulative[i];
-        let f = if seg > 0.0 { (s - self.cumulative[i]) / seg } else { 0.0 };
+        let f = if seg > 0.0 {
+            (s - self.cumulative[i]) / seg
+        } else {
+            0.0
+        };
         self.points[i] * (1.0 - f) + self.points[(i + 1) % self.points.len()] * f
     }
 
     /// Unit tangent at arc length `s`.
     pub fn tangent(&self, s: f64) -> Vector3<f64> {
         let d = (self.at(s + 0.05) - self.at(s - 0.05)).normalize();
-        if d.iter().all(|v| v.is_finite()) { d } else { Vector3::x() }
+        if d.iter().all(|v| v.is_finite()) {
+            d
+        } else {
+            Vector3::x()
+        }
     }
 
     /// Signed horizontal curvature at `s` (positive turning left).
@@ -115,8 +126,10 @@ impl Layout {
         // Rotate and shift as a whole, then squeeze into the cage.
         let rot = rng.random_range(0.0..TAU);
         let (c, s) = (rot.cos(), rot.sin());
-        let mut flat: Vec<Vector2<f64>> =
-            flat.iter().map(|p| Vector2::new(c * p.x - s * p.y, s * p.x + c * p.y)).collect();
+        let mut flat: Vec<Vector2<f64>> = flat
+            .iter()
+            .map(|p| Vector2::new(c * p.x - s * p.y, s * p.x + c * p.y))
+            .collect();
         fit_into_cage(&mut flat);
         // Gates at four spread-out parameters; height varies smoothly between them.
         let start = rng.random_range(0..SAMPLES);
@@ -145,7 +158,9 @@ impl Layout {
 }
 
 fn param(f: impl Fn(f64) -> Vector2<f64>) -> Vec<Vector2<f64>> {
-    (0..SAMPLES).map(|i| f(TAU * i as f64 / SAMPLES as f64)).collect()
+    (0..SAMPLES)
+        .map(|i| f(TAU * i as f64 / SAMPLES as f64))
+        .collect()
 }
 
 /// Four random points around the centre, joined by a closed Catmull–Rom spline.
@@ -166,7 +181,9 @@ fn random_loop(rng: &mut impl Rng) -> Vec<Vector2<f64>> {
             let p = |j: isize| ctrl[(k as isize + j).rem_euclid(4) as usize];
             let (p0, p1, p2, p3) = (p(-1), p(0), p(1), p(2));
             let (f2, f3) = (f * f, f * f * f);
-            (p1 * 2.0 + (p2 - p0) * f + (p0 * 2.0 - p1 * 5.0 + p2 * 4.0 - p3) * f2
+            (p1 * 2.0
+                + (p2 - p0) * f
+                + (p0 * 2.0 - p1 * 5.0 + p2 * 4.0 - p3) * f2
                 + (p1 * 3.0 - p0 - p2 * 3.0 + p3) * f3)
                 * 0.5
         })
@@ -174,7 +191,10 @@ fn random_loop(rng: &mut impl Rng) -> Vec<Vector2<f64>> {
 }
 
 fn fit_into_cage(points: &mut [Vector2<f64>]) {
-    let (mut lo, mut hi) = (Vector2::repeat(f64::INFINITY), Vector2::repeat(f64::NEG_INFINITY));
+    let (mut lo, mut hi) = (
+        Vector2::repeat(f64::INFINITY),
+        Vector2::repeat(f64::NEG_INFINITY),
+    );
     for p in points.iter() {
         lo = lo.inf(p);
         hi = hi.sup(p);
@@ -301,7 +321,9 @@ impl Clip {
                 let yaw = tan.y.atan2(tan.x) + heading_offset + heading.at(t);
                 // Nose down to fly forward; bank into the turn.
                 let pitch_down = 0.04 + 0.035 * speed;
-                let roll = (speed * speed * layout.path.curvature(s) / 9.81).atan().clamp(-0.6, 0.6);
+                let roll = (speed * speed * layout.path.curvature(s) / 9.81)
+                    .atan()
+                    .clamp(-0.6, 0.6);
                 Pose {
                     position: clamp_to_cage(position),
                     orientation: attitude(yaw, pitch_down, roll),
@@ -315,7 +337,11 @@ impl Clip {
                 tilt,
             } => Pose {
                 position: clamp_to_cage(start + velocity * t),
-                orientation: attitude(heading + turn_rate * t, 0.03 + tilt.at(t), tilt.at(1.7 * t + 1.0)),
+                orientation: attitude(
+                    heading + turn_rate * t,
+                    0.03 + tilt.at(t),
+                    tilt.at(1.7 * t + 1.0),
+                ),
             },
         }
     }
@@ -353,7 +379,11 @@ mod tests {
             }
             for (i, a) in l.gates.iter().enumerate() {
                 for b in &l.gates[i + 1..] {
-                    assert!((a.position - b.position).norm() > 1.0, "gates overlap in {:?}", l.shape);
+                    assert!(
+                        (a.position - b.position).norm() > 1.0,
+                        "gates overlap in {:?}",
+                        l.shape
+                    );
                 }
             }
         }
@@ -366,9 +396,21 @@ mod tests {
         let clip = Clip::Race {
             start: 0.0,
             speed: 2.0,
-            lateral: Wobble { amplitude: 0.0, rate: 1.0, phase: 0.0 },
-            vertical: Wobble { amplitude: 0.0, rate: 1.0, phase: 0.0 },
-            heading: Wobble { amplitude: 0.0, rate: 1.0, phase: 0.0 },
+            lateral: Wobble {
+                amplitude: 0.0,
+                rate: 1.0,
+                phase: 0.0,
+            },
+            vertical: Wobble {
+                amplitude: 0.0,
+                rate: 1.0,
+                phase: 0.0,
+            },
+            heading: Wobble {
+                amplitude: 0.0,
+                rate: 1.0,
+                phase: 0.0,
+            },
             heading_offset: 0.0,
         };
         let n = (l.path.length() / 2.0 / 0.02) as usize;
@@ -383,7 +425,10 @@ mod tests {
     #[test]
     fn attitude_keeps_heading() {
         let q = attitude(0.7, 0.2, 0.1);
-        let p = Pose { position: Vector3::zeros(), orientation: q };
+        let p = Pose {
+            position: Vector3::zeros(),
+            orientation: q,
+        };
         assert!((p.heading() - 0.7).abs() < 1e-9);
         // Nose down: the body x axis points below the horizon.
         assert!((q * Vector3::x()).z < 0.0);

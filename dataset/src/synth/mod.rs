@@ -11,7 +11,7 @@ pub mod sensor;
 use std::path::{Path, PathBuf};
 
 use gatelight_perception::camera::{Extrinsics, KannalaBrandt};
-use gatelight_perception::labels::{LabelConfig, Pose, camera_pose, label_frame};
+use gatelight_perception::labels::{LabelConfig, Pose, camera_pose};
 use nalgebra::{Point2, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::sequence::{
-    FORMAT, FRAMES_DIR, FrameLabels, GateGeometry, GateTrack, Provenance, SequenceMeta, TimedPose,
+    FORMAT, FRAMES_DIR, GateGeometry, GateTrack, Provenance, Sequence, SequenceMeta, TimedPose,
     frame_path, write_gates, write_labels, write_meta, write_poses,
 };
 use arena::{Arena, GateShape, V3};
@@ -83,6 +83,8 @@ impl Default for SynthConfig {
 pub enum SynthError {
     #[error("invalid synth settings: {0}")]
     Config(String),
+    #[error("reading back what was written: {0}")]
+    Reopen(String),
     #[error("writing {path}: {source}", path = path.display())]
     Io {
         path: PathBuf,
@@ -111,7 +113,8 @@ struct Plan {
 }
 
 fn level_seed(seed: u64, level: f64) -> u64 {
-    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((level * 1000.0).round() as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)
+    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ ((level * 1000.0).round() as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)
 }
 
 fn plan(config: &SynthConfig, level: f64, frames: usize) -> Plan {
@@ -248,7 +251,10 @@ impl SynthConfig {
         if self.clip_frames == 0 || self.clips_per_layout == 0 || self.blur_samples == 0 {
             return bad("clip_frames, clips_per_layout and blur_samples must be positive");
         }
-        if !(self.frame_rate_hz > 0.0) || !(0.0..=1.0).contains(&self.race_share) {
+        if self.frame_rate_hz.is_nan()
+            || self.frame_rate_hz <= 0.0
+            || !(0.0..=1.0).contains(&self.race_share)
+        {
             return bad("frame_rate_hz must be positive and race_share in [0, 1]");
         }
         Ok(())
@@ -302,7 +308,9 @@ pub fn render_dataset(
             .par_iter()
             .enumerate()
             .try_for_each(|(i, f)| -> Result<(), SynthError> {
-                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0xA24B_AED4_963E_E407));
+                let mut rng = ChaCha8Rng::seed_from_u64(
+                    seed ^ (i as u64).wrapping_mul(0xA24B_AED4_963E_E407),
+                );
                 let mut rgb = vec![0u8; (camera.width * camera.height * 3) as usize];
                 render(
                     &arenas[f.layout],
@@ -332,28 +340,14 @@ pub fn render_dataset(
         let mut track = GateTrack::default();
         for (f, p) in plan.frames.iter().zip(&poses) {
             if track.sets.len() == f.layout {
-                track.sets.push((p.t_ns, plan.layouts[f.layout].gates.clone()));
+                track
+                    .sets
+                    .push((p.t_ns, plan.layouts[f.layout].gates.clone()));
             }
         }
         if let Some(first) = track.sets.first_mut() {
             first.0 = 0;
         }
-        let labels: Vec<FrameLabels> = plan
-            .frames
-            .iter()
-            .zip(&poses)
-            .enumerate()
-            .map(|(frame, (f, p))| FrameLabels {
-                frame,
-                gates: label_frame(
-                    &camera,
-                    &extrinsics,
-                    &p.pose,
-                    &plan.layouts[f.layout].gates,
-                    &config.label,
-                ),
-            })
-            .collect();
         let meta = SequenceMeta {
             format: FORMAT.into(),
             name: name.clone(),
@@ -378,10 +372,19 @@ pub fn render_dataset(
         };
         write_poses(&dir, &poses).map_err(io(&dir))?;
         write_gates(&dir, &track).map_err(io(&dir))?;
-        write_labels(&dir, &labels).map_err(io(&dir))?;
         write_meta(&dir, &meta).map_err(io(&dir))?;
+        // Labels come from the recorded files, exactly as `gatelight label` derives them,
+        // so relabelling a synthetic sequence reproduces it bit for bit.
+        let labels = Sequence::open(&dir)
+            .map_err(|e| SynthError::Reopen(e.to_string()))?
+            .derive_labels()
+            .map_err(|e| SynthError::Reopen(e.to_string()))?;
+        write_labels(&dir, &labels).map_err(io(&dir))?;
 
-        let distances: Vec<f64> = labels.iter().flat_map(|l| l.gates.iter().map(|g| g.distance)).collect();
+        let distances: Vec<f64> = labels
+            .iter()
+            .flat_map(|l| l.gates.iter().map(|g| g.distance))
+            .collect();
         summaries.push(SequenceSummary {
             name,
             light_percent: level,
@@ -424,7 +427,10 @@ mod tests {
 
     #[test]
     fn samples_split_evenly_over_levels() {
-        let c = SynthConfig { samples: 52, ..SynthConfig::default() };
+        let c = SynthConfig {
+            samples: 52,
+            ..SynthConfig::default()
+        };
         let per: Vec<usize> = (0..5).map(|i| c.frames_of_level(i)).collect();
         assert_eq!(per, vec![11, 11, 10, 10, 10]);
         assert_eq!(SynthConfig::default().frames_of_level(4), 1352);
@@ -447,7 +453,10 @@ mod tests {
 
     #[test]
     fn bad_settings_are_refused() {
-        let mut c = SynthConfig { width: 100, ..SynthConfig::default() };
+        let mut c = SynthConfig {
+            width: 100,
+            ..SynthConfig::default()
+        };
         assert!(c.validate().is_err());
         c.width = 320;
         c.levels = vec![120.0];

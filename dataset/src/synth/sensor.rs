@@ -42,7 +42,8 @@ impl SensorModel {
         // variance is indistinguishable and far cheaper.
         let shot: f32 = StandardNormal.sample(rng);
         let read: f32 = StandardNormal.sample(rng);
-        let electrons = (mean + shot * mean.sqrt() + read * self.read_noise).clamp(0.0, self.full_well);
+        let electrons =
+            (mean + shot * mean.sqrt() + read * self.read_noise).clamp(0.0, self.full_well);
         let signal = (electrons * self.gain / self.full_well).min(1.0);
         (signal.powf(1.0 / self.gamma) * 255.0 + 0.5) as u8
     }
@@ -50,7 +51,10 @@ impl SensorModel {
     /// The noiseless 8-bit value (for tests and documentation).
     pub fn expose_mean(&self, radiance: f32, level: f32) -> f32 {
         let e = (radiance * level * self.electrons_per_unit).clamp(0.0, self.full_well);
-        (e * self.gain / self.full_well).min(1.0).powf(1.0 / self.gamma) * 255.0
+        (e * self.gain / self.full_well)
+            .min(1.0)
+            .powf(1.0 / self.gamma)
+            * 255.0
     }
 }
 
@@ -62,7 +66,9 @@ mod tests {
     fn stats(level: f32) -> (f32, f32) {
         let s = SensorModel::default();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let v: Vec<f32> = (0..20000).map(|_| s.expose(0.5, level, &mut rng) as f32).collect();
+        let v: Vec<f32> = (0..20000)
+            .map(|_| s.expose(0.5, level, &mut rng) as f32)
+            .collect();
         let mean = v.iter().sum::<f32>() / v.len() as f32;
         let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / v.len() as f32;
         (mean, var.sqrt())
@@ -73,7 +79,12 @@ mod tests {
         let (m100, s100) = stats(1.0);
         let (m10, s10) = stats(0.1);
         assert!(m10 < 0.5 * m100, "{m10} vs {m100}");
-        assert!(s10 / m10 > 1.5 * s100 / m100, "relative noise {} vs {}", s10 / m10, s100 / m100);
+        assert!(
+            s10 / m10 > 1.5 * s100 / m100,
+            "relative noise {} vs {}",
+            s10 / m10,
+            s100 / m100
+        );
         assert!(s10 > 0.5, "dark frames must show noise: {s10}");
     }
 

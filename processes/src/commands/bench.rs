@@ -63,7 +63,11 @@ fn p50_us(iterations: usize, mut f: impl FnMut()) -> f64 {
 }
 
 /// A rendered arena frame of the given size (realistic content, not noise).
-fn render_frame(dir: &std::path::Path, width: u32, height: u32) -> anyhow::Result<(std::path::PathBuf, image::RgbImage)> {
+fn render_frame(
+    dir: &std::path::Path,
+    width: u32,
+    height: u32,
+) -> anyhow::Result<(std::path::PathBuf, image::RgbImage)> {
     let config = SynthConfig {
         samples: 1,
         levels: vec![100.0],
@@ -75,7 +79,9 @@ fn render_frame(dir: &std::path::Path, width: u32, height: u32) -> anyhow::Resul
     let out = dir.join(format!("{width}x{height}"));
     synth::render_dataset(&config, &out, &|| {})?;
     let path = gatelight_dataset::sequence::frame_path(&out.join(synth::sequence_name(100.0)), 0);
-    let img = image::open(&path).with_context(|| format!("reading {}", path.display()))?.into_rgb8();
+    let img = image::open(&path)
+        .with_context(|| format!("reading {}", path.display()))?
+        .into_rgb8();
     Ok((path, img))
 }
 
@@ -114,8 +120,9 @@ pub fn run_filter(args: &FilterBenchArgs) -> anyhow::Result<ExitCode> {
                     ];
                     match peers::run_script(&python, BENCH_SCRIPT, &argv)
                         .map_err(|e| e.to_string())
-                        .and_then(|s| serde_json::from_str::<serde_json::Value>(&s).map_err(|e| e.to_string()))
-                    {
+                        .and_then(|s| {
+                            serde_json::from_str::<serde_json::Value>(&s).map_err(|e| e.to_string())
+                        }) {
                         Ok(v) => {
                             version = v["opencv_version"].as_str().map(String::from);
                             opencv[0][ti] = v["small_p50_us"].as_f64();
@@ -128,7 +135,11 @@ pub fn run_filter(args: &FilterBenchArgs) -> anyhow::Result<ExitCode> {
         }
     }
     let case = |i: usize, name, input: &str, ours: f64| {
-        let best = opencv[i].iter().flatten().copied().fold(f64::INFINITY, f64::min);
+        let best = opencv[i]
+            .iter()
+            .flatten()
+            .copied()
+            .fold(f64::INFINITY, f64::min);
         Case {
             name,
             input: input.into(),
@@ -142,7 +153,12 @@ pub fn run_filter(args: &FilterBenchArgs) -> anyhow::Result<ExitCode> {
     let report = Report {
         cases: vec![
             case(0, "filter 160x120", "RGB8 160x120", ours_small),
-            case(1, "resize+filter 1440x1080", "RGB8 1440x1080 -> 160x120", ours_large),
+            case(
+                1,
+                "resize+filter 1440x1080",
+                "RGB8 1440x1080 -> 160x120",
+                ours_large,
+            ),
         ],
         gatelight_threads: 1,
         opencv_version: version,
@@ -164,11 +180,15 @@ pub fn run_filter(args: &FilterBenchArgs) -> anyhow::Result<ExitCode> {
                 c.gatelight_fps,
                 show(c.opencv_1t_p50_us),
                 show(c.opencv_2t_p50_us),
-                c.speedup_vs_opencv.map_or("-".into(), |s| format!("{s:.2}x")),
+                c.speedup_vs_opencv
+                    .map_or("-".into(), |s| format!("{s:.2}x")),
             );
         }
-        println!("p50 over {} iterations; gatelight on 1 thread; OpenCV {} through Python", args.iterations,
-            report.opencv_version.as_deref().unwrap_or("-"));
+        println!(
+            "p50 over {} iterations; gatelight on 1 thread; OpenCV {} through Python",
+            args.iterations,
+            report.opencv_version.as_deref().unwrap_or("-")
+        );
         if let Some(e) = &report.peer_error {
             println!("peer: {e}");
         }

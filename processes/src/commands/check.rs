@@ -25,7 +25,10 @@ pub fn run(args: &CheckArgs) -> anyhow::Result<ExitCode> {
         println!("{issue}");
         problems += 1;
     }
-    println!("{:<28} {:>6} {:>7} {:>7} {:>6}", "sequence", "light", "frames", "labels", "bad");
+    println!(
+        "{:<28} {:>6} {:>7} {:>7} {:>6}",
+        "sequence", "light", "frames", "labels", "bad"
+    );
     for s in &dataset.sequences {
         let labelled = s.labels.as_ref().map_or(0, |l| l.len());
         println!(

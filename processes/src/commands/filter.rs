@@ -38,8 +38,15 @@ pub fn run(args: &FilterArgs) -> anyhow::Result<ExitCode> {
             }
         }
     }
-    println!("filtered {written} images into {}; {failed} failed", args.out.display());
-    Ok(if failed == 0 { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+    println!(
+        "filtered {written} images into {}; {failed} failed",
+        args.out.display()
+    );
+    Ok(if failed == 0 {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }
 
 fn filter_file(
@@ -59,7 +66,10 @@ fn filter_file(
         (gray.into_raw(), PixelFormat::Mono8, w, h)
     };
     let frame = FrameView::new(&data, w as usize, h as usize, format)?;
-    let size = resize.unwrap_or(Size { width: w, height: h });
+    let size = resize.unwrap_or(Size {
+        width: w,
+        height: h,
+    });
     let mut pipeline = PencilPipeline::new(size.width as usize, size.height as usize);
     let mut out = vec![0; pipeline.output_len()];
     pipeline.process(&frame, &mut out)?;

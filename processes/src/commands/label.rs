@@ -15,7 +15,8 @@ pub struct LabelArgs {
 }
 
 pub fn run(args: &LabelArgs) -> anyhow::Result<ExitCode> {
-    let seq = Sequence::open(&args.dir).with_context(|| format!("opening {}", args.dir.display()))?;
+    let seq =
+        Sequence::open(&args.dir).with_context(|| format!("opening {}", args.dir.display()))?;
     for issue in &seq.issues {
         tracing::warn!("{issue}");
     }
@@ -29,8 +30,8 @@ pub fn run(args: &LabelArgs) -> anyhow::Result<ExitCode> {
         let mut mismatched = Vec::new();
         for f in &derived {
             let old = existing.get(&f.frame).map(Vec::as_slice).unwrap_or(&[]);
-            let same_ids = old.len() == f.gates.len()
-                && old.iter().zip(&f.gates).all(|(a, b)| a.id == b.id);
+            let same_ids =
+                old.len() == f.gates.len() && old.iter().zip(&f.gates).all(|(a, b)| a.id == b.id);
             if !same_ids {
                 mismatched.push(f.frame);
                 continue;

@@ -69,7 +69,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
             .with_context(|| format!("creating {}", pencil_dir.display()))?;
         let truth = seq.derive_labels()?;
         let mut st = LevelStats::default();
-        for frame in 0..seq.frame_count {
+        for (frame, truth) in truth.iter().enumerate() {
             let path = seq.frame_path(frame);
             let img = match load_frame(&path, &seq.meta.camera) {
                 Ok(i) => i,
@@ -79,18 +79,27 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
                     continue;
                 }
             };
-            let view = FrameView::new(img.as_raw(), img.width() as usize, img.height() as usize, PixelFormat::Rgb8)?;
+            let view = FrameView::new(
+                img.as_raw(),
+                img.width() as usize,
+                img.height() as usize,
+                PixelFormat::Rgb8,
+            )?;
             let t = Instant::now();
             pipeline.process(&view, &mut pencil)?;
             st.filter_us.push(t.elapsed().as_secs_f64() * 1e6);
-            st.mean_gray += pipeline.gray().iter().map(|&g| g as f64).sum::<f64>() / pencil.len() as f64;
+            st.mean_gray +=
+                pipeline.gray().iter().map(|&g| g as f64).sum::<f64>() / pencil.len() as f64;
             st.mean_pencil += pencil.iter().map(|&g| g as f64).sum::<f64>() / pencil.len() as f64;
             image::GrayImage::from_raw(spec.width as u32, spec.height as u32, pencil.clone())
                 .context("pencil buffer")?
                 .save(pencil_dir.join(format!("{frame:06}.png")))?;
 
             let labels = seq.frame_labels(frame).unwrap_or(&[]);
-            let (w, h) = (seq.meta.camera.width as usize, seq.meta.camera.height as usize);
+            let (w, h) = (
+                seq.meta.camera.width as usize,
+                seq.meta.camera.height as usize,
+            );
             spec.encode(labels, w, h, &mut grid)?;
             let decoded = spec.decode(&grid, 0.7)?;
             for d in &decoded {
@@ -103,7 +112,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
                 st.worst_codec_px = st.worst_codec_px.max(best);
             }
             anyhow::ensure!(
-                truth[frame].gates == labels,
+                truth.gates == labels,
                 "{}: frame {frame}: labels.jsonl differs from the labels derived from the poses",
                 seq.dir.display()
             );
@@ -116,15 +125,35 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
 
     println!(
         "{:<10} {:>6} {:>7} {:>6} {:>8} {:>9} {:>11} {:>12} {:>14}",
-        "sequence", "light", "frames", "gates", "in grid", "mean gray", "mean pencil", "filter p50", "codec max err"
+        "sequence",
+        "light",
+        "frames",
+        "gates",
+        "in grid",
+        "mean gray",
+        "mean pencil",
+        "filter p50",
+        "codec max err"
     );
     for (name, light, st) in &mut rows {
         st.filter_us.sort_by(f64::total_cmp);
-        let p50 = st.filter_us.get(st.filter_us.len() / 2).copied().unwrap_or(0.0);
+        let p50 = st
+            .filter_us
+            .get(st.filter_us.len() / 2)
+            .copied()
+            .unwrap_or(0.0);
         let n = st.frames.max(1) as f64;
         println!(
             "{:<10} {:>5}% {:>7} {:>6} {:>8} {:>9.1} {:>11.1} {:>9.1} µs {:>11.4} px",
-            name, light, st.frames, st.gates, st.decoded, st.mean_gray / n, st.mean_pencil / n, p50, st.worst_codec_px
+            name,
+            light,
+            st.frames,
+            st.gates,
+            st.decoded,
+            st.mean_gray / n,
+            st.mean_pencil / n,
+            p50,
+            st.worst_codec_px
         );
     }
     println!(

@@ -70,7 +70,12 @@ pub fn run(args: &SynthArgs) -> anyhow::Result<ExitCode> {
         for s in &summaries {
             println!(
                 "{:<10} {:>5}% {:>7} {:>8} {:>10} {:>12}",
-                s.name, s.light_percent, s.frames, s.layouts, s.labelled_gates, s.frames_without_gates
+                s.name,
+                s.light_percent,
+                s.frames,
+                s.layouts,
+                s.labelled_gates,
+                s.frames_without_gates
             );
         }
         println!(

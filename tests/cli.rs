@@ -1,0 +1,92 @@
+//! The commands a new user runs first: `run`, `calib`, `bench filter`, `--help`.
+
+mod common;
+
+use common::*;
+
+#[test]
+fn run_renders_filters_and_labels_a_short_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let text = ok(&[
+        "run",
+        "--frames",
+        "10",
+        "--levels",
+        "100,10",
+        "--out",
+        path_str(&out),
+    ]);
+    assert!(
+        text.contains("light-100") && text.contains("light-010"),
+        "{text}"
+    );
+    assert!(text.contains("skipped frames: 0"), "{text}");
+    let pencil = out.join("pencil").join("light-010").join("000004.png");
+    let img = image::open(&pencil).unwrap().into_luma8();
+    assert_eq!(img.dimensions(), (160, 120));
+}
+
+#[test]
+fn calib_converts_kalibr_and_scales() {
+    let dir = tempfile::tempdir().unwrap();
+    let yaml = dir.path().join("camchain.yaml");
+    std::fs::write(
+        &yaml,
+        "cam0:\n  camera_model: pinhole\n  distortion_model: equidistant\n  \
+         distortion_coeffs: [0.0082426, -0.0038525, 0.0045159, -0.0014883]\n  \
+         intrinsics: [636.6533, 636.8863, 718.9655, 538.6638]\n  resolution: [1440, 1080]\n",
+    )
+    .unwrap();
+    let out = dir.path().join("cam.toml");
+    ok(&[
+        "calib",
+        path_str(&yaml),
+        "--scale",
+        "160x120",
+        "--out",
+        path_str(&out),
+    ]);
+    let text = std::fs::read_to_string(&out).unwrap();
+    let value: toml::Value = toml::from_str(&text).unwrap();
+    let fx = value["camera"]["fx"].as_float().unwrap();
+    assert!((fx - 636.6533 / 9.0).abs() < 1e-9, "{text}");
+    // And the TOML reads back.
+    let again = ok(&["calib", path_str(&out)]);
+    assert!(again.contains("width = 160"), "{again}");
+    let bad = dir.path().join("cam.txt");
+    std::fs::write(&bad, "x").unwrap();
+    let o = run(&["calib", path_str(&bad)]);
+    assert!(!o.status.success() && stderr(&o).contains("cam.txt"));
+}
+
+#[test]
+fn bench_filter_reports_both_sizes() {
+    let text = ok(&[
+        "bench",
+        "filter",
+        "--no-peer",
+        "--iterations",
+        "20",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let cases = v["cases"].as_array().unwrap();
+    assert_eq!(cases.len(), 2);
+    assert!(
+        cases
+            .iter()
+            .all(|c| c["gatelight_fps"].as_f64().unwrap() > 0.0)
+    );
+    assert!(v["peer_error"].as_str().unwrap().contains("--no-peer"));
+}
+
+#[test]
+fn help_explains_every_command() {
+    let text = ok(&["--help"]);
+    for cmd in [
+        "run", "synth", "label", "check", "filter", "import", "calib", "bench",
+    ] {
+        assert!(text.contains(cmd), "--help lacks {cmd}:\n{text}");
+    }
+}

@@ -1,0 +1,137 @@
+//! Helpers for the end-to-end tests: run the real binary, make data, find the peers.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+pub fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_gatelight"));
+    c.env("RUST_LOG", "warn");
+    c
+}
+
+pub fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// Runs the binary with `args`, returning its output.
+pub fn run(args: &[&str]) -> Output {
+    bin()
+        .args(args)
+        .output()
+        .expect("the gatelight binary runs")
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Runs and asserts success, returning stdout.
+pub fn ok(args: &[&str]) -> String {
+    let o = run(args);
+    assert!(
+        o.status.success(),
+        "gatelight {args:?} failed\nstdout:\n{}\nstderr:\n{}",
+        stdout(&o),
+        stderr(&o)
+    );
+    stdout(&o)
+}
+
+pub fn path_str(p: &Path) -> &str {
+    p.to_str().expect("temporary paths are UTF-8")
+}
+
+/// Renders a small synthetic dataset into `dir`.
+pub fn synth(dir: &Path, samples: usize, levels: &str, seed: u64) {
+    ok(&[
+        "synth",
+        "--out",
+        path_str(dir),
+        "--samples",
+        &samples.to_string(),
+        "--levels",
+        levels,
+        "--seed",
+        &seed.to_string(),
+    ]);
+}
+
+/// Python with OpenCV, numpy and matplotlib (for its sample photos), in the workspace's
+/// `target/peers-venv`; `None` only when GATELIGHT_SKIP_PEERS is set.
+pub fn peer_python() -> Option<PathBuf> {
+    static PYTHON: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    if std::env::var_os("GATELIGHT_SKIP_PEERS").is_some() {
+        eprintln!("GATELIGHT_SKIP_PEERS is set: skipping the check against OpenCV");
+        return None;
+    }
+    let r = PYTHON.get_or_init(|| {
+        let venv = workspace().join("target").join("peers-venv");
+        let o = bin()
+            .args(["bench", "peers"])
+            .env("GATELIGHT_PEERS_VENV", &venv)
+            .output()
+            .map_err(|e| e.to_string())?;
+        if !o.status.success() {
+            return Err(stderr(&o));
+        }
+        let python = PathBuf::from(stdout(&o).trim());
+        let have = Command::new(&python)
+            .args(["-c", "import matplotlib"])
+            .status();
+        if !have.map(|s| s.success()).unwrap_or(false) {
+            let st = Command::new(&python)
+                .args([
+                    "-m",
+                    "pip",
+                    "install",
+                    "--quiet",
+                    "--disable-pip-version-check",
+                    "matplotlib",
+                ])
+                .status()
+                .map_err(|e| e.to_string())?;
+            if !st.success() {
+                return Err("pip install matplotlib failed".into());
+            }
+        }
+        Ok(python)
+    });
+    match r {
+        Ok(p) => Some(p.clone()),
+        Err(e) => panic!(
+            "the OpenCV peer could not be set up ({e}); set GATELIGHT_SKIP_PEERS=1 to skip \
+             the checks against OpenCV on a machine without PyPI"
+        ),
+    }
+}
+
+/// Runs tools/peers/crosscheck.py, returning its JSON report and whether it passed.
+pub fn crosscheck(python: &Path, args: &[&str]) -> (bool, serde_json::Value) {
+    let script = workspace()
+        .join("tools")
+        .join("peers")
+        .join("crosscheck.py");
+    let o = Command::new(python)
+        .arg(script)
+        .args(args)
+        .output()
+        .expect("python runs");
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout)
+        .unwrap_or_else(|e| panic!("crosscheck printed no JSON ({e}): {}", stderr(&o)));
+    (o.status.success(), report)
+}
+
+/// Writes an 8-bit gray PNG.
+pub fn write_gray_png(path: &Path, w: u32, h: u32, data: &[u8]) {
+    image::GrayImage::from_raw(w, h, data.to_vec())
+        .expect("buffer size")
+        .save(path)
+        .expect("writing a PNG");
+}

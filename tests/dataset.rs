@@ -1,0 +1,314 @@
+//! Recorded sequences end to end: `synth`, `label`, `check`, `import pencilnet`, the
+//! agreement of labels with OpenCV's fisheye projection, and clear errors for bad input.
+
+mod common;
+
+use std::path::Path;
+
+use common::*;
+
+#[test]
+fn synth_gives_a_valid_dataset_whose_labels_gatelight_label_reproduces() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    synth(&data, 50, "100,50,40,20,10", 1);
+    let report = ok(&["check", path_str(&data)]);
+    assert!(report.contains("ok: no problems found"), "{report}");
+    for level in [
+        "light-100",
+        "light-050",
+        "light-040",
+        "light-020",
+        "light-010",
+    ] {
+        let seq = data.join(level);
+        assert_eq!(std::fs::read_dir(seq.join("frames")).unwrap().count(), 10);
+        let before = std::fs::read(seq.join("labels.jsonl")).unwrap();
+        let check = ok(&["label", path_str(&seq), "--check"]);
+        assert!(check.contains("0 frames with other gates"), "{check}");
+        std::fs::remove_file(seq.join("labels.jsonl")).unwrap();
+        ok(&["label", path_str(&seq)]);
+        let after = std::fs::read(seq.join("labels.jsonl")).unwrap();
+        assert_eq!(
+            before, after,
+            "{level}: gatelight label must reproduce the labels"
+        );
+    }
+}
+
+#[test]
+fn labels_agree_with_opencv_fisheye_projection() {
+    let Some(python) = peer_python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    synth(&data, 50, "100,50,40,20,10", 2);
+    let mut gates = 0;
+    for level in [
+        "light-100",
+        "light-050",
+        "light-040",
+        "light-020",
+        "light-010",
+    ] {
+        let (pass, report) = crosscheck(&python, &["labels", path_str(&data.join(level)), "0.01"]);
+        assert!(pass, "{level}: {report}");
+        gates += report["gates_compared"].as_u64().unwrap();
+    }
+    assert!(gates > 50, "too few gates compared: {gates}");
+}
+
+#[test]
+fn synth_is_deterministic_by_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, c) = (
+        dir.path().join("a"),
+        dir.path().join("b"),
+        dir.path().join("c"),
+    );
+    synth(&a, 8, "100,10", 11);
+    synth(&b, 8, "100,10", 11);
+    synth(&c, 8, "100,10", 12);
+    for rel in [
+        "light-100/poses.csv",
+        "light-010/gates.csv",
+        "light-010/labels.jsonl",
+        "light-010/frames/000002.png",
+    ] {
+        let x = std::fs::read(a.join(rel)).unwrap();
+        assert_eq!(
+            x,
+            std::fs::read(b.join(rel)).unwrap(),
+            "{rel} differs between equal seeds"
+        );
+        assert_ne!(
+            x,
+            std::fs::read(c.join(rel)).unwrap(),
+            "{rel} equal for other seeds"
+        );
+    }
+}
+
+#[test]
+fn dark_frames_are_darker_and_noisier() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    synth(&data, 12, "100,10", 3);
+    let mean_and_noise = |level: &str| {
+        let mut mean = 0.0;
+        let mut noise = 0.0;
+        for f in 0..6 {
+            let img = image::open(data.join(level).join("frames").join(format!("{f:06}.png")))
+                .unwrap()
+                .into_luma8();
+            let (w, h) = img.dimensions();
+            let px = |x: u32, y: u32| img.get_pixel(x, y)[0] as f64;
+            let mut m = 0.0;
+            let mut d = 0.0;
+            for y in 0..h {
+                for x in 1..w {
+                    m += px(x, y);
+                    d += (px(x, y) - px(x - 1, y)).abs();
+                }
+            }
+            let n = (w - 1) as f64 * h as f64;
+            mean += m / n;
+            noise += d / m;
+        }
+        (mean / 6.0, noise / 6.0)
+    };
+    let (bright, bright_noise) = mean_and_noise("light-100");
+    let (dark, dark_noise) = mean_and_noise("light-010");
+    assert!(
+        dark < 0.6 * bright,
+        "10 % light must be darker: {dark} vs {bright}"
+    );
+    assert!(
+        dark_noise > 1.2 * bright_noise,
+        "relative noise {dark_noise} vs {bright_noise}"
+    );
+}
+
+/// A copy of a rendered sequence to damage.
+fn sequence(dir: &Path) -> std::path::PathBuf {
+    let data = dir.join("d");
+    synth(&data, 6, "100", 4);
+    data.join("light-100")
+}
+
+fn check_fails_with(seq: &Path, expected: &[&str]) -> String {
+    let o = run(&["check", path_str(seq)]);
+    let all = format!("{}{}", stdout(&o), stderr(&o));
+    assert!(!o.status.success(), "check must fail:\n{all}");
+    for e in expected {
+        assert!(all.contains(e), "expected `{e}` in:\n{all}");
+    }
+    all
+}
+
+#[test]
+fn unknown_keys_in_sequence_toml_stop_with_file_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = sequence(dir.path());
+    let meta = seq.join("sequence.toml");
+    let text = std::fs::read_to_string(&meta).unwrap();
+    std::fs::write(&meta, text.replace("frame_rate_hz", "frame_rate")).unwrap();
+    check_fails_with(&seq, &["sequence.toml", "frame_rate"]);
+    std::fs::write(
+        &meta,
+        text.replace("light_percent = 100.0", "light_percent = 250.0"),
+    )
+    .unwrap();
+    check_fails_with(&seq, &["sequence.toml", "light_percent"]);
+}
+
+#[test]
+fn bad_pose_rows_are_named_by_file_and_line_and_skipped() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = sequence(dir.path());
+    let poses = seq.join("poses.csv");
+    let text = std::fs::read_to_string(&poses).unwrap();
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    // Line 3 is frame 1: NaN position; line 5 is frame 3: a quaternion of norm 2.
+    let mut f: Vec<String> = lines[2].split(',').map(String::from).collect();
+    f[1] = "NaN".into();
+    lines[2] = f.join(",");
+    let mut f: Vec<String> = lines[4].split(',').map(String::from).collect();
+    for q in &mut f[4..8] {
+        let v: f64 = q.parse().unwrap();
+        *q = (2.0 * v).to_string();
+    }
+    lines[4] = f.join(",");
+    std::fs::write(&poses, lines.join("\n") + "\n").unwrap();
+    let all = check_fails_with(
+        &seq,
+        &[
+            "poses.csv:3 (frame 1)",
+            "not finite",
+            "poses.csv:5 (frame 3)",
+            "norm 2",
+        ],
+    );
+    assert!(all.contains("2 problems found"), "{all}");
+}
+
+#[test]
+fn bad_frames_are_named_and_skipped_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = sequence(dir.path());
+    let frames = seq.join("frames");
+    // Truncated, missing, and of the wrong size.
+    let f1 = frames.join("000001.png");
+    let bytes = std::fs::read(&f1).unwrap();
+    std::fs::write(&f1, &bytes[..bytes.len() / 2]).unwrap();
+    std::fs::remove_file(frames.join("000002.png")).unwrap();
+    write_gray_png(&frames.join("000004.png"), 160, 120, &vec![9; 160 * 120]);
+    let all = check_fails_with(
+        &seq,
+        &[
+            "000001.png (frame 1): cannot decode",
+            "000002.png (frame 2): missing frame image",
+            "000004.png (frame 4): is 160x120, the calibration says 320x240",
+        ],
+    );
+    assert!(all.contains("3 problems found"), "{all}");
+    // The rest still runs end to end; the bad frames are skipped and counted.
+    let run_out = dir.path().join("run");
+    let o = run(&[
+        "run",
+        "--frames",
+        "5",
+        "--levels",
+        "100",
+        "--out",
+        path_str(&run_out),
+    ]);
+    assert!(o.status.success());
+}
+
+#[test]
+fn labels_outside_the_image_are_named_by_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = sequence(dir.path());
+    let labels = seq.join("labels.jsonl");
+    let mut lines: Vec<String> = std::fs::read_to_string(&labels)
+        .unwrap()
+        .lines()
+        .map(String::from)
+        .collect();
+    lines[2] =
+        r#"{"frame":2,"gates":[{"id":0,"u":400.0,"v":10.0,"distance":3.0,"orientation":0.1}]}"#
+            .into();
+    lines[3] = r#"{"frame":3,"gates":[{"id":0,"u":4.0,"v":10.0,"distance":3.0,"orientation":0.1,"colour":"red"}]}"#.into();
+    std::fs::write(&labels, lines.join("\n") + "\n").unwrap();
+    check_fails_with(
+        &seq,
+        &[
+            "labels.jsonl:3 (frame 2): gate 0: centre (400.00, 10.00) is outside the 320x240 image",
+            "labels.jsonl:4",
+            "colour",
+        ],
+    );
+}
+
+#[test]
+fn pencilnet_layout_imports_and_skips_bad_images() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("pencilnet");
+    std::fs::create_dir_all(src.join("images")).unwrap();
+    for name in ["a.png", "b.png"] {
+        write_gray_png(
+            &src.join("images").join(name),
+            160,
+            120,
+            &vec![120; 160 * 120],
+        );
+    }
+    std::fs::write(src.join("images").join("c.png"), b"broken").unwrap();
+    std::fs::write(
+        src.join("annotations.json"),
+        r#"{"a.png": [{"center_x": 80.0, "center_y": 60.0, "distance": 3.5, "yaw_relative": 0.2}],
+            "b.png": [],
+            "c.png": [{"center_x": 10.0, "center_y": 20.0, "distance": 2.0, "yaw_relative": -0.1}]}"#,
+    )
+    .unwrap();
+    let out = dir.path().join("seq");
+    let o = run(&[
+        "import",
+        "pencilnet",
+        path_str(&src),
+        "--out",
+        path_str(&out),
+        "--light",
+        "40",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("imported 2 images") && stdout(&o).contains("skipped 1"));
+    assert!(stderr(&o).contains("c.png"), "{}", stderr(&o));
+    let report = ok(&["check", path_str(&out)]);
+    assert!(
+        report.contains("ok: no problems found") && report.contains("40%"),
+        "{report}"
+    );
+    let labels = std::fs::read_to_string(out.join("labels.jsonl")).unwrap();
+    assert!(
+        labels.contains(r#""u":80.0"#) && labels.contains(r#""orientation":0.2"#),
+        "{labels}"
+    );
+
+    std::fs::write(
+        src.join("annotations.json"),
+        r#"{"a.png": [{"centre_x": 1}]}"#,
+    )
+    .unwrap();
+    let o = run(&[
+        "import",
+        "pencilnet",
+        path_str(&src),
+        "--out",
+        path_str(&dir.path().join("x")),
+        "--light",
+        "40",
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("annotations.json"), "{}", stderr(&o));
+}

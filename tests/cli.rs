@@ -90,3 +90,16 @@ fn help_explains_every_command() {
         assert!(text.contains(cmd), "--help lacks {cmd}:\n{text}");
     }
 }
+
+#[test]
+fn shipped_calibrations_load() {
+    let dir = workspace().join("config").join("cameras");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        let text = ok(&["calib", path_str(&p)]);
+        assert!(text.contains("kannala-brandt"), "{}: {text}", p.display());
+        n += 1;
+    }
+    assert!(n >= 2);
+}

@@ -694,9 +694,9 @@ pub fn write_poses(dir: &Path, poses: &[TimedPose]) -> std::io::Result<()> {
     for p in poses {
         let t = p.pose.position;
         let q = p.pose.orientation.quaternion();
-        // 17 significant digits: the file round-trips the f64 pose exactly.
+        // Display prints the shortest decimal that reads back as the same f64.
         text.push_str(&format!(
-            "{},{:.17e},{:.17e},{:.17e},{:.17e},{:.17e},{:.17e},{:.17e}\n",
+            "{},{},{},{},{},{},{},{}\n",
             p.t_ns, t.x, t.y, t.z, q.w, q.i, q.j, q.k
         ));
     }
@@ -719,7 +719,7 @@ pub fn write_gates(dir: &Path, track: &GateTrack) -> std::io::Result<()> {
             }
             let p = g.position;
             text.push_str(&format!(
-                "{},{:.17e},{:.17e},{:.17e},{:.17e}\n",
+                "{},{},{},{},{}\n",
                 g.id, p.x, p.y, p.z, g.yaw
             ));
         }

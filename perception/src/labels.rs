@@ -55,13 +55,24 @@ pub struct GateLabel {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LabelConfig {
+    /// Gates nearer than this are not labelled, metres: the drone is passing through
+    /// them and the frame shows no gate around the centre.
+    #[serde(default = "default_min_range")]
+    pub min_range_m: f64,
     /// Gates farther than this from the camera are not labelled, metres.
     pub max_range_m: f64,
 }
 
+fn default_min_range() -> f64 {
+    0.5
+}
+
 impl Default for LabelConfig {
     fn default() -> Self {
-        Self { max_range_m: 10.0 }
+        Self {
+            min_range_m: default_min_range(),
+            max_range_m: 10.0,
+        }
     }
 }
 
@@ -103,7 +114,7 @@ pub fn label_frame(
         .filter_map(|g| {
             let p = world_to_camera(&cam_pose, &g.position);
             let distance = p.norm();
-            if distance > config.max_range_m {
+            if distance < config.min_range_m || distance > config.max_range_m {
                 return None;
             }
             let px: Point2<f64> = camera.project(&p)?;
@@ -238,7 +249,18 @@ mod tests {
         let labels = label_frame(&cam, &ext, &drone, &gates, &LabelConfig::default());
         let ids: Vec<u32> = labels.iter().map(|l| l.id).collect();
         assert_eq!(ids, vec![2, 3], "visible gates, nearest first");
-        let far = LabelConfig { max_range_m: 20.0 };
+        let far = LabelConfig {
+            max_range_m: 20.0,
+            ..LabelConfig::default()
+        };
+        let near = LabelConfig {
+            min_range_m: 3.5,
+            ..LabelConfig::default()
+        };
+        let ids = |c: &LabelConfig| -> Vec<u32> {
+            label_frame(&cam, &ext, &drone, &gates, c).iter().map(|l| l.id).collect()
+        };
+        assert_eq!(ids(&near), vec![3], "nearer than min_range_m is not labelled");
         assert_eq!(label_frame(&cam, &ext, &drone, &gates, &far).len(), 3);
         // Turn around: now gate 0 is ahead.
         drone.orientation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), PI);

@@ -115,6 +115,7 @@ def check_labels(seq_dir, tol):
     R_bc = quat_to_matrix(*meta["extrinsics"]["rotation_wxyz"])
     t_bc = np.array(meta["extrinsics"]["translation"])
     max_range = meta.get("label", {}).get("max_range_m", 10.0)
+    min_range = meta.get("label", {}).get("min_range_m", 0.5)
     gate_sets = read_gates(os.path.join(seq_dir, "gates.csv"))
     labels = {}
     with open(os.path.join(seq_dir, "labels.jsonl")) as f:
@@ -142,7 +143,7 @@ def check_labels(seq_dir, tol):
         for gid, pos, yaw in gates_at(gate_sets, int(p["t_ns"])):
             pc = R_cw @ pos + t_cw
             dist = float(np.linalg.norm(pc))
-            if pc[2] <= 0 or dist > max_range:
+            if pc[2] <= 0 or dist > max_range or dist < min_range:
                 continue
             img, _ = cv2.fisheye.projectPoints(pos.reshape(1, 1, 3), rvec, t_cw.reshape(3, 1), K, D)
             u, v = img[0, 0]

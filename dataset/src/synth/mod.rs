@@ -57,6 +57,9 @@ pub struct SynthConfig {
     pub blur_samples: usize,
     pub exposure_s: f64,
     pub label: LabelConfig,
+    /// Every level flies the same layouts and poses (paired comparisons, figures); by
+    /// default each level has flights of its own, like recordings made at other times.
+    pub same_flights: bool,
 }
 
 impl Default for SynthConfig {
@@ -75,6 +78,7 @@ impl Default for SynthConfig {
             blur_samples: 1,
             exposure_s: 0.01,
             label: LabelConfig::default(),
+            same_flights: false,
         }
     }
 }
@@ -118,7 +122,8 @@ fn level_seed(seed: u64, level: f64) -> u64 {
 }
 
 fn plan(config: &SynthConfig, level: f64, frames: usize) -> Plan {
-    let mut rng = ChaCha8Rng::seed_from_u64(level_seed(config.seed, level));
+    let flights_of = if config.same_flights { 100.0 } else { level };
+    let mut rng = ChaCha8Rng::seed_from_u64(level_seed(config.seed, flights_of));
     let dt = 1.0 / config.frame_rate_hz;
     let mut layouts = Vec::new();
     let mut out = Vec::with_capacity(frames);

@@ -31,6 +31,9 @@ pub struct SynthArgs {
     /// Exposure time for motion blur, seconds.
     #[arg(long, default_value_t = 0.01)]
     pub exposure: f64,
+    /// Fly the same layouts and poses at every level (paired comparisons, figures).
+    #[arg(long)]
+    pub same_flights: bool,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -46,6 +49,7 @@ impl SynthArgs {
             height: self.height,
             blur_samples: self.blur_samples,
             exposure_s: self.exposure,
+            same_flights: self.same_flights,
             ..SynthConfig::default()
         }
     }

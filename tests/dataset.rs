@@ -92,11 +92,26 @@ fn synth_is_deterministic_by_seed() {
 fn same_flights_pairs_the_levels() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d");
-    ok(&["synth", "--out", path_str(&data), "--samples", "8", "--levels", "100,10", "--same-flights"]);
+    ok(&[
+        "synth",
+        "--out",
+        path_str(&data),
+        "--samples",
+        "8",
+        "--levels",
+        "100,10",
+        "--same-flights",
+    ]);
     let read = |rel: &str| std::fs::read(data.join(rel)).unwrap();
     assert_eq!(read("light-100/poses.csv"), read("light-010/poses.csv"));
-    assert_eq!(read("light-100/labels.jsonl"), read("light-010/labels.jsonl"));
-    assert_ne!(read("light-100/frames/000001.png"), read("light-010/frames/000001.png"));
+    assert_eq!(
+        read("light-100/labels.jsonl"),
+        read("light-010/labels.jsonl")
+    );
+    assert_ne!(
+        read("light-100/frames/000001.png"),
+        read("light-010/frames/000001.png")
+    );
 }
 
 #[test]

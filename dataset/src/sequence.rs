@@ -718,10 +718,7 @@ pub fn write_gates(dir: &Path, track: &GateTrack) -> std::io::Result<()> {
                 text.push_str(&format!("{t},"));
             }
             let p = g.position;
-            text.push_str(&format!(
-                "{},{},{},{},{}\n",
-                g.id, p.x, p.y, p.z, g.yaw
-            ));
+            text.push_str(&format!("{},{},{},{},{}\n", g.id, p.x, p.y, p.z, g.yaw));
         }
     }
     write_atomic(&dir.join(GATES_FILE), text.as_bytes())

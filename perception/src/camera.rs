@@ -578,9 +578,9 @@ mod tests {
     fn round_trip_over_the_whole_image() {
         for cam in [lab(), KannalaBrandt::lab_160x120()] {
             let mut worst: f64 = 0.0;
-            let step = (cam.width / 80).max(1) as usize;
-            for v in (0..cam.height).step_by(step) {
-                for u in (0..cam.width).step_by(step) {
+            // Every pixel, off its centre, up to the image's far corners.
+            for v in 0..cam.height {
+                for u in 0..cam.width {
                     let px = Point2::new(u as f64 + 0.25, v as f64 + 0.75);
                     let ray = cam.unproject(&px).unwrap();
                     assert!((ray.norm() - 1.0).abs() < 1e-12);

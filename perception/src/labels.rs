@@ -258,9 +258,16 @@ mod tests {
             ..LabelConfig::default()
         };
         let ids = |c: &LabelConfig| -> Vec<u32> {
-            label_frame(&cam, &ext, &drone, &gates, c).iter().map(|l| l.id).collect()
+            label_frame(&cam, &ext, &drone, &gates, c)
+                .iter()
+                .map(|l| l.id)
+                .collect()
         };
-        assert_eq!(ids(&near), vec![3], "nearer than min_range_m is not labelled");
+        assert_eq!(
+            ids(&near),
+            vec![3],
+            "nearer than min_range_m is not labelled"
+        );
         assert_eq!(label_frame(&cam, &ext, &drone, &gates, &far).len(), 3);
         // Turn around: now gate 0 is ahead.
         drone.orientation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), PI);

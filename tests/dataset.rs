@@ -7,6 +7,14 @@ use std::path::Path;
 
 use common::*;
 
+const LEVELS: [&str; 5] = [
+    "light-100",
+    "light-050",
+    "light-040",
+    "light-020",
+    "light-010",
+];
+
 #[test]
 fn synth_gives_a_valid_dataset_whose_labels_gatelight_label_reproduces() {
     let dir = tempfile::tempdir().unwrap();
@@ -14,13 +22,7 @@ fn synth_gives_a_valid_dataset_whose_labels_gatelight_label_reproduces() {
     synth(&data, 50, "100,50,40,20,10", 1);
     let report = ok(&["check", path_str(&data)]);
     assert!(report.contains("ok: no problems found"), "{report}");
-    for level in [
-        "light-100",
-        "light-050",
-        "light-040",
-        "light-020",
-        "light-010",
-    ] {
+    for level in LEVELS {
         let seq = data.join(level);
         assert_eq!(std::fs::read_dir(seq.join("frames")).unwrap().count(), 10);
         let before = std::fs::read(seq.join("labels.jsonl")).unwrap();
@@ -43,13 +45,7 @@ fn labels_agree_with_opencv_fisheye_projection() {
     let data = dir.path().join("d");
     synth(&data, 50, "100,50,40,20,10", 2);
     let mut gates = 0;
-    for level in [
-        "light-100",
-        "light-050",
-        "light-040",
-        "light-020",
-        "light-010",
-    ] {
+    for level in LEVELS {
         let (pass, report) = crosscheck(&python, &["labels", path_str(&data.join(level)), "0.01"]);
         assert!(pass, "{level}: {report}");
         gates += report["gates_compared"].as_u64().unwrap();

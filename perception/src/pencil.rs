@@ -434,12 +434,10 @@ fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), Penc
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use proptest::prelude::*;
-
-    const GOLDEN_G: [u8; 48] = [
+/// REFERENCE §1's golden vector, produced by the authors' function.
+pub mod golden {
+    /// Input gray image, 8 wide x 6 high.
+    pub const GRAY: [u8; 48] = [
         0, 0, 0, 191, 144, 185, 120, 83, //
         0, 0, 0, 153, 100, 78, 141, 180, //
         0, 0, 0, 168, 111, 171, 189, 67, //
@@ -447,7 +445,8 @@ mod tests {
         240, 188, 152, 195, 68, 135, 140, 195, //
         97, 126, 58, 150, 125, 88, 87, 139,
     ];
-    const GOLDEN_P: [u8; 48] = [
+    /// The authors' pencil filter of [`GRAY`].
+    pub const PENCIL: [u8; 48] = [
         0, 0, 0, 255, 192, 246, 161, 114, //
         0, 0, 0, 204, 133, 104, 190, 242, //
         0, 0, 0, 219, 148, 228, 252, 87, //
@@ -455,6 +454,14 @@ mod tests {
         255, 199, 161, 255, 88, 176, 183, 255, //
         103, 133, 61, 196, 163, 115, 113, 181,
     ];
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    use super::golden::{GRAY as GOLDEN_G, PENCIL as GOLDEN_P};
 
     const ELLIPSE: [[u8; 5]; 5] = [
         [0, 0, 1, 0, 0],

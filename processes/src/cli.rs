@@ -57,7 +57,7 @@ pub enum BenchCommand {
     Filter(commands::bench::FilterBenchArgs),
     /// Set up the peers' Python venv ($GATELIGHT_PEERS_VENV or .venv-peers) and print
     /// its python.
-    Peers,
+    Peers(commands::bench::PeersArgs),
 }
 
 /// Options shared by commands that write machine-readable output.
@@ -111,7 +111,7 @@ pub fn main() -> ExitCode {
         Command::Import(ImportCommand::Pencilnet(a)) => commands::import::run(&a),
         Command::Calib(a) => commands::calib::run(&a),
         Command::Bench(BenchCommand::Filter(a)) => commands::bench::run_filter(&a),
-        Command::Bench(BenchCommand::Peers) => commands::bench::run_setup(),
+        Command::Bench(BenchCommand::Peers(a)) => commands::bench::run_setup(&a),
     };
     match result {
         Ok(code) => code,

@@ -8,6 +8,8 @@ use thiserror::Error;
 
 /// Packages of the OpenCV peer.
 pub const OPENCV_PACKAGES: &[&str] = &["opencv-python-headless", "numpy"];
+/// The OpenCV peer plus matplotlib, whose sample photos the cross-checks filter.
+pub const CROSSCHECK_PACKAGES: &[&str] = &["opencv-python-headless", "numpy", "matplotlib"];
 
 #[derive(Debug, Error)]
 pub enum PeerError {
@@ -70,6 +72,11 @@ pub fn python_with(packages: &[&str], imports: &[&str]) -> Result<PathBuf, PeerE
 /// Python with OpenCV and numpy.
 pub fn opencv_python() -> Result<PathBuf, PeerError> {
     python_with(OPENCV_PACKAGES, &["cv2", "numpy"])
+}
+
+/// Python for tools/peers/crosscheck.py: OpenCV, numpy and matplotlib's sample photos.
+pub fn crosscheck_python() -> Result<PathBuf, PeerError> {
+    python_with(CROSSCHECK_PACKAGES, &["cv2", "numpy", "matplotlib"])
 }
 
 /// Runs an embedded Python script with arguments, returning its stdout.

@@ -74,7 +74,7 @@ pub fn peer_python() -> Option<PathBuf> {
     let r = PYTHON.get_or_init(|| {
         let venv = workspace().join("target").join("peers-venv");
         let o = bin()
-            .args(["bench", "peers"])
+            .args(["bench", "peers", "--crosscheck"])
             .env("GATELIGHT_PEERS_VENV", &venv)
             .output()
             .map_err(|e| e.to_string())?;
@@ -82,25 +82,6 @@ pub fn peer_python() -> Option<PathBuf> {
             return Err(stderr(&o));
         }
         let python = PathBuf::from(stdout(&o).trim());
-        let have = Command::new(&python)
-            .args(["-c", "import matplotlib"])
-            .status();
-        if !have.map(|s| s.success()).unwrap_or(false) {
-            let st = Command::new(&python)
-                .args([
-                    "-m",
-                    "pip",
-                    "install",
-                    "--quiet",
-                    "--disable-pip-version-check",
-                    "matplotlib",
-                ])
-                .status()
-                .map_err(|e| e.to_string())?;
-            if !st.success() {
-                return Err("pip install matplotlib failed".into());
-            }
-        }
         Ok(python)
     });
     match r {

@@ -27,6 +27,13 @@ pub struct FilterBenchArgs {
     pub no_peer: bool,
 }
 
+#[derive(Debug, Args)]
+pub struct PeersArgs {
+    /// Also install what the test suite's cross-checks need (matplotlib's sample photos).
+    #[arg(long)]
+    pub crosscheck: bool,
+}
+
 #[derive(Debug, Serialize)]
 struct Case {
     name: &'static str,
@@ -197,8 +204,12 @@ pub fn run_filter(args: &FilterBenchArgs) -> anyhow::Result<ExitCode> {
 }
 
 /// `gatelight bench peers`: set up the peers' venv and print its python.
-pub fn run_setup() -> anyhow::Result<ExitCode> {
-    let python = peers::opencv_python()?;
+pub fn run_setup(args: &PeersArgs) -> anyhow::Result<ExitCode> {
+    let python = if args.crosscheck {
+        peers::crosscheck_python()?
+    } else {
+        peers::opencv_python()?
+    };
     println!("{}", python.display());
     Ok(ExitCode::SUCCESS)
 }

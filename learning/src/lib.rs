@@ -1,7 +1,16 @@
-//! gatelight-learning: training and judging the detector (issues 3 and 5).
+//! gatelight-learning: training and judging the detector.
 //!
-//! What belongs here: the gate loss (REFERENCE §3), the optimiser and its step schedule,
-//! early stopping, the reservoir buffer, the continual-learning methods (Offline, Naive,
-//! PredKD, FeatKD, ER, DER, DER++), the metrics (E_c, E_d, E_theta, AP, LE, FM, AE), the
-//! experiment runner and its reports. It reads data through gatelight-dataset and runs
-//! the model of gatelight-perception; it knows nothing of processes.
+//! - [`loss`]: the gate loss (REFERENCE §3);
+//! - [`optim`]: Adam as Keras runs it, and the step schedule;
+//! - [`data`]: samples in memory, batches, the dataset's content hash;
+//! - [`train`]: the training loop with early stopping and the hooks a method plugs into;
+//! - [`metrics`]: E_c, E_d, E_theta, the cell-averaged figures, AP and AP_centre.
+//!
+//! The continual-learning methods (PredKD, FeatKD, ER, DER, DER++), their protocol and
+//! the study's reports come here too (issue 5). Nothing here knows about processes.
+
+pub mod data;
+pub mod loss;
+pub mod metrics;
+pub mod optim;
+pub mod train;

@@ -33,6 +33,10 @@ pub enum Command {
     Label(commands::label::LabelArgs),
     /// Validate a recording or dataset: every file, line and frame.
     Check(commands::check::CheckArgs),
+    /// Train PencilNet offline on recorded sequences.
+    Train(commands::train::TrainArgs),
+    /// The paper's metrics (E_c, E_d, E_theta, AP) of weights on recorded sequences.
+    Eval(commands::eval::EvalArgs),
     /// Pencil-filter image files (PNG or JPEG).
     Filter(commands::filter::FilterArgs),
     /// Import data from other layouts.
@@ -108,6 +112,8 @@ pub fn main() -> ExitCode {
         Command::Label(a) => commands::label::run(&a),
         Command::Check(a) => commands::check::run(&a),
         Command::Filter(a) => commands::filter::run(&a),
+        Command::Train(a) => commands::train::run(&a),
+        Command::Eval(a) => commands::eval::run(&a),
         Command::Import(ImportCommand::Pencilnet(a)) => commands::import::run(&a),
         Command::Calib(a) => commands::calib::run(&a),
         Command::Bench(BenchCommand::Filter(a)) => commands::bench::run_filter(&a),

@@ -3,8 +3,10 @@
 pub mod bench;
 pub mod calib;
 pub mod check;
+pub mod eval;
 pub mod filter;
 pub mod import;
 pub mod label;
 pub mod run;
 pub mod synth;
+pub mod train;

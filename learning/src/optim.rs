@@ -1,0 +1,175 @@
+//! Adam as Keras runs it, and the learning-rate step schedule.
+//!
+//! Our own Adam rather than candle's AdamW: its moments are private (no checkpoint can
+//! hold them) and its defaults (weight decay 0.01, eps 1e-8) are not Keras's (no decay,
+//! eps 1e-7).
+
+use candle_core::{Result, Tensor, Var, backprop::GradStore};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdamConfig {
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        Self {
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-7,
+        }
+    }
+}
+
+pub struct Adam {
+    config: AdamConfig,
+    vars: Vec<(Var, Tensor, Tensor)>,
+    step: u64,
+    lr: f64,
+}
+
+impl Adam {
+    pub fn new(vars: Vec<Var>, config: AdamConfig, lr: f64) -> Result<Self> {
+        let vars = vars
+            .into_iter()
+            .map(|v| {
+                let z = v.as_tensor().zeros_like()?;
+                Ok((v, z.clone(), z))
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            config,
+            vars,
+            step: 0,
+            lr,
+        })
+    }
+
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.lr = lr;
+    }
+
+    pub fn learning_rate(&self) -> f64 {
+        self.lr
+    }
+
+    pub fn step_count(&self) -> u64 {
+        self.step
+    }
+
+    /// One update from the gradients of `loss`.
+    pub fn backward_step(&mut self, loss: &Tensor) -> Result<()> {
+        let grads = loss.backward()?;
+        self.apply(&grads)
+    }
+
+    pub fn apply(&mut self, grads: &GradStore) -> Result<()> {
+        self.step += 1;
+        let AdamConfig { beta1, beta2, eps } = self.config;
+        let t = self.step as i32;
+        let lr_t = self.lr * (1.0 - beta2.powi(t)).sqrt() / (1.0 - beta1.powi(t));
+        for (var, m, v) in &mut self.vars {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            *m = ((m.clone() * beta1)? + (g * (1.0 - beta1))?)?;
+            *v = ((v.clone() * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
+            let update = (m.clone() / (v.sqrt()? + eps)?)?;
+            var.set(&(var.as_tensor() - (update * lr_t)?)?)?;
+        }
+        Ok(())
+    }
+}
+
+/// Learning rate by epoch: `(from_epoch, lr)` steps, 0-based epochs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Schedule {
+    pub steps: Vec<(usize, f64)>,
+}
+
+impl Schedule {
+    /// The authors' PencilNet code: 1e-3, 1e-4 from epoch 5, 1e-5 from epoch 8.
+    pub fn authors() -> Self {
+        Self {
+            steps: vec![(0, 1e-3), (5, 1e-4), (8, 1e-5)],
+        }
+    }
+
+    /// The CL paper's text: 0.1, x0.1 after epochs 5 and 10.
+    pub fn paper() -> Self {
+        Self {
+            steps: vec![(0, 0.1), (5, 0.01), (10, 0.001)],
+        }
+    }
+
+    pub fn named(name: &str) -> Option<Self> {
+        match name {
+            "authors" => Some(Self::authors()),
+            "paper" => Some(Self::paper()),
+            _ => None,
+        }
+    }
+
+    pub fn lr_at(&self, epoch: usize) -> f64 {
+        self.steps
+            .iter()
+            .rfind(|(e, _)| *e <= epoch)
+            .or(self.steps.first())
+            .map_or(1e-3, |(_, lr)| *lr)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn schedules_step() {
+        let s = Schedule::authors();
+        assert_eq!(
+            [
+                s.lr_at(0),
+                s.lr_at(4),
+                s.lr_at(5),
+                s.lr_at(7),
+                s.lr_at(8),
+                s.lr_at(99)
+            ],
+            [1e-3, 1e-3, 1e-4, 1e-4, 1e-5, 1e-5]
+        );
+        let p = Schedule::paper();
+        assert_eq!([p.lr_at(0), p.lr_at(5), p.lr_at(10)], [0.1, 0.01, 0.001]);
+    }
+
+    #[test]
+    fn first_adam_step_moves_by_the_learning_rate() {
+        // With bias correction the first step is lr * g / (|g| + eps_hat) = lr * sign(g).
+        let v = Var::from_tensor(&Tensor::new(&[1.0f32, -2.0], &Device::Cpu).unwrap()).unwrap();
+        let mut adam = Adam::new(vec![v.clone()], AdamConfig::default(), 0.1).unwrap();
+        let loss = v.as_tensor().sqr().unwrap().sum_all().unwrap();
+        adam.backward_step(&loss).unwrap();
+        let got = v.as_tensor().to_vec1::<f32>().unwrap();
+        assert!(
+            (got[0] - 0.9).abs() < 1e-5 && (got[1] + 1.9).abs() < 1e-5,
+            "{got:?}"
+        );
+    }
+
+    #[test]
+    fn adam_minimises_a_quadratic() {
+        let v = Var::from_tensor(&Tensor::new(&[3.0f32], &Device::Cpu).unwrap()).unwrap();
+        let mut adam = Adam::new(vec![v.clone()], AdamConfig::default(), 0.05).unwrap();
+        for _ in 0..400 {
+            let loss = ((v.as_tensor() - 1.0).unwrap().sqr().unwrap().sum_all()).unwrap();
+            adam.backward_step(&loss).unwrap();
+        }
+        let x = v.as_tensor().to_vec1::<f32>().unwrap()[0];
+        assert!((x - 1.0).abs() < 1e-2, "{x}");
+    }
+}

@@ -1,0 +1,220 @@
+//! The whole model's gradients against finite differences, a short training that learns,
+//! and bit-identical weights for the same seed.
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use gatelight_dataset::collection::{Dataset, SplitFractions};
+use gatelight_dataset::synth::{SynthConfig, render_dataset};
+use gatelight_learning::data::SampleSet;
+use gatelight_learning::loss::{LossWeights, gate_loss};
+use gatelight_learning::train::{Plain, Silent, TrainConfig, TrainableModel, train};
+use gatelight_perception::pencilnet::{PencilNet, PencilNetConfig};
+use rand::{Rng, SeedableRng};
+
+#[test]
+fn model_gradients_match_finite_differences() {
+    let dev = Device::Cpu;
+    let config = PencilNetConfig::default();
+    let vm32 = config.init_varmap(11, &dev).unwrap();
+    // The same weights in f64, where central differences are precise.
+    let vm = VarMap::new();
+    {
+        let src = vm32.data().lock().unwrap();
+        let mut dst = vm.data().lock().unwrap();
+        for (name, var) in src.iter() {
+            let mut t = var.as_tensor().to_dtype(DType::F64).unwrap();
+            if name.ends_with("conv.bias") || name.ends_with("bn.bias") || name == "dense.bias" {
+                // Non-zero biases so that their gradients are exercised too.
+                t = (t + 0.05).unwrap();
+            }
+            dst.insert(name.clone(), Var::from_tensor(&t).unwrap());
+        }
+    }
+    let net = PencilNet::new(VarBuilder::from_varmap(&vm, DType::F64, &dev), config).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let x: Vec<f64> = (0..2 * 120 * 160).map(|_| rng.random::<f64>()).collect();
+    let x = Tensor::from_vec(x, (2, 1, 120, 160), &dev).unwrap();
+    let mut y = vec![0f64; 2 * 60];
+    y[0..5].copy_from_slice(&[1.0, 0.3, 0.6, 4.0, 0.2]);
+    y[60 + 35..60 + 40].copy_from_slice(&[1.0, 0.8, 0.1, 2.5, -0.4]);
+    let y = Tensor::from_vec(y, (2, 3, 4, 5), &dev).unwrap();
+    let w = LossWeights::default();
+    let loss_of = || gate_loss(&net.forward_t(&x, true).unwrap(), &y, &w).unwrap();
+    let grads = loss_of().backward().unwrap();
+    let probes: [(&str, usize); 9] = [
+        ("block1.conv.weight", 13),
+        ("block1.conv.weight", 400),
+        ("block2.conv.weight", 1234),
+        ("block3.conv.bias", 5),
+        ("block4.bn.weight", 2),
+        ("block5.bn.bias", 9),
+        ("block6.conv.weight", 777),
+        ("dense.weight", 4321),
+        ("dense.bias", 7),
+    ];
+    let data = vm.data().lock().unwrap();
+    for (name, i) in probes {
+        let var = data.get(name).unwrap();
+        let g = grads
+            .get(var.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap()[i];
+        let orig = var
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
+        let shape = var.as_tensor().shape().clone();
+        let at = |delta: f64| {
+            let mut v = orig.clone();
+            v[i] += delta;
+            var.set(&Tensor::from_vec(v, shape.clone(), &dev).unwrap())
+                .unwrap();
+            let l = loss_of().to_scalar::<f64>().unwrap();
+            var.set(&Tensor::from_vec(orig.clone(), shape.clone(), &dev).unwrap())
+                .unwrap();
+            l
+        };
+        let h = 1e-5;
+        let fd = (at(h) - at(-h)) / (2.0 * h);
+        let rel = (fd - g).abs() / fd.abs().max(g.abs()).max(1e-6);
+        assert!(
+            rel < 1e-4,
+            "{name}[{i}]: autograd {g:e} vs finite difference {fd:e} (rel {rel:e})"
+        );
+    }
+}
+
+fn tiny_set(samples: usize, seed: u64) -> (SampleSet, tempfile::TempDir) {
+    let dir = tempfile::tempdir().unwrap();
+    let config = SynthConfig {
+        samples,
+        levels: vec![100.0],
+        seed,
+        ..SynthConfig::default()
+    };
+    render_dataset(&config, dir.path(), &|| {}).unwrap();
+    let ds = Dataset::open(dir.path()).unwrap();
+    let split = ds.split(
+        0,
+        SplitFractions {
+            validation: 0.0,
+            test: 0.0,
+        },
+    );
+    let mut skipped = Vec::new();
+    let set = SampleSet::load(
+        &ds,
+        &split.train,
+        PencilNetConfig::default().grid,
+        &mut skipped,
+    );
+    assert!(skipped.is_empty());
+    (set, dir)
+}
+
+#[test]
+fn short_training_learns_more_than_the_mean() {
+    let (set, _dir) = tiny_set(48, 3);
+    let dev = Device::Cpu;
+    let config = PencilNetConfig {
+        bn_momentum: 0.1,
+        ..PencilNetConfig::default()
+    };
+    let model = TrainableModel::new(config, 1, &dev).unwrap();
+    let w = LossWeights::default();
+    let (before, _) = model.evaluate(&set, &w, 64).unwrap();
+    let cfg = TrainConfig {
+        max_epochs: 8,
+        patience: 8,
+        batch_size: 16,
+        seed: 1,
+        ..TrainConfig::default()
+    };
+    let report = train(
+        &model,
+        &set,
+        &SampleSet::default(),
+        &cfg,
+        &mut Plain,
+        &mut Silent,
+    )
+    .unwrap();
+    assert_eq!(report.epochs_run, 8);
+    let (after, _) = model.evaluate(&set, &w, 64).unwrap();
+    // The baseline that knows only the data: the mean label grid for every image.
+    let n = set.len();
+    let mut mean = vec![0f32; 60];
+    for g in &set.grids {
+        for (m, v) in mean.iter_mut().zip(g) {
+            *m += v / n as f32;
+        }
+    }
+    let mean_pred = Tensor::from_vec(mean.repeat(n), (n, 3, 4, 5), &dev).unwrap();
+    let labels: Vec<f32> = set.grids.iter().flatten().copied().collect();
+    let labels = Tensor::from_vec(labels, (n, 3, 4, 5), &dev).unwrap();
+    let mean_loss = gate_loss(&mean_pred, &labels, &w)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap() as f64;
+    assert!(after < before / 2.0, "loss {before} -> {after}");
+    assert!(
+        after < mean_loss,
+        "trained {after} vs predicting the mean {mean_loss}"
+    );
+}
+
+#[test]
+fn same_seed_gives_bit_identical_weights() {
+    let (set, _dir) = tiny_set(20, 4);
+    let dev = Device::Cpu;
+    let cfg = TrainConfig {
+        max_epochs: 2,
+        batch_size: 8,
+        seed: 9,
+        ..TrainConfig::default()
+    };
+    let run = |seed: u64| {
+        let model = TrainableModel::new(PencilNetConfig::default(), seed, &dev).unwrap();
+        train(
+            &model,
+            &set,
+            &SampleSet::default(),
+            &TrainConfig {
+                seed,
+                ..cfg.clone()
+            },
+            &mut Plain,
+            &mut Silent,
+        )
+        .unwrap();
+        model.to_safetensors().unwrap()
+    };
+    let a = run(9);
+    assert_eq!(
+        a,
+        run(9),
+        "same seed, same data: the weights must be bit-identical"
+    );
+    assert_ne!(a, run(10));
+}
+
+#[test]
+fn weights_load_back_with_identical_outputs() {
+    let (set, _dir) = tiny_set(4, 6);
+    let dev = Device::Cpu;
+    let model = TrainableModel::new(PencilNetConfig::default(), 2, &dev).unwrap();
+    let bytes = model.to_safetensors().unwrap();
+    let back = TrainableModel::from_safetensors(&bytes, PencilNetConfig::default(), &dev).unwrap();
+    assert_eq!(
+        model.predict(&set, 4).unwrap(),
+        back.predict(&set, 4).unwrap()
+    );
+    let mut broken = bytes.clone();
+    broken.truncate(bytes.len() / 2);
+    assert!(TrainableModel::from_safetensors(&broken, PencilNetConfig::default(), &dev).is_err());
+}

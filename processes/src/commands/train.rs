@@ -1,0 +1,258 @@
+//! `gatelight train`: offline training of PencilNet on recorded sequences.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Args;
+use gatelight_dataset::collection::SplitFractions;
+use gatelight_learning::data::{SampleSet, content_hash, open_split};
+use gatelight_learning::optim::Schedule;
+use gatelight_learning::train::{EpochReport, Plain, Progress, TrainConfig, TrainableModel, train};
+use gatelight_perception::pencilnet::PencilNetConfig;
+use serde::Serialize;
+
+use crate::progress;
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// A dataset folder (sequences) or one recorded sequence.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Light levels to train on (default: every level in the data).
+    #[arg(long, value_delimiter = ',')]
+    pub levels: Vec<f64>,
+    /// Where the weights go (safetensors); the provenance goes beside, as .json.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Maximum epochs.
+    #[arg(long, default_value_t = 100)]
+    pub epochs: usize,
+    /// Early-stopping patience, epochs.
+    #[arg(long, default_value_t = 5)]
+    pub patience: usize,
+    #[arg(long, default_value_t = 32)]
+    pub batch_size: usize,
+    /// Learning-rate schedule: `authors` (1e-3, 1e-4 from epoch 5, 1e-5 from 8) or
+    /// `paper` (0.1, x0.1 after epochs 5 and 10).
+    #[arg(long, default_value = "authors")]
+    pub schedule: String,
+    /// Seeds the initial weights and the shuffling.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Seeds the train/validation/test split (use the same for `gatelight eval`).
+    #[arg(long, default_value_t = 0)]
+    pub split_seed: u64,
+    /// Batch-norm momentum in Keras's convention (the authors': 0.997; small datasets
+    /// settle faster with e.g. 0.9).
+    #[arg(long, default_value_t = 0.997)]
+    pub bn_momentum: f64,
+    /// Use at most this many training samples (after the split; 0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub max_samples: usize,
+}
+
+#[derive(Serialize)]
+struct Provenance<'a> {
+    weights: String,
+    tool: String,
+    data: String,
+    data_hash: String,
+    levels: Vec<f64>,
+    split_seed: u64,
+    bn_momentum_keras: f64,
+    train_samples: usize,
+    validation_samples: usize,
+    skipped_samples: usize,
+    config: &'a TrainConfig,
+    epochs_run: usize,
+    best_epoch: usize,
+    stopped_early: bool,
+    final_validation: serde_json::Value,
+    epochs: &'a [EpochReport],
+}
+
+struct Bar {
+    bar: indicatif::ProgressBar,
+    last: Option<EpochReport>,
+}
+
+impl Progress for Bar {
+    fn batch(&mut self, epoch: usize, batch: usize, batches: usize, loss: f64) {
+        if batch == 0 {
+            self.bar.set_length(batches as u64);
+            self.bar.set_position(0);
+        }
+        self.bar.inc(1);
+        let last = self
+            .last
+            .as_ref()
+            .map(|r| {
+                format!(
+                    " | last epoch: train {:.4} val {:.4}",
+                    r.train_loss, r.val_loss
+                )
+            })
+            .unwrap_or_default();
+        self.bar
+            .set_message(format!("epoch {} loss {loss:.4}{last}", epoch + 1));
+    }
+
+    fn epoch(&mut self, r: &EpochReport) {
+        tracing::info!(
+            "epoch {:>3}  lr {:.0e}  train {:.5}  val {:.5}{}",
+            r.epoch + 1,
+            r.lr,
+            r.train_loss,
+            r.val_loss,
+            if r.best { "  (best)" } else { "" }
+        );
+        self.last = Some(r.clone());
+    }
+}
+
+pub fn provenance_path(weights: &Path) -> PathBuf {
+    weights.with_extension("json")
+}
+
+pub fn run(args: &TrainArgs) -> anyhow::Result<ExitCode> {
+    let schedule = Schedule::named(&args.schedule).with_context(|| {
+        format!(
+            "--schedule `{}`: expected `authors` or `paper`",
+            args.schedule
+        )
+    })?;
+    anyhow::ensure!(
+        args.batch_size > 0 && args.epochs > 0,
+        "--batch-size and --epochs must be positive"
+    );
+    let config = TrainConfig {
+        max_epochs: args.epochs,
+        patience: args.patience,
+        batch_size: args.batch_size,
+        schedule,
+        seed: args.seed,
+        ..TrainConfig::default()
+    };
+    anyhow::ensure!(
+        (0.0..1.0).contains(&args.bn_momentum),
+        "--bn-momentum must be in [0, 1), e.g. 0.997"
+    );
+    let net_config = PencilNetConfig {
+        bn_momentum: 1.0 - args.bn_momentum,
+        ..PencilNetConfig::default()
+    };
+    let (dataset, split) = open_split(
+        &args.data,
+        &args.levels,
+        args.split_seed,
+        SplitFractions::default(),
+    )
+    .with_context(|| format!("opening {}", args.data.display()))?;
+    for issue in dataset.issues() {
+        tracing::warn!("{issue}");
+    }
+    let mut skipped = Vec::new();
+    let mut train_refs = split.train.clone();
+    if args.max_samples > 0 {
+        train_refs.truncate(args.max_samples);
+    }
+    let bar = progress::bar(0, "loading");
+    let train_set = SampleSet::load(&dataset, &train_refs, net_config.grid, &mut skipped);
+    let val_set = SampleSet::load(&dataset, &split.validation, net_config.grid, &mut skipped);
+    bar.finish_and_clear();
+    for s in &skipped {
+        tracing::warn!("skipped: {s}");
+    }
+    anyhow::ensure!(
+        !train_set.is_empty(),
+        "{}: no training samples",
+        args.data.display()
+    );
+    println!(
+        "training on {} samples, validating on {} ({} skipped), levels {:?}",
+        train_set.len(),
+        val_set.len(),
+        skipped.len(),
+        dataset.light_levels()
+    );
+    let device = candle_core::Device::Cpu;
+    let model = TrainableModel::new(net_config, args.seed, &device)?;
+    let mut bar = Bar {
+        bar: progress::bar(0, "training"),
+        last: None,
+    };
+    bar.bar.set_style(
+        indicatif::ProgressStyle::with_template("[{elapsed_precise}] {bar:30} {pos}/{len} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let report = train(&model, &train_set, &val_set, &config, &mut Plain, &mut bar)?;
+    bar.bar.finish_and_clear();
+    let (val_loss, val_metrics) = model.evaluate(&val_set, &config.loss, 64)?;
+
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let bytes = model.to_safetensors()?;
+    gatelight_dataset::sequence::write_atomic(&args.out, &bytes)
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    let mut final_validation = serde_json::to_value(val_metrics)?;
+    final_validation["loss"] = serde_json::json!(val_loss);
+    let provenance = Provenance {
+        weights: args.out.display().to_string(),
+        tool: format!("gatelight train {}", env!("CARGO_PKG_VERSION")),
+        data: args.data.display().to_string(),
+        data_hash: content_hash(&dataset).context("hashing the data")?,
+        levels: dataset.light_levels(),
+        split_seed: args.split_seed,
+        bn_momentum_keras: args.bn_momentum,
+        train_samples: train_set.len(),
+        validation_samples: val_set.len(),
+        skipped_samples: skipped.len(),
+        config: &config,
+        epochs_run: report.epochs_run,
+        best_epoch: report.best_epoch + 1,
+        stopped_early: report.stopped_early,
+        final_validation,
+        epochs: &report.epochs,
+    };
+    let prov_path = provenance_path(&args.out);
+    gatelight_dataset::sequence::write_atomic(
+        &prov_path,
+        serde_json::to_string_pretty(&provenance)?.as_bytes(),
+    )
+    .with_context(|| format!("writing {}", prov_path.display()))?;
+
+    println!(
+        "{:>6} {:>8} {:>12} {:>12}",
+        "epoch", "lr", "train loss", "val loss"
+    );
+    for e in &report.epochs {
+        println!(
+            "{:>6} {:>8.0e} {:>12.5} {:>12.5}{}",
+            e.epoch + 1,
+            e.lr,
+            e.train_loss,
+            e.val_loss,
+            if e.epoch == report.best_epoch {
+                "  <- kept"
+            } else {
+                ""
+            }
+        );
+    }
+    println!(
+        "validation: loss {val_loss:.5}  E_c {:.2} px  E_d {:.3} m  E_theta {:.3} rad  AP {:.3}  AP_centre {:.3}",
+        val_metrics.e_c_px,
+        val_metrics.e_d_m,
+        val_metrics.e_theta_rad,
+        val_metrics.ap,
+        val_metrics.ap_centre
+    );
+    println!(
+        "weights: {}  provenance: {}",
+        args.out.display(),
+        prov_path.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,140 @@
+//! `gatelight train` and `gatelight eval` end to end, and an independent recomputation
+//! of the metrics from `--predictions-out`.
+
+mod common;
+
+use common::*;
+
+#[test]
+fn train_then_eval_and_the_metrics_recompute_independently() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    synth(&data, 60, "100,10", 8);
+    let weights = dir.path().join("w").join("pencilnet.safetensors");
+    let text = ok(&[
+        "train",
+        "--data",
+        path_str(&data),
+        "--out",
+        path_str(&weights),
+        "--epochs",
+        "2",
+        "--batch-size",
+        "16",
+        "--bn-momentum",
+        "0.9",
+        "--seed",
+        "3",
+    ]);
+    assert!(
+        text.contains("training on 42 samples, validating on 6"),
+        "{text}"
+    );
+    let prov: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(weights.with_extension("json")).unwrap()).unwrap();
+    assert_eq!(prov["epochs_run"], 2);
+    assert!(prov["data_hash"].as_str().unwrap().starts_with("sha256:"));
+    assert_eq!(prov["config"]["seed"], 3);
+
+    let preds = dir.path().join("pred.jsonl");
+    let json = ok(&[
+        "eval",
+        "--data",
+        path_str(&data),
+        "--weights",
+        path_str(&weights),
+        "--json",
+        "--predictions-out",
+        path_str(&preds),
+    ]);
+    let ours: serde_json::Value = serde_json::from_str(&json).unwrap();
+    for key in [
+        "samples",
+        "gates",
+        "params",
+        "E_c_px",
+        "E_d_m",
+        "E_theta_rad",
+        "AP",
+        "AP_centre",
+        "per_level",
+    ] {
+        assert!(!ours[key].is_null(), "eval --json lacks {key}: {json}");
+    }
+    assert_eq!(ours["samples"], 12);
+    assert_eq!(ours["params"], 31_580);
+    assert_eq!(std::fs::read_to_string(&preds).unwrap().lines().count(), 12);
+
+    let Some(python) = peer_python() else { return };
+    let script = workspace().join("tools").join("peers").join("metrics.py");
+    let o = std::process::Command::new(&python)
+        .arg(script)
+        .arg(&preds)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let theirs: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let close = |a: &serde_json::Value, b: &serde_json::Value, what: &str| {
+        let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
+        assert!(
+            (a - b).abs() <= 1e-5 * a.abs().max(1.0),
+            "{what}: gatelight {a} vs numpy {b}"
+        );
+    };
+    let keys = [
+        "samples",
+        "gates",
+        "E_c_px",
+        "E_d_m",
+        "E_theta_rad",
+        "E_c_cells",
+        "AP",
+        "AP_centre",
+    ];
+    for key in keys {
+        close(&ours[key], &theirs[key], key);
+    }
+    for level in ["100", "10"] {
+        for key in keys {
+            close(
+                &ours["per_level"][level][key],
+                &theirs["per_level"][level][key],
+                &format!("{level}% {key}"),
+            );
+        }
+    }
+}
+
+#[test]
+fn bad_weights_are_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    synth(&data, 5, "100", 1);
+    let weights = dir.path().join("broken.safetensors");
+    std::fs::write(&weights, b"not safetensors").unwrap();
+    let o = run(&[
+        "eval",
+        "--data",
+        path_str(&data),
+        "--weights",
+        path_str(&weights),
+        "--split",
+        "all",
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("broken.safetensors"), "{}", stderr(&o));
+    let o = run(&[
+        "train",
+        "--data",
+        path_str(&data),
+        "--out",
+        path_str(&weights),
+        "--schedule",
+        "fast",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--schedule `fast`"),
+        "{}",
+        stderr(&o)
+    );
+}

@@ -66,6 +66,27 @@ fn train_then_eval_and_the_metrics_recompute_independently() {
     assert_eq!(std::fs::read_to_string(&preds).unwrap().lines().count(), 12);
 
     let Some(python) = peer_python() else { return };
+    // Python's safetensors reads the weights with the documented names and shapes.
+    let read = format!(
+        "from safetensors.numpy import load_file\n\
+         import json\n\
+         w = load_file({:?})\n\
+         print(json.dumps({{k: list(v.shape) for k, v in w.items()}}))",
+        path_str(&weights)
+    );
+    let o = std::process::Command::new(&python)
+        .args(["-c", &read])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let shapes: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(shapes.as_object().unwrap().len(), 6 * 6 + 2);
+    assert_eq!(
+        shapes["block1.conv.weight"],
+        serde_json::json!([16, 3, 3, 3])
+    );
+    assert_eq!(shapes["block2.bn.running_var"], serde_json::json!([32]));
+    assert_eq!(shapes["dense.weight"], serde_json::json!([60, 240]));
     let script = workspace().join("tools").join("peers").join("metrics.py");
     let o = std::process::Command::new(&python)
         .arg(script)

@@ -61,6 +61,12 @@ impl Adam {
         self.step
     }
 
+    /// First and second moments of every variable, in the order given to `new` (what a
+    /// checkpoint must hold besides the weights and the step count).
+    pub fn moments(&self) -> impl Iterator<Item = (&Tensor, &Tensor)> {
+        self.vars.iter().map(|(_, m, v)| (m, v))
+    }
+
     /// One update from the gradients of `loss`.
     pub fn backward_step(&mut self, loss: &Tensor) -> Result<()> {
         let grads = loss.backward()?;
@@ -76,8 +82,10 @@ impl Adam {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            *m = ((m.clone() * beta1)? + (g * (1.0 - beta1))?)?;
-            *v = ((v.clone() * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
+            // Detached: a moment that kept its op history would chain every step's
+            // graph to the next and hold all of them in memory.
+            *m = ((m.clone() * beta1)? + (g * (1.0 - beta1))?)?.detach();
+            *v = ((v.clone() * beta2)? + (g.sqr()? * (1.0 - beta2))?)?.detach();
             let update = (m.clone() / (v.sqrt()? + eps)?)?;
             var.set(&(var.as_tensor() - (update * lr_t)?)?)?;
         }
@@ -159,6 +167,27 @@ mod tests {
             (got[0] - 0.9).abs() < 1e-5 && (got[1] + 1.9).abs() < 1e-5,
             "{got:?}"
         );
+    }
+
+    #[test]
+    fn moments_hold_no_graph() {
+        // A moment that tracked its ops would keep every step's graph alive (the
+        // training run that ran out of 24 GB).
+        let v = Var::from_tensor(&Tensor::new(&[1.0f32, 2.0], &Device::Cpu).unwrap()).unwrap();
+        let mut adam = Adam::new(vec![v.clone()], AdamConfig::default(), 0.01).unwrap();
+        for _ in 0..3 {
+            let loss = (v.as_tensor() * 3.0)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            adam.backward_step(&loss).unwrap();
+        }
+        assert_eq!(adam.step_count(), 3);
+        for (m, s) in adam.moments() {
+            assert!(!m.track_op() && !s.track_op());
+        }
     }
 
     #[test]

@@ -8,8 +8,14 @@ use thiserror::Error;
 
 /// Packages of the OpenCV peer.
 pub const OPENCV_PACKAGES: &[&str] = &["opencv-python-headless", "numpy"];
-/// The OpenCV peer plus matplotlib, whose sample photos the cross-checks filter.
-pub const CROSSCHECK_PACKAGES: &[&str] = &["opencv-python-headless", "numpy", "matplotlib"];
+/// The OpenCV peer plus matplotlib, whose sample photos the cross-checks filter, and
+/// safetensors, which reads our weights files from Python.
+pub const CROSSCHECK_PACKAGES: &[&str] = &[
+    "opencv-python-headless",
+    "numpy",
+    "matplotlib",
+    "safetensors",
+];
 
 #[derive(Debug, Error)]
 pub enum PeerError {
@@ -74,9 +80,12 @@ pub fn opencv_python() -> Result<PathBuf, PeerError> {
     python_with(OPENCV_PACKAGES, &["cv2", "numpy"])
 }
 
-/// Python for tools/peers/crosscheck.py: OpenCV, numpy and matplotlib's sample photos.
+/// Python for the test suite's cross-checks.
 pub fn crosscheck_python() -> Result<PathBuf, PeerError> {
-    python_with(CROSSCHECK_PACKAGES, &["cv2", "numpy", "matplotlib"])
+    python_with(
+        CROSSCHECK_PACKAGES,
+        &["cv2", "numpy", "matplotlib", "safetensors"],
+    )
 }
 
 /// Runs an embedded Python script with arguments, returning its stdout.

@@ -25,21 +25,26 @@ pub struct TrainArgs {
     /// Where the weights go (safetensors); the provenance goes beside, as .json.
     #[arg(long)]
     pub out: PathBuf,
-    /// Maximum epochs.
-    #[arg(long, default_value_t = 100)]
-    pub epochs: usize,
-    /// Early-stopping patience, epochs.
-    #[arg(long, default_value_t = 5)]
-    pub patience: usize,
-    #[arg(long, default_value_t = 32)]
-    pub batch_size: usize,
-    /// Learning-rate schedule: `authors` (1e-3, 1e-4 from epoch 5, 1e-5 from 8) or
-    /// `paper` (0.1, x0.1 after epochs 5 and 10).
-    #[arg(long, default_value = "authors")]
-    pub schedule: String,
-    /// Seeds the initial weights and the shuffling.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    /// Training configuration (TOML: max_epochs, patience, batch_size, schedule, l2,
+    /// loss, adam, seed); see config/train/. Flags below override its keys.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Maximum epochs [default: 100].
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// Early-stopping patience, epochs [default: 5].
+    #[arg(long)]
+    pub patience: Option<usize>,
+    /// [default: 32]
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Named learning-rate schedule: `authors` (1e-3, 1e-4 from epoch 5, 1e-5 from 8; the
+    /// default) or `paper` (0.1, x0.1 after epochs 5 and 10).
+    #[arg(long)]
+    pub schedule: Option<String>,
+    /// Seeds the initial weights and the shuffling [default: 0].
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Seeds the train/validation/test split (use the same for `gatelight eval`).
     #[arg(long, default_value_t = 0)]
     pub split_seed: u64,
@@ -115,25 +120,51 @@ pub fn provenance_path(weights: &Path) -> PathBuf {
     weights.with_extension("json")
 }
 
-pub fn run(args: &TrainArgs) -> anyhow::Result<ExitCode> {
-    let schedule = Schedule::named(&args.schedule).with_context(|| {
-        format!(
-            "--schedule `{}`: expected `authors` or `paper`",
-            args.schedule
-        )
-    })?;
-    anyhow::ensure!(
-        args.batch_size > 0 && args.epochs > 0,
-        "--batch-size and --epochs must be positive"
-    );
-    let config = TrainConfig {
-        max_epochs: args.epochs,
-        patience: args.patience,
-        batch_size: args.batch_size,
-        schedule,
-        seed: args.seed,
-        ..TrainConfig::default()
+/// The configuration file (or the defaults) with the flags applied over it.
+pub fn train_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
+    let mut config = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str::<TrainConfig>(&text)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?
+        }
+        None => TrainConfig::default(),
     };
+    if let Some(name) = &args.schedule {
+        config.schedule = Schedule::named(name)
+            .with_context(|| format!("--schedule `{name}`: expected `authors` or `paper`"))?;
+    }
+    if let Some(v) = args.epochs {
+        config.max_epochs = v;
+    }
+    if let Some(v) = args.patience {
+        config.patience = v;
+    }
+    if let Some(v) = args.batch_size {
+        config.batch_size = v;
+    }
+    if let Some(v) = args.seed {
+        config.seed = v;
+    }
+    anyhow::ensure!(
+        config.batch_size > 0 && config.max_epochs > 0,
+        "batch size and epochs must be positive"
+    );
+    anyhow::ensure!(
+        !config.schedule.steps.is_empty()
+            && config
+                .schedule
+                .steps
+                .iter()
+                .all(|(_, lr)| *lr > 0.0 && lr.is_finite()),
+        "the schedule needs at least one step and positive learning rates"
+    );
+    Ok(config)
+}
+
+pub fn run(args: &TrainArgs) -> anyhow::Result<ExitCode> {
+    let config = train_config(args)?;
     anyhow::ensure!(
         (0.0..1.0).contains(&args.bn_momentum),
         "--bn-momentum must be in [0, 1), e.g. 0.997"
@@ -177,7 +208,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<ExitCode> {
         dataset.light_levels()
     );
     let device = candle_core::Device::Cpu;
-    let model = TrainableModel::new(net_config, args.seed, &device)?;
+    let model = TrainableModel::new(net_config, config.seed, &device)?;
     let mut bar = Bar {
         bar: progress::bar(0, "training"),
         last: None,

@@ -59,6 +59,12 @@ pub enum ImportCommand {
 pub enum BenchCommand {
     /// Pencil filter frames per second, against OpenCV in the same run.
     Filter(commands::bench::FilterBenchArgs),
+    /// PencilNet inference, training and DER++ steps, against Keras/TensorFlow and ONNX
+    /// Runtime in the same run.
+    Model(commands::bench_model::ModelBenchArgs),
+    /// One measurement of `bench model`, in its own process.
+    #[command(hide = true)]
+    ModelPart(commands::bench_model::ModelPartArgs),
     /// Set up the peers' Python venv ($GATELIGHT_PEERS_VENV or .venv-peers) and print
     /// its python.
     Peers(commands::bench::PeersArgs),
@@ -118,6 +124,8 @@ pub fn main() -> ExitCode {
         Command::Calib(a) => commands::calib::run(&a),
         Command::Bench(BenchCommand::Filter(a)) => commands::bench::run_filter(&a),
         Command::Bench(BenchCommand::Peers(a)) => commands::bench::run_setup(&a),
+        Command::Bench(BenchCommand::Model(a)) => commands::bench_model::run(&a),
+        Command::Bench(BenchCommand::ModelPart(a)) => commands::bench_model::run_part(&a),
     };
     match result {
         Ok(code) => code,

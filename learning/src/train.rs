@@ -7,6 +7,7 @@
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
+use gatelight_perception::folded::{FoldedPencilNet, Threads};
 use gatelight_perception::pencilnet::{PencilNet, PencilNetConfig, named_tensors, to_safetensors};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -182,12 +183,30 @@ impl TrainableModel {
         to_safetensors(&self.snapshot()?)
     }
 
-    /// Eval-mode outputs for every sample, in order.
+    /// Eval-mode outputs for every sample, in order: the folded fast path on the CPU,
+    /// candle's ops elsewhere.
     pub fn predict(&self, set: &SampleSet, batch_size: usize) -> Result<Vec<f32>> {
+        let g = self.config.grid;
+        let mut out = Vec::with_capacity(set.len() * g.len());
+        if self.device.is_cpu() {
+            let threads = Threads(candle_core::utils::get_num_threads());
+            let mut fast = FoldedPencilNet::from_tensors(&self.snapshot()?, &self.config, threads)
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+            let mut x = vec![0f32; g.width * g.height];
+            let mut y = vec![0f32; g.len()];
+            for p in &set.pencil {
+                for (d, s) in x.iter_mut().zip(p) {
+                    *d = *s as f32 / 255.0;
+                }
+                fast.forward(&x, &mut y)
+                    .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+                out.extend_from_slice(&y);
+            }
+            return Ok(out);
+        }
         let idx: Vec<usize> = (0..set.len()).collect();
-        let mut out = Vec::with_capacity(set.len() * self.config.grid.len());
         for chunk in idx.chunks(batch_size.max(1)) {
-            let (x, _) = set.batch(chunk, &self.config.grid, &self.device)?;
+            let (x, _) = set.batch(chunk, &g, &self.device)?;
             out.extend(
                 self.net
                     .forward_t(&x, false)?

@@ -13,6 +13,7 @@ use clap::Args;
 use gatelight_learning::loss::{LossWeights, gate_loss};
 use gatelight_learning::optim::{Adam, AdamConfig};
 use gatelight_learning::train::TrainableModel;
+use gatelight_perception::folded::{FoldedPencilNet, Threads};
 use gatelight_perception::pencilnet::PencilNetConfig;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
@@ -162,13 +163,17 @@ pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
     let mut out = json!({ "threads": candle_core::utils::get_num_threads() });
     match args.part.as_str() {
         "infer" => {
-            let x = Tensor::from_vec(x1, (1, 1, 120, 160), &device)?;
-            let y = model
-                .net
-                .forward_t(&x, false)?
-                .flatten_all()?
-                .to_vec1::<f32>()?;
-            let (p50, p99) = time_ms(20, args.iterations, || {
+            let threads = Threads(candle_core::utils::get_num_threads());
+            let mut fast = FoldedPencilNet::from_tensors(&model.snapshot()?, &config, threads)?;
+            let mut y = vec![0f32; config.grid.len()];
+            fast.forward(&x1, &mut y)?;
+            let (p50, p99) = time_ms(50, args.iterations, || Ok(fast.forward(&x1, &mut y)?))?;
+            out["output"] = json!(y);
+            out["p50_ms"] = json!(p50);
+            out["p99_ms"] = json!(p99);
+            // candle's own ops, the fallback path, for reference.
+            let x = Tensor::from_vec(x1.clone(), (1, 1, 120, 160), &device)?;
+            let (c50, _) = time_ms(5, (args.iterations / 5).max(5), || {
                 model
                     .net
                     .forward_t(&x, false)?
@@ -176,9 +181,7 @@ pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
                     .to_vec1::<f32>()?;
                 Ok(())
             })?;
-            out["output"] = json!(y);
-            out["p50_ms"] = json!(p50);
-            out["p99_ms"] = json!(p99);
+            out["candle_p50_ms"] = json!(c50);
         }
         "train" | "derpp" => {
             let (x, y) = train_batch(&device, 1)?;
@@ -378,6 +381,12 @@ pub fn run(args: &ModelBenchArgs) -> anyhow::Result<ExitCode> {
             None,
         ),
         row("derpp_b32_p50_ms", g(&derpp, "p50_ms"), None, None),
+        row(
+            "infer_b1_candle_p50_ms",
+            g(&infer2, "candle_p50_ms"),
+            f(&k[0], "p50_ms"),
+            f(&o[0], "p50_ms"),
+        ),
         row(
             "train_peak_rss_mb",
             g(&train, "peak_rss_mb"),

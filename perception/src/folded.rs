@@ -1,0 +1,416 @@
+//! The inference fast path on the CPU: PencilNet with batch norm folded into the
+//! convolutions, each convolution an im2col and one GEMM, bias, ReLU and pool fused in one
+//! pass, every buffer allocated once. The same function as [`crate::pencilnet::PencilNet`]
+//! in eval mode (tested to 1e-4); candle's ops stay the fallback and the training path.
+
+use candle_core::Tensor;
+use thiserror::Error;
+
+use crate::grid::GridSpec;
+use crate::pencilnet::{BN_EPS, FILTERS, PencilNetConfig};
+
+#[derive(Debug, Error)]
+pub enum FoldError {
+    #[error("weights lack tensor `{0}`")]
+    Missing(String),
+    #[error("tensor `{name}` has {got} values, expected {expected}")]
+    Size {
+        name: String,
+        got: usize,
+        expected: usize,
+    },
+    #[error("tensor `{name}` holds a non-finite value")]
+    NotFinite { name: String },
+    #[error("reading tensor `{name}`: {message}")]
+    Read { name: String, message: String },
+    #[error("input holds {got} values, expected {expected}")]
+    Input { got: usize, expected: usize },
+}
+
+struct Layer {
+    cin: usize,
+    cout: usize,
+    /// Folded kernel `[cout, cin * 9]`, row-major.
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    pool: bool,
+}
+
+/// Threads for the GEMMs: 1 runs inline, more use rayon's global pool.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Threads(pub usize);
+
+pub struct FoldedPencilNet {
+    layers: Vec<Layer>,
+    dense_w: Vec<f32>,
+    dense_b: Vec<f32>,
+    grid: GridSpec,
+    threads: Threads,
+    cols: Vec<f32>,
+    conv_out: Vec<f32>,
+    act: Vec<f32>,
+}
+
+impl FoldedPencilNet {
+    /// From named tensors as [`crate::pencilnet::named_tensors`] gives them (or the
+    /// tensors of a weights file); checks names, sizes and finite values.
+    pub fn from_tensors(
+        tensors: &[(String, Tensor)],
+        config: &PencilNetConfig,
+        threads: Threads,
+    ) -> Result<Self, FoldError> {
+        let get = |name: &str, expected: usize| -> Result<Vec<f32>, FoldError> {
+            let t = tensors
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, t)| t)
+                .ok_or_else(|| FoldError::Missing(name.into()))?;
+            let v = t
+                .flatten_all()
+                .and_then(|t| t.to_dtype(candle_core::DType::F32))
+                .and_then(|t| t.to_vec1::<f32>())
+                .map_err(|e| FoldError::Read {
+                    name: name.into(),
+                    message: e.to_string(),
+                })?;
+            if v.len() != expected {
+                return Err(FoldError::Size {
+                    name: name.into(),
+                    got: v.len(),
+                    expected,
+                });
+            }
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(FoldError::NotFinite { name: name.into() });
+            }
+            Ok(v)
+        };
+        let mut layers = Vec::new();
+        let mut stored_cin = crate::pencilnet::STORED_INPUT_CHANNELS;
+        for (i, &cout) in FILTERS.iter().enumerate() {
+            let b = format!("block{}", i + 1);
+            let w = get(&format!("{b}.conv.weight"), cout * stored_cin * 9)?;
+            let cb = get(&format!("{b}.conv.bias"), cout)?;
+            let gamma = get(&format!("{b}.bn.weight"), cout)?;
+            let beta = get(&format!("{b}.bn.bias"), cout)?;
+            let mean = get(&format!("{b}.bn.running_mean"), cout)?;
+            let var = get(&format!("{b}.bn.running_var"), cout)?;
+            // The first layer's three equal input channels become one: sum the kernel.
+            let cin = if i == 0 { 1 } else { stored_cin };
+            let mut weight = vec![0f32; cout * cin * 9];
+            let mut bias = vec![0f32; cout];
+            for o in 0..cout {
+                let scale = gamma[o] / (var[o] + BN_EPS as f32).sqrt();
+                for c in 0..stored_cin {
+                    for k in 0..9 {
+                        let dst = o * cin * 9 + (if i == 0 { 0 } else { c }) * 9 + k;
+                        weight[dst] += w[(o * stored_cin + c) * 9 + k] * scale;
+                    }
+                }
+                bias[o] = (cb[o] - mean[o]) * scale + beta[o];
+            }
+            layers.push(Layer {
+                cin,
+                cout,
+                weight,
+                bias,
+                pool: i < 5,
+            });
+            stored_cin = cout;
+        }
+        let g = config.grid;
+        let flat = config.flat_features();
+        let dense_w = get("dense.weight", g.len() * flat)?;
+        let dense_b = get("dense.bias", g.len())?;
+        // Buffer sizes: the largest im2col matrix and convolution output of any layer.
+        let (mut h, mut w, mut cols, mut conv) = (g.height, g.width, 0, g.height * g.width);
+        for l in &layers {
+            cols = cols.max(l.cin * 9 * h * w);
+            conv = conv.max(l.cout * h * w);
+            if l.pool {
+                h /= 2;
+                w /= 2;
+            }
+        }
+        Ok(Self {
+            layers,
+            dense_w,
+            dense_b,
+            grid: g,
+            threads,
+            cols: vec![0.0; cols],
+            conv_out: vec![0.0; conv],
+            act: vec![0.0; conv],
+        })
+    }
+
+    /// From safetensors bytes.
+    pub fn from_safetensors(
+        bytes: &[u8],
+        config: &PencilNetConfig,
+        threads: Threads,
+    ) -> Result<Self, FoldError> {
+        let map = candle_core::safetensors::load_buffer(bytes, &candle_core::Device::Cpu).map_err(
+            |e| FoldError::Read {
+                name: "(file)".into(),
+                message: e.to_string(),
+            },
+        )?;
+        let tensors: Vec<(String, Tensor)> = map.into_iter().collect();
+        Self::from_tensors(&tensors, config, threads)
+    }
+
+    pub fn grid(&self) -> &GridSpec {
+        &self.grid
+    }
+
+    /// One image (`height * width` values in [0, 1]) to the output grid
+    /// (`rows * cols * 5`).
+    pub fn forward(&mut self, image: &[f32], out: &mut [f32]) -> Result<(), FoldError> {
+        let (mut h, mut w) = (self.grid.height, self.grid.width);
+        if image.len() != h * w {
+            return Err(FoldError::Input {
+                got: image.len(),
+                expected: h * w,
+            });
+        }
+        if out.len() != self.grid.len() {
+            return Err(FoldError::Input {
+                got: out.len(),
+                expected: self.grid.len(),
+            });
+        }
+        self.act[..h * w].copy_from_slice(image);
+        let parallelism = if self.threads.0 > 1 {
+            gemm::Parallelism::Rayon(self.threads.0)
+        } else {
+            gemm::Parallelism::None
+        };
+        for layer in &self.layers {
+            let hw = h * w;
+            let k = layer.cin * 9;
+            im2col3x3(
+                &self.act[..layer.cin * hw],
+                layer.cin,
+                h,
+                w,
+                &mut self.cols[..k * hw],
+            );
+            let dst = &mut self.conv_out[..layer.cout * hw];
+            // SAFETY: the pointers cover `cout x hw`, `cout x k` and `k x hw` row-major
+            // matrices inside live, non-overlapping buffers.
+            unsafe {
+                gemm::gemm(
+                    layer.cout,
+                    hw,
+                    k,
+                    dst.as_mut_ptr(),
+                    1,
+                    hw as isize,
+                    false,
+                    layer.weight.as_ptr(),
+                    1,
+                    k as isize,
+                    self.cols.as_ptr(),
+                    1,
+                    hw as isize,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    parallelism,
+                );
+            }
+            let (ho, wo) = if layer.pool { (h / 2, w / 2) } else { (h, w) };
+            bias_relu_pool(
+                dst,
+                &layer.bias,
+                h,
+                w,
+                layer.pool,
+                &mut self.act[..layer.cout * ho * wo],
+            );
+            h = ho;
+            w = wo;
+        }
+        // Dense over the H, W, C flattening.
+        let c = FILTERS[5];
+        for (o, (row, b)) in self
+            .dense_w
+            .chunks_exact(c * h * w)
+            .zip(&self.dense_b)
+            .enumerate()
+        {
+            let mut acc = *b;
+            for y in 0..h {
+                for x in 0..w {
+                    let base = (y * w + x) * c;
+                    for ch in 0..c {
+                        acc += row[base + ch] * self.act[ch * h * w + y * w + x];
+                    }
+                }
+            }
+            out[o] = acc;
+        }
+        Ok(())
+    }
+}
+
+/// `[cin, h, w]` to `[cin * 9, h * w]` for a 3x3 'same' convolution (zero padding).
+fn im2col3x3(src: &[f32], cin: usize, h: usize, w: usize, cols: &mut [f32]) {
+    let hw = h * w;
+    for c in 0..cin {
+        let plane = &src[c * hw..(c + 1) * hw];
+        for ky in 0..3 {
+            for kx in 0..3 {
+                let row = &mut cols[((c * 9) + ky * 3 + kx) * hw..((c * 9) + ky * 3 + kx + 1) * hw];
+                for y in 0..h {
+                    let dst = &mut row[y * w..(y + 1) * w];
+                    let sy = y as isize + ky as isize - 1;
+                    if sy < 0 || sy >= h as isize {
+                        dst.fill(0.0);
+                        continue;
+                    }
+                    let s = &plane[sy as usize * w..(sy as usize + 1) * w];
+                    match kx {
+                        0 => {
+                            dst[0] = 0.0;
+                            dst[1..].copy_from_slice(&s[..w - 1]);
+                        }
+                        1 => dst.copy_from_slice(s),
+                        _ => {
+                            dst[..w - 1].copy_from_slice(&s[1..]);
+                            dst[w - 1] = 0.0;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `out = pool(relu(conv + bias))` per channel; pool is 2x2, stride 2, flooring.
+fn bias_relu_pool(conv: &[f32], bias: &[f32], h: usize, w: usize, pool: bool, out: &mut [f32]) {
+    let hw = h * w;
+    if !pool {
+        for (c, b) in bias.iter().enumerate() {
+            for (o, v) in out[c * hw..(c + 1) * hw]
+                .iter_mut()
+                .zip(&conv[c * hw..(c + 1) * hw])
+            {
+                *o = (v + b).max(0.0);
+            }
+        }
+        return;
+    }
+    let (ho, wo) = (h / 2, w / 2);
+    for (c, b) in bias.iter().enumerate() {
+        let plane = &conv[c * hw..(c + 1) * hw];
+        let dst = &mut out[c * ho * wo..(c + 1) * ho * wo];
+        for y in 0..ho {
+            let r0 = &plane[2 * y * w..2 * y * w + 2 * wo];
+            let r1 = &plane[(2 * y + 1) * w..(2 * y + 1) * w + 2 * wo];
+            for (x, o) in dst[y * wo..(y + 1) * wo].iter_mut().enumerate() {
+                let m = r0[2 * x]
+                    .max(r0[2 * x + 1])
+                    .max(r1[2 * x])
+                    .max(r1[2 * x + 1]);
+                // max then ReLU equals ReLU then max (both monotone); the bias is shared.
+                *o = (m + b).max(0.0);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pencilnet::{PencilNet, named_tensors};
+    use candle_core::{DType, Device, Var};
+    use candle_nn::VarBuilder;
+    use rand::{Rng, SeedableRng};
+
+    /// A model with non-trivial batch-norm statistics, as after training.
+    fn trained_like(seed: u64) -> (candle_nn::VarMap, PencilNetConfig) {
+        let dev = Device::Cpu;
+        let c = PencilNetConfig::default();
+        let vm = c.init_varmap(seed, &dev).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed + 100);
+        {
+            let mut data = vm.data().lock().unwrap();
+            for (name, var) in data.iter_mut() {
+                if name.contains(".bn.") || name.ends_with("bias") {
+                    let n = var.as_tensor().elem_count();
+                    let v: Vec<f32> = (0..n)
+                        .map(|_| {
+                            let r: f32 = rng.random();
+                            if name.ends_with("running_var") || name.ends_with("bn.weight") {
+                                0.5 + r
+                            } else {
+                                r - 0.5
+                            }
+                        })
+                        .collect();
+                    *var = Var::from_tensor(&Tensor::from_vec(v, n, &dev).unwrap()).unwrap();
+                }
+            }
+        }
+        (vm, c)
+    }
+
+    #[test]
+    fn folded_equals_the_candle_model_in_eval_mode() {
+        let dev = Device::Cpu;
+        for seed in [1, 2] {
+            let (vm, c) = trained_like(seed);
+            let net = PencilNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), c).unwrap();
+            let mut fast =
+                FoldedPencilNet::from_tensors(&named_tensors(&vm, &c).unwrap(), &c, Threads(1))
+                    .unwrap();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            for _ in 0..3 {
+                let x: Vec<f32> = (0..120 * 160).map(|_| rng.random::<f32>()).collect();
+                let reference = net
+                    .forward_t(
+                        &Tensor::from_vec(x.clone(), (1, 1, 120, 160), &dev).unwrap(),
+                        false,
+                    )
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                let mut out = vec![0f32; 60];
+                fast.forward(&x, &mut out).unwrap();
+                for (a, b) in out.iter().zip(&reference) {
+                    assert!((a - b).abs() <= 1e-4 * b.abs().max(1.0), "{a} vs {b}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bad_weights_are_rejected_with_the_tensor_name() {
+        let (vm, c) = trained_like(3);
+        let good = named_tensors(&vm, &c).unwrap();
+        let mut t = good.clone();
+        let i = t
+            .iter()
+            .position(|(n, _)| n == "block3.bn.running_var")
+            .unwrap();
+        t[i].1 = Tensor::from_vec(vec![f32::NAN; 16], 16, &Device::Cpu).unwrap();
+        let err = FoldedPencilNet::from_tensors(&t, &c, Threads(1))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("block3.bn.running_var"), "{err}");
+        let mut t = good;
+        t.retain(|(n, _)| n != "dense.bias");
+        let err = FoldedPencilNet::from_tensors(&t, &c, Threads(1))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("dense.bias"), "{err}");
+    }
+}

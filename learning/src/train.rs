@@ -7,7 +7,7 @@
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use gatelight_perception::folded::{FoldedPencilNet, Threads};
+use gatelight_perception::folded::FoldedPencilNet;
 use gatelight_perception::pencilnet::{PencilNet, PencilNetConfig, named_tensors, to_safetensors};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -189,8 +189,7 @@ impl TrainableModel {
         let g = self.config.grid;
         let mut out = Vec::with_capacity(set.len() * g.len());
         if self.device.is_cpu() {
-            let threads = Threads(candle_core::utils::get_num_threads());
-            let mut fast = FoldedPencilNet::from_tensors(&self.snapshot()?, &self.config, threads)
+            let mut fast = FoldedPencilNet::from_tensors(&self.snapshot()?, &self.config)
                 .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
             let mut x = vec![0f32; g.width * g.height];
             let mut y = vec![0f32; g.len()];

@@ -41,11 +41,12 @@ fn model_gradients_match_finite_differences() {
     let w = LossWeights::default();
     let loss_of = || gate_loss(&net.forward_t(&x, true).unwrap(), &y, &w).unwrap();
     let grads = loss_of().backward().unwrap();
-    let probes: [(&str, usize); 9] = [
+    let probes: [(&str, usize); 10] = [
         ("block1.conv.weight", 13),
         ("block1.conv.weight", 400),
         ("block2.conv.weight", 1234),
         ("block3.conv.bias", 5),
+        ("block3.bn.weight", 4),
         ("block4.bn.weight", 2),
         ("block5.bn.bias", 9),
         ("block6.conv.weight", 777),
@@ -81,6 +82,12 @@ fn model_gradients_match_finite_differences() {
         };
         let h = 1e-5;
         let fd = (at(h) - at(-h)) / (2.0 * h);
+        if name.ends_with("conv.bias") {
+            // Batch norm removes the mean in train mode: a conv bias in front of it has no
+            // gradient at all (REFERENCE §10).
+            assert!(g.abs() < 1e-10 && fd.abs() < 1e-7, "{name}[{i}]: {g:e} / {fd:e}, expected 0");
+            continue;
+        }
         let rel = (fd - g).abs() / fd.abs().max(g.abs()).max(1e-6);
         assert!(
             rel < 1e-4,

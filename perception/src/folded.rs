@@ -36,16 +36,11 @@ struct Layer {
     pool: bool,
 }
 
-/// Threads for the GEMMs: 1 runs inline, more use rayon's global pool.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Threads(pub usize);
-
 pub struct FoldedPencilNet {
     layers: Vec<Layer>,
     dense_w: Vec<f32>,
     dense_b: Vec<f32>,
     grid: GridSpec,
-    threads: Threads,
     cols: Vec<f32>,
     conv_out: Vec<f32>,
     act: Vec<f32>,
@@ -57,7 +52,6 @@ impl FoldedPencilNet {
     pub fn from_tensors(
         tensors: &[(String, Tensor)],
         config: &PencilNetConfig,
-        threads: Threads,
     ) -> Result<Self, FoldError> {
         let get = |name: &str, expected: usize| -> Result<Vec<f32>, FoldError> {
             let t = tensors
@@ -137,7 +131,6 @@ impl FoldedPencilNet {
             dense_w,
             dense_b,
             grid: g,
-            threads,
             cols: vec![0.0; cols],
             conv_out: vec![0.0; conv],
             act: vec![0.0; conv],
@@ -145,11 +138,7 @@ impl FoldedPencilNet {
     }
 
     /// From safetensors bytes.
-    pub fn from_safetensors(
-        bytes: &[u8],
-        config: &PencilNetConfig,
-        threads: Threads,
-    ) -> Result<Self, FoldError> {
+    pub fn from_safetensors(bytes: &[u8], config: &PencilNetConfig) -> Result<Self, FoldError> {
         let map = candle_core::safetensors::load_buffer(bytes, &candle_core::Device::Cpu).map_err(
             |e| FoldError::Read {
                 name: "(file)".into(),
@@ -157,7 +146,7 @@ impl FoldedPencilNet {
             },
         )?;
         let tensors: Vec<(String, Tensor)> = map.into_iter().collect();
-        Self::from_tensors(&tensors, config, threads)
+        Self::from_tensors(&tensors, config)
     }
 
     pub fn grid(&self) -> &GridSpec {
@@ -181,11 +170,6 @@ impl FoldedPencilNet {
             });
         }
         self.act[..h * w].copy_from_slice(image);
-        let parallelism = if self.threads.0 > 1 {
-            gemm::Parallelism::Rayon(self.threads.0)
-        } else {
-            gemm::Parallelism::None
-        };
         for layer in &self.layers {
             let hw = h * w;
             let k = layer.cin * 9;
@@ -197,31 +181,7 @@ impl FoldedPencilNet {
                 &mut self.cols[..k * hw],
             );
             let dst = &mut self.conv_out[..layer.cout * hw];
-            // SAFETY: the pointers cover `cout x hw`, `cout x k` and `k x hw` row-major
-            // matrices inside live, non-overlapping buffers.
-            unsafe {
-                gemm::gemm(
-                    layer.cout,
-                    hw,
-                    k,
-                    dst.as_mut_ptr(),
-                    1,
-                    hw as isize,
-                    false,
-                    layer.weight.as_ptr(),
-                    1,
-                    k as isize,
-                    self.cols.as_ptr(),
-                    1,
-                    hw as isize,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    parallelism,
-                );
-            }
+            gemm_rows(layer.cout, hw, k, dst, &layer.weight, &self.cols[..k * hw]);
             let (ho, wo) = if layer.pool { (h / 2, w / 2) } else { (h, w) };
             bias_relu_pool(
                 dst,
@@ -254,6 +214,40 @@ impl FoldedPencilNet {
             out[o] = acc;
         }
         Ok(())
+    }
+}
+
+/// `dst[m x n] = lhs[m x k] * rhs[k x n]`, all row-major, on the calling thread.
+///
+/// Single-threaded on purpose: onboard, inference has one core and the learner the other;
+/// and on this 2-core machine both gemm's own threading and splitting the columns over two
+/// threads ran slower (1.5 ms) than one thread (1.05 ms) for these short, wide matrices.
+fn gemm_rows(m: usize, n: usize, k: usize, dst: &mut [f32], lhs: &[f32], rhs: &[f32]) {
+    assert!(dst.len() >= m * n && lhs.len() >= m * k && rhs.len() >= k * n);
+    // SAFETY: the asserted lengths cover every element of the three row-major matrices,
+    // and `dst` is borrowed mutably, so nothing else aliases it.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr(),
+            1,
+            k as isize,
+            rhs.as_ptr(),
+            1,
+            n as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
     }
 }
 
@@ -366,8 +360,7 @@ mod tests {
             let (vm, c) = trained_like(seed);
             let net = PencilNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), c).unwrap();
             let mut fast =
-                FoldedPencilNet::from_tensors(&named_tensors(&vm, &c).unwrap(), &c, Threads(1))
-                    .unwrap();
+                FoldedPencilNet::from_tensors(&named_tensors(&vm, &c).unwrap(), &c).unwrap();
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
             for _ in 0..3 {
                 let x: Vec<f32> = (0..120 * 160).map(|_| rng.random::<f32>()).collect();
@@ -400,14 +393,14 @@ mod tests {
             .position(|(n, _)| n == "block3.bn.running_var")
             .unwrap();
         t[i].1 = Tensor::from_vec(vec![f32::NAN; 16], 16, &Device::Cpu).unwrap();
-        let err = FoldedPencilNet::from_tensors(&t, &c, Threads(1))
+        let err = FoldedPencilNet::from_tensors(&t, &c)
             .err()
             .unwrap()
             .to_string();
         assert!(err.contains("block3.bn.running_var"), "{err}");
         let mut t = good;
         t.retain(|(n, _)| n != "dense.bias");
-        let err = FoldedPencilNet::from_tensors(&t, &c, Threads(1))
+        let err = FoldedPencilNet::from_tensors(&t, &c)
             .err()
             .unwrap()
             .to_string();

@@ -13,7 +13,7 @@ use clap::Args;
 use gatelight_learning::loss::{LossWeights, gate_loss};
 use gatelight_learning::optim::{Adam, AdamConfig};
 use gatelight_learning::train::TrainableModel;
-use gatelight_perception::folded::{FoldedPencilNet, Threads};
+use gatelight_perception::folded::FoldedPencilNet;
 use gatelight_perception::pencilnet::PencilNetConfig;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
@@ -163,8 +163,7 @@ pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
     let mut out = json!({ "threads": candle_core::utils::get_num_threads() });
     match args.part.as_str() {
         "infer" => {
-            let threads = Threads(candle_core::utils::get_num_threads());
-            let mut fast = FoldedPencilNet::from_tensors(&model.snapshot()?, &config, threads)?;
+            let mut fast = FoldedPencilNet::from_tensors(&model.snapshot()?, &config)?;
             let mut y = vec![0f32; config.grid.len()];
             fast.forward(&x1, &mut y)?;
             let (p50, p99) = time_ms(50, args.iterations, || Ok(fast.forward(&x1, &mut y)?))?;

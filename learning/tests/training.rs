@@ -85,7 +85,10 @@ fn model_gradients_match_finite_differences() {
         if name.ends_with("conv.bias") {
             // Batch norm removes the mean in train mode: a conv bias in front of it has no
             // gradient at all (REFERENCE §10).
-            assert!(g.abs() < 1e-10 && fd.abs() < 1e-7, "{name}[{i}]: {g:e} / {fd:e}, expected 0");
+            assert!(
+                g.abs() < 1e-10 && fd.abs() < 1e-7,
+                "{name}[{i}]: {g:e} / {fd:e}, expected 0"
+            );
             continue;
         }
         let rel = (fd - g).abs() / fd.abs().max(g.abs()).max(1e-6);

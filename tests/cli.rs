@@ -103,3 +103,29 @@ fn shipped_calibrations_load() {
     }
     assert!(n >= 2);
 }
+
+#[test]
+fn bench_model_reports_every_figure() {
+    let text = ok(&[
+        "bench",
+        "model",
+        "--no-peer",
+        "--infer-iterations",
+        "5",
+        "--train-iterations",
+        "1",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for key in [
+        "infer_b1_p50_ms",
+        "infer_b1_p99_ms",
+        "infer_b1_t1_p50_ms",
+        "train_b32_p50_ms",
+        "derpp_b32_p50_ms",
+        "train_peak_rss_mb",
+    ] {
+        assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {text}");
+    }
+    assert!(v["peer_error"].as_str().unwrap().contains("--no-peer"));
+}

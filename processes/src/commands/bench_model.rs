@@ -191,7 +191,7 @@ pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
             let reg = model.regularised()?;
             let w = LossWeights::default();
             let derpp = args.part == "derpp";
-            let (p50, p99) = time_ms(2, args.iterations, || {
+            let (p50, p99) = time_ms(1, args.iterations, || {
                 let mut loss = gate_loss(&model.net.forward_t(&x, true)?, &y, &w)?;
                 if derpp {
                     // DER++: logit replay (alpha 0.1) and label replay (beta 0.5) on two

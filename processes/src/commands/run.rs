@@ -135,6 +135,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         "filter p50",
         "codec max err"
     );
+    rows.sort_by(|a, b| b.1.total_cmp(&a.1));
     for (name, light, st) in &mut rows {
         st.filter_us.sort_by(f64::total_cmp);
         let p50 = st

@@ -56,13 +56,11 @@ fn model_gradients_match_finite_differences() {
     let data = vm.data().lock().unwrap();
     for (name, i) in probes {
         let var = data.get(name).unwrap();
-        let g = grads
-            .get(var.as_tensor())
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f64>()
-            .unwrap()[i];
+        // A conv bias in front of batch norm is added detached in train mode (its gradient
+        // is zero there): no gradient at all is the same as zero.
+        let g = grads.get(var.as_tensor()).map_or(0.0, |g| {
+            g.flatten_all().unwrap().to_vec1::<f64>().unwrap()[i]
+        });
         let orig = var
             .as_tensor()
             .flatten_all()

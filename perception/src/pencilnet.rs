@@ -175,16 +175,45 @@ impl Block {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let w = if self.single_channel_input {
-            self.weight.sum_keepdim(1)?
+        let y = if self.single_channel_input {
+            conv3x3_of_input(x, &self.weight.sum_keepdim(1)?)?
         } else {
-            self.weight.clone()
+            x.conv2d(&self.weight, 1, 1, 1, 1)?
         };
-        let y = x.conv2d(&w, 1, 1, 1, 1)?;
-        let y = y.broadcast_add(&self.bias.reshape((1, (), 1, 1))?)?;
+        // In train mode batch norm removes the per-channel mean, so the bias in front of it
+        // has no gradient; adding it detached keeps the forward pass (and the running
+        // statistics) exact and skips the slow (0, 2, 3) reduction of its backward.
+        let bias = if train {
+            self.bias.detach()
+        } else {
+            self.bias.clone()
+        };
+        let y = y.broadcast_add(&bias.reshape((1, (), 1, 1))?)?;
         let y = self.bn.forward_t(&y, train)?.relu()?;
         if self.pool { max_pool2x2(&y) } else { Ok(y) }
     }
+}
+
+/// The first layer's 3x3 'same' convolution of the one-channel input, as a matrix product
+/// with the input's nine shifted copies. The result is the same as `conv2d`, but the
+/// backward pass computes only the kernel's gradient: candle's conv2d backward always
+/// computes the input's too (a direct-loop transposed convolution), which the input, a
+/// constant, never needs.
+fn conv3x3_of_input(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let (n, c, h, wd) = x.dims4()?;
+    let cout = w.dim(0)?;
+    let padded = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
+    let mut taps = Vec::with_capacity(9 * c);
+    for ky in 0..3 {
+        for kx in 0..3 {
+            taps.push(padded.narrow(2, ky, h)?.narrow(3, kx, wd)?);
+        }
+    }
+    // [n, 9 c, h w] with row (ky * 3 + kx) * c + ci; the kernel [cout, c, 3, 3] reordered
+    // to match.
+    let cols = Tensor::cat(&taps, 1)?.reshape((n, 9 * c, h * wd))?;
+    let k = w.permute((0, 2, 3, 1))?.reshape((cout, 9 * c))?;
+    k.broadcast_matmul(&cols)?.reshape((n, cout, h, wd))
 }
 
 /// 2x2 max-pool, stride 2, flooring odd sizes, built from reshape and max so that its

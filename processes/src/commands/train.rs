@@ -188,7 +188,12 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<ExitCode> {
     if args.max_samples > 0 {
         train_refs.truncate(args.max_samples);
     }
-    let bar = progress::bar(0, "loading");
+    let bar = indicatif::ProgressBar::new_spinner();
+    bar.set_message(format!(
+        "loading {} samples",
+        train_refs.len() + split.validation.len()
+    ));
+    bar.enable_steady_tick(std::time::Duration::from_millis(200));
     let train_set = SampleSet::load(&dataset, &train_refs, net_config.grid, &mut skipped);
     let val_set = SampleSet::load(&dataset, &split.validation, net_config.grid, &mut skipped);
     bar.finish_and_clear();

@@ -95,12 +95,6 @@ pub struct GateTrack {
 }
 
 impl GateTrack {
-    pub fn fixed(gates: Vec<GatePose>) -> Self {
-        Self {
-            sets: vec![(0, gates)],
-        }
-    }
-
     /// The gates standing at time `t_ns` (the last set that started at or before it).
     pub fn at(&self, t_ns: u64) -> &[GatePose] {
         let i = self.sets.partition_point(|(t, _)| *t <= t_ns);
@@ -191,10 +185,6 @@ pub struct Sequence {
 impl Sequence {
     pub fn frame_path(&self, frame: usize) -> PathBuf {
         frame_path(&self.dir, frame)
-    }
-
-    pub fn meta_path(&self) -> PathBuf {
-        self.dir.join(META_FILE)
     }
 
     /// Opens `dir`, reading every file but the frames.

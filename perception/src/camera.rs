@@ -147,15 +147,6 @@ impl KannalaBrandt {
         px.x >= 0.0 && px.y >= 0.0 && px.x < self.width as f64 && px.y < self.height as f64
     }
 
-    /// OpenCV's camera matrix K, row-major.
-    pub fn k_matrix(&self) -> Matrix3<f64> {
-        Matrix3::new(
-            self.fx, 0.0, self.cx, //
-            0.0, self.fy, self.cy, //
-            0.0, 0.0, 1.0,
-        )
-    }
-
     /// From OpenCV's `K` (3x3, row-major) and `D` (k1..k4) of `cv::fisheye::calibrate`.
     pub fn from_opencv(
         k: &[f64; 9],

@@ -335,6 +335,17 @@ pub fn to_safetensors(tensors: &[(String, Tensor)]) -> Result<Vec<u8>> {
 mod tests {
     use super::*;
 
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
     #[test]
     fn parameter_count_matches_the_authors_model() {
         let c = PencilNetConfig::default();
@@ -358,14 +369,7 @@ mod tests {
         let max_diff = |a: &[(String, Tensor)], b: &[(String, Tensor)], name: &str| {
             let (_, ta) = a.iter().find(|(n, _)| n == name).unwrap();
             let (_, tb) = b.iter().find(|(n, _)| n == name).unwrap();
-            (ta - tb)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
+            max_abs_diff(ta, tb)
         };
         let init = named_tensors(&vm, &c).unwrap();
         let again = named_tensors(&c.init_varmap(3, &dev).unwrap(), &c).unwrap();
@@ -458,14 +462,7 @@ mod tests {
         let x = Tensor::rand(0f32, 1f32, (1, 1, 120, 160), &dev).unwrap();
         let a = net.forward_t(&x, false).unwrap();
         let b = back.forward_t(&x, false).unwrap();
-        let d = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs_diff(&a, &b);
         assert_eq!(d, 0.0);
     }
 }

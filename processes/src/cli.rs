@@ -1,9 +1,8 @@
 //! The command line: parse, set up logging, dispatch to a command's `run`.
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Args, Parser, Subcommand};
+use clap::{Parser, Subcommand};
 
 use crate::commands;
 
@@ -70,14 +69,6 @@ pub enum BenchCommand {
     Peers(commands::bench::PeersArgs),
 }
 
-/// Options shared by commands that write machine-readable output.
-#[derive(Debug, Args, Clone)]
-pub struct JsonOut {
-    /// Print JSON instead of a table.
-    #[arg(long)]
-    pub json: bool,
-}
-
 /// A `WxH` size such as `160x120`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Size {
@@ -103,10 +94,6 @@ impl std::str::FromStr for Size {
             height: parse(h)?,
         })
     }
-}
-
-pub fn default_out(name: &str) -> PathBuf {
-    PathBuf::from("out").join(name)
 }
 
 pub fn main() -> ExitCode {

@@ -47,15 +47,6 @@ impl SensorModel {
         let signal = (electrons * self.gain / self.full_well).min(1.0);
         (signal.powf(1.0 / self.gamma) * 255.0 + 0.5) as u8
     }
-
-    /// The noiseless 8-bit value (for tests and documentation).
-    pub fn expose_mean(&self, radiance: f32, level: f32) -> f32 {
-        let e = (radiance * level * self.electrons_per_unit).clamp(0.0, self.full_well);
-        (e * self.gain / self.full_well)
-            .min(1.0)
-            .powf(1.0 / self.gamma)
-            * 255.0
-    }
 }
 
 #[cfg(test)]

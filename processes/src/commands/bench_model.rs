@@ -184,7 +184,7 @@ pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
         }
         "train" | "derpp" => {
             let (x, y) = train_batch(&device, 1)?;
-            let (bx1, by1) = train_batch(&device, 2)?;
+            let (bx1, _) = train_batch(&device, 2)?;
             let (bx2, by2) = train_batch(&device, 3)?;
             let stored_logits = model.net.forward_t(&bx1, true)?.detach();
             let mut adam = Adam::new(model.trainable()?, AdamConfig::default(), 1e-3)?;
@@ -199,7 +199,6 @@ pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
                     let mse = (model.net.forward_t(&bx1, true)? - &stored_logits)?
                         .sqr()?
                         .mean_all()?;
-                    let _ = &by1;
                     let replay = gate_loss(&model.net.forward_t(&bx2, true)?, &by2, &w)?;
                     loss = ((loss + (mse * 0.1)?)? + (replay * 0.5)?)?;
                 }

@@ -92,6 +92,18 @@ impl SampleSet {
         set
     }
 
+    /// The images of `indices` in [0, 1] and their grids, flat (`[B, H, W]`,
+    /// `[B, R, C, 5]`).
+    pub fn batch_values(&self, indices: &[usize]) -> (Vec<f32>, Vec<f32>) {
+        let mut x = Vec::new();
+        let mut y = Vec::new();
+        for &i in indices {
+            x.extend(self.pencil[i].iter().map(|&v| v as f32 / 255.0));
+            y.extend_from_slice(&self.grids[i]);
+        }
+        (x, y)
+    }
+
     /// The images of `indices` as `[B, 1, H, W]` in [0, 1] and their grids `[B, R, C, 5]`.
     pub fn batch(
         &self,

@@ -59,6 +59,63 @@ pub fn gate_loss_with_indicator(
     per_cell.sum(D::Minus1)?.mean_all()
 }
 
+/// The gate loss on flat `[n, rows, cols, 5]` slices, with its gradient: adds
+/// `weight * d loss / d pred` to `grad` and returns the (unweighted) loss. `indicator`
+/// (`n * rows * cols`) replaces the target's confidence as the object indicator. The
+/// same function as [`gate_loss_with_indicator`] (tested), for the CPU training path.
+pub fn gate_loss_grad(
+    pred: &[f32],
+    target: &[f32],
+    indicator: Option<&[f32]>,
+    cols: usize,
+    w: &LossWeights,
+    weight: f64,
+    grad: &mut [f32],
+) -> f64 {
+    // Mean over samples and rows of the per-row sums over the `cols` columns.
+    let norm = (pred.len() / CELL / cols.max(1)).max(1) as f64;
+    let mut total = 0.0;
+    for (i, ((p, t), g)) in pred
+        .chunks_exact(CELL)
+        .zip(target.chunks_exact(CELL))
+        .zip(grad.chunks_exact_mut(CELL))
+        .enumerate()
+    {
+        let ind = indicator.map_or(t[0], |v| v[i]) as f64;
+        let d = |c: usize| p[c] as f64 - t[c] as f64;
+        let conf_w = ind * w.obj + (1.0 - ind) * w.noobj;
+        let chan_w = [
+            conf_w,
+            ind * w.xy,
+            ind * w.xy,
+            ind * w.distance,
+            ind * w.orientation,
+        ];
+        for c in 0..CELL {
+            let e = d(c);
+            total += chan_w[c] * e * e;
+            g[c] += (weight * 2.0 * chan_w[c] * e / norm) as f32;
+        }
+    }
+    total / norm
+}
+
+/// Mean squared difference of `pred` and `target` (DER's logit replay), adding
+/// `weight * d / d pred` to `grad`; returns the unweighted loss.
+pub fn mse_grad(pred: &[f32], target: &[f32], weight: f64, grad: &mut [f32]) -> f64 {
+    let n = pred.len().max(1) as f64;
+    let mut total = 0.0;
+    for ((p, t), g) in pred.iter().zip(target).zip(grad.iter_mut()) {
+        let e = *p as f64 - *t as f64;
+        total += e * e;
+        *g += (weight * 2.0 * e / n) as f32;
+    }
+    total / n
+}
+
+/// Values per grid cell.
+const CELL: usize = 5;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -111,5 +168,75 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert_eq!(perfect, 0.0);
+    }
+
+    #[test]
+    fn flat_gradients_equal_candle_autograd() {
+        use candle_core::Var;
+        use rand::{Rng, SeedableRng};
+        let dev = Device::Cpu;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let n = 3;
+        let p: Vec<f32> = (0..n * 60)
+            .map(|_| rng.random::<f32>() * 2.0 - 0.5)
+            .collect();
+        let mut t = vec![0f32; n * 60];
+        for cell in [0, 7, 13, 30] {
+            t[cell * 5..cell * 5 + 5].copy_from_slice(&[1.0, 0.3, 0.7, 4.0, -0.2]);
+        }
+        let ind: Vec<f32> = (0..n * 12).map(|_| rng.random::<f32>()).collect();
+        let w = LossWeights {
+            xy: 4.0,
+            noobj: 0.7,
+            ..LossWeights::default()
+        };
+        for indicator in [None, Some(&ind[..])] {
+            let v = Var::from_tensor(&Tensor::from_slice(&p, (n, 3, 4, 5), &dev).unwrap()).unwrap();
+            let tt = Tensor::from_slice(&t, (n, 3, 4, 5), &dev).unwrap();
+            let l = match indicator {
+                None => gate_loss(v.as_tensor(), &tt, &w).unwrap(),
+                Some(i) => {
+                    let it = Tensor::from_slice(i, (n, 3, 4), &dev).unwrap();
+                    gate_loss_with_indicator(v.as_tensor(), &tt, &it, &w).unwrap()
+                }
+            };
+            let want = l
+                .backward()
+                .unwrap()
+                .get(v.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap();
+            let want = want.to_vec1::<f32>().unwrap();
+            let mut g = vec![0f32; p.len()];
+            let got = gate_loss_grad(&p, &t, indicator, 4, &w, 0.5, &mut g);
+            let lv = l.to_scalar::<f32>().unwrap() as f64;
+            assert!((got - lv).abs() < 1e-5 * lv.abs().max(1.0), "{got} vs {lv}");
+            for (a, b) in g.iter().zip(&want) {
+                assert!((a - 0.5 * b).abs() < 1e-6, "{a} vs {}", 0.5 * b);
+            }
+        }
+        let target: Vec<f32> = p.iter().map(|v| v * 0.5).collect();
+        let v = Var::from_tensor(&Tensor::from_slice(&p, p.len(), &dev).unwrap()).unwrap();
+        let tt = Tensor::from_slice(&target, p.len(), &dev).unwrap();
+        let l = (v.as_tensor() - &tt)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .mean_all()
+            .unwrap();
+        let want = l
+            .backward()
+            .unwrap()
+            .get(v.as_tensor())
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let mut g = vec![0f32; p.len()];
+        let got = mse_grad(&p, &target, 0.1, &mut g);
+        assert!((got - l.to_scalar::<f32>().unwrap() as f64).abs() < 1e-6);
+        for (a, b) in g.iter().zip(&want) {
+            assert!((a - 0.1 * b).abs() < 1e-7, "{a} vs {b}");
+        }
     }
 }

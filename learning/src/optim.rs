@@ -93,6 +93,59 @@ impl Adam {
     }
 }
 
+/// [`Adam`] on flat `f32` buffers, for the CPU training path: the same update, moments
+/// kept as plain vectors (what a checkpoint holds).
+pub struct FlatAdam {
+    config: AdamConfig,
+    m: Vec<f32>,
+    v: Vec<f32>,
+    step: u64,
+}
+
+impl FlatAdam {
+    pub fn new(len: usize, config: AdamConfig) -> Self {
+        Self {
+            config,
+            m: vec![0.0; len],
+            v: vec![0.0; len],
+            step: 0,
+        }
+    }
+
+    pub fn step_count(&self) -> u64 {
+        self.step
+    }
+
+    pub fn moments(&self) -> (&[f32], &[f32]) {
+        (&self.m, &self.v)
+    }
+
+    /// One update of the parameters in `ranges` from `grads`, at learning rate `lr`.
+    pub fn apply(
+        &mut self,
+        params: &mut [f32],
+        grads: &[f32],
+        ranges: &[std::ops::Range<usize>],
+        lr: f64,
+    ) {
+        self.step += 1;
+        let AdamConfig { beta1, beta2, eps } = self.config;
+        let t = self.step as i32;
+        let lr_t = (lr * (1.0 - beta2.powi(t)).sqrt() / (1.0 - beta1.powi(t))) as f32;
+        let (b1, b2, eps) = (beta1 as f32, beta2 as f32, eps as f32);
+        for r in ranges {
+            for i in r.clone() {
+                let g = grads[i];
+                let m = b1 * self.m[i] + (1.0 - b1) * g;
+                let v = b2 * self.v[i] + (1.0 - b2) * g * g;
+                self.m[i] = m;
+                self.v[i] = v;
+                params[i] -= lr_t * m / (v.sqrt() + eps);
+            }
+        }
+    }
+}
+
 /// Learning rate by epoch: `(from_epoch, lr)` steps, 0-based epochs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -188,6 +241,29 @@ mod tests {
         for (m, s) in adam.moments() {
             assert!(!m.track_op() && !s.track_op());
         }
+    }
+
+    #[test]
+    fn flat_adam_equals_adam() {
+        let init = [1.0f32, -2.0, 0.5];
+        let v = Var::from_tensor(&Tensor::new(&init, &Device::Cpu).unwrap()).unwrap();
+        let mut adam = Adam::new(vec![v.clone()], AdamConfig::default(), 0.01).unwrap();
+        let mut flat = FlatAdam::new(3, AdamConfig::default());
+        let mut p = init.to_vec();
+        for _ in 0..5 {
+            // loss = sum(x^3): gradient 3 x^2.
+            let cube = (v.as_tensor().sqr().unwrap() * v.as_tensor()).unwrap();
+            let loss = cube.sum_all().unwrap();
+            adam.backward_step(&loss).unwrap();
+            let g: Vec<f32> = p.iter().map(|x| 3.0 * x * x).collect();
+            let all = [std::ops::Range { start: 0, end: 3 }];
+            flat.apply(&mut p, &g, &all, 0.01);
+        }
+        let want = v.as_tensor().to_vec1::<f32>().unwrap();
+        for (a, b) in p.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+        assert_eq!(flat.step_count(), 5);
     }
 
     #[test]

@@ -5,8 +5,11 @@
 //! (distillation, replay), see every batch after the step (to fill a buffer) and hear
 //! when a task starts, without a copy of this loop.
 
+use std::ops::Range;
+
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
+use gatelight_perception::cpu_train::CpuPencilNet;
 use gatelight_perception::folded::FoldedPencilNet;
 use gatelight_perception::pencilnet::{PencilNet, PencilNetConfig, named_tensors, to_safetensors};
 use rand::SeedableRng;
@@ -15,9 +18,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::data::SampleSet;
-use crate::loss::{LossWeights, gate_loss};
+use crate::loss::{LossWeights, gate_loss, gate_loss_grad, gate_loss_with_indicator, mse_grad};
 use crate::metrics::{Metrics, MetricsBuilder};
-use crate::optim::{Adam, AdamConfig, Schedule};
+use crate::optim::{Adam, AdamConfig, FlatAdam, Schedule};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -49,32 +52,40 @@ impl Default for TrainConfig {
     }
 }
 
-/// A training batch as a method sees it.
+/// A training batch as a method sees it: images `[n, H, W]` in [0, 1] and label grids
+/// `[n, rows, cols, 5]`, flat.
 pub struct Batch<'a> {
-    pub x: &'a Tensor,
-    pub y: &'a Tensor,
+    pub images: &'a [f32],
+    pub grids: &'a [f32],
     /// Indices into the training set.
     pub indices: &'a [usize],
 }
 
+/// What replayed samples are trained towards.
+pub enum ReplayTarget {
+    /// Label grids, under the gate loss (ER, DER++'s second term).
+    Labels(Vec<f32>),
+    /// Stored outputs, under the mean squared difference (DER's logit replay).
+    Outputs(Vec<f32>),
+}
+
+/// Samples a method adds to a step: their own forward pass (batch statistics), one
+/// backward pass with the current batch.
+pub struct Replay {
+    pub images: Vec<f32>,
+    pub target: ReplayTarget,
+    pub weight: f64,
+}
+
 /// Hooks of a continual-learning method; the defaults are plain fine-tuning.
 pub trait Method {
-    /// Extra loss for this step, given the model's train-mode output on the batch.
-    fn extra_loss(
-        &mut self,
-        _model: &TrainableModel,
-        _batch: &Batch<'_>,
-        _output: &Tensor,
-    ) -> Result<Option<Tensor>> {
-        Ok(None)
+    /// Replayed samples for this step.
+    fn replay(&mut self, _batch: &Batch<'_>) -> Result<Vec<Replay>> {
+        Ok(Vec::new())
     }
-    /// Called after the update (e.g. to offer the batch to a replay buffer).
-    fn after_step(
-        &mut self,
-        _model: &TrainableModel,
-        _batch: &Batch<'_>,
-        _output: &Tensor,
-    ) -> Result<()> {
+    /// Called after the update with the batch's train-mode outputs (e.g. to offer the
+    /// batch and its logits to a replay buffer).
+    fn after_step(&mut self, _batch: &Batch<'_>, _outputs: &[f32]) -> Result<()> {
         Ok(())
     }
 }
@@ -82,6 +93,259 @@ pub trait Method {
 /// Plain training (offline, or naive fine-tuning).
 pub struct Plain;
 impl Method for Plain {}
+
+/// What one group of a step is trained towards.
+pub enum Objective<'a> {
+    /// The gate loss against label grids; `indicator` (`n * rows * cols`) replaces the
+    /// labels' confidence as the object indicator.
+    Gate {
+        target: &'a [f32],
+        indicator: Option<&'a [f32]>,
+        weight: f64,
+    },
+    /// The mean squared difference to stored outputs.
+    Match { target: &'a [f32], weight: f64 },
+}
+
+/// Images that go through the network together (one set of batch statistics), and what
+/// they are trained towards.
+pub struct Group<'a> {
+    pub images: &'a [f32],
+    pub objectives: Vec<Objective<'a>>,
+}
+
+/// One optimisation step at a time: forward passes of every group, one backward pass,
+/// the L2 penalty, Adam.
+pub trait Stepper {
+    /// Returns the weighted loss of the objectives (without the L2 penalty).
+    fn step(&mut self, groups: &[Group<'_>], lr: f64) -> Result<f64>;
+    /// Train-mode outputs of the last step, groups in order, `[n, rows, cols, 5]`.
+    fn outputs(&self) -> &[f32];
+    fn snapshot(&self) -> Result<Vec<(String, Tensor)>>;
+    fn restore(&mut self, snapshot: &[(String, Tensor)]) -> Result<()>;
+}
+
+/// The fast path on the CPU ([`CpuStepper`]), candle's autograd elsewhere.
+pub fn stepper<'m>(
+    model: &'m TrainableModel,
+    config: &TrainConfig,
+) -> Result<Box<dyn Stepper + 'm>> {
+    if model.device.is_cpu() {
+        Ok(Box::new(CpuStepper::new(model, config)?))
+    } else {
+        Ok(Box::new(CandleStepper::new(model, config)?))
+    }
+}
+
+fn msg(e: impl std::fmt::Display) -> candle_core::Error {
+    candle_core::Error::Msg(e.to_string())
+}
+
+/// Training on the CPU with the hand-written passes of [`CpuPencilNet`] and a flat Adam.
+pub struct CpuStepper {
+    net: CpuPencilNet,
+    adam: FlatAdam,
+    trainable: Vec<Range<usize>>,
+    regularised: Vec<Range<usize>>,
+    l2: f32,
+    loss: LossWeights,
+    cols: usize,
+    pixels: usize,
+    images: Vec<f32>,
+    sizes: Vec<usize>,
+    d_out: Vec<f32>,
+    outputs: Vec<f32>,
+}
+
+impl CpuStepper {
+    pub fn new(model: &TrainableModel, config: &TrainConfig) -> Result<Self> {
+        let net = CpuPencilNet::from_tensors(&model.snapshot()?, &model.config).map_err(msg)?;
+        let slots = net.slots();
+        let trainable = slots
+            .iter()
+            .filter(|s| !s.name.contains("running_"))
+            .map(|s| s.range.clone())
+            .collect();
+        let regularised = slots
+            .iter()
+            .filter(|s| s.name.contains("conv.") || s.name.starts_with("dense."))
+            .map(|s| s.range.clone())
+            .collect();
+        let g = model.config.grid;
+        Ok(Self {
+            adam: FlatAdam::new(net.params().len(), config.adam),
+            net,
+            trainable,
+            regularised,
+            l2: config.l2 as f32,
+            loss: config.loss,
+            cols: g.cols,
+            pixels: g.width * g.height,
+            images: Vec::new(),
+            sizes: Vec::new(),
+            d_out: Vec::new(),
+            outputs: Vec::new(),
+        })
+    }
+
+    pub fn adam(&self) -> &FlatAdam {
+        &self.adam
+    }
+}
+
+impl Stepper for CpuStepper {
+    fn step(&mut self, groups: &[Group<'_>], lr: f64) -> Result<f64> {
+        self.images.clear();
+        self.sizes.clear();
+        for g in groups {
+            self.images.extend_from_slice(g.images);
+            self.sizes.push(g.images.len() / self.pixels);
+        }
+        let out = self
+            .net
+            .forward_train(&self.images, &self.sizes)
+            .map_err(msg)?;
+        self.outputs.clear();
+        self.outputs.extend_from_slice(out);
+        self.d_out.clear();
+        self.d_out.resize(self.outputs.len(), 0.0);
+        let cells = self.outputs.len() / self.sizes.iter().sum::<usize>().max(1);
+        let mut total = 0.0;
+        let mut start = 0;
+        for (g, &n) in groups.iter().zip(&self.sizes) {
+            let range = start * cells..(start + n) * cells;
+            let (out, d) = (&self.outputs[range.clone()], &mut self.d_out[range]);
+            for o in &g.objectives {
+                total += match *o {
+                    Objective::Gate {
+                        target,
+                        indicator,
+                        weight,
+                    } => {
+                        weight
+                            * gate_loss_grad(
+                                out, target, indicator, self.cols, &self.loss, weight, d,
+                            )
+                    }
+                    Objective::Match { target, weight } => {
+                        weight * mse_grad(out, target, weight, d)
+                    }
+                };
+            }
+            start += n;
+        }
+        self.net.backward(&self.d_out).map_err(msg)?;
+        let (params, grads) = self.net.params_and_grads_mut();
+        if self.l2 > 0.0 {
+            // Keras's coupled L2: the gradient of l2 * sum(w^2).
+            for r in &self.regularised {
+                for i in r.clone() {
+                    grads[i] += 2.0 * self.l2 * params[i];
+                }
+            }
+        }
+        self.adam.apply(params, grads, &self.trainable, lr);
+        Ok(total)
+    }
+
+    fn outputs(&self) -> &[f32] {
+        &self.outputs
+    }
+
+    fn snapshot(&self) -> Result<Vec<(String, Tensor)>> {
+        self.net.to_tensors()
+    }
+
+    fn restore(&mut self, snapshot: &[(String, Tensor)]) -> Result<()> {
+        self.net.load_tensors(snapshot).map_err(msg)
+    }
+}
+
+/// Training through candle's autograd on the model's own variables (the CUDA path).
+pub struct CandleStepper<'m> {
+    model: &'m TrainableModel,
+    adam: Adam,
+    regularised: Vec<Var>,
+    l2: f64,
+    loss: LossWeights,
+    outputs: Vec<f32>,
+}
+
+impl<'m> CandleStepper<'m> {
+    pub fn new(model: &'m TrainableModel, config: &TrainConfig) -> Result<Self> {
+        Ok(Self {
+            adam: Adam::new(model.trainable()?, config.adam, config.schedule.lr_at(0))?,
+            regularised: model.regularised()?,
+            model,
+            l2: config.l2,
+            loss: config.loss,
+            outputs: Vec::new(),
+        })
+    }
+}
+
+impl Stepper for CandleStepper<'_> {
+    fn step(&mut self, groups: &[Group<'_>], lr: f64) -> Result<f64> {
+        let m = self.model;
+        let g = m.config.grid;
+        let dev = &m.device;
+        self.outputs.clear();
+        let mut loss = Tensor::zeros((), DType::F32, dev)?;
+        for group in groups {
+            let n = group.images.len() / (g.width * g.height);
+            let x = Tensor::from_slice(group.images, (n, 1, g.height, g.width), dev)?;
+            let out = m.net.forward_t(&x, true)?;
+            for o in &group.objectives {
+                let term = match *o {
+                    Objective::Gate {
+                        target,
+                        indicator,
+                        weight,
+                    } => {
+                        let t = Tensor::from_slice(target, (n, g.rows, g.cols, 5), dev)?;
+                        let l = match indicator {
+                            None => gate_loss(&out, &t, &self.loss)?,
+                            Some(i) => {
+                                let i = Tensor::from_slice(i, (n, g.rows, g.cols), dev)?;
+                                gate_loss_with_indicator(&out, &t, &i, &self.loss)?
+                            }
+                        };
+                        (l * weight)?
+                    }
+                    Objective::Match { target, weight } => {
+                        let t = Tensor::from_slice(target, out.shape(), dev)?;
+                        ((&out - t)?.sqr()?.mean_all()? * weight)?
+                    }
+                };
+                loss = (loss + term)?;
+            }
+            self.outputs.extend(out.flatten_all()?.to_vec1::<f32>()?);
+        }
+        let task = loss.to_scalar::<f32>()? as f64;
+        if self.l2 > 0.0 {
+            let mut penalty = Tensor::zeros((), DType::F32, dev)?;
+            for v in &self.regularised {
+                penalty = (penalty + v.as_tensor().sqr()?.sum_all()?)?;
+            }
+            loss = (loss + (penalty * self.l2)?)?;
+        }
+        self.adam.set_learning_rate(lr);
+        self.adam.backward_step(&loss)?;
+        Ok(task)
+    }
+
+    fn outputs(&self) -> &[f32] {
+        &self.outputs
+    }
+
+    fn snapshot(&self) -> Result<Vec<(String, Tensor)>> {
+        self.model.snapshot()
+    }
+
+    fn restore(&mut self, snapshot: &[(String, Tensor)]) -> Result<()> {
+        self.model.restore(snapshot)
+    }
+}
 
 /// The model with its variables.
 pub struct TrainableModel {
@@ -287,9 +551,7 @@ pub fn train(
     if train.is_empty() {
         candle_core::bail!("no training samples");
     }
-    let grid = model.config.grid;
-    let mut adam = Adam::new(model.trainable()?, config.adam, config.schedule.lr_at(0))?;
-    let regularised = model.regularised()?;
+    let mut stepper = stepper(model, config)?;
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x5EED_5A3B_1E5D);
     let mut order: Vec<usize> = (0..train.len()).collect();
     let batches = train.len().div_ceil(config.batch_size);
@@ -298,34 +560,46 @@ pub fn train(
     let mut stopped_early = false;
     for epoch in 0..config.max_epochs {
         let lr = config.schedule.lr_at(epoch);
-        adam.set_learning_rate(lr);
         order.shuffle(&mut rng);
         let mut sum = 0.0;
         for (b, idx) in order.chunks(config.batch_size).enumerate() {
-            let (x, y) = train.batch(idx, &grid, &model.device)?;
+            let (images, grids) = train.batch_values(idx);
             let batch = Batch {
-                x: &x,
-                y: &y,
+                images: &images,
+                grids: &grids,
                 indices: idx,
             };
-            let out = model.net.forward_t(&x, true)?;
-            let mut loss = gate_loss(&out, &y, &config.loss)?;
-            if let Some(extra) = method.extra_loss(model, &batch, &out)? {
-                loss = (loss + extra)?;
+            let replays = method.replay(&batch)?;
+            let mut groups = vec![Group {
+                images: &images,
+                objectives: vec![Objective::Gate {
+                    target: &grids,
+                    indicator: None,
+                    weight: 1.0,
+                }],
+            }];
+            for r in &replays {
+                groups.push(Group {
+                    images: &r.images,
+                    objectives: vec![match &r.target {
+                        ReplayTarget::Labels(t) => Objective::Gate {
+                            target: t,
+                            indicator: None,
+                            weight: r.weight,
+                        },
+                        ReplayTarget::Outputs(t) => Objective::Match {
+                            target: t,
+                            weight: r.weight,
+                        },
+                    }],
+                });
             }
-            let task_loss = loss.to_scalar::<f32>()? as f64;
-            if config.l2 > 0.0 {
-                let mut penalty = Tensor::zeros((), DType::F32, &model.device)?;
-                for v in &regularised {
-                    penalty = (penalty + v.as_tensor().sqr()?.sum_all()?)?;
-                }
-                loss = (loss + (penalty * config.l2)?)?;
-            }
-            adam.backward_step(&loss)?;
-            method.after_step(model, &batch, &out.detach())?;
+            let task_loss = stepper.step(&groups, lr)?;
+            method.after_step(&batch, &stepper.outputs()[..grids.len()])?;
             sum += task_loss;
             progress.batch(epoch, b, batches, task_loss);
         }
+        model.restore(&stepper.snapshot()?)?;
         let (val_loss, _) = if val.is_empty() {
             (sum / batches as f64, Metrics::default())
         } else {
@@ -333,7 +607,7 @@ pub fn train(
         };
         let improved = best.as_ref().is_none_or(|b| val_loss < b.0);
         if improved {
-            best = Some(Best(val_loss, epoch, model.snapshot()?));
+            best = Some(Best(val_loss, epoch, stepper.snapshot()?));
         }
         let report = EpochReport {
             epoch,

@@ -226,3 +226,55 @@ fn weights_load_back_with_identical_outputs() {
     broken.truncate(bytes.len() / 2);
     assert!(TrainableModel::from_safetensors(&broken, PencilNetConfig::default(), &dev).is_err());
 }
+
+#[test]
+fn cpu_and_candle_steppers_agree() {
+    use gatelight_learning::train::{CandleStepper, CpuStepper, Group, Objective, Stepper};
+    let (set, _dir) = tiny_set(24, 9);
+    let dev = Device::Cpu;
+    let config = PencilNetConfig::default();
+    let cfg = TrainConfig::default();
+    let idx: Vec<usize> = (0..8).collect();
+    let (x, y) = set.batch_values(&idx);
+    let (bx, by) = set.batch_values(&(8..16).collect::<Vec<_>>());
+    let stored: Vec<f32> = (0..by.len()).map(|i| (i % 5) as f32 * 0.2).collect();
+    let groups = [
+        Group {
+            images: &x,
+            objectives: vec![Objective::Gate {
+                target: &y,
+                indicator: None,
+                weight: 1.0,
+            }],
+        },
+        Group {
+            images: &bx,
+            objectives: vec![
+                Objective::Match {
+                    target: &stored,
+                    weight: 0.1,
+                },
+                Objective::Gate {
+                    target: &by,
+                    indicator: None,
+                    weight: 0.5,
+                },
+            ],
+        },
+    ];
+    let a = TrainableModel::new(config, 4, &dev).unwrap();
+    let b = TrainableModel::new(config, 4, &dev).unwrap();
+    let mut cpu = CpuStepper::new(&a, &cfg).unwrap();
+    let mut candle = CandleStepper::new(&b, &cfg).unwrap();
+    let (l1, l2) = (
+        cpu.step(&groups, 1e-3).unwrap(),
+        candle.step(&groups, 1e-3).unwrap(),
+    );
+    assert!((l1 - l2).abs() <= 1e-4 * l2.abs(), "loss {l1} vs {l2}");
+    for (p, q) in cpu.outputs().iter().zip(candle.outputs()) {
+        assert!(
+            (p - q).abs() <= 1e-4 * q.abs().max(1.0),
+            "output {p} vs {q}"
+        );
+    }
+}

@@ -7,10 +7,13 @@ use candle_core::Tensor;
 use thiserror::Error;
 
 use crate::grid::GridSpec;
+use crate::kernels::{
+    Mat, band_rows, conv3x3_relu_pool, gemm_to_rows, im2col3x3_rows, max2, pad_plane,
+};
 use crate::pencilnet::{BN_EPS, FILTERS, PencilNetConfig};
 
 #[derive(Debug, Error)]
-pub enum FoldError {
+pub enum WeightsError {
     #[error("weights lack tensor `{0}`")]
     Missing(String),
     #[error("tensor `{name}` has {got} values, expected {expected}")]
@@ -25,6 +28,38 @@ pub enum FoldError {
     Read { name: String, message: String },
     #[error("input holds {got} values, expected {expected}")]
     Input { got: usize, expected: usize },
+}
+
+/// The values of tensor `name` as f32, checked for presence, size and finite values.
+pub fn read_tensor(
+    tensors: &[(String, Tensor)],
+    name: &str,
+    expected: usize,
+) -> Result<Vec<f32>, WeightsError> {
+    let t = tensors
+        .iter()
+        .find(|(n, _)| n == name)
+        .map(|(_, t)| t)
+        .ok_or_else(|| WeightsError::Missing(name.into()))?;
+    let v = t
+        .flatten_all()
+        .and_then(|t| t.to_dtype(candle_core::DType::F32))
+        .and_then(|t| t.to_vec1::<f32>())
+        .map_err(|e| WeightsError::Read {
+            name: name.into(),
+            message: e.to_string(),
+        })?;
+    if v.len() != expected {
+        return Err(WeightsError::Size {
+            name: name.into(),
+            got: v.len(),
+            expected,
+        });
+    }
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err(WeightsError::NotFinite { name: name.into() });
+    }
+    Ok(v)
 }
 
 struct Layer {
@@ -44,6 +79,8 @@ pub struct FoldedPencilNet {
     cols: Vec<f32>,
     conv_out: Vec<f32>,
     act: Vec<f32>,
+    pad: Vec<f32>,
+    rows: Vec<f32>,
 }
 
 impl FoldedPencilNet {
@@ -52,33 +89,8 @@ impl FoldedPencilNet {
     pub fn from_tensors(
         tensors: &[(String, Tensor)],
         config: &PencilNetConfig,
-    ) -> Result<Self, FoldError> {
-        let get = |name: &str, expected: usize| -> Result<Vec<f32>, FoldError> {
-            let t = tensors
-                .iter()
-                .find(|(n, _)| n == name)
-                .map(|(_, t)| t)
-                .ok_or_else(|| FoldError::Missing(name.into()))?;
-            let v = t
-                .flatten_all()
-                .and_then(|t| t.to_dtype(candle_core::DType::F32))
-                .and_then(|t| t.to_vec1::<f32>())
-                .map_err(|e| FoldError::Read {
-                    name: name.into(),
-                    message: e.to_string(),
-                })?;
-            if v.len() != expected {
-                return Err(FoldError::Size {
-                    name: name.into(),
-                    got: v.len(),
-                    expected,
-                });
-            }
-            if v.iter().any(|x| !x.is_finite()) {
-                return Err(FoldError::NotFinite { name: name.into() });
-            }
-            Ok(v)
-        };
+    ) -> Result<Self, WeightsError> {
+        let get = |name: &str, expected: usize| read_tensor(tensors, name, expected);
         let mut layers = Vec::new();
         let mut stored_cin = crate::pencilnet::STORED_INPUT_CHANNELS;
         for (i, &cout) in FILTERS.iter().enumerate() {
@@ -134,13 +146,15 @@ impl FoldedPencilNet {
             cols: vec![0.0; cols],
             conv_out: vec![0.0; conv],
             act: vec![0.0; conv],
+            pad: vec![0.0; (g.height + 2) * (g.width + 2)],
+            rows: vec![0.0; 2 * g.width],
         })
     }
 
     /// From safetensors bytes.
-    pub fn from_safetensors(bytes: &[u8], config: &PencilNetConfig) -> Result<Self, FoldError> {
+    pub fn from_safetensors(bytes: &[u8], config: &PencilNetConfig) -> Result<Self, WeightsError> {
         let map = candle_core::safetensors::load_buffer(bytes, &candle_core::Device::Cpu).map_err(
-            |e| FoldError::Read {
+            |e| WeightsError::Read {
                 name: "(file)".into(),
                 message: e.to_string(),
             },
@@ -155,16 +169,16 @@ impl FoldedPencilNet {
 
     /// One image (`height * width` values in [0, 1]) to the output grid
     /// (`rows * cols * 5`).
-    pub fn forward(&mut self, image: &[f32], out: &mut [f32]) -> Result<(), FoldError> {
+    pub fn forward(&mut self, image: &[f32], out: &mut [f32]) -> Result<(), WeightsError> {
         let (mut h, mut w) = (self.grid.height, self.grid.width);
         if image.len() != h * w {
-            return Err(FoldError::Input {
+            return Err(WeightsError::Input {
                 got: image.len(),
                 expected: h * w,
             });
         }
         if out.len() != self.grid.len() {
-            return Err(FoldError::Input {
+            return Err(WeightsError::Input {
                 got: out.len(),
                 expected: self.grid.len(),
             });
@@ -172,16 +186,49 @@ impl FoldedPencilNet {
         self.act[..h * w].copy_from_slice(image);
         for layer in &self.layers {
             let hw = h * w;
+            if layer.cin == 1 && layer.pool {
+                pad_plane(image, h, w, &mut self.pad);
+                let (ho, wo) = (h / 2, w / 2);
+                for (o, b) in layer.bias.iter().enumerate() {
+                    conv3x3_relu_pool(
+                        &self.pad,
+                        h,
+                        w,
+                        &layer.weight[o * 9..(o + 1) * 9],
+                        *b,
+                        &mut self.rows,
+                        &mut self.act[o * ho * wo..(o + 1) * ho * wo],
+                    );
+                }
+                h = ho;
+                w = wo;
+                continue;
+            }
             let k = layer.cin * 9;
-            im2col3x3(
-                &self.act[..layer.cin * hw],
-                layer.cin,
-                h,
-                w,
-                &mut self.cols[..k * hw],
-            );
+            let band = band_rows(w);
+            for y0 in (0..h).step_by(band) {
+                let rows = y0..(y0 + band).min(h);
+                let n = rows.len() * w;
+                im2col3x3_rows(
+                    &self.act[..layer.cin * hw],
+                    layer.cin,
+                    h,
+                    w,
+                    rows,
+                    &mut self.cols[..k * n],
+                );
+                gemm_to_rows(
+                    layer.cout,
+                    n,
+                    k,
+                    &mut self.conv_out[y0 * w..layer.cout * hw],
+                    hw,
+                    Mat::rows(&layer.weight, k),
+                    Mat::rows(&self.cols[..k * n], n),
+                    false,
+                );
+            }
             let dst = &mut self.conv_out[..layer.cout * hw];
-            gemm_rows(layer.cout, hw, k, dst, &layer.weight, &self.cols[..k * hw]);
             let (ho, wo) = if layer.pool { (h / 2, w / 2) } else { (h, w) };
             bias_relu_pool(
                 dst,
@@ -217,73 +264,6 @@ impl FoldedPencilNet {
     }
 }
 
-/// `dst[m x n] = lhs[m x k] * rhs[k x n]`, all row-major, on the calling thread.
-///
-/// Single-threaded on purpose: onboard, inference has one core and the learner the other;
-/// and on this 2-core machine both gemm's own threading and splitting the columns over two
-/// threads ran slower (1.5 ms) than one thread (1.05 ms) for these short, wide matrices.
-fn gemm_rows(m: usize, n: usize, k: usize, dst: &mut [f32], lhs: &[f32], rhs: &[f32]) {
-    assert!(dst.len() >= m * n && lhs.len() >= m * k && rhs.len() >= k * n);
-    // SAFETY: the asserted lengths cover every element of the three row-major matrices,
-    // and `dst` is borrowed mutably, so nothing else aliases it.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            lhs.as_ptr(),
-            1,
-            k as isize,
-            rhs.as_ptr(),
-            1,
-            n as isize,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
-}
-
-/// `[cin, h, w]` to `[cin * 9, h * w]` for a 3x3 'same' convolution (zero padding).
-fn im2col3x3(src: &[f32], cin: usize, h: usize, w: usize, cols: &mut [f32]) {
-    let hw = h * w;
-    for c in 0..cin {
-        let plane = &src[c * hw..(c + 1) * hw];
-        for ky in 0..3 {
-            for kx in 0..3 {
-                let row = &mut cols[((c * 9) + ky * 3 + kx) * hw..((c * 9) + ky * 3 + kx + 1) * hw];
-                for y in 0..h {
-                    let dst = &mut row[y * w..(y + 1) * w];
-                    let sy = y as isize + ky as isize - 1;
-                    if sy < 0 || sy >= h as isize {
-                        dst.fill(0.0);
-                        continue;
-                    }
-                    let s = &plane[sy as usize * w..(sy as usize + 1) * w];
-                    match kx {
-                        0 => {
-                            dst[0] = 0.0;
-                            dst[1..].copy_from_slice(&s[..w - 1]);
-                        }
-                        1 => dst.copy_from_slice(s),
-                        _ => {
-                            dst[..w - 1].copy_from_slice(&s[1..]);
-                            dst[w - 1] = 0.0;
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
 /// `out = pool(relu(conv + bias))` per channel; pool is 2x2, stride 2, flooring.
 fn bias_relu_pool(conv: &[f32], bias: &[f32], h: usize, w: usize, pool: bool, out: &mut [f32]) {
     let hw = h * w;
@@ -293,7 +273,7 @@ fn bias_relu_pool(conv: &[f32], bias: &[f32], h: usize, w: usize, pool: bool, ou
                 .iter_mut()
                 .zip(&conv[c * hw..(c + 1) * hw])
             {
-                *o = (v + b).max(0.0);
+                *o = max2(v + b, 0.0);
             }
         }
         return;
@@ -306,12 +286,12 @@ fn bias_relu_pool(conv: &[f32], bias: &[f32], h: usize, w: usize, pool: bool, ou
             let r0 = &plane[2 * y * w..2 * y * w + 2 * wo];
             let r1 = &plane[(2 * y + 1) * w..(2 * y + 1) * w + 2 * wo];
             for (x, o) in dst[y * wo..(y + 1) * wo].iter_mut().enumerate() {
-                let m = r0[2 * x]
-                    .max(r0[2 * x + 1])
-                    .max(r1[2 * x])
-                    .max(r1[2 * x + 1]);
+                let m = max2(
+                    max2(r0[2 * x], r0[2 * x + 1]),
+                    max2(r1[2 * x], r1[2 * x + 1]),
+                );
                 // max then ReLU equals ReLU then max (both monotone); the bias is shared.
-                *o = (m + b).max(0.0);
+                *o = max2(m + b, 0.0);
             }
         }
     }
@@ -333,7 +313,9 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed + 100);
         {
             let mut data = vm.data().lock().unwrap();
-            for (name, var) in data.iter_mut() {
+            // In the stable tensor order: a HashMap's own order changes run to run.
+            for (name, _) in c.tensor_shapes() {
+                let var = data.get_mut(&name).unwrap();
                 if name.contains(".bn.") || name.ends_with("bias") {
                     let n = var.as_tensor().elem_count();
                     let v: Vec<f32> = (0..n)

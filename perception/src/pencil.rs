@@ -6,38 +6,6 @@
 
 use thiserror::Error;
 
-/// Defines a kernel that runs compiled for the widest vector unit this CPU has.
-///
-/// The kernels are plain loops that LLVM vectorises; compiling them once more under
-/// `target_feature` lets the same source use AVX2 or AVX-512 where the CPU has them,
-/// while the binary still runs on any x86-64 (and on aarch64, where NEON is the baseline).
-/// No well-kept crate does just this without pulling in a proc-macro stack.
-macro_rules! simd_kernel {
-    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
-        $(#[$meta])*
-        fn $name($($arg: $ty),*) {
-            #[inline(always)]
-            fn kernel($($arg: $ty),*) $body
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
-                fn wide($($arg: $ty),*) { kernel($($arg),*) }
-                #[target_feature(enable = "avx2,fma")]
-                fn medium($($arg: $ty),*) { kernel($($arg),*) }
-                if std::arch::is_x86_feature_detected!("avx512bw") {
-                    // SAFETY: the CPU has every feature `wide` is compiled for.
-                    return unsafe { wide($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the CPU has every feature `medium` is compiled for.
-                    return unsafe { medium($($arg),*) };
-                }
-            }
-            kernel($($arg),*)
-        }
-    };
-}
-
 /// Layout of the pixels of an 8-bit input frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum PixelFormat {

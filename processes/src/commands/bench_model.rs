@@ -8,11 +8,11 @@ use std::process::{Command, ExitCode};
 use std::time::Instant;
 
 use anyhow::Context;
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use clap::Args;
-use gatelight_learning::loss::{LossWeights, gate_loss};
-use gatelight_learning::optim::{Adam, AdamConfig};
-use gatelight_learning::train::TrainableModel;
+use gatelight_learning::train::{
+    CandleStepper, Group, Objective, Stepper, TrainConfig, TrainableModel, stepper,
+};
 use gatelight_perception::folded::FoldedPencilNet;
 use gatelight_perception::pencilnet::PencilNetConfig;
 use rand::{Rng, SeedableRng};
@@ -53,11 +53,12 @@ pub struct ModelBenchArgs {
 /// One measurement in a child process (used by `gatelight bench model`).
 #[derive(Debug, Args)]
 pub struct ModelPartArgs {
-    /// infer, train or derpp
+    /// infer, train, derpp or train-candle
     #[arg(long)]
     pub part: String,
+    /// Weights (default: the seeded initialisation that `bench model` uses).
     #[arg(long)]
-    pub weights: PathBuf,
+    pub weights: Option<PathBuf>,
     /// The input image as .npy ([1, 120, 160] f32).
     #[arg(long)]
     pub input: PathBuf,
@@ -137,8 +138,9 @@ fn read_npy_f32(path: &Path) -> anyhow::Result<Vec<f32>> {
         .collect())
 }
 
-/// A training batch of 32 with one gate per image, as the peers use.
-fn train_batch(device: &Device, seed: u64) -> anyhow::Result<(Tensor, Tensor)> {
+/// A training batch of 32 with one gate per image, as the peers use: images
+/// `[32, 120, 160]` and grids `[32, 3, 4, 5]`, flat.
+fn train_batch(seed: u64) -> (Vec<f32>, Vec<f32>) {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let x: Vec<f32> = (0..32 * 120 * 160).map(|_| rng.random::<f32>()).collect();
     let mut y = vec![0f32; 32 * 60];
@@ -146,19 +148,20 @@ fn train_batch(device: &Device, seed: u64) -> anyhow::Result<(Tensor, Tensor)> {
         let cell = b * 60 + (4 + 2) * 5;
         y[cell..cell + 5].copy_from_slice(&[1.0, 0.4, 0.6, 4.0, 0.1]);
     }
-    Ok((
-        Tensor::from_vec(x, (32, 1, 120, 160), device)?,
-        Tensor::from_vec(y, (32, 3, 4, 5), device)?,
-    ))
+    (x, y)
 }
 
 /// `gatelight bench model-part`: runs one measurement and prints JSON.
 pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
     let device = Device::Cpu;
     let config = PencilNetConfig::default();
-    let bytes = std::fs::read(&args.weights)
-        .with_context(|| format!("reading {}", args.weights.display()))?;
-    let model = TrainableModel::from_safetensors(&bytes, config, &device)?;
+    let model = match &args.weights {
+        Some(w) => {
+            let bytes = std::fs::read(w).with_context(|| format!("reading {}", w.display()))?;
+            TrainableModel::from_safetensors(&bytes, config, &device)?
+        }
+        None => TrainableModel::new(config, 0, &device)?,
+    };
     let x1 = read_npy_f32(&args.input)?;
     let mut out = json!({ "threads": candle_core::utils::get_num_threads() });
     match args.part.as_str() {
@@ -182,37 +185,54 @@ pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
             })?;
             out["candle_p50_ms"] = json!(c50);
         }
-        "train" | "derpp" => {
-            let (x, y) = train_batch(&device, 1)?;
-            let (bx1, _) = train_batch(&device, 2)?;
-            let (bx2, by2) = train_batch(&device, 3)?;
-            let stored_logits = model.net.forward_t(&bx1, true)?.detach();
-            let mut adam = Adam::new(model.trainable()?, AdamConfig::default(), 1e-3)?;
-            let reg = model.regularised()?;
-            let w = LossWeights::default();
-            let derpp = args.part == "derpp";
+        "train" | "derpp" | "train-candle" => {
+            let (x, y) = train_batch(1);
+            let (bx1, _) = train_batch(2);
+            let (bx2, by2) = train_batch(3);
+            // Logits to replay: any fixed outputs do for timing.
+            let stored: Vec<f32> = (0..y.len()).map(|i| (i % 7) as f32 * 0.1).collect();
+            let train_config = TrainConfig::default();
+            let mut stepper: Box<dyn Stepper> = if args.part == "train-candle" {
+                Box::new(CandleStepper::new(&model, &train_config)?)
+            } else {
+                stepper(&model, &train_config)?
+            };
+            let gate = |t| Objective::Gate {
+                target: t,
+                indicator: None,
+                weight: 1.0,
+            };
+            let mut groups = vec![Group {
+                images: &x,
+                objectives: vec![gate(&y)],
+            }];
+            if args.part == "derpp" {
+                // DER++: logit replay (alpha 0.1) and label replay (beta 0.5) on two
+                // buffer batches: three forward passes, one backward.
+                groups.push(Group {
+                    images: &bx1,
+                    objectives: vec![Objective::Match {
+                        target: &stored,
+                        weight: 0.1,
+                    }],
+                });
+                groups.push(Group {
+                    images: &bx2,
+                    objectives: vec![Objective::Gate {
+                        target: &by2,
+                        indicator: None,
+                        weight: 0.5,
+                    }],
+                });
+            }
             let (p50, p99) = time_ms(1, args.iterations, || {
-                let mut loss = gate_loss(&model.net.forward_t(&x, true)?, &y, &w)?;
-                if derpp {
-                    // DER++: logit replay (alpha 0.1) and label replay (beta 0.5) on two
-                    // buffer batches: three forward passes, one backward.
-                    let mse = (model.net.forward_t(&bx1, true)? - &stored_logits)?
-                        .sqr()?
-                        .mean_all()?;
-                    let replay = gate_loss(&model.net.forward_t(&bx2, true)?, &by2, &w)?;
-                    loss = ((loss + (mse * 0.1)?)? + (replay * 0.5)?)?;
-                }
-                let mut penalty = Tensor::zeros((), DType::F32, &device)?;
-                for v in &reg {
-                    penalty = (penalty + v.as_tensor().sqr()?.sum_all()?)?;
-                }
-                adam.backward_step(&(loss + (penalty * 2e-4)?)?)?;
+                stepper.step(&groups, 1e-3)?;
                 Ok(())
             })?;
             out["p50_ms"] = json!(p50);
             out["p99_ms"] = json!(p99);
         }
-        other => anyhow::bail!("--part `{other}`: expected infer, train or derpp"),
+        other => anyhow::bail!("--part `{other}`: expected infer, train, derpp or train-candle"),
     }
     out["peak_rss_mb"] = json!(peak_rss_mb());
     println!("{out}");

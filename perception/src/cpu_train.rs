@@ -1,0 +1,1171 @@
+//! PencilNet's training pass on the CPU: the train-mode forward pass (batch statistics)
+//! and its backward pass written out by hand, every convolution an im2col and one GEMM,
+//! the batch split over the threads of the current rayon pool, every buffer reused from
+//! step to step. The same function and gradients as [`crate::pencilnet::PencilNet`] in
+//! train mode with candle's autograd (tested to 1e-4), several times faster: candle's
+//! elementwise ops and reductions are single-threaded and allocate per op, and its conv
+//! backward computes an input gradient the first layer never needs (REFERENCE §10).
+//!
+//! A batch may hold several groups with their own batch-norm statistics, as separate
+//! forward passes would: DER++ runs the current batch and two replay batches through one
+//! call and one backward pass.
+
+use std::ops::Range;
+
+use candle_core::{Device, Tensor};
+use rayon::prelude::*;
+use thiserror::Error;
+
+use crate::folded::{WeightsError, read_tensor};
+use crate::kernels::{
+    Mat, affine_relu, affine_relu_pool, centred_affine, col2im3x3, conv3x3_plane, gemm, im2col3x3,
+    pad_plane, sum_and_squares,
+};
+use crate::pencilnet::{BN_EPS, FILTERS, PencilNetConfig, STORED_INPUT_CHANNELS};
+
+#[derive(Debug, Error)]
+pub enum PassError {
+    #[error("input holds {got} values, expected {expected} ({samples} images of {h}x{w})")]
+    Input {
+        got: usize,
+        expected: usize,
+        samples: usize,
+        h: usize,
+        w: usize,
+    },
+    #[error("groups {sizes:?} do not split a batch of {batch} into non-empty parts")]
+    Groups { sizes: Vec<usize>, batch: usize },
+    #[error("output gradient holds {got} values, expected {expected}")]
+    OutputGradient { got: usize, expected: usize },
+    #[error("backward pass without a forward pass")]
+    NoForward,
+}
+
+/// Where a named tensor lives in the flat parameter vector.
+#[derive(Debug, Clone)]
+pub struct Slot {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub range: Range<usize>,
+}
+
+struct Block {
+    /// Input channels as computed (the first layer's three equal channels run as one).
+    cin: usize,
+    cout: usize,
+    /// Input (and convolution output) size.
+    h: usize,
+    w: usize,
+    pool: bool,
+    weight: Range<usize>,
+    gamma: Range<usize>,
+    beta: Range<usize>,
+    bias: Range<usize>,
+    running_mean: Range<usize>,
+    running_var: Range<usize>,
+}
+
+impl Block {
+    fn out_size(&self) -> (usize, usize) {
+        if self.pool {
+            (self.h / 2, self.w / 2)
+        } else {
+            (self.h, self.w)
+        }
+    }
+    fn k(&self) -> usize {
+        self.cin * 9
+    }
+}
+
+/// Per-thread scratch: an im2col matrix, a convolution-output gradient, a column
+/// gradient and a kernel-gradient accumulator, sized for the largest layer.
+#[derive(Default)]
+struct Worker {
+    cols: Vec<f32>,
+    dz: Vec<f32>,
+    dcols: Vec<f32>,
+    dw: Vec<f32>,
+    /// The input image with a zero border, for the direct first layer.
+    pad: Vec<f32>,
+}
+
+/// Batch-norm terms of one group and channel.
+#[derive(Clone, Copy, Default)]
+struct Norm {
+    mean: f32,
+    inv_std: f32,
+}
+
+/// Backward coefficients of one group and channel: `dz = k * dy + c + s * (z - mean)`
+/// (centred before scaling: `a * z + b` loses digits when the mean dwarfs the spread).
+#[derive(Clone, Copy, Default)]
+struct Coef {
+    k: f32,
+    c: f32,
+    s: f32,
+    mean: f32,
+}
+
+pub struct CpuPencilNet {
+    config: PencilNetConfig,
+    slots: Vec<Slot>,
+    params: Vec<f32>,
+    grads: Vec<f32>,
+    blocks: Vec<Block>,
+    dense_w: Range<usize>,
+    dense_b: Range<usize>,
+    /// Samples of each batch-norm group, and the group of each sample.
+    groups: Vec<Range<usize>>,
+    group_of: Vec<usize>,
+    batch: usize,
+    /// `acts[0]` the input, `acts[l + 1]` the output of block `l` (after its pool).
+    acts: Vec<Vec<f32>>,
+    /// Convolution outputs without the bias (batch norm removes it in train mode).
+    zs: Vec<Vec<f32>>,
+    /// Which of the four pixels won each pool window.
+    argmax: Vec<Vec<u8>>,
+    /// Gradients of `acts`.
+    dacts: Vec<Vec<f32>>,
+    norms: Vec<Vec<Norm>>,
+    partial: Vec<f64>,
+    coefs: Vec<Coef>,
+    out: Vec<f32>,
+    first_kernel: Vec<f32>,
+    workers: Vec<Worker>,
+    forward_done: bool,
+}
+
+impl CpuPencilNet {
+    /// From named tensors (those of [`crate::pencilnet::named_tensors`] or a weights
+    /// file); checks names, sizes and finite values.
+    pub fn from_tensors(
+        tensors: &[(String, Tensor)],
+        config: &PencilNetConfig,
+    ) -> Result<Self, WeightsError> {
+        let mut slots = Vec::new();
+        let mut params = Vec::new();
+        for (name, shape) in config.tensor_shapes() {
+            let n: usize = shape.iter().product();
+            let v = read_tensor(tensors, &name, n)?;
+            let start = params.len();
+            params.extend_from_slice(&v);
+            slots.push(Slot {
+                name,
+                shape,
+                range: start..start + n,
+            });
+        }
+        let range = |name: &str| {
+            slots
+                .iter()
+                .find(|s| s.name == name)
+                .map(|s| s.range.clone())
+                .ok_or_else(|| WeightsError::Missing(name.into()))
+        };
+        let (mut h, mut w) = (config.grid.height, config.grid.width);
+        let mut blocks = Vec::new();
+        let mut cin = 1;
+        for (i, &cout) in FILTERS.iter().enumerate() {
+            let b = format!("block{}", i + 1);
+            let pool = i < 5;
+            blocks.push(Block {
+                cin,
+                cout,
+                h,
+                w,
+                pool,
+                weight: range(&format!("{b}.conv.weight"))?,
+                bias: range(&format!("{b}.conv.bias"))?,
+                gamma: range(&format!("{b}.bn.weight"))?,
+                beta: range(&format!("{b}.bn.bias"))?,
+                running_mean: range(&format!("{b}.bn.running_mean"))?,
+                running_var: range(&format!("{b}.bn.running_var"))?,
+            });
+            if pool {
+                h /= 2;
+                w /= 2;
+            }
+            cin = cout;
+        }
+        let threads = rayon::current_num_threads().max(1);
+        let (mut cols, mut conv, mut dw) = (0, 0, 0);
+        for b in &blocks {
+            cols = cols.max(b.k() * b.h * b.w);
+            conv = conv.max(b.cout * b.h * b.w);
+            dw = dw.max(b.cout * b.k());
+        }
+        let workers = (0..threads)
+            .map(|_| Worker {
+                cols: vec![0.0; cols],
+                dz: vec![0.0; conv],
+                dcols: vec![0.0; cols],
+                dw: vec![0.0; dw],
+                pad: vec![0.0; (config.grid.height + 2) * (config.grid.width + 2)],
+            })
+            .collect();
+        let grads = vec![0.0; params.len()];
+        Ok(Self {
+            config: *config,
+            dense_w: range("dense.weight")?,
+            dense_b: range("dense.bias")?,
+            slots,
+            params,
+            grads,
+            blocks,
+            groups: Vec::new(),
+            group_of: Vec::new(),
+            batch: 0,
+            acts: vec![Vec::new(); FILTERS.len() + 1],
+            zs: vec![Vec::new(); FILTERS.len()],
+            argmax: vec![Vec::new(); FILTERS.len()],
+            dacts: vec![Vec::new(); FILTERS.len() + 1],
+            norms: vec![Vec::new(); FILTERS.len()],
+            partial: Vec::new(),
+            coefs: Vec::new(),
+            out: Vec::new(),
+            first_kernel: Vec::new(),
+            workers,
+            forward_done: false,
+        })
+    }
+
+    pub fn config(&self) -> &PencilNetConfig {
+        &self.config
+    }
+
+    /// Every tensor's place in [`Self::params`], in the order of
+    /// [`PencilNetConfig::tensor_shapes`].
+    pub fn slots(&self) -> &[Slot] {
+        &self.slots
+    }
+
+    pub fn params(&self) -> &[f32] {
+        &self.params
+    }
+
+    /// For the optimiser; the batch-norm running statistics are updated by
+    /// [`Self::forward_train`] and have no gradient.
+    pub fn params_mut(&mut self) -> &mut [f32] {
+        &mut self.params
+    }
+
+    /// Gradients of the last [`Self::backward`], laid out as the parameters (zero for
+    /// the running statistics and for the conv biases, which batch norm cancels).
+    pub fn grads(&self) -> &[f32] {
+        &self.grads
+    }
+
+    /// Parameters and gradients at once, for an optimiser step (and the terms, such as
+    /// an L2 penalty, that it adds to the gradients first).
+    pub fn params_and_grads_mut(&mut self) -> (&mut [f32], &mut [f32]) {
+        (&mut self.params, &mut self.grads)
+    }
+
+    /// Copies of every tensor, named, on the CPU.
+    pub fn to_tensors(&self) -> candle_core::Result<Vec<(String, Tensor)>> {
+        self.slots
+            .iter()
+            .map(|s| {
+                Ok((
+                    s.name.clone(),
+                    Tensor::from_slice(
+                        &self.params[s.range.clone()],
+                        s.shape.as_slice(),
+                        &Device::Cpu,
+                    )?,
+                ))
+            })
+            .collect()
+    }
+
+    /// Overwrites every parameter from named tensors (checked as in `from_tensors`).
+    pub fn load_tensors(&mut self, tensors: &[(String, Tensor)]) -> Result<(), WeightsError> {
+        let mut values = Vec::with_capacity(self.slots.len());
+        for s in &self.slots {
+            values.push(read_tensor(tensors, &s.name, s.range.len())?);
+        }
+        for (s, v) in self.slots.iter().zip(values) {
+            self.params[s.range.clone()].copy_from_slice(&v);
+        }
+        Ok(())
+    }
+
+    /// Train-mode forward pass of `images` (`n * height * width` values in [0, 1]) split
+    /// into batch-norm groups of `group_sizes` samples; updates the running statistics
+    /// once per group (as one forward pass per group would) and returns the outputs,
+    /// `n * rows * cols * 5`.
+    pub fn forward_train(
+        &mut self,
+        images: &[f32],
+        group_sizes: &[usize],
+    ) -> Result<&[f32], PassError> {
+        let n: usize = group_sizes.iter().sum();
+        if n == 0 || group_sizes.contains(&0) {
+            return Err(PassError::Groups {
+                sizes: group_sizes.to_vec(),
+                batch: n,
+            });
+        }
+        let (h, w) = (self.config.grid.height, self.config.grid.width);
+        if images.len() != n * h * w {
+            return Err(PassError::Input {
+                got: images.len(),
+                expected: n * h * w,
+                samples: n,
+                h,
+                w,
+            });
+        }
+        self.forward_done = false;
+        self.batch = n;
+        self.groups.clear();
+        self.group_of.clear();
+        let mut start = 0;
+        for (g, &size) in group_sizes.iter().enumerate() {
+            self.groups.push(start..start + size);
+            self.group_of.extend(std::iter::repeat_n(g, size));
+            start += size;
+        }
+        self.size_buffers();
+        self.acts[0].copy_from_slice(images);
+        let b0 = &self.blocks[0];
+        self.first_kernel.clear();
+        self.first_kernel.resize(b0.cout * 9, 0.0);
+        for o in 0..b0.cout {
+            for c in 0..STORED_INPUT_CHANNELS {
+                for k in 0..9 {
+                    self.first_kernel[o * 9 + k] +=
+                        self.params[b0.weight.start + (o * STORED_INPUT_CHANNELS + c) * 9 + k];
+                }
+            }
+        }
+        for l in 0..self.blocks.len() {
+            self.forward_block(l);
+        }
+        self.dense_forward();
+        self.forward_done = true;
+        Ok(&self.out)
+    }
+
+    /// Backward pass from the gradient of the loss with respect to the outputs of the
+    /// last [`Self::forward_train`]; overwrites [`Self::grads`].
+    pub fn backward(&mut self, d_out: &[f32]) -> Result<(), PassError> {
+        if !self.forward_done {
+            return Err(PassError::NoForward);
+        }
+        if d_out.len() != self.out.len() {
+            return Err(PassError::OutputGradient {
+                got: d_out.len(),
+                expected: self.out.len(),
+            });
+        }
+        self.grads.fill(0.0);
+        self.dense_backward(d_out);
+        for l in (0..self.blocks.len()).rev() {
+            self.backward_block(l);
+        }
+        Ok(())
+    }
+
+    fn size_buffers(&mut self) {
+        let n = self.batch;
+        self.acts[0].resize(n * self.config.grid.height * self.config.grid.width, 0.0);
+        for (l, b) in self.blocks.iter().enumerate() {
+            let (ho, wo) = b.out_size();
+            self.zs[l].resize(n * b.cout * b.h * b.w, 0.0);
+            self.acts[l + 1].resize(n * b.cout * ho * wo, 0.0);
+            self.dacts[l + 1].resize(n * b.cout * ho * wo, 0.0);
+            self.argmax[l].resize(n * b.cout * ho * wo, 0);
+            if l > 0 {
+                self.dacts[l].resize(n * b.cin * b.h * b.w, 0.0);
+            }
+        }
+        let cmax = FILTERS.iter().copied().max().unwrap_or(0);
+        self.partial.resize(n * cmax * 2, 0.0);
+        self.out.resize(n * self.config.grid.len(), 0.0);
+    }
+
+    /// Samples per thread.
+    fn chunk(&self) -> usize {
+        self.batch.div_ceil(self.workers.len())
+    }
+
+    fn forward_block(&mut self, l: usize) {
+        let chunk = self.chunk();
+        let b = &self.blocks[l];
+        let (cin, cout, h, w, k) = (b.cin, b.cout, b.h, b.w, b.k());
+        let hw = h * w;
+        let (ho, wo) = b.out_size();
+        let weight: &[f32] = if l == 0 {
+            &self.first_kernel
+        } else {
+            &self.params[b.weight.clone()]
+        };
+        let (lower, upper) = self.acts.split_at_mut(l + 1);
+        let x_all = &lower[l];
+        let n = self.batch;
+        let partial = &mut self.partial[..n * cout * 2];
+        // Convolution and per-sample channel sums.
+        self.zs[l]
+            .par_chunks_mut(chunk * cout * hw)
+            .zip(partial.par_chunks_mut(chunk * cout * 2))
+            .zip(self.workers.par_iter_mut())
+            .enumerate()
+            .for_each(|(t, ((z, part), wk))| {
+                for (i, (zs, ps)) in z
+                    .chunks_exact_mut(cout * hw)
+                    .zip(part.chunks_exact_mut(cout * 2))
+                    .enumerate()
+                {
+                    let s = t * chunk + i;
+                    let x = &x_all[s * cin * hw..(s + 1) * cin * hw];
+                    if cin == 1 {
+                        pad_plane(x, h, w, &mut wk.pad);
+                        for (o, z) in zs.chunks_exact_mut(hw).enumerate() {
+                            conv3x3_plane(&wk.pad, h, w, &weight[o * 9..(o + 1) * 9], z);
+                        }
+                    } else {
+                        let cols = &mut wk.cols[..k * hw];
+                        im2col3x3(x, cin, h, w, cols);
+                        gemm(
+                            cout,
+                            hw,
+                            k,
+                            zs,
+                            Mat::rows(weight, k),
+                            Mat::rows(cols, hw),
+                            false,
+                        );
+                    }
+                    for c in 0..cout {
+                        let (s1, s2) = sum_and_squares(&zs[c * hw..(c + 1) * hw]);
+                        ps[2 * c] = s1;
+                        ps[2 * c + 1] = s2;
+                    }
+                }
+            });
+        // Batch statistics per group, and the running statistics as candle keeps them
+        // (the mean includes the conv bias; the variance is unbiased).
+        let momentum = self.config.bn_momentum;
+        let mut norms = std::mem::take(&mut self.norms[l]);
+        norms.clear();
+        for g in &self.groups {
+            let m = (g.len() * hw) as f64;
+            for c in 0..cout {
+                let (mut s1, mut s2) = (0.0, 0.0);
+                for s in g.clone() {
+                    s1 += self.partial[(s * cout + c) * 2];
+                    s2 += self.partial[(s * cout + c) * 2 + 1];
+                }
+                let mean = s1 / m;
+                let var = (s2 / m - mean * mean).max(0.0);
+                norms.push(Norm {
+                    mean: mean as f32,
+                    inv_std: (1.0 / (var + BN_EPS).sqrt()) as f32,
+                });
+                let bias = self.params[b.bias.start + c] as f64;
+                let rm = &mut self.params[b.running_mean.start + c];
+                *rm = ((1.0 - momentum) * *rm as f64 + momentum * (mean + bias)) as f32;
+                let unbiased = if m > 1.0 { var * m / (m - 1.0) } else { var };
+                let rv = &mut self.params[b.running_var.start + c];
+                *rv = ((1.0 - momentum) * *rv as f64 + momentum * unbiased) as f32;
+            }
+        }
+        self.norms[l] = norms;
+        // Normalise, ReLU, pool.
+        let b = &self.blocks[l];
+        let gamma = &self.params[b.gamma.clone()];
+        let beta = &self.params[b.beta.clone()];
+        let norms = &self.norms[l];
+        let group_of = &self.group_of;
+        let z_all = &self.zs[l];
+        let pool = b.pool;
+        let out_len = cout * ho * wo;
+        upper[0]
+            .par_chunks_mut(out_len)
+            .zip(self.argmax[l].par_chunks_mut(out_len))
+            .enumerate()
+            .for_each(|(s, (out, am))| {
+                let z = &z_all[s * cout * hw..(s + 1) * cout * hw];
+                for c in 0..cout {
+                    let nm = norms[group_of[s] * cout + c];
+                    let a = gamma[c] * nm.inv_std;
+                    let off = beta[c] - nm.mean * a;
+                    let plane = &z[c * hw..(c + 1) * hw];
+                    let o = &mut out[c * ho * wo..(c + 1) * ho * wo];
+                    if pool {
+                        let am = &mut am[c * ho * wo..(c + 1) * ho * wo];
+                        affine_relu_pool(plane, w, ho, wo, a, off, o, am);
+                    } else {
+                        affine_relu(plane, a, off, o);
+                    }
+                }
+            });
+    }
+
+    fn dense_forward(&mut self) {
+        let last = &self.blocks[self.blocks.len() - 1];
+        let (ho, wo) = last.out_size();
+        let (c, p) = (last.cout, ho * wo);
+        let feat = &self.acts[self.blocks.len()];
+        let wd = &self.params[self.dense_w.clone()];
+        let bd = &self.params[self.dense_b.clone()];
+        let outs = bd.len();
+        for s in 0..self.batch {
+            let f = &feat[s * c * p..(s + 1) * c * p];
+            for o in 0..outs {
+                let row = &wd[o * c * p..(o + 1) * c * p];
+                let mut acc = bd[o];
+                // Keras flattens H, W, C.
+                for q in 0..p {
+                    for ch in 0..c {
+                        acc += row[q * c + ch] * f[ch * p + q];
+                    }
+                }
+                self.out[s * outs + o] = acc;
+            }
+        }
+    }
+
+    fn dense_backward(&mut self, d_out: &[f32]) {
+        let nb = self.blocks.len();
+        let last = &self.blocks[nb - 1];
+        let (ho, wo) = last.out_size();
+        let (c, p) = (last.cout, ho * wo);
+        let feat = &self.acts[nb];
+        let outs = self.dense_b.len();
+        let wd = &self.params[self.dense_w.clone()];
+        let (gw, gb) = {
+            let (lo, hi) = self.grads.split_at_mut(self.dense_b.start);
+            (&mut lo[self.dense_w.clone()], &mut hi[..outs])
+        };
+        let dfeat = &mut self.dacts[nb];
+        dfeat.fill(0.0);
+        for s in 0..self.batch {
+            let f = &feat[s * c * p..(s + 1) * c * p];
+            let df = &mut dfeat[s * c * p..(s + 1) * c * p];
+            for o in 0..outs {
+                let g = d_out[s * outs + o];
+                if g == 0.0 {
+                    continue;
+                }
+                gb[o] += g;
+                let row = &wd[o * c * p..(o + 1) * c * p];
+                let grow = &mut gw[o * c * p..(o + 1) * c * p];
+                for q in 0..p {
+                    for ch in 0..c {
+                        grow[q * c + ch] += g * f[ch * p + q];
+                        df[ch * p + q] += g * row[q * c + ch];
+                    }
+                }
+            }
+        }
+    }
+
+    fn backward_block(&mut self, l: usize) {
+        let chunk = self.chunk();
+        let n = self.batch;
+        let b = &self.blocks[l];
+        let (cin, cout, h, w, k) = (b.cin, b.cout, b.h, b.w, b.k());
+        let hw = h * w;
+        let (ho, wo) = b.out_size();
+        let out_len = cout * ho * wo;
+        let pool = b.pool;
+        let each_active = Plane { pool, w, ho, wo };
+        let z_all = &self.zs[l];
+        let out_all = &self.acts[l + 1];
+        let am_all = &self.argmax[l];
+        let (lower, upper) = self.dacts.split_at_mut(l + 1);
+        let dout_all = &upper[0];
+        let dx_all = &mut lower[l];
+        let norms = &self.norms[l];
+        let group_of = &self.group_of;
+        // Per-sample sums of dy and dy * x_hat over the outputs that had a gradient.
+        let partial = &mut self.partial[..n * cout * 2];
+        partial
+            .par_chunks_mut(cout * 2)
+            .enumerate()
+            .for_each(|(s, ps)| {
+                for c in 0..cout {
+                    let nm = norms[group_of[s] * cout + c];
+                    let base = s * out_len + c * ho * wo;
+                    let zp = &z_all[(s * cout + c) * hw..(s * cout + c + 1) * hw];
+                    let am = &am_all[base..base + ho * wo];
+                    let (mut sdy, mut sdyx) = (0.0f64, 0.0f64);
+                    let r = base..base + ho * wo;
+                    each_active.each(&dout_all[r.clone()], &out_all[r], am, |i, g| {
+                        let xh = (zp[i] - nm.mean) * nm.inv_std;
+                        sdy += g as f64;
+                        sdyx += (g * xh) as f64;
+                    });
+                    ps[2 * c] = sdy;
+                    ps[2 * c + 1] = sdyx;
+                }
+            });
+        let mut coefs = std::mem::take(&mut self.coefs);
+        coefs.clear();
+        for (gi, g) in self.groups.iter().enumerate() {
+            let m = (g.len() * hw) as f64;
+            for c in 0..cout {
+                let (mut sdy, mut sdyx) = (0.0, 0.0);
+                for s in g.clone() {
+                    sdy += self.partial[(s * cout + c) * 2];
+                    sdyx += self.partial[(s * cout + c) * 2 + 1];
+                }
+                self.grads[b.gamma.start + c] += sdyx as f32;
+                self.grads[b.beta.start + c] += sdy as f32;
+                let nm = self.norms[l][gi * cout + c];
+                let kk = self.params[b.gamma.start + c] as f64 * nm.inv_std as f64;
+                let (mdy, mdyx) = (sdy / m, sdyx / m);
+                let inv = nm.inv_std as f64;
+                coefs.push(Coef {
+                    k: kk as f32,
+                    c: (-kk * mdy) as f32,
+                    s: (-kk * inv * mdyx) as f32,
+                    mean: nm.mean,
+                });
+            }
+        }
+        self.coefs = coefs;
+        let coefs = &self.coefs;
+        let weight: &[f32] = if l == 0 {
+            &self.first_kernel
+        } else {
+            &self.params[b.weight.clone()]
+        };
+        let x_all = &self.acts[l];
+        let dx_len = if l > 0 { cin * hw } else { 0 };
+        let threads = n.div_ceil(chunk);
+        let work = |t: usize, wk: &mut Worker, dx: &mut [f32]| {
+            let samples = (t * chunk..((t + 1) * chunk).min(n)).enumerate();
+            for (i, s) in samples {
+                if cin == 1 && pool {
+                    // The first layer directly: its input needs no gradient, and the
+                    // conv-output gradient lives one row at a time.
+                    pad_plane(&x_all[s * hw..(s + 1) * hw], h, w, &mut wk.pad);
+                    if i == 0 {
+                        wk.dw[..cout * 9].fill(0.0);
+                    }
+                    for c in 0..cout {
+                        let cf = coefs[group_of[s] * cout + c];
+                        let base = s * out_len + c * ho * wo;
+                        let r = base..base + ho * wo;
+                        let plane = (s * cout + c) * hw;
+                        first_layer_kernel_grad(
+                            &wk.pad,
+                            &z_all[plane..plane + hw],
+                            &dout_all[r.clone()],
+                            &out_all[r.clone()],
+                            &am_all[r],
+                            (h, w),
+                            [cf.k, cf.c, cf.s, cf.mean],
+                            &mut wk.dz[..w],
+                            &mut wk.dw[c * 9..(c + 1) * 9],
+                        );
+                    }
+                    continue;
+                }
+                let dz = &mut wk.dz[..cout * hw];
+                let zs = &z_all[s * cout * hw..(s + 1) * cout * hw];
+                for c in 0..cout {
+                    let cf = coefs[group_of[s] * cout + c];
+                    let plane = &mut dz[c * hw..(c + 1) * hw];
+                    let base = s * out_len + c * ho * wo;
+                    let r = base..base + ho * wo;
+                    let planes = (
+                        &dout_all[r.clone()],
+                        &out_all[r.clone()],
+                        &am_all[r.clone()],
+                    );
+                    if pool {
+                        pooled_dz_plane(
+                            &zs[c * hw..(c + 1) * hw],
+                            planes,
+                            (h, w),
+                            [cf.k, cf.c, cf.s, cf.mean],
+                            plane,
+                        );
+                    } else {
+                        centred_affine(&zs[c * hw..(c + 1) * hw], cf.c, cf.s, cf.mean, plane);
+                        each_active.each(planes.0, planes.1, planes.2, |i, g| plane[i] += cf.k * g);
+                    }
+                }
+                let cols = &mut wk.cols[..k * hw];
+                im2col3x3(&x_all[s * cin * hw..(s + 1) * cin * hw], cin, h, w, cols);
+                gemm(
+                    cout,
+                    k,
+                    hw,
+                    &mut wk.dw[..cout * k],
+                    Mat::rows(dz, hw),
+                    Mat::transposed(cols, hw),
+                    i > 0,
+                );
+                if dx_len > 0 {
+                    let dcols = &mut wk.dcols[..k * hw];
+                    gemm(
+                        k,
+                        hw,
+                        cout,
+                        dcols,
+                        Mat::transposed(weight, k),
+                        Mat::rows(dz, hw),
+                        false,
+                    );
+                    let d = &mut dx[i * dx_len..(i + 1) * dx_len];
+                    col2im3x3(dcols, cin, h, w, d);
+                }
+            }
+        };
+        if dx_len > 0 {
+            dx_all
+                .par_chunks_mut(chunk * dx_len)
+                .zip(self.workers.par_iter_mut())
+                .enumerate()
+                .for_each(|(t, (dx, wk))| work(t, wk, dx));
+        } else {
+            self.workers[..threads]
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(t, wk)| work(t, wk, &mut []));
+        }
+        let gw = &mut self.grads[b.weight.clone()];
+        for wk in &self.workers[..threads] {
+            let dw = &wk.dw[..cout * k];
+            if l == 0 {
+                // The summed kernel's gradient is that of each of the three channels.
+                for o in 0..cout {
+                    for c in 0..STORED_INPUT_CHANNELS {
+                        for kk in 0..9 {
+                            gw[(o * STORED_INPUT_CHANNELS + c) * 9 + kk] += dw[o * 9 + kk];
+                        }
+                    }
+                }
+            } else {
+                for (g, d) in gw.iter_mut().zip(dw) {
+                    *g += d;
+                }
+            }
+        }
+    }
+}
+
+/// Row `y` of batch norm's input gradient for a pooled block, in one pass:
+/// `c + s * (z - mean)` everywhere, plus `k * dy` at the pixel that won its pool window
+/// where that unit was on (`coef = [k, c, s, mean]`). One pass on purpose: adding the
+/// scattered terms after a vector store of the row stalls on store forwarding.
+#[inline(always)]
+fn pooled_dz_row(
+    z: &[f32],
+    y: usize,
+    planes: (&[f32], &[f32], &[u8]),
+    wo: usize,
+    ho: usize,
+    coef: [f32; 4],
+    row: &mut [f32],
+) {
+    let [k, c, s, mean] = coef;
+    let (dout, out, winner) = planes;
+    let w = row.len();
+    if y >= 2 * ho {
+        for (r, v) in row.iter_mut().zip(z) {
+            *r = c + s * (v - mean);
+        }
+        return;
+    }
+    let (py, half) = (y / 2, (y & 1) as u8);
+    let r = py * wo..(py + 1) * wo;
+    let (d, o, m) = (&dout[r.clone()], &out[r.clone()], &winner[r]);
+    // Masks as arithmetic, so that the loop vectorises.
+    for px in 0..wo {
+        let a = m[px];
+        let on = (o[px] > 0.0) as u32 as f32 * ((a >> 1) == half) as u32 as f32;
+        let g = k * d[px] * on;
+        let right = (a & 1) as f32;
+        row[2 * px] = c + s * (z[2 * px] - mean) + g * (1.0 - right);
+        row[2 * px + 1] = c + s * (z[2 * px + 1] - mean) + g * right;
+    }
+    for x in 2 * wo..w {
+        row[x] = c + s * (z[x] - mean);
+    }
+}
+
+simd_kernel! {
+    /// A pooled block's whole conv-output gradient plane, by [`pooled_dz_row`].
+    fn pooled_dz_plane(
+        z: &[f32],
+        planes: (&[f32], &[f32], &[u8]),
+        size: (usize, usize),
+        coef: [f32; 4],
+        dz: &mut [f32],
+    ) {
+        let (h, w) = size;
+        for y in 0..h {
+            pooled_dz_row(
+                &z[y * w..(y + 1) * w],
+                y,
+                planes,
+                w / 2,
+                h / 2,
+                coef,
+                &mut dz[y * w..(y + 1) * w],
+            );
+        }
+    }
+}
+
+simd_kernel! {
+    /// Adds to `dw` (a 3x3 kernel) the gradient of one first-layer channel of one
+    /// sample, building the conv-output gradient `k * dy + c + s * (z - mean)` a row
+    /// at a time in `row` (`coef = [k, c, s, mean]`).
+    fn first_layer_kernel_grad(
+        pad: &[f32],
+        z: &[f32],
+        dout: &[f32],
+        out: &[f32],
+        winner: &[u8],
+        size: (usize, usize),
+        coef: [f32; 4],
+        row: &mut [f32],
+        dw: &mut [f32],
+    ) {
+        let (h, w) = size;
+        let (ho, wo, pw) = (h / 2, w / 2, w + 2);
+        // Per tap, sixteen lanes: f32 products of one row folded into f64 once per row
+        // (precise, and no horizontal sums in the loop).
+        let mut acc = [[0f64; 16]; 9];
+        let full = w / 16 * 16;
+        for y in 0..h {
+            let row = &mut row[..w];
+            pooled_dz_row(
+                &z[y * w..(y + 1) * w],
+                y,
+                (dout, out, winner),
+                wo,
+                ho,
+                coef,
+                row,
+            );
+            for ky in 0..3 {
+                let src = &pad[(y + ky) * pw..(y + ky + 1) * pw];
+                for kx in 0..3 {
+                    let src = &src[kx..kx + w];
+                    let mut lanes = [0f32; 16];
+                    for (a, b) in row[..full].chunks_exact(16).zip(src[..full].chunks_exact(16)) {
+                        for j in 0..16 {
+                            lanes[j] += a[j] * b[j];
+                        }
+                    }
+                    for (x, l) in row[full..].iter().zip(&src[full..]).zip(lanes.iter_mut()) {
+                        *l += x.0 * x.1;
+                    }
+                    for (t, l) in acc[ky * 3 + kx].iter_mut().zip(lanes) {
+                        *t += l as f64;
+                    }
+                }
+            }
+        }
+        let acc = acc.map(|lanes| lanes.iter().sum::<f64>());
+        for (d, a) in dw.iter_mut().zip(acc) {
+            *d += a as f32;
+        }
+    }
+}
+
+/// A block's output plane and where each output came from in the conv output.
+#[derive(Clone, Copy)]
+struct Plane {
+    pool: bool,
+    w: usize,
+    ho: usize,
+    wo: usize,
+}
+
+impl Plane {
+    /// Calls `f(i, g)` for every output of a channel plane, `g` its gradient where it
+    /// passed its ReLU and 0 elsewhere, `i` the conv-output pixel it came from.
+    /// Branch-free: half the units are off, at random.
+    #[inline(always)]
+    fn each(&self, dout: &[f32], out: &[f32], winner: &[u8], mut f: impl FnMut(usize, f32)) {
+        let Plane { pool, w, ho, wo } = *self;
+        for y in 0..ho {
+            let r = y * wo..(y + 1) * wo;
+            let (d, o, m) = (&dout[r.clone()], &out[r.clone()], &winner[r]);
+            for x in 0..wo {
+                let g = if o[x] > 0.0 { d[x] } else { 0.0 };
+                let i = if pool {
+                    let a = m[x] as usize;
+                    (2 * y + (a >> 1)) * w + 2 * x + (a & 1)
+                } else {
+                    y * wo + x
+                };
+                f(i, g);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::GridSpec;
+    use crate::pencilnet::{PencilNet, named_tensors};
+    use candle_core::{DType, Var};
+    use candle_nn::{VarBuilder, VarMap};
+    use rand::{Rng, SeedableRng};
+
+    /// A model with non-trivial biases and batch-norm parameters, as after training.
+    fn trained_like(config: &PencilNetConfig, seed: u64) -> VarMap {
+        let dev = Device::Cpu;
+        let vm = config.init_varmap(seed, &dev).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed + 100);
+        {
+            let mut data = vm.data().lock().unwrap();
+            // In the stable tensor order: a HashMap's own order changes run to run.
+            for (name, _) in config.tensor_shapes() {
+                let var = data.get_mut(&name).unwrap();
+                if name.contains(".bn.") || name.ends_with("bias") {
+                    let n = var.as_tensor().elem_count();
+                    let v: Vec<f32> = (0..n)
+                        .map(|_| {
+                            let r: f32 = rng.random();
+                            if name.ends_with("running_var") {
+                                0.5 + r
+                            } else if name.ends_with("bn.weight") {
+                                // Negative scales too: the pool must not assume a
+                                // monotone increasing batch norm.
+                                if r < 0.2 { -0.5 - r } else { 0.5 + r }
+                            } else if name.ends_with("bn.bias") {
+                                // Mostly active units: an all-zero patch would make equal
+                                // values in the next pool, where candle's max backward
+                                // feeds every tied pixel and ours (as TensorFlow's) one.
+                                r + 1.0
+                            } else {
+                                r - 0.5
+                            }
+                        })
+                        .collect();
+                    *var = Var::from_tensor(&Tensor::from_vec(v, n, &dev).unwrap()).unwrap();
+                }
+            }
+        }
+        vm
+    }
+
+    /// The smallest gap between the winner and the runner-up of any pool window that
+    /// passed a gradient (winner above zero) in the last forward pass.
+    fn min_pool_margin(net: &CpuPencilNet) -> f32 {
+        let mut margin = f32::INFINITY;
+        for (l, b) in net.blocks.iter().enumerate().filter(|(_, b)| b.pool) {
+            let (hw, (ho, wo)) = (b.h * b.w, b.out_size());
+            for s in 0..net.batch {
+                for c in 0..b.cout {
+                    let nm = net.norms[l][net.group_of[s] * b.cout + c];
+                    let a = net.params[b.gamma.start + c] * nm.inv_std;
+                    let off = net.params[b.beta.start + c] - nm.mean * a;
+                    let z = &net.zs[l][(s * b.cout + c) * hw..(s * b.cout + c + 1) * hw];
+                    for y in 0..ho {
+                        for x in 0..wo {
+                            let mut v =
+                                [0, 1, b.w, b.w + 1].map(|d| a * z[2 * y * b.w + 2 * x + d] + off);
+                            v.sort_by(|p, q| q.total_cmp(p));
+                            if v[0] > 0.0 {
+                                margin = margin.min(v[0] - v[1]);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        margin
+    }
+
+    fn to_f32(t: &Tensor) -> Vec<f32> {
+        t.flatten_all()
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    }
+
+    fn close(name: &str, got: &[f32], want: &[f32]) {
+        assert_eq!(got.len(), want.len(), "{name}");
+        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-2);
+        for (i, (a, b)) in got.iter().zip(want).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-4 * scale,
+                "{name}[{i}]: {a} vs {b} (scale {scale})"
+            );
+        }
+    }
+
+    /// Runs both implementations on the same weights and batch, with the loss
+    /// `sum(out * r)` so that the output gradient is `r`, and compares outputs, every
+    /// gradient and the updated running statistics.
+    fn compare(config: PencilNetConfig, groups: &[usize], seed: u64) -> bool {
+        let dev = Device::Cpu;
+        let vm = trained_like(&config, seed);
+        let tensors = named_tensors(&vm, &config).unwrap();
+        let mut fast = CpuPencilNet::from_tensors(&tensors, &config).unwrap();
+        // The reference runs in f64, so that the comparison measures our error alone.
+        let vm64 = VarMap::new();
+        {
+            let mut d64 = vm64.data().lock().unwrap();
+            for (name, t) in &tensors {
+                d64.insert(
+                    name.clone(),
+                    Var::from_tensor(&t.to_dtype(DType::F64).unwrap()).unwrap(),
+                );
+            }
+        }
+        let vm = vm64;
+        let net = PencilNet::new(VarBuilder::from_varmap(&vm, DType::F64, &dev), config).unwrap();
+        let (h, w) = (config.grid.height, config.grid.width);
+        let n: usize = groups.iter().sum();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let x: Vec<f32> = (0..n * h * w).map(|_| rng.random::<f32>()).collect();
+        let r: Vec<f32> = (0..n * config.grid.len())
+            .map(|_| rng.random::<f32>() - 0.5)
+            .collect();
+
+        let mut outs = Vec::new();
+        let mut loss = Tensor::zeros((), DType::F64, &dev).unwrap();
+        let mut start = 0;
+        for &g in groups {
+            let xt = Tensor::from_slice(&x[start * h * w..(start + g) * h * w], (g, 1, h, w), &dev)
+                .unwrap()
+                .to_dtype(DType::F64)
+                .unwrap();
+            let out = net.forward_t(&xt, true).unwrap().flatten_all().unwrap();
+            let rt = Tensor::from_slice(
+                &r[start * config.grid.len()..(start + g) * config.grid.len()],
+                g * config.grid.len(),
+                &dev,
+            )
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap();
+            loss = (loss + (&out * rt).unwrap().sum_all().unwrap()).unwrap();
+            outs.extend(out.to_dtype(DType::F32).unwrap().to_vec1::<f32>().unwrap());
+            start += g;
+        }
+        let grads = loss.backward().unwrap();
+        let got = fast.forward_train(&x, groups).unwrap().to_vec();
+        // A pool window whose two best values lie closer than f32 can resolve may pick
+        // another winner than the f64 reference: the gradient jumps there (checked by
+        // finite differences), so data with such a window proves nothing either way.
+        if min_pool_margin(&fast) < 3e-6 {
+            return false;
+        }
+        close("output", &got, &outs);
+        fast.backward(&r).unwrap();
+        let data = vm.data().lock().unwrap();
+        for slot in fast.slots().to_vec() {
+            let var = data.get(&slot.name).unwrap();
+            let mine = &fast.grads()[slot.range.clone()];
+            if slot.name.contains("running_") {
+                let after = to_f32(var.as_tensor());
+                close(&slot.name, &fast.params()[slot.range.clone()], &after);
+                continue;
+            }
+            let want = match grads.get(var.as_tensor()) {
+                Some(g) => to_f32(g),
+                // The detached conv bias: no gradient in train mode.
+                None => vec![0.0; slot.range.len()],
+            };
+            close(&format!("d {}", slot.name), mine, &want);
+        }
+        true
+    }
+
+    /// [`compare`] on the first of a few seeds whose data has no near tie.
+    fn compare_on_some_seed(config: PencilNetConfig, groups: &[usize], seed: u64) {
+        let checked = (0..8).any(|i| compare(config, groups, seed + 1000 * i));
+        assert!(checked, "every seed gave a near tie in a pool");
+    }
+
+    /// 94x70 pools to 47x35, 23x17, 11x8, 5x4, 2x2: odd sizes in both directions.
+    fn odd() -> PencilNetConfig {
+        PencilNetConfig {
+            grid: GridSpec {
+                rows: 2,
+                cols: 2,
+                width: 94,
+                height: 70,
+            },
+            ..PencilNetConfig::default()
+        }
+    }
+
+    #[test]
+    fn equals_candle_autograd_at_batch_3() {
+        compare_on_some_seed(PencilNetConfig::default(), &[3], 11);
+    }
+
+    #[test]
+    fn equals_candle_autograd_at_batch_1() {
+        compare_on_some_seed(PencilNetConfig::default(), &[1], 2);
+    }
+
+    #[test]
+    fn groups_equal_separate_forward_passes() {
+        compare_on_some_seed(odd(), &[1, 2, 1], 3);
+        compare_on_some_seed(PencilNetConfig::default(), &[1, 2], 12);
+    }
+
+    #[test]
+    fn equals_candle_autograd_at_odd_sizes() {
+        compare_on_some_seed(odd(), &[5], 4);
+        compare_on_some_seed(odd(), &[2, 3], 5);
+    }
+
+    #[test]
+    fn the_same_batch_gives_the_same_gradients_on_any_thread_count() {
+        let config = PencilNetConfig::default();
+        let tensors = named_tensors(&trained_like(&config, 6), &config).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+        let x: Vec<f32> = (0..3 * 120 * 160).map(|_| rng.random::<f32>()).collect();
+        let r: Vec<f32> = (0..3 * 60).map(|_| rng.random::<f32>() - 0.5).collect();
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut fast = CpuPencilNet::from_tensors(&tensors, &config).unwrap();
+                fast.forward_train(&x, &[3]).unwrap();
+                fast.backward(&r).unwrap();
+                fast.grads().to_vec()
+            })
+        };
+        let (one, three) = (run(1), run(2));
+        close("grads, 1 vs 3 threads", &three, &one);
+    }
+
+    #[test]
+    fn bad_calls_are_refused() {
+        let config = PencilNetConfig::default();
+        let tensors = named_tensors(&trained_like(&config, 7), &config).unwrap();
+        let mut fast = CpuPencilNet::from_tensors(&tensors, &config).unwrap();
+        assert!(matches!(
+            fast.backward(&[0.0; 60]),
+            Err(PassError::NoForward)
+        ));
+        let x = vec![0.5f32; 2 * 120 * 160];
+        assert!(matches!(
+            fast.forward_train(&x, &[3]),
+            Err(PassError::Input { .. })
+        ));
+        assert!(matches!(
+            fast.forward_train(&x, &[2, 0]),
+            Err(PassError::Groups { .. })
+        ));
+        fast.forward_train(&x, &[2]).unwrap();
+        assert!(matches!(
+            fast.backward(&[0.0; 60]),
+            Err(PassError::OutputGradient { .. })
+        ));
+    }
+}

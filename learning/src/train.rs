@@ -11,9 +11,10 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use gatelight_perception::cpu_train::CpuPencilNet;
 use gatelight_perception::folded::FoldedPencilNet;
+use gatelight_perception::grid::GridSpec;
 use gatelight_perception::pencilnet::{PencilNet, PencilNetConfig, named_tensors, to_safetensors};
-use rand::SeedableRng;
 use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -35,6 +36,11 @@ pub struct TrainConfig {
     pub loss: LossWeights,
     pub adam: AdamConfig,
     pub seed: u64,
+    /// Mirror each training sample left-right with probability 1/2 (image and labels:
+    /// columns reversed, `cx -> 1 - cx`, orientation negated). Not in the paper; off by
+    /// default.
+    #[serde(default)]
+    pub hflip: bool,
 }
 
 impl Default for TrainConfig {
@@ -48,6 +54,7 @@ impl Default for TrainConfig {
             loss: LossWeights::default(),
             adam: AdamConfig::default(),
             seed: 0,
+            hflip: false,
         }
     }
 }
@@ -506,6 +513,30 @@ impl TrainableModel {
     }
 }
 
+/// Mirrors one sample left-right in place: the image's columns, and the label grid's
+/// columns with `cx -> 1 - cx` and the orientation negated (gate yaw relative to the
+/// heading changes sign in a mirror). An empty cell stays empty.
+pub fn mirror_sample(image: &mut [f32], grid: &mut [f32], spec: &GridSpec) {
+    for row in image.chunks_exact_mut(spec.width) {
+        row.reverse();
+    }
+    let c = gatelight_perception::grid::CHANNELS;
+    for r in 0..spec.rows {
+        let cells = &mut grid[r * spec.cols * c..(r + 1) * spec.cols * c];
+        for j in 0..spec.cols / 2 {
+            for ch in 0..c {
+                cells.swap(j * c + ch, (spec.cols - 1 - j) * c + ch);
+            }
+        }
+        for cell in cells.chunks_exact_mut(c) {
+            if cell[0] > 0.0 {
+                cell[1] = 1.0 - cell[1];
+                cell[4] = -cell[4];
+            }
+        }
+    }
+}
+
 /// What one epoch did.
 #[derive(Debug, Clone, Serialize)]
 pub struct EpochReport {
@@ -553,6 +584,7 @@ pub fn train(
     }
     let mut stepper = stepper(model, config)?;
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x5EED_5A3B_1E5D);
+    let mut flips = ChaCha8Rng::seed_from_u64(config.seed ^ 0xF11F_5EED);
     let mut order: Vec<usize> = (0..train.len()).collect();
     let batches = train.len().div_ceil(config.batch_size);
     let mut best: Option<Best> = None;
@@ -563,7 +595,20 @@ pub fn train(
         order.shuffle(&mut rng);
         let mut sum = 0.0;
         for (b, idx) in order.chunks(config.batch_size).enumerate() {
-            let (images, grids) = train.batch_values(idx);
+            let (mut images, mut grids) = train.batch_values(idx);
+            if config.hflip {
+                let g = model.config.grid;
+                for i in 0..idx.len() {
+                    if flips.random::<bool>() {
+                        let px = g.width * g.height;
+                        mirror_sample(
+                            &mut images[i * px..(i + 1) * px],
+                            &mut grids[i * g.len()..(i + 1) * g.len()],
+                            &g,
+                        );
+                    }
+                }
+            }
             let batch = Batch {
                 images: &images,
                 grids: &grids,

@@ -278,3 +278,25 @@ fn cpu_and_candle_steppers_agree() {
         );
     }
 }
+
+#[test]
+fn mirroring_twice_is_the_identity_and_mirrors_the_labels() {
+    use gatelight_learning::train::mirror_sample;
+    let spec = PencilNetConfig::default().grid;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    let image: Vec<f32> = (0..spec.width * spec.height)
+        .map(|_| rng.random())
+        .collect();
+    let mut grid = vec![0f32; spec.len()];
+    // A gate in row 1, column 0, near the left edge of its cell.
+    grid[(4) * 5..(4) * 5 + 5].copy_from_slice(&[1.0, 0.25, 0.5, 3.0, 0.4]);
+    let (mut im, mut g) = (image.clone(), grid.clone());
+    mirror_sample(&mut im, &mut g, &spec);
+    assert_eq!(im[0], image[spec.width - 1]);
+    // Now in row 1, column 3, near the right edge, facing the other way.
+    assert_eq!(&g[7 * 5..7 * 5 + 5], &[1.0, 0.75, 0.5, 3.0, -0.4]);
+    assert!(g[4 * 5..4 * 5 + 5].iter().all(|v| *v == 0.0));
+    mirror_sample(&mut im, &mut g, &spec);
+    assert_eq!(im, image);
+    assert_eq!(g, grid);
+}

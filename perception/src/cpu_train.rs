@@ -18,8 +18,8 @@ use thiserror::Error;
 
 use crate::folded::{WeightsError, read_tensor};
 use crate::kernels::{
-    Mat, affine_relu, affine_relu_pool, centred_affine, col2im3x3, conv3x3_plane, gemm, im2col3x3,
-    pad_plane, sum_and_squares,
+    Mat, affine_relu, affine_relu_pool, band_rows, centred_affine, col2im3x3_rows_add,
+    conv3x3_plane, gemm, gemm_to_rows, im2col3x3_rows, pad_plane, sum_and_squares,
 };
 use crate::pencilnet::{BN_EPS, FILTERS, PencilNetConfig, STORED_INPUT_CHANNELS};
 
@@ -426,17 +426,24 @@ impl CpuPencilNet {
                             conv3x3_plane(&wk.pad, h, w, &weight[o * 9..(o + 1) * 9], z);
                         }
                     } else {
-                        let cols = &mut wk.cols[..k * hw];
-                        im2col3x3(x, cin, h, w, cols);
-                        gemm(
-                            cout,
-                            hw,
-                            k,
-                            zs,
-                            Mat::rows(weight, k),
-                            Mat::rows(cols, hw),
-                            false,
-                        );
+                        // In bands of rows whose im2col matrix stays in cache.
+                        let band = band_rows(w);
+                        for y0 in (0..h).step_by(band) {
+                            let rows = y0..(y0 + band).min(h);
+                            let n = rows.len() * w;
+                            let cols = &mut wk.cols[..k * n];
+                            im2col3x3_rows(x, cin, h, w, rows, cols);
+                            gemm_to_rows(
+                                cout,
+                                n,
+                                k,
+                                &mut zs[y0 * w..],
+                                hw,
+                                Mat::rows(weight, k),
+                                Mat::rows(cols, n),
+                                false,
+                            );
+                        }
                     }
                     for c in 0..cout {
                         let (s1, s2) = sum_and_squares(&zs[c * hw..(c + 1) * hw]);
@@ -691,30 +698,47 @@ impl CpuPencilNet {
                         each_active.each(planes.0, planes.1, planes.2, |i, g| plane[i] += cf.k * g);
                     }
                 }
-                let cols = &mut wk.cols[..k * hw];
-                im2col3x3(&x_all[s * cin * hw..(s + 1) * cin * hw], cin, h, w, cols);
-                gemm(
-                    cout,
-                    k,
-                    hw,
-                    &mut wk.dw[..cout * k],
-                    Mat::rows(dz, hw),
-                    Mat::transposed(cols, hw),
-                    i > 0,
-                );
-                if dx_len > 0 {
-                    let dcols = &mut wk.dcols[..k * hw];
+                let x = &x_all[s * cin * hw..(s + 1) * cin * hw];
+                let d = &mut dx[i * dx_len..(i + 1) * dx_len];
+                d.fill(0.0);
+                let band = band_rows(w);
+                for y0 in (0..h).step_by(band) {
+                    let rows = y0..(y0 + band).min(h);
+                    let n = rows.len() * w;
+                    let cols = &mut wk.cols[..k * n];
+                    im2col3x3_rows(x, cin, h, w, rows.clone(), cols);
+                    let dz_band = Mat {
+                        data: &dz[y0 * w..],
+                        cs: 1,
+                        rs: hw,
+                    };
                     gemm(
-                        k,
-                        hw,
                         cout,
-                        dcols,
-                        Mat::transposed(weight, k),
-                        Mat::rows(dz, hw),
-                        false,
+                        k,
+                        n,
+                        &mut wk.dw[..cout * k],
+                        dz_band,
+                        Mat::transposed(cols, n),
+                        i > 0 || y0 > 0,
                     );
-                    let d = &mut dx[i * dx_len..(i + 1) * dx_len];
-                    col2im3x3(dcols, cin, h, w, d);
+                    if dx_len > 0 {
+                        let dcols = &mut wk.dcols[..k * n];
+                        let dz_band = Mat {
+                            data: &dz[y0 * w..],
+                            cs: 1,
+                            rs: hw,
+                        };
+                        gemm(
+                            k,
+                            n,
+                            cout,
+                            dcols,
+                            Mat::transposed(weight, k),
+                            dz_band,
+                            false,
+                        );
+                        col2im3x3_rows_add(dcols, cin, h, w, rows, d);
+                    }
                 }
             }
         };

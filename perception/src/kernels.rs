@@ -163,20 +163,34 @@ pub fn im2col3x3_rows(
 /// The transpose of [`im2col3x3`]: `dst[cin, h, w] = sum` of every column entry that
 /// was copied from that pixel (the input gradient of the convolution).
 pub fn col2im3x3(cols: &[f32], cin: usize, h: usize, w: usize, dst: &mut [f32]) {
+    dst[..cin * h * w].fill(0.0);
+    col2im3x3_rows_add(cols, cin, h, w, 0..h, dst);
+}
+
+/// The transpose of [`im2col3x3_rows`], added into `dst` (a band's columns reach the
+/// rows next to it, so the caller zeroes `dst` once and adds every band).
+pub fn col2im3x3_rows_add(
+    cols: &[f32],
+    cin: usize,
+    h: usize,
+    w: usize,
+    rows: std::ops::Range<usize>,
+    dst: &mut [f32],
+) {
     let hw = h * w;
-    dst[..cin * hw].fill(0.0);
+    let n = rows.len() * w;
     for c in 0..cin {
         let plane = &mut dst[c * hw..(c + 1) * hw];
         for ky in 0..3 {
             for kx in 0..3 {
                 let r = c * 9 + ky * 3 + kx;
-                let row = &cols[r * hw..(r + 1) * hw];
-                for y in 0..h {
+                let row = &cols[r * n..(r + 1) * n];
+                for (i, y) in rows.clone().enumerate() {
                     let sy = y as isize + ky as isize - 1;
                     if sy < 0 || sy >= h as isize {
                         continue;
                     }
-                    let src = &row[y * w..(y + 1) * w];
+                    let src = &row[i * w..(i + 1) * w];
                     let d = &mut plane[sy as usize * w..(sy as usize + 1) * w];
                     let (d, s) = match kx {
                         0 => (&mut d[..w - 1], &src[1..]),
@@ -430,6 +444,37 @@ mod tests {
                     assert!((pooled[y * wo + x] - e).abs() < 1e-5);
                 }
             }
+        }
+    }
+
+    #[test]
+    fn bands_equal_the_whole() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let (cin, h, w) = (2, 7, 5);
+        let x: Vec<f32> = (0..cin * h * w).map(|_| rng.random::<f32>()).collect();
+        let c: Vec<f32> = (0..cin * 9 * h * w).map(|_| rng.random::<f32>()).collect();
+        let mut whole = vec![0f32; c.len()];
+        im2col3x3(&x, cin, h, w, &mut whole);
+        let mut back = vec![0f32; x.len()];
+        col2im3x3(&c, cin, h, w, &mut back);
+        let mut banded = vec![0f32; x.len()];
+        for rows in [0..2, 2..5, 5..7] {
+            let n = rows.len() * w;
+            let mut band = vec![0f32; cin * 9 * n];
+            im2col3x3_rows(&x, cin, h, w, rows.clone(), &mut band);
+            let mut cb = vec![0f32; cin * 9 * n];
+            for r in 0..cin * 9 {
+                assert_eq!(
+                    &band[r * n..(r + 1) * n],
+                    &whole[r * h * w + rows.start * w..r * h * w + rows.end * w]
+                );
+                cb[r * n..(r + 1) * n]
+                    .copy_from_slice(&c[r * h * w + rows.start * w..r * h * w + rows.end * w]);
+            }
+            col2im3x3_rows_add(&cb, cin, h, w, rows, &mut banded);
+        }
+        for (a, b) in banded.iter().zip(&back) {
+            assert!((a - b).abs() < 1e-5);
         }
     }
 

@@ -335,6 +335,8 @@ pub fn run(args: &ModelBenchArgs) -> anyhow::Result<ExitCode> {
     let infer1 = ours("infer", 1, &weights, &input, ni)?;
     let train = ours("train", 2, &weights, &input, nt)?;
     let derpp = ours("derpp", 2, &weights, &input, nt)?;
+    // candle's autograd, the fallback (CUDA) path, for reference: a few steps suffice.
+    let train_candle = ours("train-candle", 2, &weights, &input, 3)?;
 
     let mut peer_error = None;
     let mut k = [Value::Null, Value::Null, Value::Null];
@@ -399,6 +401,12 @@ pub fn run(args: &ModelBenchArgs) -> anyhow::Result<ExitCode> {
             None,
         ),
         row("derpp_b32_p50_ms", g(&derpp, "p50_ms"), None, None),
+        row(
+            "train_b32_candle_p50_ms",
+            g(&train_candle, "p50_ms"),
+            f(&k[2], "p50_ms"),
+            None,
+        ),
         row(
             "infer_b1_candle_p50_ms",
             g(&infer2, "candle_p50_ms"),

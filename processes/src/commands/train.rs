@@ -38,6 +38,10 @@ pub struct TrainArgs {
     /// [default: 32]
     #[arg(long)]
     pub batch_size: Option<usize>,
+    /// Mirror training samples left-right at random (labels mirrored too; not in the
+    /// paper). The config key is `hflip`.
+    #[arg(long)]
+    pub hflip: bool,
     /// Named learning-rate schedule: `authors` (1e-3, 1e-4 from epoch 5, 1e-5 from 8; the
     /// default) or `paper` (0.1, x0.1 after epochs 5 and 10).
     #[arg(long)]
@@ -137,6 +141,9 @@ pub fn train_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     }
     if let Some(v) = args.epochs {
         config.max_epochs = v;
+    }
+    if args.hflip {
+        config.hflip = true;
     }
     if let Some(v) = args.patience {
         config.patience = v;

@@ -159,3 +159,38 @@ fn bad_weights_are_refused_by_name() {
         stderr(&o)
     );
 }
+
+#[test]
+fn shipped_weights_run_and_their_provenance_matches_the_docs() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let weights = root.join("models").join("pencilnet-synth.safetensors");
+    let bytes = std::fs::read(&weights).unwrap();
+    let config = gatelight_perception::pencilnet::PencilNetConfig::default();
+    // The inference fast path accepts the file (names, sizes, finite values).
+    let mut folded =
+        gatelight_perception::folded::FoldedPencilNet::from_safetensors(&bytes, &config).unwrap();
+    let mut out = vec![0f32; 60];
+    folded.forward(&vec![0.2; 120 * 160], &mut out).unwrap();
+    assert!(out.iter().all(|v| v.is_finite()));
+    let provenance: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root.join("models").join("pencilnet-synth.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(provenance["train_samples"], 4735);
+    assert_eq!(provenance["config"]["hflip"], false);
+    let ap = provenance["final_validation"]["AP"].as_f64().unwrap();
+    let readme = std::fs::read_to_string(root.join("models").join("README.md")).unwrap();
+    assert!(
+        (ap - 0.658).abs() < 5e-4,
+        "validation AP {ap}: models/README.md and docs/RESULTS.md quote 0.658"
+    );
+    assert!(readme.contains("config/train/synth-offline.toml"));
+    let shipped: toml::Value = toml::from_str(
+        &std::fs::read_to_string(root.join("config/train/synth-offline.toml")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        shipped["max_epochs"].as_integer(),
+        provenance["config"]["max_epochs"].as_i64()
+    );
+}

@@ -125,6 +125,8 @@ pub struct CpuPencilNet {
     zs: Vec<Vec<f32>>,
     /// Which of the four pixels won each pool window.
     argmax: Vec<Vec<u8>>,
+    /// The first block's conv output at each pool winner (its full output is not kept).
+    winner_z: Vec<f32>,
     /// Gradients of `acts`.
     dacts: Vec<Vec<f32>>,
     norms: Vec<Vec<Norm>>,
@@ -219,6 +221,7 @@ impl CpuPencilNet {
             acts: vec![Vec::new(); FILTERS.len() + 1],
             zs: vec![Vec::new(); FILTERS.len()],
             argmax: vec![Vec::new(); FILTERS.len()],
+            winner_z: Vec::new(),
             dacts: vec![Vec::new(); FILTERS.len() + 1],
             norms: vec![Vec::new(); FILTERS.len()],
             partial: Vec::new(),
@@ -341,7 +344,11 @@ impl CpuPencilNet {
             }
         }
         for l in 0..self.blocks.len() {
-            self.forward_block(l);
+            if self.direct_first(l) {
+                self.forward_first_block();
+            } else {
+                self.forward_block(l);
+            }
         }
         self.dense_forward();
         self.forward_done = true;
@@ -371,9 +378,19 @@ impl CpuPencilNet {
     fn size_buffers(&mut self) {
         let n = self.batch;
         self.acts[0].resize(n * self.config.grid.height * self.config.grid.width, 0.0);
+        let direct = self.direct_first(0);
         for (l, b) in self.blocks.iter().enumerate() {
             let (ho, wo) = b.out_size();
-            self.zs[l].resize(n * b.cout * b.h * b.w, 0.0);
+            let z_len = if l == 0 && direct {
+                0
+            } else {
+                n * b.cout * b.h * b.w
+            };
+            self.zs[l].resize(z_len, 0.0);
+            if l == 0 {
+                self.winner_z
+                    .resize(if direct { n * b.cout * ho * wo } else { 0 }, 0.0);
+            }
             self.acts[l + 1].resize(n * b.cout * ho * wo, 0.0);
             self.dacts[l + 1].resize(n * b.cout * ho * wo, 0.0);
             self.argmax[l].resize(n * b.cout * ho * wo, 0);
@@ -391,69 +408,89 @@ impl CpuPencilNet {
         self.batch.div_ceil(self.workers.len())
     }
 
-    fn forward_block(&mut self, l: usize) {
+    /// Block `l` is the one-channel first layer, run directly and never stored at full
+    /// size: its conv output (16 planes of 160x120 per sample, 118 MB for a DER++ step)
+    /// is recomputed where it is needed, which costs less than the memory traffic.
+    fn direct_first(&self, l: usize) -> bool {
+        l == 0 && self.blocks[0].cin == 1 && self.blocks[0].pool
+    }
+
+    fn forward_first_block(&mut self) {
         let chunk = self.chunk();
-        let b = &self.blocks[l];
-        let (cin, cout, h, w, k) = (b.cin, b.cout, b.h, b.w, b.k());
+        let b = &self.blocks[0];
+        let (cout, h, w) = (b.cout, b.h, b.w);
         let hw = h * w;
         let (ho, wo) = b.out_size();
-        let weight: &[f32] = if l == 0 {
-            &self.first_kernel
-        } else {
-            &self.params[b.weight.clone()]
-        };
-        let (lower, upper) = self.acts.split_at_mut(l + 1);
-        let x_all = &lower[l];
+        let out_len = cout * ho * wo;
         let n = self.batch;
+        let kernel = &self.first_kernel;
+        // Out of `self` for the block, so that `update_norms` can borrow it.
+        let mut acts = std::mem::take(&mut self.acts);
+        let (lower, upper) = acts.split_at_mut(1);
+        let x_all = &lower[0];
         let partial = &mut self.partial[..n * cout * 2];
-        // Convolution and per-sample channel sums.
-        self.zs[l]
-            .par_chunks_mut(chunk * cout * hw)
-            .zip(partial.par_chunks_mut(chunk * cout * 2))
+        partial
+            .par_chunks_mut(chunk * cout * 2)
             .zip(self.workers.par_iter_mut())
             .enumerate()
-            .for_each(|(t, ((z, part), wk))| {
-                for (i, (zs, ps)) in z
-                    .chunks_exact_mut(cout * hw)
-                    .zip(part.chunks_exact_mut(cout * 2))
-                    .enumerate()
-                {
+            .for_each(|(t, (part, wk))| {
+                for (i, ps) in part.chunks_exact_mut(cout * 2).enumerate() {
                     let s = t * chunk + i;
-                    let x = &x_all[s * cin * hw..(s + 1) * cin * hw];
-                    if cin == 1 {
-                        pad_plane(x, h, w, &mut wk.pad);
-                        for (o, z) in zs.chunks_exact_mut(hw).enumerate() {
-                            conv3x3_plane(&wk.pad, h, w, &weight[o * 9..(o + 1) * 9], z);
-                        }
-                    } else {
-                        // In bands of rows whose im2col matrix stays in cache.
-                        let band = band_rows(w);
-                        for y0 in (0..h).step_by(band) {
-                            let rows = y0..(y0 + band).min(h);
-                            let n = rows.len() * w;
-                            let cols = &mut wk.cols[..k * n];
-                            im2col3x3_rows(x, cin, h, w, rows, cols);
-                            gemm_to_rows(
-                                cout,
-                                n,
-                                k,
-                                &mut zs[y0 * w..],
-                                hw,
-                                Mat::rows(weight, k),
-                                Mat::rows(cols, n),
-                                false,
-                            );
-                        }
-                    }
-                    for c in 0..cout {
-                        let (s1, s2) = sum_and_squares(&zs[c * hw..(c + 1) * hw]);
-                        ps[2 * c] = s1;
-                        ps[2 * c + 1] = s2;
+                    pad_plane(&x_all[s * hw..(s + 1) * hw], h, w, &mut wk.pad);
+                    for o in 0..cout {
+                        let z = &mut wk.dz[..hw];
+                        conv3x3_plane(&wk.pad, h, w, &kernel[o * 9..(o + 1) * 9], z);
+                        let (s1, s2) = sum_and_squares(z);
+                        ps[2 * o] = s1;
+                        ps[2 * o + 1] = s2;
                     }
                 }
             });
-        // Batch statistics per group, and the running statistics as candle keeps them
-        // (the mean includes the conv bias; the variance is unbiased).
+        self.update_norms(0);
+        let b = &self.blocks[0];
+        let gamma = &self.params[b.gamma.clone()];
+        let beta = &self.params[b.beta.clone()];
+        let norms = &self.norms[0];
+        let group_of = &self.group_of;
+        let kernel = &self.first_kernel;
+        upper[0]
+            .par_chunks_mut(chunk * out_len)
+            .zip(self.argmax[0].par_chunks_mut(chunk * out_len))
+            .zip(self.winner_z.par_chunks_mut(chunk * out_len))
+            .zip(self.workers.par_iter_mut())
+            .enumerate()
+            .for_each(|(t, (((out, am), zw), wk))| {
+                for i in 0..out.len() / out_len {
+                    let s = t * chunk + i;
+                    pad_plane(&x_all[s * hw..(s + 1) * hw], h, w, &mut wk.pad);
+                    for c in 0..cout {
+                        let z = &mut wk.dz[..hw];
+                        conv3x3_plane(&wk.pad, h, w, &kernel[c * 9..(c + 1) * 9], z);
+                        let nm = norms[group_of[s] * cout + c];
+                        let a = gamma[c] * nm.inv_std;
+                        let off = beta[c] - nm.mean * a;
+                        let r = i * out_len + c * ho * wo..i * out_len + (c + 1) * ho * wo;
+                        let (o, m) = (&mut out[r.clone()], &mut am[r.clone()]);
+                        affine_relu_pool(z, w, ho, wo, a, off, o, m);
+                        // The winners' conv outputs: all the backward pass needs of z
+                        // for its batch-norm sums.
+                        for (j, zv) in zw[r].iter_mut().enumerate() {
+                            let (y, x) = (j / wo, j % wo);
+                            let a = m[j] as usize;
+                            *zv = z[(2 * y + (a >> 1)) * w + 2 * x + (a & 1)];
+                        }
+                    }
+                }
+            });
+        self.acts = acts;
+    }
+
+    /// Batch statistics of block `l` per group from the per-sample sums in `partial`,
+    /// and the running statistics as candle keeps them (the mean includes the conv
+    /// bias; the variance is unbiased).
+    fn update_norms(&mut self, l: usize) {
+        let b = &self.blocks[l];
+        let (cout, hw) = (b.cout, b.h * b.w);
         let momentum = self.config.bn_momentum;
         let mut norms = std::mem::take(&mut self.norms[l]);
         norms.clear();
@@ -480,6 +517,66 @@ impl CpuPencilNet {
             }
         }
         self.norms[l] = norms;
+    }
+
+    fn forward_block(&mut self, l: usize) {
+        let chunk = self.chunk();
+        let b = &self.blocks[l];
+        let (cin, cout, h, w, k) = (b.cin, b.cout, b.h, b.w, b.k());
+        let hw = h * w;
+        let (ho, wo) = b.out_size();
+        let weight: &[f32] = if l == 0 {
+            &self.first_kernel
+        } else {
+            &self.params[b.weight.clone()]
+        };
+        let mut acts = std::mem::take(&mut self.acts);
+        let (lower, upper) = acts.split_at_mut(l + 1);
+        let x_all = &lower[l];
+        let n = self.batch;
+        let partial = &mut self.partial[..n * cout * 2];
+        // Convolution and per-sample channel sums.
+        self.zs[l]
+            .par_chunks_mut(chunk * cout * hw)
+            .zip(partial.par_chunks_mut(chunk * cout * 2))
+            .zip(self.workers.par_iter_mut())
+            .enumerate()
+            .for_each(|(t, ((z, part), wk))| {
+                for (i, (zs, ps)) in z
+                    .chunks_exact_mut(cout * hw)
+                    .zip(part.chunks_exact_mut(cout * 2))
+                    .enumerate()
+                {
+                    let s = t * chunk + i;
+                    let x = &x_all[s * cin * hw..(s + 1) * cin * hw];
+                    {
+                        // In bands of rows whose im2col matrix stays in cache.
+                        let band = band_rows(w);
+                        for y0 in (0..h).step_by(band) {
+                            let rows = y0..(y0 + band).min(h);
+                            let n = rows.len() * w;
+                            let cols = &mut wk.cols[..k * n];
+                            im2col3x3_rows(x, cin, h, w, rows, cols);
+                            gemm_to_rows(
+                                cout,
+                                n,
+                                k,
+                                &mut zs[y0 * w..],
+                                hw,
+                                Mat::rows(weight, k),
+                                Mat::rows(cols, n),
+                                false,
+                            );
+                        }
+                    }
+                    for c in 0..cout {
+                        let (s1, s2) = sum_and_squares(&zs[c * hw..(c + 1) * hw]);
+                        ps[2 * c] = s1;
+                        ps[2 * c + 1] = s2;
+                    }
+                }
+            });
+        self.update_norms(l);
         // Normalise, ReLU, pool.
         let b = &self.blocks[l];
         let gamma = &self.params[b.gamma.clone()];
@@ -509,6 +606,7 @@ impl CpuPencilNet {
                     }
                 }
             });
+        self.acts = acts;
     }
 
     fn dense_forward(&mut self) {
@@ -571,6 +669,8 @@ impl CpuPencilNet {
     }
 
     fn backward_block(&mut self, l: usize) {
+        let direct = self.direct_first(l);
+        let winner_z = &self.winner_z;
         let chunk = self.chunk();
         let n = self.batch;
         let b = &self.blocks[l];
@@ -597,15 +697,25 @@ impl CpuPencilNet {
                 for c in 0..cout {
                     let nm = norms[group_of[s] * cout + c];
                     let base = s * out_len + c * ho * wo;
-                    let zp = &z_all[(s * cout + c) * hw..(s * cout + c + 1) * hw];
                     let am = &am_all[base..base + ho * wo];
                     let (mut sdy, mut sdyx) = (0.0f64, 0.0f64);
                     let r = base..base + ho * wo;
-                    each_active.each(&dout_all[r.clone()], &out_all[r], am, |i, g| {
-                        let xh = (zp[i] - nm.mean) * nm.inv_std;
-                        sdy += g as f64;
-                        sdyx += (g * xh) as f64;
-                    });
+                    if direct {
+                        let zw = &winner_z[r.clone()];
+                        for ((g, o), z) in dout_all[r.clone()].iter().zip(&out_all[r]).zip(zw) {
+                            let g = if *o > 0.0 { *g } else { 0.0 };
+                            let xh = (z - nm.mean) * nm.inv_std;
+                            sdy += g as f64;
+                            sdyx += (g * xh) as f64;
+                        }
+                    } else {
+                        let zp = &z_all[(s * cout + c) * hw..(s * cout + c + 1) * hw];
+                        each_active.each(&dout_all[r.clone()], &out_all[r], am, |i, g| {
+                            let xh = (zp[i] - nm.mean) * nm.inv_std;
+                            sdy += g as f64;
+                            sdyx += (g * xh) as f64;
+                        });
+                    }
                     ps[2 * c] = sdy;
                     ps[2 * c + 1] = sdyx;
                 }
@@ -647,9 +757,10 @@ impl CpuPencilNet {
         let work = |t: usize, wk: &mut Worker, dx: &mut [f32]| {
             let samples = (t * chunk..((t + 1) * chunk).min(n)).enumerate();
             for (i, s) in samples {
-                if cin == 1 && pool {
-                    // The first layer directly: its input needs no gradient, and the
-                    // conv-output gradient lives one row at a time.
+                if direct {
+                    // The first layer directly: its input needs no gradient, its conv
+                    // output is recomputed, and the conv-output gradient lives one row at
+                    // a time.
                     pad_plane(&x_all[s * hw..(s + 1) * hw], h, w, &mut wk.pad);
                     if i == 0 {
                         wk.dw[..cout * 9].fill(0.0);
@@ -658,10 +769,11 @@ impl CpuPencilNet {
                         let cf = coefs[group_of[s] * cout + c];
                         let base = s * out_len + c * ho * wo;
                         let r = base..base + ho * wo;
-                        let plane = (s * cout + c) * hw;
+                        let z = &mut wk.cols[..hw];
+                        conv3x3_plane(&wk.pad, h, w, &weight[c * 9..(c + 1) * 9], z);
                         first_layer_kernel_grad(
                             &wk.pad,
-                            &z_all[plane..plane + hw],
+                            &wk.cols[..hw],
                             &dout_all[r.clone()],
                             &out_all[r.clone()],
                             &am_all[r],
@@ -988,7 +1100,17 @@ mod tests {
                     let nm = net.norms[l][net.group_of[s] * b.cout + c];
                     let a = net.params[b.gamma.start + c] * nm.inv_std;
                     let off = net.params[b.beta.start + c] - nm.mean * a;
-                    let z = &net.zs[l][(s * b.cout + c) * hw..(s * b.cout + c + 1) * hw];
+                    let mut recomputed = vec![0f32; hw];
+                    let z = if net.zs[l].is_empty() {
+                        // The direct first layer keeps no conv output: recompute it.
+                        let mut pad = vec![0f32; (b.h + 2) * (b.w + 2)];
+                        pad_plane(&net.acts[0][s * hw..(s + 1) * hw], b.h, b.w, &mut pad);
+                        let k = &net.first_kernel[c * 9..(c + 1) * 9];
+                        conv3x3_plane(&pad, b.h, b.w, k, &mut recomputed);
+                        &recomputed[..]
+                    } else {
+                        &net.zs[l][(s * b.cout + c) * hw..(s * b.cout + c + 1) * hw]
+                    };
                     for y in 0..ho {
                         for x in 0..wo {
                             let mut v =

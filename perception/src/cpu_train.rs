@@ -819,6 +819,7 @@ impl CpuPencilNet {
                     let n = rows.len() * w;
                     let cols = &mut wk.cols[..k * n];
                     im2col3x3_rows(x, cin, h, w, rows.clone(), cols);
+                    // This band's columns of the conv-output gradient.
                     let dz_band = Mat {
                         data: &dz[y0 * w..],
                         cs: 1,
@@ -835,11 +836,6 @@ impl CpuPencilNet {
                     );
                     if dx_len > 0 {
                         let dcols = &mut wk.dcols[..k * n];
-                        let dz_band = Mat {
-                            data: &dz[y0 * w..],
-                            cs: 1,
-                            rs: hw,
-                        };
                         gemm(
                             k,
                             n,
@@ -1046,48 +1042,10 @@ impl Plane {
 mod tests {
     use super::*;
     use crate::grid::GridSpec;
-    use crate::pencilnet::{PencilNet, named_tensors};
+    use crate::pencilnet::{PencilNet, named_tensors, trained_like};
     use candle_core::{DType, Var};
     use candle_nn::{VarBuilder, VarMap};
     use rand::{Rng, SeedableRng};
-
-    /// A model with non-trivial biases and batch-norm parameters, as after training.
-    fn trained_like(config: &PencilNetConfig, seed: u64) -> VarMap {
-        let dev = Device::Cpu;
-        let vm = config.init_varmap(seed, &dev).unwrap();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed + 100);
-        {
-            let mut data = vm.data().lock().unwrap();
-            // In the stable tensor order: a HashMap's own order changes run to run.
-            for (name, _) in config.tensor_shapes() {
-                let var = data.get_mut(&name).unwrap();
-                if name.contains(".bn.") || name.ends_with("bias") {
-                    let n = var.as_tensor().elem_count();
-                    let v: Vec<f32> = (0..n)
-                        .map(|_| {
-                            let r: f32 = rng.random();
-                            if name.ends_with("running_var") {
-                                0.5 + r
-                            } else if name.ends_with("bn.weight") {
-                                // Negative scales too: the pool must not assume a
-                                // monotone increasing batch norm.
-                                if r < 0.2 { -0.5 - r } else { 0.5 + r }
-                            } else if name.ends_with("bn.bias") {
-                                // Mostly active units: an all-zero patch would make equal
-                                // values in the next pool, where candle's max backward
-                                // feeds every tied pixel and ours (as TensorFlow's) one.
-                                r + 1.0
-                            } else {
-                                r - 0.5
-                            }
-                        })
-                        .collect();
-                    *var = Var::from_tensor(&Tensor::from_vec(v, n, &dev).unwrap()).unwrap();
-                }
-            }
-        }
-        vm
-    }
 
     /// The smallest gap between the winner and the runner-up of any pool window that
     /// passed a gradient (winner above zero) in the last forward pass.

@@ -301,38 +301,13 @@ fn bias_relu_pool(conv: &[f32], bias: &[f32], h: usize, w: usize, pool: bool, ou
 mod tests {
     use super::*;
     use crate::pencilnet::{PencilNet, named_tensors};
-    use candle_core::{DType, Device, Var};
+    use candle_core::{DType, Device};
     use candle_nn::VarBuilder;
     use rand::{Rng, SeedableRng};
 
-    /// A model with non-trivial batch-norm statistics, as after training.
     fn trained_like(seed: u64) -> (candle_nn::VarMap, PencilNetConfig) {
-        let dev = Device::Cpu;
         let c = PencilNetConfig::default();
-        let vm = c.init_varmap(seed, &dev).unwrap();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed + 100);
-        {
-            let mut data = vm.data().lock().unwrap();
-            // In the stable tensor order: a HashMap's own order changes run to run.
-            for (name, _) in c.tensor_shapes() {
-                let var = data.get_mut(&name).unwrap();
-                if name.contains(".bn.") || name.ends_with("bias") {
-                    let n = var.as_tensor().elem_count();
-                    let v: Vec<f32> = (0..n)
-                        .map(|_| {
-                            let r: f32 = rng.random();
-                            if name.ends_with("running_var") || name.ends_with("bn.weight") {
-                                0.5 + r
-                            } else {
-                                r - 0.5
-                            }
-                        })
-                        .collect();
-                    *var = Var::from_tensor(&Tensor::from_vec(v, n, &dev).unwrap()).unwrap();
-                }
-            }
-        }
-        (vm, c)
+        (crate::pencilnet::trained_like(&c, seed), c)
     }
 
     #[test]

@@ -8,6 +8,7 @@
 /// onboard, inference has one core and the learner the other. On this 2-core machine
 /// gemm's own threading ran slower (1.5 ms against 1.05 ms for the inference pass) for
 /// these short, wide matrices.
+#[derive(Clone, Copy)]
 pub struct Mat<'a> {
     pub data: &'a [f32],
     pub cs: usize,

@@ -332,6 +332,46 @@ pub fn to_safetensors(tensors: &[(String, Tensor)]) -> Result<Vec<u8>> {
 }
 
 #[cfg(test)]
+/// A model with non-trivial biases and batch-norm parameters, as after training.
+pub(crate) fn trained_like(config: &PencilNetConfig, seed: u64) -> VarMap {
+    use rand::Rng;
+    let dev = Device::Cpu;
+    let vm = config.init_varmap(seed, &dev).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed + 100);
+    {
+        let mut data = vm.data().lock().unwrap();
+        // In the stable tensor order: a HashMap's own order changes run to run.
+        for (name, _) in config.tensor_shapes() {
+            let var = data.get_mut(&name).unwrap();
+            if name.contains(".bn.") || name.ends_with("bias") {
+                let n = var.as_tensor().elem_count();
+                let v: Vec<f32> = (0..n)
+                    .map(|_| {
+                        let r: f32 = rng.random();
+                        if name.ends_with("running_var") {
+                            0.5 + r
+                        } else if name.ends_with("bn.weight") {
+                            // Negative scales too: the pool must not assume a
+                            // monotone increasing batch norm.
+                            if r < 0.2 { -0.5 - r } else { 0.5 + r }
+                        } else if name.ends_with("bn.bias") {
+                            // Mostly active units: an all-zero patch would make equal
+                            // values in the next pool, where candle's max backward
+                            // feeds every tied pixel and ours (as TensorFlow's) one.
+                            r + 1.0
+                        } else {
+                            r - 0.5
+                        }
+                    })
+                    .collect();
+                *var = Var::from_tensor(&Tensor::from_vec(v, n, &dev).unwrap()).unwrap();
+            }
+        }
+    }
+    vm
+}
+
+#[cfg(test)]
 mod tests {
     use super::*;
 

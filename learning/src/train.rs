@@ -41,6 +41,19 @@ pub struct TrainConfig {
     /// default.
     #[serde(default)]
     pub hflip: bool,
+    /// What early stopping keeps: the lowest validation loss (the paper) or the highest
+    /// validation AP.
+    #[serde(default)]
+    pub select: Selection,
+}
+
+/// The criterion of early stopping and of the weights kept.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Selection {
+    #[default]
+    Loss,
+    Ap,
 }
 
 impl Default for TrainConfig {
@@ -55,6 +68,7 @@ impl Default for TrainConfig {
             adam: AdamConfig::default(),
             seed: 0,
             hflip: false,
+            select: Selection::Loss,
         }
     }
 }
@@ -544,6 +558,7 @@ pub struct EpochReport {
     pub lr: f64,
     pub train_loss: f64,
     pub val_loss: f64,
+    pub val_ap: f64,
     pub best: bool,
 }
 
@@ -557,8 +572,13 @@ pub struct TrainReport {
     pub epochs: Vec<EpochReport>,
 }
 
-/// The best epoch so far: validation loss, epoch, weights.
-struct Best(f64, usize, Vec<(String, Tensor)>);
+/// The best epoch so far by the selection criterion (`score`, lower is better).
+struct Best {
+    score: f64,
+    loss: f64,
+    epoch: usize,
+    weights: Vec<(String, Tensor)>,
+}
 
 /// Progress callbacks: after each batch (epoch, batch, batches, loss), after each epoch.
 pub trait Progress {
@@ -645,38 +665,49 @@ pub fn train(
             progress.batch(epoch, b, batches, task_loss);
         }
         model.restore(&stepper.snapshot()?)?;
-        let (val_loss, _) = if val.is_empty() {
+        let (val_loss, val_metrics) = if val.is_empty() {
             (sum / batches as f64, Metrics::default())
         } else {
             model.evaluate(val, &config.loss, 64)?
         };
-        let improved = best.as_ref().is_none_or(|b| val_loss < b.0);
+        // Lower is better.
+        let score = match config.select {
+            Selection::Loss => val_loss,
+            Selection::Ap if val.is_empty() => val_loss,
+            Selection::Ap => -val_metrics.ap,
+        };
+        let improved = best.as_ref().is_none_or(|b| score < b.score);
         if improved {
-            best = Some(Best(val_loss, epoch, stepper.snapshot()?));
+            best = Some(Best {
+                score,
+                loss: val_loss,
+                epoch,
+                weights: stepper.snapshot()?,
+            });
         }
         let report = EpochReport {
             epoch,
             lr,
             train_loss: sum / batches as f64,
             val_loss,
+            val_ap: val_metrics.ap,
             best: improved,
         };
         progress.epoch(&report);
         epochs.push(report);
-        if let Some(Best(_, best_epoch, _)) = &best
-            && epoch - best_epoch >= config.patience
+        if let Some(b) = &best
+            && epoch - b.epoch >= config.patience
         {
             stopped_early = true;
             break;
         }
     }
-    let Best(best_val_loss, best_epoch, snapshot) =
-        best.ok_or_else(|| candle_core::Error::Msg("no epoch ran".into()))?;
-    model.restore(&snapshot)?;
+    let best = best.ok_or_else(|| candle_core::Error::Msg("no epoch ran".into()))?;
+    model.restore(&best.weights)?;
     Ok(TrainReport {
         epochs_run: epochs.len(),
-        best_epoch,
-        best_val_loss,
+        best_epoch: best.epoch,
+        best_val_loss: best.loss,
         stopped_early,
         epochs,
     })

@@ -300,3 +300,39 @@ fn mirroring_twice_is_the_identity_and_mirrors_the_labels() {
     assert_eq!(im, image);
     assert_eq!(g, grid);
 }
+
+#[test]
+fn selection_by_ap_keeps_the_epoch_with_the_best_validation_ap() {
+    use gatelight_learning::train::Selection;
+    let (set, _d1) = tiny_set(48, 3);
+    let (val, _d2) = tiny_set(24, 4);
+    let dev = Device::Cpu;
+    let config = PencilNetConfig {
+        bn_momentum: 0.1,
+        ..PencilNetConfig::default()
+    };
+    let model = TrainableModel::new(config, 1, &dev).unwrap();
+    let cfg = TrainConfig {
+        max_epochs: 5,
+        patience: 5,
+        batch_size: 16,
+        seed: 1,
+        select: Selection::Ap,
+        ..TrainConfig::default()
+    };
+    let report = train(&model, &set, &val, &cfg, &mut Plain, &mut Silent).unwrap();
+    let best = report
+        .epochs
+        .iter()
+        .max_by(|a, b| a.val_ap.total_cmp(&b.val_ap).then(b.epoch.cmp(&a.epoch)))
+        .unwrap();
+    assert_eq!(report.best_epoch, best.epoch, "{:?}", report.epochs);
+    let (_, m) = model.evaluate(&val, &cfg.loss, 64).unwrap();
+    assert!(
+        (m.ap - best.val_ap).abs() < 1e-12,
+        "restored weights give AP {}",
+        m.ap
+    );
+    let parsed: TrainConfig = toml::from_str("select = \"ap\"\nmax_epochs = 1\npatience = 1\nbatch_size = 8\nl2 = 0.0\nseed = 0\n[schedule]\nsteps = [[0, 0.001]]\n[loss]\nxy = 5.0\nobj = 5.0\nnoobj = 0.5\ndistance = 5.0\norientation = 5.0\n[adam]\nbeta1 = 0.9\nbeta2 = 0.999\neps = 1e-7\n").unwrap();
+    assert_eq!(parsed.select, Selection::Ap);
+}

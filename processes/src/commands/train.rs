@@ -8,7 +8,9 @@ use clap::Args;
 use gatelight_dataset::collection::SplitFractions;
 use gatelight_learning::data::{SampleSet, content_hash, open_split};
 use gatelight_learning::optim::Schedule;
-use gatelight_learning::train::{EpochReport, Plain, Progress, TrainConfig, TrainableModel, train};
+use gatelight_learning::train::{
+    EpochReport, Plain, Progress, Selection, TrainConfig, TrainableModel, train,
+};
 use gatelight_perception::pencilnet::PencilNetConfig;
 use serde::Serialize;
 
@@ -38,6 +40,10 @@ pub struct TrainArgs {
     /// [default: 32]
     #[arg(long)]
     pub batch_size: Option<usize>,
+    /// What early stopping keeps: `loss` (the lowest validation loss; the paper) or `ap`
+    /// (the highest validation AP). The config key is `select`.
+    #[arg(long)]
+    pub select: Option<String>,
     /// Mirror training samples left-right at random (labels mirrored too; not in the
     /// paper). The config key is `hflip`.
     #[arg(long)]
@@ -109,11 +115,12 @@ impl Progress for Bar {
 
     fn epoch(&mut self, r: &EpochReport) {
         tracing::info!(
-            "epoch {:>3}  lr {:.0e}  train {:.5}  val {:.5}{}",
+            "epoch {:>3}  lr {:.0e}  train {:.5}  val {:.5}  val AP {:.3}{}",
             r.epoch + 1,
             r.lr,
             r.train_loss,
             r.val_loss,
+            r.val_ap,
             if r.best { "  (best)" } else { "" }
         );
         self.last = Some(r.clone());
@@ -144,6 +151,13 @@ pub fn train_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     }
     if args.hflip {
         config.hflip = true;
+    }
+    if let Some(v) = &args.select {
+        config.select = match v.as_str() {
+            "loss" => Selection::Loss,
+            "ap" => Selection::Ap,
+            other => anyhow::bail!("--select `{other}`: expected loss or ap"),
+        };
     }
     if let Some(v) = args.patience {
         config.patience = v;
@@ -267,16 +281,17 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<ExitCode> {
     .with_context(|| format!("writing {}", prov_path.display()))?;
 
     println!(
-        "{:>6} {:>8} {:>12} {:>12}",
-        "epoch", "lr", "train loss", "val loss"
+        "{:>6} {:>8} {:>12} {:>12} {:>8}",
+        "epoch", "lr", "train loss", "val loss", "val AP"
     );
     for e in &report.epochs {
         println!(
-            "{:>6} {:>8.0e} {:>12.5} {:>12.5}{}",
+            "{:>6} {:>8.0e} {:>12.5} {:>12.5} {:>8.3}{}",
             e.epoch + 1,
             e.lr,
             e.train_loss,
             e.val_loss,
+            e.val_ap,
             if e.epoch == report.best_epoch {
                 "  <- kept"
             } else {

@@ -95,13 +95,19 @@ impl SampleSet {
     /// The images of `indices` in [0, 1] and their grids, flat (`[B, H, W]`,
     /// `[B, R, C, 5]`).
     pub fn batch_values(&self, indices: &[usize]) -> (Vec<f32>, Vec<f32>) {
-        let mut x = Vec::new();
-        let mut y = Vec::new();
-        for &i in indices {
-            x.extend(self.pencil[i].iter().map(|&v| v as f32 / 255.0));
-            y.extend_from_slice(&self.grids[i]);
-        }
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        self.fill_batch(indices, &mut x, &mut y);
         (x, y)
+    }
+
+    /// [`Self::batch_values`] into the caller's buffers (a training loop reuses them).
+    pub fn fill_batch(&self, indices: &[usize], images: &mut Vec<f32>, grids: &mut Vec<f32>) {
+        images.clear();
+        grids.clear();
+        for &i in indices {
+            images.extend(self.pencil[i].iter().map(|&v| v as f32 / 255.0));
+            grids.extend_from_slice(&self.grids[i]);
+        }
     }
 
     /// The images of `indices` as `[B, 1, H, W]` in [0, 1] and their grids `[B, R, C, 5]`.

@@ -116,10 +116,6 @@ impl FlatAdam {
         self.step
     }
 
-    pub fn moments(&self) -> (&[f32], &[f32]) {
-        (&self.m, &self.v)
-    }
-
     /// One update of the parameters in `ranges` from `grads`, at learning rate `lr`.
     pub fn apply(
         &mut self,

@@ -158,6 +158,16 @@ pub fn stepper<'m>(
     }
 }
 
+/// Tensors the optimiser updates: everything but the batch-norm running statistics.
+fn is_trainable(name: &str) -> bool {
+    !name.contains("running_")
+}
+
+/// Tensors under the L2 penalty: conv and dense kernels and biases.
+fn is_regularised(name: &str) -> bool {
+    name.contains("conv.") || name.starts_with("dense.")
+}
+
 fn msg(e: impl std::fmt::Display) -> candle_core::Error {
     candle_core::Error::Msg(e.to_string())
 }
@@ -171,27 +181,20 @@ pub struct CpuStepper {
     l2: f32,
     loss: LossWeights,
     cols: usize,
-    pixels: usize,
-    images: Vec<f32>,
-    sizes: Vec<usize>,
     d_out: Vec<f32>,
-    outputs: Vec<f32>,
 }
 
 impl CpuStepper {
     pub fn new(model: &TrainableModel, config: &TrainConfig) -> Result<Self> {
         let net = CpuPencilNet::from_tensors(&model.snapshot()?, &model.config).map_err(msg)?;
-        let slots = net.slots();
-        let trainable = slots
-            .iter()
-            .filter(|s| !s.name.contains("running_"))
-            .map(|s| s.range.clone())
-            .collect();
-        let regularised = slots
-            .iter()
-            .filter(|s| s.name.contains("conv.") || s.name.starts_with("dense."))
-            .map(|s| s.range.clone())
-            .collect();
+        let ranges = |keep: fn(&str) -> bool| {
+            net.slots()
+                .iter()
+                .filter(|s| keep(&s.name))
+                .map(|s| s.range.clone())
+                .collect()
+        };
+        let (trainable, regularised) = (ranges(is_trainable), ranges(is_regularised));
         let g = model.config.grid;
         Ok(Self {
             adam: FlatAdam::new(net.params().len(), config.adam),
@@ -201,41 +204,23 @@ impl CpuStepper {
             l2: config.l2 as f32,
             loss: config.loss,
             cols: g.cols,
-            pixels: g.width * g.height,
-            images: Vec::new(),
-            sizes: Vec::new(),
             d_out: Vec::new(),
-            outputs: Vec::new(),
         })
-    }
-
-    pub fn adam(&self) -> &FlatAdam {
-        &self.adam
     }
 }
 
 impl Stepper for CpuStepper {
     fn step(&mut self, groups: &[Group<'_>], lr: f64) -> Result<f64> {
-        self.images.clear();
-        self.sizes.clear();
-        for g in groups {
-            self.images.extend_from_slice(g.images);
-            self.sizes.push(g.images.len() / self.pixels);
-        }
-        let out = self
-            .net
-            .forward_train(&self.images, &self.sizes)
-            .map_err(msg)?;
-        self.outputs.clear();
-        self.outputs.extend_from_slice(out);
+        let images: Vec<&[f32]> = groups.iter().map(|g| g.images).collect();
+        let (pixels, cells) = (self.net.pixels(), self.net.cells());
+        let outputs = self.net.forward_train(&images).map_err(msg)?;
         self.d_out.clear();
-        self.d_out.resize(self.outputs.len(), 0.0);
-        let cells = self.outputs.len() / self.sizes.iter().sum::<usize>().max(1);
+        self.d_out.resize(outputs.len(), 0.0);
         let mut total = 0.0;
         let mut start = 0;
-        for (g, &n) in groups.iter().zip(&self.sizes) {
-            let range = start * cells..(start + n) * cells;
-            let (out, d) = (&self.outputs[range.clone()], &mut self.d_out[range]);
+        for g in groups {
+            let range = start..start + g.images.len() / pixels * cells;
+            let (out, d) = (&outputs[range.clone()], &mut self.d_out[range.clone()]);
             for o in &g.objectives {
                 total += match *o {
                     Objective::Gate {
@@ -253,7 +238,7 @@ impl Stepper for CpuStepper {
                     }
                 };
             }
-            start += n;
+            start = range.end;
         }
         self.net.backward(&self.d_out).map_err(msg)?;
         let (params, grads) = self.net.params_and_grads_mut();
@@ -270,7 +255,7 @@ impl Stepper for CpuStepper {
     }
 
     fn outputs(&self) -> &[f32] {
-        &self.outputs
+        self.net.outputs()
     }
 
     fn snapshot(&self) -> Result<Vec<(String, Tensor)>> {
@@ -437,7 +422,7 @@ impl TrainableModel {
         self.config
             .tensor_shapes()
             .iter()
-            .filter(|(n, _)| !n.contains("running_"))
+            .filter(|(n, _)| is_trainable(n))
             .map(|(n, _)| self.var(n))
             .collect()
     }
@@ -447,7 +432,7 @@ impl TrainableModel {
         self.config
             .tensor_shapes()
             .iter()
-            .filter(|(n, _)| n.contains("conv.") || n.starts_with("dense."))
+            .filter(|(n, _)| is_regularised(n))
             .map(|(n, _)| self.var(n))
             .collect()
     }
@@ -605,6 +590,7 @@ pub fn train(
     let mut stepper = stepper(model, config)?;
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x5EED_5A3B_1E5D);
     let mut flips = ChaCha8Rng::seed_from_u64(config.seed ^ 0xF11F_5EED);
+    let (mut images, mut grids) = (Vec::new(), Vec::new());
     let mut order: Vec<usize> = (0..train.len()).collect();
     let batches = train.len().div_ceil(config.batch_size);
     let mut best: Option<Best> = None;
@@ -615,7 +601,7 @@ pub fn train(
         order.shuffle(&mut rng);
         let mut sum = 0.0;
         for (b, idx) in order.chunks(config.batch_size).enumerate() {
-            let (mut images, mut grids) = train.batch_values(idx);
+            train.fill_batch(idx, &mut images, &mut grids);
             if config.hflip {
                 let g = model.config.grid;
                 for i in 0..idx.len() {

@@ -16,25 +16,25 @@ use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 use thiserror::Error;
 
-use crate::folded::{WeightsError, read_tensor};
 use crate::kernels::{
     Mat, affine_relu, affine_relu_pool, band_rows, centred_affine, col2im3x3_rows_add,
     conv3x3_plane, gemm, gemm_to_rows, im2col3x3_rows, pad_plane, sum_and_squares,
 };
-use crate::pencilnet::{BN_EPS, FILTERS, PencilNetConfig, STORED_INPUT_CHANNELS};
+use crate::pencilnet::{
+    BN_EPS, FILTERS, PencilNetConfig, STORED_INPUT_CHANNELS, WeightsError, read_tensor,
+};
 
 #[derive(Debug, Error)]
 pub enum PassError {
-    #[error("input holds {got} values, expected {expected} ({samples} images of {h}x{w})")]
+    #[error("group {group} holds {got} values, not a whole number of {h}x{w} images")]
     Input {
+        group: usize,
         got: usize,
-        expected: usize,
-        samples: usize,
         h: usize,
         w: usize,
     },
-    #[error("groups {sizes:?} do not split a batch of {batch} into non-empty parts")]
-    Groups { sizes: Vec<usize>, batch: usize },
+    #[error("groups of {sizes:?} values: a batch needs at least one group and no empty one")]
+    Groups { sizes: Vec<usize> },
     #[error("output gradient holds {got} values, expected {expected}")]
     OutputGradient { got: usize, expected: usize },
     #[error("backward pass without a forward pass")]
@@ -233,10 +233,6 @@ impl CpuPencilNet {
         })
     }
 
-    pub fn config(&self) -> &PencilNetConfig {
-        &self.config
-    }
-
     /// Every tensor's place in [`Self::params`], in the order of
     /// [`PencilNetConfig::tensor_shapes`].
     pub fn slots(&self) -> &[Slot] {
@@ -247,16 +243,25 @@ impl CpuPencilNet {
         &self.params
     }
 
-    /// For the optimiser; the batch-norm running statistics are updated by
-    /// [`Self::forward_train`] and have no gradient.
-    pub fn params_mut(&mut self) -> &mut [f32] {
-        &mut self.params
-    }
-
     /// Gradients of the last [`Self::backward`], laid out as the parameters (zero for
     /// the running statistics and for the conv biases, which batch norm cancels).
     pub fn grads(&self) -> &[f32] {
         &self.grads
+    }
+
+    /// Train-mode outputs of the last [`Self::forward_train`], `n * rows * cols * 5`.
+    pub fn outputs(&self) -> &[f32] {
+        &self.out
+    }
+
+    /// Values per input image (`height * width`).
+    pub fn pixels(&self) -> usize {
+        self.config.grid.height * self.config.grid.width
+    }
+
+    /// Output values per image (`rows * cols * 5`).
+    pub fn cells(&self) -> usize {
+        self.config.grid.len()
     }
 
     /// Parameters and gradients at once, for an optimiser step (and the terms, such as
@@ -294,44 +299,46 @@ impl CpuPencilNet {
         Ok(())
     }
 
-    /// Train-mode forward pass of `images` (`n * height * width` values in [0, 1]) split
-    /// into batch-norm groups of `group_sizes` samples; updates the running statistics
-    /// once per group (as one forward pass per group would) and returns the outputs,
-    /// `n * rows * cols * 5`.
-    pub fn forward_train(
-        &mut self,
-        images: &[f32],
-        group_sizes: &[usize],
-    ) -> Result<&[f32], PassError> {
-        let n: usize = group_sizes.iter().sum();
-        if n == 0 || group_sizes.contains(&0) {
+    /// Train-mode forward pass of image groups (each `n * height * width` values in
+    /// [0, 1]), every group with its own batch-norm statistics; updates the running
+    /// statistics once per group (as one forward pass per group would) and returns the
+    /// outputs of all groups in order, `n * rows * cols * 5`.
+    pub fn forward_train(&mut self, groups: &[&[f32]]) -> Result<&[f32], PassError> {
+        let (h, w) = (self.config.grid.height, self.config.grid.width);
+        if groups.is_empty() || groups.iter().any(|g| g.is_empty()) {
             return Err(PassError::Groups {
-                sizes: group_sizes.to_vec(),
-                batch: n,
+                sizes: groups.iter().map(|g| g.len()).collect(),
             });
         }
-        let (h, w) = (self.config.grid.height, self.config.grid.width);
-        if images.len() != n * h * w {
+        if let Some((group, g)) = groups
+            .iter()
+            .enumerate()
+            .find(|(_, g)| g.len() % (h * w) != 0)
+        {
             return Err(PassError::Input {
-                got: images.len(),
-                expected: n * h * w,
-                samples: n,
+                group,
+                got: g.len(),
                 h,
                 w,
             });
         }
         self.forward_done = false;
-        self.batch = n;
+        self.batch = groups.iter().map(|g| g.len()).sum::<usize>() / (h * w);
         self.groups.clear();
         self.group_of.clear();
         let mut start = 0;
-        for (g, &size) in group_sizes.iter().enumerate() {
+        for (g, images) in groups.iter().enumerate() {
+            let size = images.len() / (h * w);
             self.groups.push(start..start + size);
             self.group_of.extend(std::iter::repeat_n(g, size));
             start += size;
         }
         self.size_buffers();
-        self.acts[0].copy_from_slice(images);
+        let mut at = 0;
+        for g in groups {
+            self.acts[0][at..at + g.len()].copy_from_slice(g);
+            at += g.len();
+        }
         let b0 = &self.blocks[0];
         self.first_kernel.clear();
         self.first_kernel.resize(b0.cout * 9, 0.0);
@@ -343,12 +350,9 @@ impl CpuPencilNet {
                 }
             }
         }
-        for l in 0..self.blocks.len() {
-            if self.direct_first(l) {
-                self.forward_first_block();
-            } else {
-                self.forward_block(l);
-            }
+        self.forward_first_block();
+        for l in 1..self.blocks.len() {
+            self.forward_block(l);
         }
         self.dense_forward();
         self.forward_done = true;
@@ -378,18 +382,13 @@ impl CpuPencilNet {
     fn size_buffers(&mut self) {
         let n = self.batch;
         self.acts[0].resize(n * self.config.grid.height * self.config.grid.width, 0.0);
-        let direct = self.direct_first(0);
         for (l, b) in self.blocks.iter().enumerate() {
             let (ho, wo) = b.out_size();
-            let z_len = if l == 0 && direct {
-                0
-            } else {
-                n * b.cout * b.h * b.w
-            };
-            self.zs[l].resize(z_len, 0.0);
             if l == 0 {
-                self.winner_z
-                    .resize(if direct { n * b.cout * ho * wo } else { 0 }, 0.0);
+                // The first block keeps its pool winners' conv outputs only.
+                self.winner_z.resize(n * b.cout * ho * wo, 0.0);
+            } else {
+                self.zs[l].resize(n * b.cout * b.h * b.w, 0.0);
             }
             self.acts[l + 1].resize(n * b.cout * ho * wo, 0.0);
             self.dacts[l + 1].resize(n * b.cout * ho * wo, 0.0);
@@ -408,13 +407,10 @@ impl CpuPencilNet {
         self.batch.div_ceil(self.workers.len())
     }
 
-    /// Block `l` is the one-channel first layer, run directly and never stored at full
-    /// size: its conv output (16 planes of 160x120 per sample, 118 MB for a DER++ step)
-    /// is recomputed where it is needed, which costs less than the memory traffic.
-    fn direct_first(&self, l: usize) -> bool {
-        l == 0 && self.blocks[0].cin == 1 && self.blocks[0].pool
-    }
-
+    /// The first block (one input channel after summing the kernel, then a pool) runs
+    /// directly and is never stored at full size: its conv output (16 planes of 160x120
+    /// per sample, 118 MB for a DER++ step) is recomputed where it is needed, which costs
+    /// less than the memory traffic. `wk.dz` holds one plane of it at a time here.
     fn forward_first_block(&mut self) {
         let chunk = self.chunk();
         let b = &self.blocks[0];
@@ -475,9 +471,7 @@ impl CpuPencilNet {
                         // The winners' conv outputs: all the backward pass needs of z
                         // for its batch-norm sums.
                         for (j, zv) in zw[r].iter_mut().enumerate() {
-                            let (y, x) = (j / wo, j % wo);
-                            let a = m[j] as usize;
-                            *zv = z[(2 * y + (a >> 1)) * w + 2 * x + (a & 1)];
+                            *zv = z[winner_pixel(j / wo, j % wo, m[j], w)];
                         }
                     }
                 }
@@ -525,11 +519,7 @@ impl CpuPencilNet {
         let (cin, cout, h, w, k) = (b.cin, b.cout, b.h, b.w, b.k());
         let hw = h * w;
         let (ho, wo) = b.out_size();
-        let weight: &[f32] = if l == 0 {
-            &self.first_kernel
-        } else {
-            &self.params[b.weight.clone()]
-        };
+        let weight = &self.params[b.weight.clone()];
         let mut acts = std::mem::take(&mut self.acts);
         let (lower, upper) = acts.split_at_mut(l + 1);
         let x_all = &lower[l];
@@ -549,25 +539,23 @@ impl CpuPencilNet {
                 {
                     let s = t * chunk + i;
                     let x = &x_all[s * cin * hw..(s + 1) * cin * hw];
-                    {
-                        // In bands of rows whose im2col matrix stays in cache.
-                        let band = band_rows(w);
-                        for y0 in (0..h).step_by(band) {
-                            let rows = y0..(y0 + band).min(h);
-                            let n = rows.len() * w;
-                            let cols = &mut wk.cols[..k * n];
-                            im2col3x3_rows(x, cin, h, w, rows, cols);
-                            gemm_to_rows(
-                                cout,
-                                n,
-                                k,
-                                &mut zs[y0 * w..],
-                                hw,
-                                Mat::rows(weight, k),
-                                Mat::rows(cols, n),
-                                false,
-                            );
-                        }
+                    // In bands of rows whose im2col matrix stays in cache.
+                    let band = band_rows(w);
+                    for y0 in (0..h).step_by(band) {
+                        let rows = y0..(y0 + band).min(h);
+                        let n = rows.len() * w;
+                        let cols = &mut wk.cols[..k * n];
+                        im2col3x3_rows(x, cin, h, w, rows, cols);
+                        gemm_to_rows(
+                            cout,
+                            n,
+                            k,
+                            &mut zs[y0 * w..],
+                            hw,
+                            Mat::rows(weight, k),
+                            Mat::rows(cols, n),
+                            false,
+                        );
                     }
                     for c in 0..cout {
                         let (s1, s2) = sum_and_squares(&zs[c * hw..(c + 1) * hw]);
@@ -669,7 +657,8 @@ impl CpuPencilNet {
     }
 
     fn backward_block(&mut self, l: usize) {
-        let direct = self.direct_first(l);
+        // The first block is direct (see `forward_first_block`).
+        let direct = l == 0;
         let winner_z = &self.winner_z;
         let chunk = self.chunk();
         let n = self.batch;
@@ -1005,6 +994,14 @@ simd_kernel! {
     }
 }
 
+/// The conv-output pixel (row-major, width `w`) that won pool window (`y`, `x`):
+/// `winner` is its place in the window, row-major 0..4.
+#[inline(always)]
+fn winner_pixel(y: usize, x: usize, winner: u8, w: usize) -> usize {
+    let a = winner as usize;
+    (2 * y + (a >> 1)) * w + 2 * x + (a & 1)
+}
+
 /// A block's output plane and where each output came from in the conv output.
 #[derive(Clone, Copy)]
 struct Plane {
@@ -1027,8 +1024,7 @@ impl Plane {
             for x in 0..wo {
                 let g = if o[x] > 0.0 { d[x] } else { 0.0 };
                 let i = if pool {
-                    let a = m[x] as usize;
-                    (2 * y + (a >> 1)) * w + 2 * x + (a & 1)
+                    winner_pixel(y, x, m[x], w)
                 } else {
                     y * wo + x
                 };
@@ -1156,7 +1152,13 @@ mod tests {
             start += g;
         }
         let grads = loss.backward().unwrap();
-        let got = fast.forward_train(&x, groups).unwrap().to_vec();
+        let mut parts = Vec::new();
+        let mut at = 0;
+        for &g in groups {
+            parts.push(&x[at * h * w..(at + g) * h * w]);
+            at += g;
+        }
+        let got = fast.forward_train(&parts).unwrap().to_vec();
         // A pool window whose two best values lie closer than f32 can resolve may pick
         // another winner than the f64 reference: the gradient jumps there (checked by
         // finite differences), so data with such a window proves nothing either way.
@@ -1239,7 +1241,7 @@ mod tests {
                 .unwrap();
             pool.install(|| {
                 let mut fast = CpuPencilNet::from_tensors(&tensors, &config).unwrap();
-                fast.forward_train(&x, &[3]).unwrap();
+                fast.forward_train(&[&x]).unwrap();
                 fast.backward(&r).unwrap();
                 fast.grads().to_vec()
             })
@@ -1259,14 +1261,18 @@ mod tests {
         ));
         let x = vec![0.5f32; 2 * 120 * 160];
         assert!(matches!(
-            fast.forward_train(&x, &[3]),
-            Err(PassError::Input { .. })
+            fast.forward_train(&[&x, &x[..100]]),
+            Err(PassError::Input { group: 1, .. })
         ));
         assert!(matches!(
-            fast.forward_train(&x, &[2, 0]),
+            fast.forward_train(&[&x, &[]]),
             Err(PassError::Groups { .. })
         ));
-        fast.forward_train(&x, &[2]).unwrap();
+        assert!(matches!(
+            fast.forward_train(&[]),
+            Err(PassError::Groups { .. })
+        ));
+        fast.forward_train(&[&x]).unwrap();
         assert!(matches!(
             fast.backward(&[0.0; 60]),
             Err(PassError::OutputGradient { .. })

@@ -4,63 +4,12 @@
 //! in eval mode (tested to 1e-4); candle's ops stay the fallback and the training path.
 
 use candle_core::Tensor;
-use thiserror::Error;
 
 use crate::grid::GridSpec;
 use crate::kernels::{
     Mat, band_rows, conv3x3_relu_pool, gemm_to_rows, im2col3x3_rows, max2, pad_plane,
 };
-use crate::pencilnet::{BN_EPS, FILTERS, PencilNetConfig};
-
-#[derive(Debug, Error)]
-pub enum WeightsError {
-    #[error("weights lack tensor `{0}`")]
-    Missing(String),
-    #[error("tensor `{name}` has {got} values, expected {expected}")]
-    Size {
-        name: String,
-        got: usize,
-        expected: usize,
-    },
-    #[error("tensor `{name}` holds a non-finite value")]
-    NotFinite { name: String },
-    #[error("reading tensor `{name}`: {message}")]
-    Read { name: String, message: String },
-    #[error("input holds {got} values, expected {expected}")]
-    Input { got: usize, expected: usize },
-}
-
-/// The values of tensor `name` as f32, checked for presence, size and finite values.
-pub fn read_tensor(
-    tensors: &[(String, Tensor)],
-    name: &str,
-    expected: usize,
-) -> Result<Vec<f32>, WeightsError> {
-    let t = tensors
-        .iter()
-        .find(|(n, _)| n == name)
-        .map(|(_, t)| t)
-        .ok_or_else(|| WeightsError::Missing(name.into()))?;
-    let v = t
-        .flatten_all()
-        .and_then(|t| t.to_dtype(candle_core::DType::F32))
-        .and_then(|t| t.to_vec1::<f32>())
-        .map_err(|e| WeightsError::Read {
-            name: name.into(),
-            message: e.to_string(),
-        })?;
-    if v.len() != expected {
-        return Err(WeightsError::Size {
-            name: name.into(),
-            got: v.len(),
-            expected,
-        });
-    }
-    if v.iter().any(|x| !x.is_finite()) {
-        return Err(WeightsError::NotFinite { name: name.into() });
-    }
-    Ok(v)
-}
+use crate::pencilnet::{BN_EPS, FILTERS, PencilNetConfig, WeightsError, read_tensor};
 
 struct Layer {
     cin: usize,

@@ -1,13 +1,9 @@
 //! The CPU building blocks the fast paths share: im2col and its transpose for a 3x3
-//! 'same' convolution, and the GEMM calls on the calling thread.
+//! 'same' convolution in bands of rows, the GEMM calls on the calling thread, the direct
+//! one-channel 3x3 convolution of the first layer, and the vectorised batch-norm, ReLU
+//! and pool loops.
 
-/// `dst[m x n] (+)= lhs[m x k] * rhs[k x n]`, each matrix given by its column and row
-/// strides (`cs`, `rs`, in elements), on the calling thread; `accumulate` adds to `dst`.
-///
-/// Single-threaded on purpose: the callers split the batch over threads themselves, and
-/// onboard, inference has one core and the learner the other. On this 2-core machine
-/// gemm's own threading ran slower (1.5 ms against 1.05 ms for the inference pass) for
-/// these short, wide matrices.
+/// A GEMM operand: a slice and its column and row strides (`cs`, `rs`, in elements).
 #[derive(Clone, Copy)]
 pub struct Mat<'a> {
     pub data: &'a [f32],
@@ -36,6 +32,13 @@ impl<'a> Mat<'a> {
     }
 }
 
+/// `dst[m x n] (+)= lhs[m x k] * rhs[k x n]`, `dst` row-major, on the calling thread;
+/// `accumulate` adds to `dst`.
+///
+/// Single-threaded on purpose: the callers split the batch over threads themselves, and
+/// onboard, inference has one core and the learner the other. On this 2-core machine
+/// gemm's own threading ran slower (1.5 ms against 1.05 ms for the inference pass) for
+/// these short, wide matrices.
 pub fn gemm(
     m: usize,
     n: usize,
@@ -112,14 +115,9 @@ pub fn band_rows(w: usize) -> usize {
     ((640 / w.max(1)).max(2) + 1) & !1
 }
 
-/// `[cin, h, w]` to `[cin * 9, h * w]` for a 3x3 'same' convolution (zero padding); row
-/// `c * 9 + ky * 3 + kx`, as an OIHW kernel flattens.
-pub fn im2col3x3(src: &[f32], cin: usize, h: usize, w: usize, cols: &mut [f32]) {
-    im2col3x3_rows(src, cin, h, w, 0..h, cols);
-}
-
-/// [`im2col3x3`] for the output rows `rows` only: `[cin * 9, rows.len() * w]`, so that a
-/// convolution can run in bands that stay in cache.
+/// im2col for a 3x3 'same' convolution (zero padding) of `[cin, h, w]`, for the output
+/// rows `rows` only: `[cin * 9, rows.len() * w]`, row `c * 9 + ky * 3 + kx` as an OIHW
+/// kernel flattens; in bands, so that a convolution's matrix stays in cache.
 pub fn im2col3x3_rows(
     src: &[f32],
     cin: usize,
@@ -159,13 +157,6 @@ pub fn im2col3x3_rows(
             }
         }
     }
-}
-
-/// The transpose of [`im2col3x3`]: `dst[cin, h, w] = sum` of every column entry that
-/// was copied from that pixel (the input gradient of the convolution).
-pub fn col2im3x3(cols: &[f32], cin: usize, h: usize, w: usize, dst: &mut [f32]) {
-    dst[..cin * h * w].fill(0.0);
-    col2im3x3_rows_add(cols, cin, h, w, 0..h, dst);
 }
 
 /// The transpose of [`im2col3x3_rows`], added into `dst` (a band's columns reach the
@@ -384,6 +375,18 @@ pub fn max2(a: f32, b: f32) -> f32 {
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    /// The whole plane at once: the reference the bands are checked against.
+    fn im2col3x3(src: &[f32], cin: usize, h: usize, w: usize, cols: &mut [f32]) {
+        im2col3x3_rows(src, cin, h, w, 0..h, cols);
+    }
+
+    /// The transpose of [`im2col3x3`]: `dst[cin, h, w] = sum` of every column entry that
+    /// was copied from that pixel (the input gradient of the convolution).
+    fn col2im3x3(cols: &[f32], cin: usize, h: usize, w: usize, dst: &mut [f32]) {
+        dst[..cin * h * w].fill(0.0);
+        col2im3x3_rows_add(cols, cin, h, w, 0..h, dst);
+    }
 
     #[test]
     fn col2im_is_the_transpose_of_im2col() {

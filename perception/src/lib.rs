@@ -5,7 +5,9 @@
 //! - [`labels`]: poses, gate poses and the labels a frame should carry;
 //! - [`grid`]: encoding labels into the 3x4x5 output grid and decoding network outputs;
 //! - [`pencilnet`]: the detector in candle, its seeded initialisation and weights files;
-//! - [`folded`]: the CPU inference fast path (batch norm folded, im2col + GEMM).
+//! - [`folded`]: the CPU inference fast path (batch norm folded, im2col + GEMM);
+//! - [`cpu_train`]: the CPU training passes, forward and backward written out by hand;
+//! - [`kernels`]: the im2col, GEMM, direct-convolution and vector loops both share.
 //!
 //! Back-projection and the gate map come here too; nothing in this
 //! crate knows about processes or transport.

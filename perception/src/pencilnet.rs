@@ -13,6 +13,7 @@ use candle_nn::{BatchNorm, BatchNormConfig, Linear, ModuleT, VarBuilder, VarMap}
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
+use thiserror::Error;
 
 use crate::grid::{CHANNELS, GridSpec};
 
@@ -227,6 +228,56 @@ pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
         x.clone()
     };
     x.reshape((n, c, ho, 2, wo, 2))?.max(5)?.max(3)
+}
+
+#[derive(Debug, Error)]
+pub enum WeightsError {
+    #[error("weights lack tensor `{0}`")]
+    Missing(String),
+    #[error("tensor `{name}` has {got} values, expected {expected}")]
+    Size {
+        name: String,
+        got: usize,
+        expected: usize,
+    },
+    #[error("tensor `{name}` holds a non-finite value")]
+    NotFinite { name: String },
+    #[error("reading tensor `{name}`: {message}")]
+    Read { name: String, message: String },
+    #[error("input holds {got} values, expected {expected}")]
+    Input { got: usize, expected: usize },
+}
+
+/// The values of tensor `name` as f32, checked for presence, size and finite values.
+pub fn read_tensor(
+    tensors: &[(String, Tensor)],
+    name: &str,
+    expected: usize,
+) -> std::result::Result<Vec<f32>, WeightsError> {
+    let t = tensors
+        .iter()
+        .find(|(n, _)| n == name)
+        .map(|(_, t)| t)
+        .ok_or_else(|| WeightsError::Missing(name.into()))?;
+    let v = t
+        .flatten_all()
+        .and_then(|t| t.to_dtype(candle_core::DType::F32))
+        .and_then(|t| t.to_vec1::<f32>())
+        .map_err(|e| WeightsError::Read {
+            name: name.into(),
+            message: e.to_string(),
+        })?;
+    if v.len() != expected {
+        return Err(WeightsError::Size {
+            name: name.into(),
+            got: v.len(),
+            expected,
+        });
+    }
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err(WeightsError::NotFinite { name: name.into() });
+    }
+    Ok(v)
 }
 
 /// The detector.

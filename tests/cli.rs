@@ -85,7 +85,15 @@ fn bench_filter_reports_both_sizes() {
 fn help_explains_every_command() {
     let text = ok(&["--help"]);
     for cmd in [
-        "run", "synth", "label", "check", "filter", "import", "calib", "bench",
+        "run",
+        "synth",
+        "label",
+        "check",
+        "filter",
+        "import",
+        "calib",
+        "bench",
+        "experiment",
     ] {
         assert!(text.contains(cmd), "--help lacks {cmd}:\n{text}");
     }

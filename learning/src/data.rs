@@ -70,6 +70,14 @@ impl SampleSet {
         self.grids.is_empty()
     }
 
+    /// Appends copies of `other`'s samples.
+    pub fn append(&mut self, other: &SampleSet) {
+        self.pencil.extend(other.pencil.iter().cloned());
+        self.grids.extend(other.grids.iter().cloned());
+        self.light.extend_from_slice(&other.light);
+        self.ids.extend(other.ids.iter().cloned());
+    }
+
     /// Loads `refs`, skipping (and recording in `skipped`) the bad frames.
     pub fn load(
         dataset: &Dataset,

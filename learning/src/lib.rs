@@ -9,11 +9,21 @@
 //!   candle's autograd elsewhere) and the hooks a method plugs into;
 //! - [`metrics`]: E_c, E_d, E_theta, the cell-averaged figures, AP and AP_centre.
 //!
-//! The continual-learning methods (PredKD, FeatKD, ER, DER, DER++), their protocol and
-//! the study's reports come here too (issue 5). Nothing here knows about processes.
+//! - [`buffer`]: the reservoir (Algorithm R) of the rehearsal methods;
+//! - [`methods`]: Offline, Naive, PredKD, FeatKD, ER, DER, DER++;
+//! - [`protocol`]: tasks (light levels) learnt in order, judged after each on every task;
+//! - [`error_matrix`]: LE, FM and AE of the error matrices;
+//! - [`study`]: profiles, orders, one file per run, and the aggregated results.
+//!
+//! Nothing here knows about processes.
 
+pub mod buffer;
 pub mod data;
+pub mod error_matrix;
 pub mod loss;
+pub mod methods;
 pub mod metrics;
 pub mod optim;
+pub mod protocol;
+pub mod study;
 pub mod train;

@@ -12,9 +12,9 @@
 use std::collections::BTreeMap;
 
 use gatelight_perception::grid::{CHANNELS, GridSpec};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 pub struct Metrics {
     pub samples: usize,
     pub gates: usize,

@@ -90,22 +90,54 @@ pub enum ReplayTarget {
     Outputs(Vec<f32>),
 }
 
-/// Samples a method adds to a step: their own forward pass (batch statistics), one
-/// backward pass with the current batch.
+/// Samples a method adds to a step.
 pub struct Replay {
     pub images: Vec<f32>,
     pub target: ReplayTarget,
     pub weight: f64,
+    /// Joined to the current batch: one forward pass, one set of batch statistics and
+    /// one mean loss over both (ER; needs `Labels`, and the weight of the current batch).
+    /// Otherwise the samples get their own forward pass (DER, DER++).
+    pub joined: bool,
+}
+
+/// Further terms on the current batch (distillation).
+pub enum CurrentTerm {
+    /// The gate loss towards `target` (`[n, rows, cols, 5]`) with `indicator`
+    /// (`[n, rows, cols]`) as the object indicator (PredKD).
+    Gate {
+        target: Vec<f32>,
+        indicator: Option<Vec<f32>>,
+        weight: f64,
+    },
+    /// The mean squared difference of block `block`'s output to `target` (FeatKD).
+    Features {
+        block: usize,
+        target: Vec<f32>,
+        weight: f64,
+    },
+}
+
+/// What a method adds to one step.
+#[derive(Default)]
+pub struct StepTerms {
+    pub current: Vec<CurrentTerm>,
+    pub replays: Vec<Replay>,
 }
 
 /// Hooks of a continual-learning method; the defaults are plain fine-tuning.
 pub trait Method {
-    /// Replayed samples for this step.
-    fn replay(&mut self, _batch: &Batch<'_>) -> Result<Vec<Replay>> {
-        Ok(Vec::new())
+    /// Called before training on task `task` (0-based) starts, with the model as the
+    /// previous task left it (distillation takes its teacher here).
+    fn start_task(&mut self, _task: usize, _model: &TrainableModel) -> Result<()> {
+        Ok(())
     }
-    /// Called after the update with the batch's train-mode outputs (e.g. to offer the
-    /// batch and its logits to a replay buffer).
+    /// Extra terms and replayed samples for this step.
+    fn terms(&mut self, _batch: &Batch<'_>) -> Result<StepTerms> {
+        Ok(StepTerms::default())
+    }
+    /// Called after the update with the batch's train-mode outputs of this step's
+    /// forward pass (before the update), to offer the batch to a replay buffer.
     fn after_step(&mut self, _batch: &Batch<'_>, _outputs: &[f32]) -> Result<()> {
         Ok(())
     }
@@ -126,6 +158,13 @@ pub enum Objective<'a> {
     },
     /// The mean squared difference to stored outputs.
     Match { target: &'a [f32], weight: f64 },
+    /// The mean squared difference of block `block`'s output (`[n, C, H, W]`) to
+    /// `target`.
+    Features {
+        block: usize,
+        target: &'a [f32],
+        weight: f64,
+    },
 }
 
 /// Images that go through the network together (one set of batch statistics), and what
@@ -182,6 +221,7 @@ pub struct CpuStepper {
     loss: LossWeights,
     cols: usize,
     d_out: Vec<f32>,
+    d_features: Vec<Vec<f32>>,
 }
 
 impl CpuStepper {
@@ -205,6 +245,7 @@ impl CpuStepper {
             loss: config.loss,
             cols: g.cols,
             d_out: Vec::new(),
+            d_features: Vec::new(),
         })
     }
 }
@@ -213,15 +254,60 @@ impl Stepper for CpuStepper {
     fn step(&mut self, groups: &[Group<'_>], lr: f64) -> Result<f64> {
         let images: Vec<&[f32]> = groups.iter().map(|g| g.images).collect();
         let (pixels, cells) = (self.net.pixels(), self.net.cells());
-        let outputs = self.net.forward_train(&images).map_err(msg)?;
+        self.net.forward_train(&images).map_err(msg)?;
+        let outputs = self.net.outputs();
         self.d_out.clear();
         self.d_out.resize(outputs.len(), 0.0);
+        let mut used = vec![false; self.d_features.len()];
         let mut total = 0.0;
         let mut start = 0;
         for g in groups {
-            let range = start..start + g.images.len() / pixels * cells;
+            let n = g.images.len() / pixels;
+            let samples = start / cells..start / cells + n;
+            let range = start..start + n * cells;
             let (out, d) = (&outputs[range.clone()], &mut self.d_out[range.clone()]);
             for o in &g.objectives {
+                if let Objective::Gate { target, .. } | Objective::Match { target, .. } = *o
+                    && target.len() != out.len()
+                {
+                    candle_core::bail!(
+                        "a target of {} values for a group of {} outputs",
+                        target.len(),
+                        out.len()
+                    );
+                }
+                if let Objective::Features {
+                    block,
+                    target,
+                    weight,
+                } = *o
+                {
+                    let feats = self.net.features(block);
+                    if feats.is_empty() {
+                        candle_core::bail!("PencilNet has no block {block}");
+                    }
+                    let per = feats.len() / self.net.batch_size();
+                    if self.d_features.len() <= block {
+                        self.d_features.resize(block + 1, Vec::new());
+                        used.resize(block + 1, false);
+                    }
+                    let d = &mut self.d_features[block];
+                    if !used[block] {
+                        d.clear();
+                        d.resize(feats.len(), 0.0);
+                        used[block] = true;
+                    }
+                    let r = samples.start * per..samples.end * per;
+                    if target.len() != r.len() {
+                        candle_core::bail!(
+                            "block {block}'s target has {} values, the features {}",
+                            target.len(),
+                            r.len()
+                        );
+                    }
+                    total += weight * mse_grad(&feats[r.clone()], target, weight, &mut d[r]);
+                    continue;
+                }
                 total += match *o {
                     Objective::Gate {
                         target,
@@ -236,11 +322,20 @@ impl Stepper for CpuStepper {
                     Objective::Match { target, weight } => {
                         weight * mse_grad(out, target, weight, d)
                     }
+                    Objective::Features { .. } => 0.0,
                 };
             }
             start = range.end;
         }
-        self.net.backward(&self.d_out).map_err(msg)?;
+        let d_features: Vec<Option<&[f32]>> = self
+            .d_features
+            .iter()
+            .zip(&used)
+            .map(|(d, &u)| u.then_some(d.as_slice()))
+            .collect();
+        self.net
+            .backward_with_features(&self.d_out, &d_features)
+            .map_err(msg)?;
         let (params, grads) = self.net.params_and_grads_mut();
         if self.l2 > 0.0 {
             // Keras's coupled L2: the gradient of l2 * sum(w^2).
@@ -300,7 +395,12 @@ impl Stepper for CandleStepper<'_> {
         for group in groups {
             let n = group.images.len() / (g.width * g.height);
             let x = Tensor::from_slice(group.images, (n, 1, g.height, g.width), dev)?;
-            let out = m.net.forward_t(&x, true)?;
+            let keep = group
+                .objectives
+                .iter()
+                .any(|o| matches!(o, Objective::Features { .. }));
+            let features = m.net.forward_features(&x, true, keep)?;
+            let out = features.output;
             for o in &group.objectives {
                 let term = match *o {
                     Objective::Gate {
@@ -321,6 +421,17 @@ impl Stepper for CandleStepper<'_> {
                     Objective::Match { target, weight } => {
                         let t = Tensor::from_slice(target, out.shape(), dev)?;
                         ((&out - t)?.sqr()?.mean_all()? * weight)?
+                    }
+                    Objective::Features {
+                        block,
+                        target,
+                        weight,
+                    } => {
+                        let f = features.blocks.get(block).ok_or_else(|| {
+                            candle_core::Error::Msg(format!("PencilNet has no block {block}"))
+                        })?;
+                        let t = Tensor::from_slice(target, f.shape(), dev)?;
+                        ((f - t)?.sqr()?.mean_all()? * weight)?
                     }
                 };
                 loss = (loss + term)?;
@@ -536,6 +647,90 @@ pub fn mirror_sample(image: &mut [f32], grid: &mut [f32], spec: &GridSpec) {
     }
 }
 
+/// Buffers of the current batch with its joined replays (ER), reused across steps.
+#[derive(Default)]
+pub struct Joined {
+    images: Vec<f32>,
+    grids: Vec<f32>,
+}
+
+/// The groups of one step: the current batch (with any joined replay and the method's
+/// terms on it) first, then each other replay in its own group.
+pub fn step_groups<'a>(
+    images: &'a [f32],
+    grids: &'a [f32],
+    terms: &'a StepTerms,
+    joined: &'a mut Joined,
+) -> Result<Vec<Group<'a>>> {
+    joined.images.clear();
+    joined.grids.clear();
+    for r in terms.replays.iter().filter(|r| r.joined) {
+        let ReplayTarget::Labels(t) = &r.target else {
+            candle_core::bail!("a joined replay needs labels");
+        };
+        if joined.images.is_empty() {
+            joined.images.extend_from_slice(images);
+            joined.grids.extend_from_slice(grids);
+        }
+        joined.images.extend_from_slice(&r.images);
+        joined.grids.extend_from_slice(t);
+    }
+    let joined: &'a Joined = joined;
+    let (first_images, first_grids) = if joined.images.is_empty() {
+        (images, grids)
+    } else {
+        (&joined.images[..], &joined.grids[..])
+    };
+    let mut first = vec![Objective::Gate {
+        target: first_grids,
+        indicator: None,
+        weight: 1.0,
+    }];
+    for t in &terms.current {
+        first.push(match t {
+            CurrentTerm::Gate {
+                target,
+                indicator,
+                weight,
+            } => Objective::Gate {
+                target,
+                indicator: indicator.as_deref(),
+                weight: *weight,
+            },
+            CurrentTerm::Features {
+                block,
+                target,
+                weight,
+            } => Objective::Features {
+                block: *block,
+                target,
+                weight: *weight,
+            },
+        });
+    }
+    let mut groups = vec![Group {
+        images: first_images,
+        objectives: first,
+    }];
+    for r in terms.replays.iter().filter(|r| !r.joined) {
+        groups.push(Group {
+            images: &r.images,
+            objectives: vec![match &r.target {
+                ReplayTarget::Labels(t) => Objective::Gate {
+                    target: t,
+                    indicator: None,
+                    weight: r.weight,
+                },
+                ReplayTarget::Outputs(t) => Objective::Match {
+                    target: t,
+                    weight: r.weight,
+                },
+            }],
+        });
+    }
+    Ok(groups)
+}
+
 /// What one epoch did.
 #[derive(Debug, Clone, Serialize)]
 pub struct EpochReport {
@@ -591,6 +786,7 @@ pub fn train(
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x5EED_5A3B_1E5D);
     let mut flips = ChaCha8Rng::seed_from_u64(config.seed ^ 0xF11F_5EED);
     let (mut images, mut grids) = (Vec::new(), Vec::new());
+    let mut joined = Joined::default();
     let mut order: Vec<usize> = (0..train.len()).collect();
     let batches = train.len().div_ceil(config.batch_size);
     let mut best: Option<Best> = None;
@@ -620,31 +816,8 @@ pub fn train(
                 grids: &grids,
                 indices: idx,
             };
-            let replays = method.replay(&batch)?;
-            let mut groups = vec![Group {
-                images: &images,
-                objectives: vec![Objective::Gate {
-                    target: &grids,
-                    indicator: None,
-                    weight: 1.0,
-                }],
-            }];
-            for r in &replays {
-                groups.push(Group {
-                    images: &r.images,
-                    objectives: vec![match &r.target {
-                        ReplayTarget::Labels(t) => Objective::Gate {
-                            target: t,
-                            indicator: None,
-                            weight: r.weight,
-                        },
-                        ReplayTarget::Outputs(t) => Objective::Match {
-                            target: t,
-                            weight: r.weight,
-                        },
-                    }],
-                });
-            }
+            let terms = method.terms(&batch)?;
+            let groups = step_groups(&images, &grids, &terms, &mut joined)?;
             let task_loss = stepper.step(&groups, lr)?;
             method.after_step(&batch, &stepper.outputs()[..grids.len()])?;
             sum += task_loss;

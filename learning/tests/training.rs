@@ -3,13 +3,14 @@
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use gatelight_dataset::collection::{Dataset, SplitFractions};
-use gatelight_dataset::synth::{SynthConfig, render_dataset};
 use gatelight_learning::data::SampleSet;
 use gatelight_learning::loss::{LossWeights, gate_loss};
 use gatelight_learning::train::{Plain, Silent, TrainConfig, TrainableModel, train};
 use gatelight_perception::pencilnet::{PencilNet, PencilNetConfig};
 use rand::{Rng, SeedableRng};
+
+mod common;
+use common::tiny_set;
 
 #[test]
 fn model_gradients_match_finite_differences() {
@@ -95,34 +96,6 @@ fn model_gradients_match_finite_differences() {
             "{name}[{i}]: autograd {g:e} vs finite difference {fd:e} (rel {rel:e})"
         );
     }
-}
-
-fn tiny_set(samples: usize, seed: u64) -> (SampleSet, tempfile::TempDir) {
-    let dir = tempfile::tempdir().unwrap();
-    let config = SynthConfig {
-        samples,
-        levels: vec![100.0],
-        seed,
-        ..SynthConfig::default()
-    };
-    render_dataset(&config, dir.path(), &|| {}).unwrap();
-    let ds = Dataset::open(dir.path()).unwrap();
-    let split = ds.split(
-        0,
-        SplitFractions {
-            validation: 0.0,
-            test: 0.0,
-        },
-    );
-    let mut skipped = Vec::new();
-    let set = SampleSet::load(
-        &ds,
-        &split.train,
-        PencilNetConfig::default().grid,
-        &mut skipped,
-    );
-    assert!(skipped.is_empty());
-    (set, dir)
 }
 
 #[test]

@@ -39,6 +39,12 @@ pub enum PassError {
     OutputGradient { got: usize, expected: usize },
     #[error("backward pass without a forward pass")]
     NoForward,
+    #[error("the gradient of block {block}'s features has {got} values, the block {expected}")]
+    FeatureGradient {
+        block: usize,
+        got: usize,
+        expected: usize,
+    },
 }
 
 /// Where a named tensor lives in the flat parameter vector.
@@ -254,6 +260,11 @@ impl CpuPencilNet {
         &self.out
     }
 
+    /// Samples in the last [`Self::forward_train`].
+    pub fn batch_size(&self) -> usize {
+        self.batch
+    }
+
     /// Values per input image (`height * width`).
     pub fn pixels(&self) -> usize {
         self.config.grid.height * self.config.grid.width
@@ -359,9 +370,35 @@ impl CpuPencilNet {
         Ok(&self.out)
     }
 
+    /// Train-mode output of block `block` (after its pool) in the last
+    /// [`Self::forward_train`], `n * C * H * W`; empty for a block that does not exist.
+    pub fn features(&self, block: usize) -> &[f32] {
+        self.acts.get(block + 1).map_or(&[], |a| a.as_slice())
+    }
+
     /// Backward pass from the gradient of the loss with respect to the outputs of the
     /// last [`Self::forward_train`]; overwrites [`Self::grads`].
     pub fn backward(&mut self, d_out: &[f32]) -> Result<(), PassError> {
+        self.backward_with_features(d_out, &[])
+    }
+
+    /// [`Self::backward`] with gradients of further loss terms on block outputs
+    /// (`d_features[l]`, shaped as [`Self::features`]`(l)`; `None` or missing: no term).
+    pub fn backward_with_features(
+        &mut self,
+        d_out: &[f32],
+        d_features: &[Option<&[f32]>],
+    ) -> Result<(), PassError> {
+        if let Some((block, d)) = d_features.iter().enumerate().find_map(|(l, d)| {
+            d.filter(|d| d.len() != self.features(l).len())
+                .map(|d| (l, d))
+        }) {
+            return Err(PassError::FeatureGradient {
+                block,
+                got: d.len(),
+                expected: self.features(block).len(),
+            });
+        }
         if !self.forward_done {
             return Err(PassError::NoForward);
         }
@@ -374,6 +411,11 @@ impl CpuPencilNet {
         self.grads.fill(0.0);
         self.dense_backward(d_out);
         for l in (0..self.blocks.len()).rev() {
+            if let Some(Some(d)) = d_features.get(l) {
+                for (a, g) in self.dacts[l + 1].iter_mut().zip(d.iter()) {
+                    *a += g;
+                }
+            }
             self.backward_block(l);
         }
         Ok(())

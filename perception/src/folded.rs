@@ -119,6 +119,17 @@ impl FoldedPencilNet {
     /// One image (`height * width` values in [0, 1]) to the output grid
     /// (`rows * cols * 5`).
     pub fn forward(&mut self, image: &[f32], out: &mut [f32]) -> Result<(), WeightsError> {
+        self.forward_features(image, out, &mut |_, _| {})
+    }
+
+    /// [`Self::forward`] that hands every block's output (`[C, H, W]`, after its pool) to
+    /// `block` with the block's index, for feature distillation.
+    pub fn forward_features(
+        &mut self,
+        image: &[f32],
+        out: &mut [f32],
+        block: &mut dyn FnMut(usize, &[f32]),
+    ) -> Result<(), WeightsError> {
         let (mut h, mut w) = (self.grid.height, self.grid.width);
         if image.len() != h * w {
             return Err(WeightsError::Input {
@@ -133,7 +144,7 @@ impl FoldedPencilNet {
             });
         }
         self.act[..h * w].copy_from_slice(image);
-        for layer in &self.layers {
+        for (index, layer) in self.layers.iter().enumerate() {
             let hw = h * w;
             if layer.cin == 1 && layer.pool {
                 pad_plane(image, h, w, &mut self.pad);
@@ -151,6 +162,7 @@ impl FoldedPencilNet {
                 }
                 h = ho;
                 w = wo;
+                block(index, &self.act[..layer.cout * h * w]);
                 continue;
             }
             let k = layer.cin * 9;
@@ -189,6 +201,7 @@ impl FoldedPencilNet {
             );
             h = ho;
             w = wo;
+            block(index, &self.act[..layer.cout * h * w]);
         }
         // Dense over the H, W, C flattening.
         let c = FILTERS[5];

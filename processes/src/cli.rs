@@ -36,6 +36,17 @@ pub enum Command {
     Train(commands::train::TrainArgs),
     /// The paper's metrics (E_c, E_d, E_theta, AP) of weights on recorded sequences.
     Eval(commands::eval::EvalArgs),
+    /// The paper's continual-learning study: Offline, Naive, PredKD, FeatKD, ER, DER and
+    /// DER++ over Bright-to-Dark and Dark-to-Bright, with its tables and plots.
+    ///
+    /// Without a subcommand it runs every (order, method, seed) of the profile that is
+    /// not finished in the study folder, then writes the report. Examples:
+    ///   gatelight experiment --profile lite --out studies/lite
+    ///   gatelight experiment --profile ci --out /tmp/ci --methods naive,derpp --orders b2d
+    ///   gatelight experiment run --profile paper --out studies/paper --order d2b --method derpp --seed 3
+    ///   gatelight experiment report studies/lite
+    #[command(verbatim_doc_comment)]
+    Experiment(commands::experiment::ExperimentArgs),
     /// Pencil-filter image files (PNG or JPEG).
     Filter(commands::filter::FilterArgs),
     /// Import data from other layouts.
@@ -107,6 +118,7 @@ pub fn main() -> ExitCode {
         Command::Filter(a) => commands::filter::run(&a),
         Command::Train(a) => commands::train::run(&a),
         Command::Eval(a) => commands::eval::run(&a),
+        Command::Experiment(a) => commands::experiment::run(&a),
         Command::Import(ImportCommand::Pencilnet(a)) => commands::import::run(&a),
         Command::Calib(a) => commands::calib::run(&a),
         Command::Bench(BenchCommand::Filter(a)) => commands::bench::run_filter(&a),

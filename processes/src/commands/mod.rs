@@ -5,6 +5,7 @@ pub mod bench_model;
 pub mod calib;
 pub mod check;
 pub mod eval;
+pub mod experiment;
 pub mod filter;
 pub mod import;
 pub mod label;

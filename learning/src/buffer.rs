@@ -1,0 +1,206 @@
+//! The rehearsal memory: a reservoir (Vitter's Algorithm R) with the global counter of
+//! the DER authors' implementation (REFERENCE §6).
+
+use rand::Rng;
+use rand::SeedableRng;
+use rand::seq::index;
+use rand_chacha::ChaCha8Rng;
+
+/// What happened to an offered item.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Offer {
+    Stored { slot: usize },
+    Rejected,
+}
+
+/// A fixed-capacity uniform sample of everything ever offered.
+#[derive(Debug, Clone)]
+pub struct Reservoir<T> {
+    capacity: usize,
+    /// Items offered so far, accepted or not; never reset between tasks.
+    seen: u64,
+    items: Vec<T>,
+    rng: ChaCha8Rng,
+}
+
+impl<T> Reservoir<T> {
+    pub fn new(capacity: usize, seed: u64) -> Self {
+        Self {
+            capacity,
+            seen: 0,
+            items: Vec::with_capacity(capacity),
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x0E5E_4F01_4B0F),
+        }
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Items offered so far.
+    pub fn seen(&self) -> u64 {
+        self.seen
+    }
+
+    pub fn len(&self) -> usize {
+        self.items.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.items.is_empty()
+    }
+
+    pub fn items(&self) -> &[T] {
+        &self.items
+    }
+
+    /// Algorithm R: while `seen < capacity` the item takes slot `seen`; after that it
+    /// replaces slot `j`, `j` uniform in `0..=seen`, when `j < capacity`.
+    pub fn offer(&mut self, item: T) -> Offer {
+        let n = self.seen;
+        self.seen += 1;
+        if (n as usize) < self.capacity {
+            self.items.push(item);
+            return Offer::Stored { slot: n as usize };
+        }
+        let j = self.rng.random_range(0..=n);
+        if (j as usize) < self.capacity {
+            self.items[j as usize] = item;
+            Offer::Stored { slot: j as usize }
+        } else {
+            Offer::Rejected
+        }
+    }
+
+    /// `k` distinct slots, uniform without replacement, clamped to the filled part.
+    pub fn sample(&mut self, k: usize) -> Vec<usize> {
+        let k = k.min(self.items.len());
+        index::sample(&mut self.rng, self.items.len(), k).into_vec()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_first_offers_fill_slots_in_order() {
+        let mut r = Reservoir::new(4, 1);
+        for i in 0..4 {
+            assert_eq!(r.offer(i), Offer::Stored { slot: i });
+        }
+        assert_eq!(r.items(), &[0, 1, 2, 3]);
+        assert_eq!(r.len(), 4);
+    }
+
+    #[test]
+    fn the_counter_counts_rejected_offers_and_the_buffer_holds_min_n_m() {
+        let mut r = Reservoir::new(5, 2);
+        let mut rejected = 0;
+        for i in 0..100 {
+            if r.offer(i) == Offer::Rejected {
+                rejected += 1;
+            }
+            assert_eq!(r.len(), (i + 1).min(5));
+        }
+        assert_eq!(r.seen(), 100);
+        assert!(rejected > 0 && rejected < 95, "{rejected} rejected");
+    }
+
+    /// Over many seeds each of N = 20 items is kept with frequency M / N = 0.1. With
+    /// 4,000 trials one item's frequency has a standard deviation of
+    /// sqrt(0.1 * 0.9 / 4000) = 0.0047; the tolerance 0.025 is 5.3 of them, so the test
+    /// fails by chance with a probability below 1e-5 across all 20 items.
+    const TOLERANCE: f64 = 0.025;
+
+    fn keep_frequencies(offer: impl Fn(&mut Reservoir<usize>, usize)) -> Vec<f64> {
+        let (m, n, trials) = (2, 20, 4000);
+        let mut kept = vec![0usize; n];
+        for seed in 0..trials {
+            let mut r = Reservoir::new(m, seed);
+            for i in 0..n {
+                offer(&mut r, i);
+            }
+            for &i in r.items() {
+                kept[i] += 1;
+            }
+        }
+        kept.iter().map(|&k| k as f64 / trials as f64).collect()
+    }
+
+    #[test]
+    fn every_item_is_kept_with_frequency_m_over_n() {
+        for (i, f) in keep_frequencies(|r, i| {
+            r.offer(i);
+        })
+        .iter()
+        .enumerate()
+        {
+            assert!(
+                (f - 0.1).abs() < TOLERANCE,
+                "item {i} kept with frequency {f}"
+            );
+        }
+    }
+
+    /// Drawing `j` from `0..n` instead of `0..=n` (the classic off-by-one) keeps the
+    /// first items with frequency (M - 1) / (N - 1) = 0.053 instead of 0.1; the same
+    /// check catches it.
+    #[test]
+    fn the_off_by_one_draw_breaks_uniformity_and_is_caught() {
+        let freq = keep_frequencies(|r, i| {
+            let n = r.seen;
+            r.seen += 1;
+            if (n as usize) < r.capacity {
+                r.items.push(i);
+            } else {
+                let j = r.rng.random_range(0..n.max(1));
+                if (j as usize) < r.capacity {
+                    r.items[j as usize] = i;
+                }
+            }
+        });
+        assert!(
+            freq.iter().any(|f| (f - 0.1).abs() >= TOLERANCE),
+            "the off-by-one reservoir looked uniform: {freq:?}"
+        );
+    }
+
+    #[test]
+    fn a_draw_has_no_duplicates_and_is_clamped_to_the_filled_part() {
+        let mut r = Reservoir::new(50, 3);
+        for i in 0..7 {
+            r.offer(i);
+        }
+        let s = r.sample(32);
+        assert_eq!(s.len(), 7);
+        let mut sorted = s.clone();
+        sorted.sort();
+        sorted.dedup();
+        assert_eq!(sorted.len(), 7);
+        for i in 0..40 {
+            r.offer(i);
+        }
+        for _ in 0..100 {
+            let mut s = r.sample(20);
+            assert_eq!(s.len(), 20);
+            assert!(s.iter().all(|&i| i < r.len()));
+            s.sort();
+            s.dedup();
+            assert_eq!(s.len(), 20);
+        }
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_buffer() {
+        let fill = |seed| {
+            let mut r = Reservoir::new(8, seed);
+            for i in 0..100 {
+                r.offer(i);
+            }
+            (r.items().to_vec(), r.sample(4))
+        };
+        assert_eq!(fill(9), fill(9));
+        assert_ne!(fill(9), fill(10));
+    }
+}

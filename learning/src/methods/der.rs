@@ -1,0 +1,66 @@
+//! DER and DER++: `alpha` times the mean squared difference between the outputs on a
+//! memory batch and the outputs stored with it; DER++ adds `beta` times the gate loss on
+//! a second, independent memory batch with its stored labels. Each replayed batch gets
+//! its own forward pass (three per DER++ step).
+
+use candle_core::Result;
+
+use super::MemoryBuffer;
+use crate::train::{Batch, Method, Replay, ReplayTarget, StepTerms};
+
+pub struct Der {
+    memory: MemoryBuffer,
+    replay: usize,
+    alpha: f64,
+    /// DER++'s label replay; `None` for DER.
+    beta: Option<f64>,
+}
+
+impl Der {
+    pub fn new(memory: MemoryBuffer, replay: usize, alpha: f64, beta: Option<f64>) -> Self {
+        Self {
+            memory,
+            replay,
+            alpha,
+            beta,
+        }
+    }
+
+    pub fn memory(&self) -> &MemoryBuffer {
+        &self.memory
+    }
+}
+
+impl Method for Der {
+    fn terms(&mut self, _batch: &Batch<'_>) -> Result<StepTerms> {
+        let mut replays = Vec::new();
+        let logits = self.memory.draw(self.replay);
+        if logits.is_empty() {
+            return Ok(StepTerms::default());
+        }
+        replays.push(Replay {
+            images: logits.images,
+            target: ReplayTarget::Outputs(logits.logits),
+            weight: self.alpha,
+            joined: false,
+        });
+        if let Some(beta) = self.beta {
+            let labels = self.memory.draw(self.replay);
+            replays.push(Replay {
+                images: labels.images,
+                target: ReplayTarget::Labels(labels.labels),
+                weight: beta,
+                joined: false,
+            });
+        }
+        Ok(StepTerms {
+            current: Vec::new(),
+            replays,
+        })
+    }
+
+    fn after_step(&mut self, batch: &Batch<'_>, outputs: &[f32]) -> Result<()> {
+        self.memory.offer_batch(batch, outputs);
+        Ok(())
+    }
+}

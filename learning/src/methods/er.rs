@@ -1,0 +1,45 @@
+//! ER: the current batch and a batch drawn from the memory in one forward pass under one
+//! mean gate loss; the current batch is offered to the memory.
+
+use candle_core::Result;
+
+use super::MemoryBuffer;
+use crate::train::{Batch, Method, Replay, ReplayTarget, StepTerms};
+
+pub struct Er {
+    memory: MemoryBuffer,
+    replay: usize,
+}
+
+impl Er {
+    pub fn new(memory: MemoryBuffer, replay: usize) -> Self {
+        Self { memory, replay }
+    }
+
+    pub fn memory(&self) -> &MemoryBuffer {
+        &self.memory
+    }
+}
+
+impl Method for Er {
+    fn terms(&mut self, _batch: &Batch<'_>) -> Result<StepTerms> {
+        let drawn = self.memory.draw(self.replay);
+        if drawn.is_empty() {
+            return Ok(StepTerms::default());
+        }
+        Ok(StepTerms {
+            current: Vec::new(),
+            replays: vec![Replay {
+                images: drawn.images,
+                target: ReplayTarget::Labels(drawn.labels),
+                weight: 1.0,
+                joined: true,
+            }],
+        })
+    }
+
+    fn after_step(&mut self, batch: &Batch<'_>, outputs: &[f32]) -> Result<()> {
+        self.memory.offer_batch(batch, outputs);
+        Ok(())
+    }
+}

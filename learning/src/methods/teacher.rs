@@ -1,0 +1,48 @@
+//! The frozen teacher of the distillation methods.
+
+use candle_core::Result;
+use gatelight_perception::folded::FoldedPencilNet;
+
+use crate::train::TrainableModel;
+
+/// A frozen copy of the model, run in inference mode (running statistics). It owns its
+/// weights (folded into its own buffers), so the student's updates never reach it.
+pub struct Teacher {
+    net: FoldedPencilNet,
+    pixels: usize,
+    cells: usize,
+}
+
+impl Teacher {
+    pub fn snapshot(model: &TrainableModel) -> Result<Self> {
+        let g = model.config.grid;
+        let net = FoldedPencilNet::from_tensors(&model.snapshot()?, &model.config)
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        Ok(Self {
+            net,
+            pixels: g.width * g.height,
+            cells: g.len(),
+        })
+    }
+
+    /// Outputs for `images` (`[n, H, W]`), `[n, rows, cols, 5]`, and, for each block of
+    /// `blocks`, its output `[n, C, H, W]`.
+    pub fn run(&mut self, images: &[f32], blocks: &[usize]) -> Result<(Vec<f32>, Vec<Vec<f32>>)> {
+        let n = images.len() / self.pixels.max(1);
+        let mut out = vec![0f32; n * self.cells];
+        let mut feats = vec![Vec::new(); blocks.len()];
+        for (image, y) in images
+            .chunks_exact(self.pixels)
+            .zip(out.chunks_exact_mut(self.cells))
+        {
+            self.net
+                .forward_features(image, y, &mut |b, values| {
+                    for (slot, _) in blocks.iter().enumerate().filter(|(_, k)| **k == b) {
+                        feats[slot].extend_from_slice(values);
+                    }
+                })
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        }
+        Ok((out, feats))
+    }
+}

@@ -1,0 +1,660 @@
+//! The study: a profile (data, schedule, seeds, method parameters), orders of tasks, one
+//! result file per (order, method, seed) run, and the figures aggregated over seeds.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use gatelight_dataset::collection::SplitFractions;
+use gatelight_dataset::synth::{PAPER_LEVELS, SynthConfig};
+use gatelight_perception::pencilnet::PencilNetConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::error_matrix::{Better, average_errors, forgetting, learning_error, mean_std};
+use crate::methods::{MethodKind, MethodParams};
+use crate::metrics::Metrics;
+use crate::protocol::SequenceResult;
+use crate::train::TrainConfig;
+
+#[derive(Debug, thiserror::Error)]
+pub enum StudyError {
+    #[error("profile {origin}: {message}")]
+    Profile { origin: String, message: String },
+    #[error("`{0}` is not an order: b2d, d2b or levels joined by dashes (e.g. 100-50-10)")]
+    Order(String),
+    #[error("{path}: {message}")]
+    RunFile { path: PathBuf, message: String },
+}
+
+/// The rendered synthetic dataset of a profile.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataProfile {
+    /// Frames over all levels (the paper: 6,760).
+    pub samples: usize,
+    pub seed: u64,
+}
+
+/// Everything a study's runs share.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Profile {
+    pub name: String,
+    pub description: String,
+    pub seeds: usize,
+    pub data: DataProfile,
+    pub split_seed: u64,
+    pub split: SplitFractions,
+    /// Batch-norm momentum in Keras's convention (the authors': 0.997).
+    pub bn_momentum: f64,
+    pub train: TrainConfig,
+    #[serde(default)]
+    pub methods: MethodParams,
+}
+
+impl Profile {
+    /// Parses and checks a profile; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Self, StudyError> {
+        let err = |message: String| StudyError::Profile {
+            origin: origin.to_string(),
+            message,
+        };
+        let p: Profile = toml::from_str(text).map_err(|e| err(e.to_string()))?;
+        if p.seeds == 0 {
+            return Err(err("`seeds` must be at least 1".into()));
+        }
+        if !(0.0..1.0).contains(&p.bn_momentum) {
+            return Err(err(format!(
+                "`bn_momentum` {} is outside [0, 1)",
+                p.bn_momentum
+            )));
+        }
+        if p.train.batch_size == 0 || p.train.max_epochs == 0 {
+            return Err(err(
+                "`train.batch_size` and `train.max_epochs` must be positive".into(),
+            ));
+        }
+        if let Some(b) = p.methods.featkd_blocks.iter().find(|&&b| b >= 6) {
+            return Err(err(format!(
+                "`methods.featkd_blocks` names block {b}; PencilNet has blocks 0 to 5"
+            )));
+        }
+        let levels = PAPER_LEVELS.len();
+        if p.data.samples < levels * 4 {
+            return Err(err(format!(
+                "`data.samples` {} leaves fewer than 4 frames per level",
+                p.data.samples
+            )));
+        }
+        Ok(p)
+    }
+
+    pub fn synth_config(&self) -> SynthConfig {
+        SynthConfig {
+            samples: self.data.samples,
+            levels: PAPER_LEVELS.to_vec(),
+            seed: self.data.seed,
+            ..SynthConfig::default()
+        }
+    }
+
+    pub fn model_config(&self) -> PencilNetConfig {
+        PencilNetConfig {
+            bn_momentum: 1.0 - self.bn_momentum,
+            ..PencilNetConfig::default()
+        }
+    }
+}
+
+/// An order of tasks.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct Order {
+    pub name: String,
+    /// Levels in percent, times 1000 (so that an order is `Eq`).
+    milli: Vec<u64>,
+}
+
+impl Order {
+    pub fn bright_to_dark() -> Self {
+        Self::new("b2d", &PAPER_LEVELS)
+    }
+
+    pub fn dark_to_bright() -> Self {
+        let mut l = PAPER_LEVELS.to_vec();
+        l.reverse();
+        Self::new("d2b", &l)
+    }
+
+    fn new(name: &str, levels: &[f64]) -> Self {
+        Self {
+            name: name.into(),
+            milli: levels.iter().map(|l| (l * 1000.0).round() as u64).collect(),
+        }
+    }
+
+    pub fn levels(&self) -> Vec<f64> {
+        self.milli.iter().map(|&m| m as f64 / 1000.0).collect()
+    }
+
+    /// The name Offline's runs go under: the set of levels, not their order.
+    pub fn joint_name(&self) -> String {
+        let mut m = self.milli.clone();
+        m.sort_unstable();
+        let mut paper: Vec<u64> = PAPER_LEVELS.iter().map(|l| (l * 1000.0) as u64).collect();
+        paper.sort_unstable();
+        if m == paper {
+            "joint".into()
+        } else {
+            let names: Vec<String> = m.iter().map(|&v| fmt_level(v as f64 / 1000.0)).collect();
+            format!("joint-{}", names.join("-"))
+        }
+    }
+
+    /// The paper's name of the order.
+    pub fn label(&self) -> String {
+        match self.name.as_str() {
+            "b2d" => "Bright-to-Dark".into(),
+            "d2b" => "Dark-to-Bright".into(),
+            other => other.into(),
+        }
+    }
+}
+
+fn fmt_level(l: f64) -> String {
+    if l.fract() == 0.0 {
+        format!("{l:.0}")
+    } else {
+        format!("{l}")
+    }
+}
+
+impl std::str::FromStr for Order {
+    type Err = StudyError;
+    fn from_str(s: &str) -> Result<Self, StudyError> {
+        match s {
+            "b2d" => Ok(Self::bright_to_dark()),
+            "d2b" => Ok(Self::dark_to_bright()),
+            _ => {
+                let levels: Vec<f64> = s
+                    .split('-')
+                    .map(|p| p.parse::<f64>())
+                    .collect::<Result<_, _>>()
+                    .map_err(|_| StudyError::Order(s.into()))?;
+                let mut sorted = levels.clone();
+                sorted.sort_by(f64::total_cmp);
+                sorted.dedup();
+                if levels.is_empty()
+                    || sorted.len() != levels.len()
+                    || levels.iter().any(|l| !(*l > 0.0 && *l <= 100.0))
+                {
+                    return Err(StudyError::Order(s.into()));
+                }
+                Ok(Self::new(s, &levels))
+            }
+        }
+    }
+}
+
+/// One run of the study.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct RunKey {
+    pub order: Order,
+    pub method: MethodKind,
+    pub seed: u64,
+}
+
+impl RunKey {
+    /// The run's file under the study folder. Offline learns the tasks jointly, so its
+    /// run does not depend on the order and both orders share it.
+    pub fn path(&self, study: &Path) -> PathBuf {
+        let order = if self.method == MethodKind::Offline {
+            self.order.joint_name()
+        } else {
+            self.order.name.clone()
+        };
+        study
+            .join("runs")
+            .join(format!("{order}-{}-seed{}.json", self.method, self.seed))
+    }
+}
+
+/// What a run file holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunFile {
+    pub tool: String,
+    pub profile: String,
+    pub order: String,
+    pub result: SequenceResult,
+}
+
+impl RunFile {
+    /// Writes it atomically (a temporary file, then a rename), so that a killed run
+    /// leaves no half-written result.
+    pub fn write(&self, path: &Path) -> Result<(), StudyError> {
+        let err = |e: std::io::Error| StudyError::RunFile {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        };
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(err)?;
+        }
+        let tmp = path.with_extension("json.tmp");
+        let text = serde_json::to_string_pretty(self).map_err(|e| StudyError::RunFile {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        std::fs::write(&tmp, text).map_err(err)?;
+        std::fs::rename(&tmp, path).map_err(err)
+    }
+
+    pub fn read(path: &Path) -> Result<Self, StudyError> {
+        let err = |message: String| StudyError::RunFile {
+            path: path.to_path_buf(),
+            message,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+        serde_json::from_str(&text).map_err(|e| err(e.to_string()))
+    }
+}
+
+/// The figures of the study, their keys in results.json and whether lower is better.
+pub const FIGURES: [(&str, Better); 8] = [
+    ("E_c_px", Better::Lower),
+    ("E_d_m", Better::Lower),
+    ("E_theta_rad", Better::Lower),
+    ("E_c_cells", Better::Lower),
+    ("E_d_cells", Better::Lower),
+    ("E_theta_cells", Better::Lower),
+    ("AP", Better::Higher),
+    ("AP_centre", Better::Higher),
+];
+
+pub fn figure(m: &Metrics, key: &str) -> f64 {
+    match key {
+        "E_c_px" => m.e_c_px,
+        "E_d_m" => m.e_d_m,
+        "E_theta_rad" => m.e_theta_rad,
+        "E_c_cells" => m.e_c_cells,
+        "E_d_cells" => m.e_d_cells,
+        "E_theta_cells" => m.e_theta_cells,
+        "AP" => m.ap,
+        "AP_centre" => m.ap_centre,
+        _ => f64::NAN,
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MeanStd {
+    pub mean: f64,
+    pub std: f64,
+}
+
+fn summary(values: &[f64]) -> Option<MeanStd> {
+    mean_std(values).map(|(mean, std)| MeanStd { mean, std })
+}
+
+/// One seed's matrices, figure by figure.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeedMatrices {
+    pub seed: u64,
+    pub matrices: BTreeMap<String, Vec<Vec<f64>>>,
+    #[serde(rename = "final")]
+    pub final_metrics: Metrics,
+    pub seconds: f64,
+}
+
+/// One method in one order, over its seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MethodResults {
+    pub method: MethodKind,
+    pub label: String,
+    #[serde(rename = "final")]
+    pub final_figures: BTreeMap<String, MeanStd>,
+    /// Absent for Offline (no sequence).
+    #[serde(rename = "LE")]
+    pub le: BTreeMap<String, MeanStd>,
+    #[serde(rename = "FM")]
+    pub fm: BTreeMap<String, MeanStd>,
+    /// Mean over seeds of `AE_i`, task by task. Offline, which learns every task at once,
+    /// has its final figure at every step (a flat line, as in the paper's figures).
+    #[serde(rename = "AE")]
+    pub ae: BTreeMap<String, Vec<f64>>,
+    pub seeds: Vec<SeedMatrices>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OrderResults {
+    pub order: String,
+    pub label: String,
+    pub levels: Vec<f64>,
+    pub methods: Vec<MethodResults>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StudyResults {
+    pub profile: String,
+    pub orders: Vec<OrderResults>,
+}
+
+/// Aggregates finished runs: every order, every method that has runs in it.
+pub fn aggregate(profile: &str, orders: &[Order], runs: &[RunFile]) -> StudyResults {
+    let mut out = Vec::new();
+    for order in orders {
+        let levels = order.levels();
+        let mut methods = Vec::new();
+        for method in MethodKind::ALL {
+            let mut mine: Vec<&SequenceResult> = runs
+                .iter()
+                .filter(|f| f.result.method == method)
+                .filter(|f| method == MethodKind::Offline || f.order == order.name)
+                .map(|f| &f.result)
+                .filter(|r| same_levels(r, &levels, method))
+                .collect();
+            mine.sort_by_key(|r| r.seed);
+            if !mine.is_empty() {
+                methods.push(method_results(method, &mine, &levels));
+            }
+        }
+        out.push(OrderResults {
+            order: order.name.clone(),
+            label: order.label(),
+            levels,
+            methods,
+        });
+    }
+    StudyResults {
+        profile: profile.into(),
+        orders: out,
+    }
+}
+
+fn same_levels(r: &SequenceResult, levels: &[f64], method: MethodKind) -> bool {
+    if method == MethodKind::Offline {
+        let mut a = r.levels.clone();
+        let mut b = levels.to_vec();
+        a.sort_by(f64::total_cmp);
+        b.sort_by(f64::total_cmp);
+        a == b
+    } else {
+        r.levels == levels
+    }
+}
+
+fn method_results(method: MethodKind, runs: &[&SequenceResult], levels: &[f64]) -> MethodResults {
+    let (mut final_figures, mut le, mut fm, mut ae) = (
+        BTreeMap::new(),
+        BTreeMap::new(),
+        BTreeMap::new(),
+        BTreeMap::new(),
+    );
+    let mut seeds = Vec::new();
+    for r in runs {
+        let mut matrices = BTreeMap::new();
+        for (key, _) in FIGURES {
+            // Offline's columns follow its own level order; put them in this order's.
+            let cols: Vec<usize> = levels
+                .iter()
+                .map(|l| r.levels.iter().position(|x| x == l).unwrap_or(0))
+                .collect();
+            let m: Vec<Vec<f64>> = r
+                .matrix
+                .iter()
+                .map(|row| cols.iter().map(|&c| figure(&row[c], key)).collect())
+                .collect();
+            matrices.insert(key.to_string(), m);
+        }
+        seeds.push(SeedMatrices {
+            seed: r.seed,
+            matrices,
+            final_metrics: r.final_metrics,
+            seconds: r.seconds,
+        });
+    }
+    for (key, better) in FIGURES {
+        let finals: Vec<f64> = runs.iter().map(|r| figure(&r.final_metrics, key)).collect();
+        if let Some(s) = summary(&finals) {
+            final_figures.insert(key.to_string(), s);
+        }
+        if method == MethodKind::Offline {
+            let mean = final_figures.get(key).map_or(f64::NAN, |s| s.mean);
+            ae.insert(key.to_string(), vec![mean; levels.len()]);
+            continue;
+        }
+        let per_seed: Vec<&Vec<Vec<f64>>> = seeds.iter().map(|s| &s.matrices[key]).collect();
+        let les: Vec<f64> = per_seed.iter().filter_map(|m| learning_error(m)).collect();
+        let fms: Vec<f64> = per_seed
+            .iter()
+            .filter_map(|m| forgetting(m, better))
+            .collect();
+        if let Some(s) = summary(&les) {
+            le.insert(key.to_string(), s);
+        }
+        if let Some(s) = summary(&fms) {
+            fm.insert(key.to_string(), s);
+        }
+        let aes: Vec<Vec<f64>> = per_seed.iter().map(|m| average_errors(m)).collect();
+        let steps = aes.iter().map(|a| a.len()).min().unwrap_or(0);
+        ae.insert(
+            key.to_string(),
+            (0..steps)
+                .map(|i| aes.iter().map(|a| a[i]).sum::<f64>() / aes.len() as f64)
+                .collect(),
+        );
+    }
+    MethodResults {
+        method,
+        label: method.label().into(),
+        final_figures,
+        le,
+        fm,
+        ae,
+        seeds,
+    }
+}
+
+/// The paper's figures (REFERENCE §5, real data, 5 seeds): final E_c, E_d, E_theta (the
+/// authors' cell-averaged units) and AP.
+pub fn paper_final(order: &str, method: MethodKind) -> Option<[f64; 4]> {
+    use MethodKind::*;
+    let b2d = match method {
+        Offline => [0.022, 0.050, 0.025, 0.79],
+        Naive => [0.055, 0.184, 0.081, 0.50],
+        PredKd => [0.059, 0.180, 0.078, 0.47],
+        FeatKd => [0.056, 0.176, 0.076, 0.47],
+        Er => [0.041, 0.125, 0.055, 0.62],
+        Der => [0.042, 0.121, 0.052, 0.64],
+        DerPp => [0.040, 0.119, 0.050, 0.65],
+    };
+    let d2b = match method {
+        Offline => [0.022, 0.050, 0.025, 0.79],
+        Naive => [0.061, 0.292, 0.057, 0.47],
+        PredKd => [0.052, 0.159, 0.063, 0.50],
+        FeatKd => [0.060, 0.287, 0.063, 0.44],
+        Er => [0.056, 0.244, 0.060, 0.47],
+        Der => [0.047, 0.205, 0.053, 0.53],
+        DerPp => [0.050, 0.185, 0.050, 0.56],
+    };
+    match order {
+        "b2d" => Some(b2d),
+        "d2b" => Some(d2b),
+        _ => None,
+    }
+}
+
+/// The paper's LE and FM of E_c, E_d, E_theta (its Table of CL metrics; cell-averaged
+/// units).
+pub fn paper_le_fm(order: &str, method: MethodKind) -> Option<([f64; 3], [f64; 3])> {
+    use MethodKind::*;
+    let (b2d, d2b) = match method {
+        Naive => (
+            ([0.023, 0.047, 0.023], [0.061, 0.227, 0.101]),
+            ([0.021, 0.048, 0.022], [0.065, 0.343, 0.063]),
+        ),
+        PredKd => (
+            ([0.023, 0.049, 0.023], [0.065, 0.220, 0.096]),
+            ([0.042, 0.137, 0.056], [0.042, 0.132, 0.052]),
+        ),
+        FeatKd => (
+            ([0.022, 0.047, 0.023], [0.062, 0.216, 0.094]),
+            ([0.022, 0.050, 0.023], [0.063, 0.334, 0.068]),
+        ),
+        Er => (
+            ([0.024, 0.050, 0.026], [0.041, 0.145, 0.062]),
+            ([0.023, 0.051, 0.025], [0.057, 0.275, 0.063]),
+        ),
+        Der => (
+            ([0.025, 0.052, 0.026], [0.041, 0.139, 0.056]),
+            ([0.024, 0.055, 0.025], [0.046, 0.224, 0.055]),
+        ),
+        DerPp => (
+            ([0.026, 0.056, 0.027], [0.038, 0.133, 0.053]),
+            ([0.023, 0.050, 0.024], [0.050, 0.203, 0.053]),
+        ),
+        Offline => return None,
+    };
+    match order {
+        "b2d" => Some(b2d),
+        "d2b" => Some(d2b),
+        _ => None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_profiles_parse() {
+        for (name, text) in [
+            ("ci", include_str!("../../config/experiment/ci.toml")),
+            ("lite", include_str!("../../config/experiment/lite.toml")),
+            ("paper", include_str!("../../config/experiment/paper.toml")),
+        ] {
+            let p = Profile::parse(text, name).unwrap();
+            assert_eq!(p.name, name);
+        }
+        let paper =
+            Profile::parse(include_str!("../../config/experiment/paper.toml"), "p").unwrap();
+        assert_eq!(paper.data.samples, 6760);
+        assert_eq!(
+            (paper.train.max_epochs, paper.train.patience, paper.seeds),
+            (100, 5, 5)
+        );
+        assert_eq!(paper.methods, MethodParams::default());
+    }
+
+    #[test]
+    fn a_bad_profile_names_its_origin_and_key() {
+        let text =
+            include_str!("../../config/experiment/ci.toml").replace("seeds = 1", "seeds = 0");
+        let e = Profile::parse(&text, "mine.toml").unwrap_err().to_string();
+        assert!(e.contains("mine.toml") && e.contains("seeds"), "{e}");
+        let text = include_str!("../../config/experiment/ci.toml")
+            .replace("featkd_blocks = [0, 1, 2, 3, 4, 5]", "featkd_blocks = [6]");
+        let e = Profile::parse(&text, "mine.toml").unwrap_err().to_string();
+        assert!(e.contains("block 6"), "{e}");
+    }
+
+    #[test]
+    fn orders_parse_and_offline_shares_its_file() {
+        let b: Order = "b2d".parse().unwrap();
+        assert_eq!(b.levels(), vec![100.0, 50.0, 40.0, 20.0, 10.0]);
+        let d: Order = "d2b".parse().unwrap();
+        assert_eq!(d.levels(), vec![10.0, 20.0, 40.0, 50.0, 100.0]);
+        let c: Order = "100-12.5-10".parse().unwrap();
+        assert_eq!(c.levels(), vec![100.0, 12.5, 10.0]);
+        for bad in ["", "b2x", "100-100", "0-10", "10-x"] {
+            assert!(bad.parse::<Order>().is_err(), "{bad}");
+        }
+        let key = |order: &Order, method| RunKey {
+            order: order.clone(),
+            method,
+            seed: 2,
+        };
+        let dir = Path::new("s");
+        assert_eq!(
+            key(&b, MethodKind::Offline).path(dir),
+            key(&d, MethodKind::Offline).path(dir)
+        );
+        assert_ne!(
+            key(&b, MethodKind::Er).path(dir),
+            key(&d, MethodKind::Er).path(dir)
+        );
+        assert_eq!(
+            key(&c, MethodKind::Offline).path(dir),
+            dir.join("runs")
+                .join("joint-10-12.5-100-offline-seed2.json")
+        );
+    }
+
+    fn run(order: &Order, method: MethodKind, seed: u64, errors: &[&[f64]], fin: f64) -> RunFile {
+        let levels = order.levels();
+        let matrix = errors
+            .iter()
+            .map(|row| {
+                row.iter()
+                    .map(|&e| Metrics {
+                        e_c_px: e,
+                        ap: 1.0 - e,
+                        ..Metrics::default()
+                    })
+                    .collect()
+            })
+            .collect();
+        RunFile {
+            tool: "test".into(),
+            profile: "t".into(),
+            order: if method == MethodKind::Offline {
+                order.joint_name()
+            } else {
+                order.name.clone()
+            },
+            result: SequenceResult {
+                method,
+                seed,
+                levels,
+                matrix,
+                final_metrics: Metrics {
+                    e_c_px: fin,
+                    ..Metrics::default()
+                },
+                tasks: Vec::new(),
+                seconds: 1.0,
+            },
+        }
+    }
+
+    #[test]
+    fn aggregation_over_seeds_by_hand() {
+        let o: Order = "20-10".parse().unwrap();
+        let runs = vec![
+            run(&o, MethodKind::Naive, 0, &[&[0.2, 0.9], &[0.5, 0.1]], 0.3),
+            run(&o, MethodKind::Naive, 1, &[&[0.4, 0.9], &[0.6, 0.3]], 0.5),
+            run(&o, MethodKind::Offline, 0, &[&[0.1, 0.3]], 0.2),
+        ];
+        let r = aggregate("t", std::slice::from_ref(&o), &runs);
+        let methods = &r.orders[0].methods;
+        assert_eq!(methods.len(), 2);
+        let offline = &methods[0];
+        assert_eq!(offline.method, MethodKind::Offline);
+        assert_eq!(offline.ae["E_c_px"], vec![0.2, 0.2]);
+        assert!(offline.le.is_empty());
+        let naive = &methods[1];
+        let close = |a: f64, b: f64| assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        close(naive.final_figures["E_c_px"].mean, 0.4);
+        close(naive.final_figures["E_c_px"].std, 0.02f64.sqrt());
+        // LE: seed 0 (0.2 + 0.1) / 2, seed 1 (0.4 + 0.3) / 2.
+        close(naive.le["E_c_px"].mean, 0.25);
+        // FM: seed 0 0.5 - 0.2, seed 1 0.6 - 0.4.
+        close(naive.fm["E_c_px"].mean, 0.25);
+        // AP = 1 - E: forgetting of AP is the same drop.
+        close(naive.fm["AP"].mean, 0.25);
+        // AE: [0.3, mean(0.3, 0.45)].
+        close(naive.ae["E_c_px"][0], 0.3);
+        close(naive.ae["E_c_px"][1], 0.375);
+        assert_eq!(naive.seeds.len(), 2);
+        assert_eq!(
+            naive.seeds[1].matrices["E_c_px"],
+            vec![vec![0.4, 0.9], vec![0.6, 0.3]]
+        );
+    }
+}

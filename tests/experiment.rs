@@ -1,0 +1,280 @@
+//! `gatelight experiment` end to end with the `ci` profile: every method and order runs,
+//! the report has its tables and plots, a re-run skips what is finished, a lost run is
+//! redone alone, and bad input stops before anything starts.
+
+mod common;
+
+use std::path::Path;
+
+use common::*;
+
+fn study(args: &[&str]) -> std::process::Output {
+    let mut c = bin();
+    c.env("RUST_LOG", "info").args(["experiment"]).args(args);
+    c.output().expect("the gatelight binary runs")
+}
+
+fn succeed(args: &[&str]) -> (String, String) {
+    let o = study(args);
+    assert!(
+        o.status.success(),
+        "experiment {args:?} failed\nstdout:\n{}\nstderr:\n{}",
+        stdout(&o),
+        stderr(&o)
+    );
+    (stdout(&o), stderr(&o))
+}
+
+fn run_files(dir: &Path) -> Vec<(String, String)> {
+    let mut v: Vec<(String, String)> = std::fs::read_dir(dir.join("runs"))
+        .unwrap()
+        .map(|e| {
+            let p = e.unwrap().path();
+            (
+                p.file_name().unwrap().to_string_lossy().into_owned(),
+                std::fs::read_to_string(&p).unwrap(),
+            )
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn the_ci_study_runs_every_method_resumes_and_reports() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("study");
+    let d = path_str(&dir);
+    let (out, _) = succeed(&["--profile", "ci", "--out", d]);
+    for label in ["Offline", "Naive", "PredKD", "FeatKD", "ER", "DER", "DER++"] {
+        assert!(out.contains(label), "the summary lacks {label}:\n{out}");
+    }
+    // 6 methods x 2 orders, and Offline once for both.
+    let files = run_files(&dir);
+    assert_eq!(
+        files.len(),
+        13,
+        "{:?}",
+        files.iter().map(|f| &f.0).collect::<Vec<_>>()
+    );
+    assert!(files.iter().any(|f| f.0 == "joint-offline-seed0.json"));
+    assert!(files.iter().any(|f| f.0 == "d2b-derpp-seed0.json"));
+
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("results.json")).unwrap()).unwrap();
+    let orders = results["orders"].as_array().unwrap();
+    assert_eq!(orders.len(), 2);
+    assert_eq!(orders[0]["order"], "b2d");
+    assert_eq!(
+        orders[0]["levels"],
+        serde_json::json!([100.0, 50.0, 40.0, 20.0, 10.0])
+    );
+    assert_eq!(
+        orders[1]["levels"],
+        serde_json::json!([10.0, 20.0, 40.0, 50.0, 100.0])
+    );
+    for o in orders {
+        let methods = o["methods"].as_array().unwrap();
+        assert_eq!(methods.len(), 7);
+        for m in methods {
+            let name = m["method"].as_str().unwrap();
+            for key in ["E_c_px", "E_d_m", "E_theta_rad", "AP"] {
+                assert!(m["final"][key]["mean"].is_number(), "{name} final {key}");
+                assert_eq!(m["AE"][key].as_array().unwrap().len(), 5, "{name} AE {key}");
+            }
+            let matrix = m["seeds"][0]["matrices"]["E_c_px"].as_array().unwrap();
+            if name == "offline" {
+                assert_eq!(matrix.len(), 1);
+                assert!(m["LE"].as_object().unwrap().is_empty());
+            } else {
+                assert_eq!(matrix.len(), 5, "{name}: one row per task");
+                assert!(matrix.iter().all(|r| r.as_array().unwrap().len() == 5));
+                assert!(m["LE"]["E_c_px"]["mean"].is_number(), "{name} LE");
+                assert!(m["FM"]["AP"]["mean"].is_number(), "{name} FM");
+            }
+        }
+    }
+    let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    for needle in [
+        "Bright-to-Dark",
+        "Dark-to-Bright",
+        "Learning error (LE) and forgetting (FM)",
+        "0.055 / 0.184 / 0.081 / 0.5",
+        "The paper's findings on this data",
+        "plots/ae-d2b-AP.png",
+    ] {
+        assert!(report.contains(needle), "report.md lacks `{needle}`");
+    }
+    for order in ["b2d", "d2b"] {
+        for key in ["E_c_cells", "E_d_cells", "E_theta_cells", "AP"] {
+            let png = dir.join("plots").join(format!("ae-{order}-{key}.png"));
+            let img = image::open(&png).unwrap_or_else(|e| panic!("{}: {e}", png.display()));
+            assert_eq!((img.width(), img.height()), (720, 480));
+        }
+    }
+
+    // A re-run finds everything finished and leaves the runs as they were.
+    let (_, log) = succeed(&["--profile", "ci", "--out", d]);
+    assert!(log.contains("13 finished, 0 to go"), "{log}");
+    assert_eq!(run_files(&dir), files);
+
+    // A lost run is redone alone, and the same seed gives the same figures.
+    let lost = dir.join("runs").join("b2d-er-seed0.json");
+    let before: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&lost).unwrap()).unwrap();
+    std::fs::remove_file(&lost).unwrap();
+    let (_, log) = succeed(&["--profile", "ci", "--out", d]);
+    assert!(log.contains("12 finished, 1 to go"), "{log}");
+    let after: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&lost).unwrap()).unwrap();
+    assert_eq!(before["result"]["matrix"], after["result"]["matrix"]);
+    assert_eq!(before["result"]["final"], after["result"]["final"]);
+
+    // One run on its own, as a cluster array task would start it.
+    let (out, _) = succeed(&[
+        "run",
+        "--profile",
+        "ci",
+        "--out",
+        d,
+        "--order",
+        "b2d",
+        "--method",
+        "der",
+        "--seed",
+        "0",
+    ]);
+    assert!(out.contains("is finished"), "{out}");
+    let (out, _) = succeed(&[
+        "run",
+        "--profile",
+        "ci",
+        "--out",
+        d,
+        "--order",
+        "100-10",
+        "--method",
+        "derpp",
+        "--seed",
+        "1",
+    ]);
+    assert!(out.contains("100-10-derpp-seed1.json"), "{out}");
+    let (out, _) = succeed(&["report", d]);
+    assert!(out.contains("report.md"), "{out}");
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("results.json")).unwrap()).unwrap();
+    assert_eq!(
+        results["orders"].as_array().unwrap().len(),
+        3,
+        "the custom order is reported"
+    );
+
+    // Another profile on the same folder is refused.
+    let o = study(&["--profile", "lite", "--out", d, "--methods", "naive"]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("was started with profile `ci`"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn a_bad_profile_or_argument_stops_before_anything_starts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bad = tmp.path().join("bad.toml");
+    let ci = std::fs::read_to_string(workspace().join("config/experiment/ci.toml")).unwrap();
+    std::fs::write(&bad, ci.replace("seeds = 1", "seeds = 1\nepochs = 3")).unwrap();
+    let dir = tmp.path().join("study");
+    let o = study(&["--profile", path_str(&bad), "--out", path_str(&dir)]);
+    assert!(!o.status.success());
+    let err = stderr(&o);
+    assert!(err.contains("bad.toml") && err.contains("epochs"), "{err}");
+    assert!(!dir.exists(), "a bad profile created the study folder");
+
+    for (args, needle) in [
+        (vec!["--methods", "naive,lwf"], "`lwf` is not a method"),
+        (vec!["--orders", "b2d,up"], "`up` is not an order"),
+        (vec!["--orders", "100-100"], "`100-100` is not an order"),
+    ] {
+        let mut all = vec!["--profile", "ci", "--out", path_str(&dir)];
+        all.extend(args);
+        let o = study(&all);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains(needle), "{all:?}: {}", stderr(&o));
+        assert!(
+            !dir.join("data").exists(),
+            "{all:?} rendered data before failing"
+        );
+    }
+}
+
+/// deploy/slurm/submit.sh against a stand-in `sbatch` that runs each job at once (the
+/// array's tasks one after another, with the variables Slurm would set): the scripts
+/// must render, run every run of the list and report.
+#[test]
+fn the_slurm_scripts_run_the_whole_study() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fake = tmp.path().join("bin");
+    std::fs::create_dir_all(&fake).unwrap();
+    let sbatch = fake.join("sbatch");
+    std::fs::write(
+        &sbatch,
+        r#"#!/usr/bin/env bash
+set -euo pipefail
+wrap= array= exports= script= cpus=1
+for a in "$@"; do
+  case $a in
+    --wrap=*) wrap=${a#--wrap=} ;;
+    --array=*) array=${a#--array=} ;;
+    --export=*) exports=${a#--export=} ;;
+    --cpus-per-task=*) cpus=${a#--cpus-per-task=} ;;
+    --*) ;;
+    *) script=$a ;;
+  esac
+done
+IFS=, read -ra kv <<< "$exports"
+for v in "${kv[@]}"; do [[ $v == ALL ]] || export "$v"; done
+export SLURM_CPUS_PER_TASK=$cpus
+if [[ -n $wrap ]]; then
+  bash -c "$wrap" >> "$FAKE_SLURM_LOG" 2>&1
+elif [[ -n $array ]]; then
+  for ((i = ${array%-*}; i <= ${array#*-}; i++)); do
+    SLURM_ARRAY_TASK_ID=$i bash "$script" >> "$FAKE_SLURM_LOG" 2>&1
+  done
+fi
+echo $RANDOM
+"#,
+    )
+    .unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&sbatch, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let dir = tmp.path().join("study");
+    let log = tmp.path().join("slurm.log");
+    let path = format!(
+        "{}:{}",
+        fake.display(),
+        std::env::var("PATH").unwrap_or_default()
+    );
+    let o = std::process::Command::new("bash")
+        .arg(workspace().join("deploy/slurm/submit.sh"))
+        .args(["ci", path_str(&dir)])
+        .env("PATH", path)
+        .env("GATELIGHT", env!("CARGO_BIN_EXE_gatelight"))
+        .env("SBATCH_ARGS", "")
+        .env("CPUS", "1")
+        .env("FAKE_SLURM_LOG", &log)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let slurm_log = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(
+        o.status.success(),
+        "submit.sh failed:\n{}\n{}\n{slurm_log}",
+        stdout(&o),
+        stderr(&o)
+    );
+    assert!(stdout(&o).contains("13 runs in array"), "{}", stdout(&o));
+    assert_eq!(run_files(&dir).len(), 13, "{slurm_log}");
+    assert!(dir.join("report.md").exists(), "{slurm_log}");
+}

@@ -25,6 +25,11 @@ fn succeed(args: &[&str]) -> (String, String) {
     (stdout(&o), stderr(&o))
 }
 
+fn json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
 fn run_files(dir: &Path) -> Vec<(String, String)> {
     let mut v: Vec<(String, String)> = std::fs::read_dir(dir.join("runs"))
         .unwrap()
@@ -60,8 +65,7 @@ fn the_ci_study_runs_every_method_resumes_and_reports() {
     assert!(files.iter().any(|f| f.0 == "joint-offline-seed0.json"));
     assert!(files.iter().any(|f| f.0 == "d2b-derpp-seed0.json"));
 
-    let results: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("results.json")).unwrap()).unwrap();
+    let results: serde_json::Value = json(&dir.join("results.json"));
     let orders = results["orders"].as_array().unwrap();
     assert_eq!(orders.len(), 2);
     assert_eq!(orders[0]["order"], "b2d");
@@ -120,13 +124,11 @@ fn the_ci_study_runs_every_method_resumes_and_reports() {
 
     // A lost run is redone alone, and the same seed gives the same figures.
     let lost = dir.join("runs").join("b2d-er-seed0.json");
-    let before: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&lost).unwrap()).unwrap();
+    let before: serde_json::Value = json(&lost);
     std::fs::remove_file(&lost).unwrap();
     let (_, log) = succeed(&["--profile", "ci", "--out", d]);
     assert!(log.contains("12 finished, 1 to go"), "{log}");
-    let after: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&lost).unwrap()).unwrap();
+    let after: serde_json::Value = json(&lost);
     assert_eq!(before["result"]["matrix"], after["result"]["matrix"]);
     assert_eq!(before["result"]["final"], after["result"]["final"]);
 
@@ -161,8 +163,7 @@ fn the_ci_study_runs_every_method_resumes_and_reports() {
     assert!(out.contains("100-10-derpp-seed1.json"), "{out}");
     let (out, _) = succeed(&["report", d]);
     assert!(out.contains("report.md"), "{out}");
-    let results: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("results.json")).unwrap()).unwrap();
+    let results: serde_json::Value = json(&dir.join("results.json"));
     assert_eq!(
         results["orders"].as_array().unwrap().len(),
         3,

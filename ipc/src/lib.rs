@@ -1,7 +1,21 @@
-//! gatelight-ipc: how the stage processes talk (issue 6).
+//! gatelight-ipc: how the stage processes talk.
 //!
-//! What belongs here: every message type (`#[repr(C)]`, `ZeroCopySend`, pinned type
-//! names, versioned headers with sequence numbers and per-stage stamps), the service
-//! catalogue (names under a domain, QoS per stream, paired event services, static
-//! allocation sized by config), and typed ports over iceoryx2. Nothing here knows about
-//! PencilNet or the file formats: this crate only moves bytes with a known layout.
+//! - [`messages`]: every message type (`#[repr(C)]`, `ZeroCopySend`, pinned type names,
+//!   versioned headers with sequence numbers and per-stage stamps);
+//! - [`catalogue`]: every service's name and QoS;
+//! - [`domain`]: the iceoryx2 prefix per deployment and per test;
+//! - [`ports`]: typed publishers and subscribers with their paired event services;
+//! - [`histogram`]: latency without allocation.
+//!
+//! Nothing here knows about PencilNet or the file formats: this crate only moves bytes
+//! with a known layout.
+
+pub mod catalogue;
+pub mod domain;
+pub mod histogram;
+pub mod messages;
+pub mod ports;
+
+pub use catalogue::{Qos, Stream};
+pub use domain::{Domain, DomainError};
+pub use ports::{PortError, Receiver, Sender, SliceReceiver, SliceSender};

@@ -29,11 +29,7 @@ impl FeatKd {
 
 impl Method for FeatKd {
     fn start_task(&mut self, task: usize, model: &TrainableModel) -> Result<()> {
-        self.teacher = if task == 0 {
-            None
-        } else {
-            Some(Teacher::snapshot(model)?)
-        };
+        self.teacher = Teacher::for_task(task, model)?;
         Ok(())
     }
 

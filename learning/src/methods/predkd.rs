@@ -22,11 +22,7 @@ impl PredKd {
 
 impl Method for PredKd {
     fn start_task(&mut self, task: usize, model: &TrainableModel) -> Result<()> {
-        self.teacher = if task == 0 {
-            None
-        } else {
-            Some(Teacher::snapshot(model)?)
-        };
+        self.teacher = Teacher::for_task(task, model)?;
         Ok(())
     }
 

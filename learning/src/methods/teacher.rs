@@ -25,6 +25,15 @@ impl Teacher {
         })
     }
 
+    /// The teacher for task `task`: none on the first, the model as it is on later ones.
+    pub fn for_task(task: usize, model: &TrainableModel) -> Result<Option<Self>> {
+        if task == 0 {
+            Ok(None)
+        } else {
+            Self::snapshot(model).map(Some)
+        }
+    }
+
     /// Outputs for `images` (`[n, H, W]`), `[n, rows, cols, 5]`, and, for each block of
     /// `blocks`, its output `[n, C, H, W]`.
     pub fn run(&mut self, images: &[f32], blocks: &[usize]) -> Result<(Vec<f32>, Vec<Vec<f32>>)> {

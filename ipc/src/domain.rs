@@ -1,0 +1,156 @@
+//! A domain: the iceoryx2 prefix that separates one deployment (or one test) from every
+//! other on the machine.
+
+use iceoryx2::config::Config;
+use iceoryx2::node::NodeView;
+use iceoryx2::prelude::*;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DomainError {
+    #[error("domain `{0}` is not 1 to 32 characters of a-z, 0-9, `_` and `-`")]
+    Name(String),
+    #[error("domain `{domain}`: {message}")]
+    Iceoryx { domain: String, message: String },
+}
+
+#[derive(Debug, Clone)]
+pub struct Domain {
+    name: String,
+    config: Config,
+}
+
+impl Domain {
+    pub fn new(name: &str) -> Result<Self, DomainError> {
+        let ok = !name.is_empty()
+            && name.len() <= 32
+            && name
+                .bytes()
+                .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-');
+        if !ok {
+            return Err(DomainError::Name(name.into()));
+        }
+        // Not `global_config()`: it looks for a config file and warns when there is none.
+        let mut config = Config::default();
+        config.global.prefix =
+            FileName::new(format!("gl_{name}_").as_bytes()).map_err(|e| DomainError::Iceoryx {
+                domain: name.into(),
+                message: format!("{e:?}"),
+            })?;
+        Ok(Self {
+            name: name.into(),
+            config,
+        })
+    }
+
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// A node of this domain named `name` (the stage). Creating a node also removes the
+    /// resources of the domain's dead nodes.
+    pub fn node(&self, name: &str) -> Result<Node<ipc::Service>, DomainError> {
+        let err = |message: String| DomainError::Iceoryx {
+            domain: self.name.clone(),
+            message,
+        };
+        let node_name =
+            NodeName::new(name).map_err(|e| err(format!("node name `{name}`: {e:?}")))?;
+        NodeBuilder::new()
+            .name(&node_name)
+            .config(&self.config)
+            // Signals are the stage's to handle (a termination request ends its loop).
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| err(format!("creating node `{name}`: {e:?}")))
+    }
+
+    /// Names of the domain's nodes whose processes are alive, and removes the resources
+    /// of dead ones (a killed stage's shared memory).
+    pub fn alive_nodes(&self) -> Result<Vec<String>, DomainError> {
+        let mut alive = Vec::new();
+        let mut dead = Vec::new();
+        Node::<ipc::Service>::list(&self.config, |state| {
+            match state {
+                NodeState::Alive(view) => alive.push(
+                    view.details()
+                        .as_ref()
+                        .map(|d| d.name().to_string())
+                        .unwrap_or_else(|| "?".into()),
+                ),
+                NodeState::Dead(view) => dead.push(view),
+                _ => {}
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| DomainError::Iceoryx {
+            domain: self.name.clone(),
+            message: format!("listing nodes: {e:?}"),
+        })?;
+        for view in dead {
+            let _ = view.blocking_remove_stale_resources(std::time::Duration::from_secs(1));
+        }
+        Ok(alive)
+    }
+
+    /// Removes what the domain keeps between nodes (its node counter), once no node of it
+    /// is alive; the supervisor's last act, so that a stopped stack leaves no file.
+    pub fn tear_down(&self) -> Result<(), DomainError> {
+        let alive = self.alive_nodes()?;
+        if !alive.is_empty() {
+            return Err(DomainError::Iceoryx {
+                domain: self.name.clone(),
+                message: format!("nodes still alive: {}", alive.join(", ")),
+            });
+        }
+        // SAFETY: no process of the domain is alive (just checked); a process that starts
+        // one now recreates the segment.
+        unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&self.config) }
+            .map(|_| ())
+            .map_err(|e| DomainError::Iceoryx {
+                domain: self.name.clone(),
+                message: format!("removing the management segment: {e:?}"),
+            })
+    }
+
+    /// Files of this domain left in shared memory and iceoryx2's folder (a clean stop
+    /// leaves none).
+    pub fn leftover_files(&self) -> Vec<std::path::PathBuf> {
+        let prefix = format!("gl_{}_", self.name);
+        let mut out = Vec::new();
+        for dir in [
+            "/dev/shm",
+            "/tmp/iceoryx2",
+            "/tmp/iceoryx2/services",
+            "/tmp/iceoryx2/nodes",
+        ] {
+            if let Ok(entries) = std::fs::read_dir(dir) {
+                for e in entries.flatten() {
+                    if e.file_name().to_string_lossy().starts_with(&prefix) {
+                        out.push(e.path());
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_are_checked() {
+        assert!(Domain::new("test-1_a").is_ok());
+        for bad in ["", "Upper", "a/b", &"x".repeat(33)] {
+            assert!(
+                matches!(Domain::new(bad), Err(DomainError::Name(_))),
+                "{bad}"
+            );
+        }
+    }
+}

@@ -1,0 +1,296 @@
+//! Typed ports over the catalogue: a publisher with its event notifier, a subscriber with
+//! its event listener (attachable to a WaitSet), for fixed-size messages and for byte
+//! slices with a user header (frames, weights).
+
+use std::fmt::Debug;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+
+use crate::catalogue::Stream;
+
+/// A port could not be opened, or a message could not be sent or received; names the
+/// stream.
+#[derive(Debug, thiserror::Error)]
+pub enum PortError {
+    #[error("opening `{stream}`: {message}")]
+    Open {
+        stream: &'static str,
+        message: String,
+    },
+    #[error("sending on `{stream}`: {message}")]
+    Send {
+        stream: &'static str,
+        message: String,
+    },
+    #[error("receiving on `{stream}`: {message}")]
+    Receive {
+        stream: &'static str,
+        message: String,
+    },
+}
+
+fn open_err(stream: Stream, e: impl Debug) -> PortError {
+    PortError::Open {
+        stream: stream.name(),
+        message: format!("{e:?}"),
+    }
+}
+
+fn send_err(stream: Stream, e: impl Debug) -> PortError {
+    PortError::Send {
+        stream: stream.name(),
+        message: format!("{e:?}"),
+    }
+}
+
+fn receive_err(stream: Stream, e: impl Debug) -> PortError {
+    PortError::Receive {
+        stream: stream.name(),
+        message: format!("{e:?}"),
+    }
+}
+
+fn service_name(stream: Stream) -> Result<ServiceName, PortError> {
+    ServiceName::new(stream.name()).map_err(|e| open_err(stream, e))
+}
+
+fn events(node: &Node<ipc::Service>, stream: Stream) -> Result<PortFactoryEvent, PortError> {
+    node.service_builder(&service_name(stream)?)
+        .event()
+        .max_notifiers(stream.qos().max_publishers.max(2) + 2)
+        .max_listeners(stream.qos().max_subscribers.max(2) + 2)
+        .open_or_create()
+        .map_err(|e| open_err(stream, e))
+}
+
+type PortFactoryEvent = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
+
+macro_rules! pubsub {
+    ($node:expr, $stream:expr, $payload:ty, $header:ty) => {{
+        let q = $stream.qos();
+        $node
+            .service_builder(&service_name($stream)?)
+            .publish_subscribe::<$payload>()
+            .user_header::<$header>()
+            .history_size(q.history)
+            .subscriber_max_buffer_size(q.buffer.max(q.history))
+            .enable_safe_overflow(q.safe_overflow)
+            .max_publishers(q.max_publishers)
+            .max_subscribers(q.max_subscribers)
+            .open_or_create()
+            .map_err(|e| open_err($stream, e))
+    }};
+}
+
+/// Publishes fixed-size messages of one stream and wakes its subscribers.
+pub struct Sender<T: Debug + ZeroCopySend + Copy + 'static> {
+    stream: Stream,
+    publisher: Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
+    pub fn open(node: &Node<ipc::Service>, stream: Stream) -> Result<Self, PortError> {
+        let service = pubsub!(node, stream, T, ())?;
+        let publisher = service
+            .publisher_builder()
+            .create()
+            .map_err(|e| open_err(stream, e))?;
+        let notifier = events(node, stream)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| open_err(stream, e))?;
+        Ok(Self {
+            stream,
+            publisher,
+            notifier,
+        })
+    }
+
+    /// Writes `value` into a loaned sample, sends it and notifies.
+    pub fn send(&self, value: &T) -> Result<(), PortError> {
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| send_err(self.stream, e))?;
+        sample
+            .write_payload(*value)
+            .send()
+            .map_err(|e| send_err(self.stream, e))?;
+        self.notifier
+            .notify()
+            .map(|_| ())
+            .map_err(|e| send_err(self.stream, e))
+    }
+
+    /// Delivers the history to late subscribers now (iceoryx2 connects lazily).
+    pub fn update_connections(&self) -> Result<(), PortError> {
+        self.publisher
+            .update_connections()
+            .map_err(|e| send_err(self.stream, e))
+    }
+}
+
+/// Publishes byte slices with a user header (frames, weights).
+pub struct SliceSender<H: Debug + ZeroCopySend + Copy + Default + 'static> {
+    stream: Stream,
+    publisher: Publisher<ipc::Service, [u8], H>,
+    notifier: Notifier<ipc::Service>,
+}
+
+impl<H: Debug + ZeroCopySend + Copy + Default + 'static> SliceSender<H> {
+    /// `max_len`: the largest payload, allocated up front (static allocation).
+    pub fn open(
+        node: &Node<ipc::Service>,
+        stream: Stream,
+        max_len: usize,
+    ) -> Result<Self, PortError> {
+        let service = pubsub!(node, stream, [u8], H)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(max_len)
+            .allocation_strategy(AllocationStrategy::Static)
+            .create()
+            .map_err(|e| open_err(stream, e))?;
+        let notifier = events(node, stream)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| open_err(stream, e))?;
+        Ok(Self {
+            stream,
+            publisher,
+            notifier,
+        })
+    }
+
+    /// Loans `len` bytes, lets `fill` write the payload in place, sends and notifies.
+    pub fn send_with(
+        &self,
+        header: H,
+        len: usize,
+        fill: impl FnOnce(&mut [u8]),
+    ) -> Result<(), PortError> {
+        let mut sample = self
+            .publisher
+            .loan_slice(len)
+            .map_err(|e| send_err(self.stream, e))?;
+        *sample.user_header_mut() = header;
+        fill(sample.payload_mut());
+        sample.send().map_err(|e| send_err(self.stream, e))?;
+        self.notifier
+            .notify()
+            .map(|_| ())
+            .map_err(|e| send_err(self.stream, e))
+    }
+
+    pub fn update_connections(&self) -> Result<(), PortError> {
+        self.publisher
+            .update_connections()
+            .map_err(|e| send_err(self.stream, e))
+    }
+}
+
+/// Subscribes to fixed-size messages; attach it to a WaitSet, then [`Self::drain`].
+pub struct Receiver<T: Debug + ZeroCopySend + Copy + 'static> {
+    stream: Stream,
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+}
+
+/// Subscribes to byte slices with a user header.
+pub struct SliceReceiver<H: Debug + ZeroCopySend + Copy + 'static> {
+    stream: Stream,
+    subscriber: Subscriber<ipc::Service, [u8], H>,
+    listener: Listener<ipc::Service>,
+}
+
+macro_rules! receiver_common {
+    ($name:ident, $bound:ident, $payload:ty, $header:ty) => {
+        impl<$bound: Debug + ZeroCopySend + Copy + 'static> $name<$bound> {
+            pub fn open(node: &Node<ipc::Service>, stream: Stream) -> Result<Self, PortError> {
+                let service = pubsub!(node, stream, $payload, $header)?;
+                let subscriber = service
+                    .subscriber_builder()
+                    .create()
+                    .map_err(|e| open_err(stream, e))?;
+                let listener = events(node, stream)?
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| open_err(stream, e))?;
+                Ok(Self {
+                    stream,
+                    subscriber,
+                    listener,
+                })
+            }
+
+            /// Consumes the pending wake-ups (after the WaitSet woke for this port).
+            pub fn clear_events(&self) -> Result<(), PortError> {
+                self.listener
+                    .try_wait(|_| {})
+                    .map(|_| ())
+                    .map_err(|e| receive_err(self.stream, e))
+            }
+
+            /// The newest pending sample, and how many older ones it replaced.
+            #[allow(clippy::type_complexity)]
+            pub fn latest(
+                &self,
+            ) -> Result<(Option<Sample<ipc::Service, $payload, $header>>, u64), PortError> {
+                let mut last = None;
+                let mut replaced = 0;
+                while let Some(s) = self
+                    .subscriber
+                    .receive()
+                    .map_err(|e| receive_err(self.stream, e))?
+                {
+                    if last.is_some() {
+                        replaced += 1;
+                    }
+                    last = Some(s);
+                }
+                Ok((last, replaced))
+            }
+
+            /// The next pending sample, oldest first.
+            #[allow(clippy::type_complexity)]
+            pub fn next(
+                &self,
+            ) -> Result<Option<Sample<ipc::Service, $payload, $header>>, PortError> {
+                self.subscriber
+                    .receive()
+                    .map_err(|e| receive_err(self.stream, e))
+            }
+
+            pub fn stream(&self) -> Stream {
+                self.stream
+            }
+        }
+
+        impl<$bound: Debug + ZeroCopySend + Copy + 'static> FileDescriptorBased for $name<$bound> {
+            fn file_descriptor(&self) -> &FileDescriptor {
+                self.listener.file_descriptor()
+            }
+        }
+
+        impl<$bound: Debug + ZeroCopySend + Copy + 'static> SynchronousMultiplexing
+            for $name<$bound>
+        {
+        }
+
+        impl<$bound: Debug + ZeroCopySend + Copy + 'static> Debug for $name<$bound> {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                write!(f, "{}({})", stringify!($name), self.stream.name())
+            }
+        }
+    };
+}
+
+receiver_common!(Receiver, T, T, ());
+receiver_common!(SliceReceiver, H, [u8], H);

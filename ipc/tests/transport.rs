@@ -1,0 +1,183 @@
+//! Real iceoryx2 services between real processes: the test binary starts itself again as
+//! the publisher (`GATELIGHT_IPC_CHILD`), each test in its own domain.
+
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use gatelight_ipc::messages::{FrameHeader, LAYOUT_VERSION, Stamps, now_ns};
+use gatelight_ipc::{Domain, SliceReceiver, SliceSender, Stream};
+use iceoryx2::prelude::*;
+
+const CHILD: &str = "GATELIGHT_IPC_CHILD";
+const W: usize = 160;
+const H: usize = 120;
+
+fn domain(test: &str) -> Domain {
+    Domain::new(&format!("t{}-{test}", std::process::id())).unwrap()
+}
+
+/// Runs `name` of this test binary in a child process with `env`.
+fn spawn(name: &str, env: &[(&str, String)]) -> Child {
+    let mut c = Command::new(std::env::current_exe().unwrap());
+    c.args(["--exact", name, "--nocapture", "--test-threads=1"]);
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    c.spawn().unwrap()
+}
+
+/// The child side: publishes `GL_FRAMES` pencil frames, frame `i` filled with `i`, one
+/// every `GL_PERIOD_MS` (after waiting for a subscriber).
+#[test]
+fn child_frame_publisher() {
+    let Ok(name) = std::env::var(CHILD) else {
+        return;
+    };
+    let d = Domain::new(&name).unwrap();
+    let frames: u64 = std::env::var("GL_FRAMES").unwrap().parse().unwrap();
+    let period: u64 = std::env::var("GL_PERIOD_MS").unwrap().parse().unwrap();
+    let node = d.node("camera").unwrap();
+    let tx = SliceSender::<FrameHeader>::open(&node, Stream::Pencil, W * H).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    for seq in 0..frames {
+        let header = FrameHeader {
+            version: LAYOUT_VERSION,
+            width: W as u32,
+            height: H as u32,
+            channels: 1,
+            seq,
+            stamps: Stamps {
+                capture_ns: now_ns(),
+                ..Stamps::default()
+            },
+            ..FrameHeader::default()
+        };
+        tx.send_with(header, W * H, |buf| buf.fill(seq as u8))
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(period));
+    }
+    // Stay until the parent has read what it needs.
+    std::thread::sleep(Duration::from_millis(500));
+}
+
+#[test]
+fn frames_cross_processes_through_a_waitset_with_their_headers() {
+    let d = domain("frames");
+    let node = d.node("pencil").unwrap();
+    let rx = SliceReceiver::<FrameHeader>::open(&node, Stream::Pencil).unwrap();
+    let mut child = spawn(
+        "child_frame_publisher",
+        &[
+            (CHILD, d.name().to_string()),
+            ("GL_FRAMES", "20".into()),
+            ("GL_PERIOD_MS", "20".into()),
+        ],
+    );
+    let waitset = WaitSetBuilder::new().create::<ipc::Service>().unwrap();
+    let guard = waitset.attach_notification(&rx).unwrap();
+    let mut seen = Vec::new();
+    let mut latency = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while seen.len() < 20 && Instant::now() < deadline {
+        waitset
+            .wait_and_process_once_with_timeout(
+                |id| {
+                    if id.has_event_from(&guard) {
+                        rx.clear_events().unwrap();
+                        while let Some(s) = rx.next().unwrap() {
+                            let h = *s.user_header();
+                            latency.push(now_ns() - h.stamps.capture_ns);
+                            assert_eq!((h.version, h.width, h.height), (LAYOUT_VERSION, 160, 120));
+                            assert_eq!(s.payload().len(), W * H);
+                            assert!(s.payload().iter().all(|&b| b == h.seq as u8));
+                            seen.push(h.seq);
+                        }
+                    }
+                    CallbackProgression::Continue
+                },
+                Duration::from_millis(200),
+            )
+            .unwrap();
+    }
+    child.wait().unwrap();
+    assert_eq!(
+        seen,
+        (0..20).collect::<Vec<_>>(),
+        "frames lost or reordered at 50 Hz"
+    );
+    assert!(latency.iter().all(|&l| l < 1_000_000_000), "{latency:?}");
+}
+
+#[test]
+fn a_slow_subscriber_gets_only_the_latest_frame_and_never_slows_the_publisher() {
+    let d = domain("latest");
+    let node = d.node("infer").unwrap();
+    let rx = SliceReceiver::<FrameHeader>::open(&node, Stream::Pencil).unwrap();
+    let started = Instant::now();
+    let mut child = spawn(
+        "child_frame_publisher",
+        &[
+            (CHILD, d.name().to_string()),
+            ("GL_FRAMES", "30".into()),
+            ("GL_PERIOD_MS", "5".into()),
+        ],
+    );
+    // Read only after the publisher is done: a latest-wins buffer of one holds the last.
+    std::thread::sleep(Duration::from_millis(300 + 30 * 5 + 250));
+    let (latest, replaced) = rx.latest().unwrap();
+    let latest = latest.expect("the newest frame is there");
+    assert_eq!(latest.user_header().seq, 29);
+    assert_eq!(
+        replaced, 0,
+        "the buffer of one already dropped the older frames"
+    );
+    drop(latest);
+    let elapsed = started.elapsed();
+    child.wait().unwrap();
+    // The publisher never waited for the sleeping subscriber.
+    assert!(elapsed < Duration::from_secs(3), "{elapsed:?}");
+}
+
+/// The child side of the domain test: uses two domains, then ends.
+#[test]
+fn child_domain_user() {
+    let Ok(name) = std::env::var(CHILD) else {
+        return;
+    };
+    let (a, b) = (
+        Domain::new(&format!("{name}a")).unwrap(),
+        Domain::new(&format!("{name}b")).unwrap(),
+    );
+    let na = a.node("camera").unwrap();
+    let nb = b.node("pencil").unwrap();
+    let tx = SliceSender::<FrameHeader>::open(&na, Stream::Pencil, 16).unwrap();
+    let rx_b = SliceReceiver::<FrameHeader>::open(&nb, Stream::Pencil).unwrap();
+    let rx_a = SliceReceiver::<FrameHeader>::open(&na, Stream::Pencil).unwrap();
+    tx.send_with(FrameHeader::default(), 16, |b| b.fill(7))
+        .unwrap();
+    assert!(
+        rx_b.next().unwrap().is_none(),
+        "domain b saw domain a's frame"
+    );
+    let s = rx_a.next().unwrap().expect("domain a gets its own frame");
+    assert!(s.payload().iter().all(|&v| v == 7));
+}
+
+#[test]
+fn domains_do_not_see_each_other_and_leave_nothing_behind() {
+    let name = format!("t{}-dom", std::process::id());
+    let status = spawn("child_domain_user", &[(CHILD, name.clone())])
+        .wait()
+        .unwrap();
+    assert!(status.success(), "the child failed");
+    for d in ["a", "b"] {
+        let domain = Domain::new(&format!("{name}{d}")).unwrap();
+        assert!(domain.alive_nodes().unwrap().is_empty());
+        domain.tear_down().unwrap();
+        assert!(
+            domain.leftover_files().is_empty(),
+            "{:?}",
+            domain.leftover_files()
+        );
+    }
+}

@@ -4,27 +4,38 @@ mod common;
 
 use common::*;
 
+/// `gatelight run` with nothing but a cache folder: the embedded default (a rendered
+/// recording, the shipped weights built in) through the whole stack, and its table.
 #[test]
-fn run_renders_filters_and_labels_a_short_recording() {
+fn run_with_no_arguments_runs_the_stack_on_the_default_recording() {
     let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("run");
+    let domain = format!("cli{}", std::process::id());
     let text = ok(&[
         "run",
         "--frames",
-        "10",
-        "--levels",
-        "100,10",
-        "--out",
-        path_str(&out),
+        "30",
+        "--cache",
+        path_str(dir.path()),
+        "--domain",
+        &domain,
     ]);
+    for needle in [
+        "camera",
+        "pencil",
+        "infer",
+        "pose",
+        "mapper",
+        "end to end",
+        "map",
+    ] {
+        assert!(text.contains(needle), "the table lacks `{needle}`:\n{text}");
+    }
     assert!(
-        text.contains("light-100") && text.contains("light-010"),
-        "{text}"
+        dir.path()
+            .join("recording-30-v1/light-100/sequence.toml")
+            .is_file()
     );
-    assert!(text.contains("skipped frames: 0"), "{text}");
-    let pencil = out.join("pencil").join("light-010").join("000004.png");
-    let img = image::open(&pencil).unwrap().into_luma8();
-    assert_eq!(img.dimensions(), (160, 120));
+    assert!(dir.path().join("pencilnet-synth.safetensors").is_file());
 }
 
 #[test]

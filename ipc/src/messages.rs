@@ -58,7 +58,8 @@ pub struct FrameHeader {
     pub stamps: Stamps,
     /// Light level of the recording, percent (0 when unknown).
     pub light_percent: f32,
-    pub _reserved: u32,
+    /// The frame's index in its recording (replays and loops repeat it; `seq` does not).
+    pub frame: u32,
 }
 
 /// The drone's pose when a frame was captured: world from body (REFERENCE §11).
@@ -117,7 +118,8 @@ pub struct GatePose {
     /// World yaw of the gate's normal, radians.
     pub yaw: f64,
     pub confidence: f32,
-    pub _reserved: u32,
+    /// Distance from the camera, metres.
+    pub range_m: f32,
 }
 
 #[repr(C)]
@@ -265,6 +267,7 @@ mod tests {
         assert_eq!(offset_of!(FrameHeader, seq), 16);
         assert_eq!(offset_of!(FrameHeader, stamps), 24);
         assert_eq!(offset_of!(FrameHeader, light_percent), 72);
+        assert_eq!(offset_of!(FrameHeader, frame), 76);
         assert_eq!(size_of::<DronePose>(), 120);
         assert_eq!(size_of::<Detection>(), 32);
         assert_eq!(size_of::<Detections>(), 80 + 12 * 32);

@@ -169,19 +169,20 @@ impl<H: Debug + ZeroCopySend + Copy + Default + 'static> SliceSender<H> {
         })
     }
 
-    /// Loans `len` bytes, lets `fill` write the payload in place, sends and notifies.
+    /// Loans `len` bytes, lets `fill` write the payload in place (and finish the header,
+    /// e.g. its stamp), sends and notifies.
     pub fn send_with(
         &self,
-        header: H,
+        mut header: H,
         len: usize,
-        fill: impl FnOnce(&mut [u8]),
+        fill: impl FnOnce(&mut [u8], &mut H),
     ) -> Result<(), PortError> {
         let mut sample = self
             .publisher
             .loan_slice(len)
             .map_err(|e| send_err(self.stream, e))?;
+        fill(sample.payload_mut(), &mut header);
         *sample.user_header_mut() = header;
-        fill(sample.payload_mut());
         sample.send().map_err(|e| send_err(self.stream, e))?;
         self.notifier
             .notify()

@@ -52,7 +52,7 @@ fn child_frame_publisher() {
             },
             ..FrameHeader::default()
         };
-        tx.send_with(header, W * H, |buf| buf.fill(seq as u8))
+        tx.send_with(header, W * H, |buf, _| buf.fill(seq as u8))
             .unwrap();
         std::thread::sleep(Duration::from_millis(period));
     }
@@ -153,7 +153,7 @@ fn child_domain_user() {
     let tx = SliceSender::<FrameHeader>::open(&na, Stream::Pencil, 16).unwrap();
     let rx_b = SliceReceiver::<FrameHeader>::open(&nb, Stream::Pencil).unwrap();
     let rx_a = SliceReceiver::<FrameHeader>::open(&na, Stream::Pencil).unwrap();
-    tx.send_with(FrameHeader::default(), 16, |b| b.fill(7))
+    tx.send_with(FrameHeader::default(), 16, |b, _| b.fill(7))
         .unwrap();
     assert!(
         rx_b.next().unwrap().is_none(),

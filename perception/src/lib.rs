@@ -55,5 +55,6 @@ pub mod folded;
 pub mod grid;
 pub mod kernels;
 pub mod labels;
+pub mod mapping;
 pub mod pencil;
 pub mod pencilnet;

@@ -54,6 +54,10 @@ pub enum Command {
     Import(ImportCommand),
     /// Show or convert a camera calibration (gatelight TOML, Kalibr camchain, OpenCV K/D).
     Calib(commands::calib::CalibArgs),
+    /// One stage of the onboard stack (the supervisor starts them; by hand for
+    /// debugging).
+    #[command(subcommand)]
+    Stage(crate::stages::StageCommand),
     /// Benchmarks against their peers.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -119,6 +123,7 @@ pub fn main() -> ExitCode {
         Command::Train(a) => commands::train::run(&a),
         Command::Eval(a) => commands::eval::run(&a),
         Command::Experiment(a) => commands::experiment::run(&a),
+        Command::Stage(s) => crate::stages::run(&s),
         Command::Import(ImportCommand::Pencilnet(a)) => commands::import::run(&a),
         Command::Calib(a) => commands::calib::run(&a),
         Command::Bench(BenchCommand::Filter(a)) => commands::bench::run_filter(&a),

@@ -5,3 +5,5 @@ pub mod cli;
 pub mod commands;
 pub mod peers;
 pub mod progress;
+pub mod stages;
+pub mod supervisor;

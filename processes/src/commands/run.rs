@@ -1,166 +1,172 @@
-//! `gatelight run`. Until the multi-process stack lands, this runs its perception path in
-//! one process, stage after stage, on a freshly rendered recording: camera (replay the
-//! frames), pencil (resize + filter to the model input), labels (truth from the poses),
-//! and the grid codec the detector's output goes through.
+//! `gatelight run`: the onboard stack under its supervisor. With no arguments it runs the
+//! embedded default: a short synthetic recording (rendered once and cached) through every
+//! stage with the shipped weights, then prints a per-stage table and the map against the
+//! truth.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
-use gatelight_dataset::collection::Dataset;
-use gatelight_dataset::sequence::load_frame;
 use gatelight_dataset::synth::{self, SynthConfig};
-use gatelight_perception::grid::GridSpec;
-use gatelight_perception::pencil::{FrameView, PencilPipeline, PixelFormat};
 
-use crate::progress;
+use crate::supervisor::{self, Pipeline, RunSpec, RunSummary};
+
+/// The shipped Offline weights, built in so that the default run needs no files.
+const SHIPPED_WEIGHTS: &[u8] = include_bytes!("../../../models/pencilnet-synth.safetensors");
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
-    /// Where the recording and the pencil frames go.
-    #[arg(long, default_value = "out/run")]
-    pub out: PathBuf,
-    /// Frames to render, split over the levels.
-    #[arg(long, default_value_t = 50)]
+    /// The pipeline (stages, arguments, restart policies) [default: the built-in
+    /// config/pipeline.toml].
+    #[arg(long)]
+    pub pipeline: Option<PathBuf>,
+    /// A recorded sequence to replay [default: a synthetic recording, rendered once into
+    /// the cache folder].
+    #[arg(long)]
+    pub recording: Option<PathBuf>,
+    /// PencilNet weights [default: the shipped models/pencilnet-synth.safetensors].
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// The iceoryx2 domain [default: one of its own for this run].
+    #[arg(long)]
+    pub domain: Option<String>,
+    /// Frames of the default recording (30 Hz, full light).
+    #[arg(long, default_value_t = 150)]
     pub frames: usize,
-    #[arg(long, value_delimiter = ',', default_values_t = synth::PAPER_LEVELS)]
-    pub levels: Vec<f64>,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    /// Where the default recording and weights are cached [default:
+    /// $XDG_CACHE_HOME/gatelight or ~/.cache/gatelight].
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
+    /// Also write the summary as JSON.
+    #[arg(long)]
+    pub summary_json: Option<PathBuf>,
 }
 
-#[derive(Debug, Default)]
-struct LevelStats {
-    frames: usize,
-    gates: usize,
-    decoded: usize,
-    mean_gray: f64,
-    mean_pencil: f64,
-    filter_us: Vec<f64>,
-    worst_codec_px: f64,
+fn cache_dir(args: &RunArgs) -> PathBuf {
+    if let Some(c) = &args.cache {
+        return c.clone();
+    }
+    std::env::var_os("XDG_CACHE_HOME")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+        .unwrap_or_else(std::env::temp_dir)
+        .join("gatelight")
+}
+
+/// The default recording: one continuous flight at full light, 30 Hz.
+fn default_recording(cache: &Path, frames: usize) -> anyhow::Result<PathBuf> {
+    let config = SynthConfig {
+        samples: frames,
+        levels: vec![100.0],
+        seed: 7,
+        frame_rate_hz: 30.0,
+        clip_frames: frames,
+        ..SynthConfig::default()
+    };
+    let key = format!("recording-{frames}-v1");
+    let root = cache.join(key);
+    let seq = root.join("light-100");
+    if seq.join(gatelight_dataset::sequence::META_FILE).is_file() && root.join("complete").is_file()
+    {
+        return Ok(seq);
+    }
+    config.validate()?;
+    tracing::info!(
+        "rendering the default recording ({frames} frames) into {}",
+        root.display()
+    );
+    let _ = std::fs::remove_dir_all(&root);
+    synth::render_dataset(&config, &root, &|| {})
+        .with_context(|| format!("rendering into {}", root.display()))?;
+    std::fs::write(root.join("complete"), b"")?;
+    Ok(seq)
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
-    let config = SynthConfig {
-        samples: args.frames,
-        levels: args.levels.clone(),
-        seed: args.seed,
-        ..SynthConfig::default()
+    let pipeline = match &args.pipeline {
+        Some(p) => Pipeline::load(p)?,
+        None => Pipeline::shipped(),
     };
-    config.validate()?;
-    let recording = args.out.join("recording");
-    let bar = progress::bar(config.samples as u64, "camera");
-    synth::render_dataset(&config, &recording, &|| bar.inc(1))
-        .with_context(|| format!("rendering into {}", recording.display()))?;
-    bar.finish_and_clear();
-
-    let dataset = Dataset::open(&recording)?;
-    let spec = GridSpec::default();
-    let mut pipeline = PencilPipeline::new(spec.width, spec.height);
-    let mut pencil = vec![0u8; pipeline.output_len()];
-    let mut grid = vec![0f32; spec.len()];
-    let mut rows = Vec::new();
-    let mut skipped = 0;
-    for seq in &dataset.sequences {
-        let pencil_dir = args.out.join("pencil").join(&seq.meta.name);
-        std::fs::create_dir_all(&pencil_dir)
-            .with_context(|| format!("creating {}", pencil_dir.display()))?;
-        let truth = seq.derive_labels()?;
-        let mut st = LevelStats::default();
-        for (frame, truth) in truth.iter().enumerate() {
-            let path = seq.frame_path(frame);
-            let img = match load_frame(&path, &seq.meta.camera) {
-                Ok(i) => i,
-                Err(e) => {
-                    tracing::warn!("{}: skipped: {e}", path.display());
-                    skipped += 1;
-                    continue;
-                }
-            };
-            let view = FrameView::new(
-                img.as_raw(),
-                img.width() as usize,
-                img.height() as usize,
-                PixelFormat::Rgb8,
-            )?;
-            let t = Instant::now();
-            pipeline.process(&view, &mut pencil)?;
-            st.filter_us.push(t.elapsed().as_secs_f64() * 1e6);
-            st.mean_gray +=
-                pipeline.gray().iter().map(|&g| g as f64).sum::<f64>() / pencil.len() as f64;
-            st.mean_pencil += pencil.iter().map(|&g| g as f64).sum::<f64>() / pencil.len() as f64;
-            image::GrayImage::from_raw(spec.width as u32, spec.height as u32, pencil.clone())
-                .context("pencil buffer")?
-                .save(pencil_dir.join(format!("{frame:06}.png")))?;
-
-            let labels = seq.frame_labels(frame).unwrap_or(&[]);
-            let (w, h) = (
-                seq.meta.camera.width as usize,
-                seq.meta.camera.height as usize,
-            );
-            spec.encode(labels, w, h, &mut grid)?;
-            let decoded = spec.decode(&grid, 0.7)?;
-            for d in &decoded {
-                // The nearest label in the decoded cell is the one the cell holds.
-                let sx = spec.width as f64 / w as f64;
-                let best = labels
-                    .iter()
-                    .map(|l| ((l.u * sx - d.u as f64).abs()).max((l.v * sx - d.v as f64).abs()))
-                    .fold(f64::INFINITY, f64::min);
-                st.worst_codec_px = st.worst_codec_px.max(best);
+    let cache = cache_dir(args);
+    let recording = match &args.recording {
+        Some(r) => r.clone(),
+        None => default_recording(&cache, args.frames)?,
+    };
+    let weights = match &args.weights {
+        Some(w) => w.clone(),
+        None => {
+            std::fs::create_dir_all(&cache)
+                .with_context(|| format!("creating {}", cache.display()))?;
+            let w = cache.join("pencilnet-synth.safetensors");
+            if std::fs::read(&w).ok().as_deref() != Some(SHIPPED_WEIGHTS) {
+                std::fs::write(&w, SHIPPED_WEIGHTS)
+                    .with_context(|| format!("writing {}", w.display()))?;
             }
-            anyhow::ensure!(
-                truth.gates == labels,
-                "{}: frame {frame}: labels.jsonl differs from the labels derived from the poses",
-                seq.dir.display()
-            );
-            st.frames += 1;
-            st.gates += labels.len();
-            st.decoded += decoded.len();
+            w
         }
-        rows.push((seq.meta.name.clone(), seq.meta.light_percent, st));
+    };
+    let spec = RunSpec {
+        domain: args
+            .domain
+            .clone()
+            .unwrap_or_else(|| format!("run-{}", std::process::id())),
+        recording,
+        weights,
+    };
+    let summary = supervisor::run(&pipeline, &spec)?;
+    print_table(&summary);
+    if let Some(path) = &args.summary_json {
+        std::fs::write(path, serde_json::to_string_pretty(&summary)?)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
+    Ok(if summary.given_up.is_empty() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
+}
 
+fn print_table(s: &RunSummary) {
     println!(
-        "{:<10} {:>6} {:>7} {:>6} {:>8} {:>9} {:>11} {:>12} {:>14}",
-        "sequence",
-        "light",
-        "frames",
-        "gates",
-        "in grid",
-        "mean gray",
-        "mean pencil",
-        "filter p50",
-        "codec max err"
+        "{:<8} {:>8} {:>8} {:>8} {:>5} {:>9} {:>10} {:>10} {:>9}",
+        "stage", "in", "out", "dropped", "bad", "p50 µs", "p99 µs", "max µs", "restarts"
     );
-    rows.sort_by(|a, b| b.1.total_cmp(&a.1));
-    for (name, light, st) in &mut rows {
-        st.filter_us.sort_by(f64::total_cmp);
-        let p50 = st
-            .filter_us
-            .get(st.filter_us.len() / 2)
-            .copied()
-            .unwrap_or(0.0);
-        let n = st.frames.max(1) as f64;
+    for name in ["camera", "pencil", "infer", "pose", "mapper"] {
+        if let Some(st) = s.stages.get(name) {
+            println!(
+                "{:<8} {:>8} {:>8} {:>8} {:>5} {:>9.0} {:>10.0} {:>10.0} {:>9}",
+                name,
+                st.frames_in,
+                st.frames_out,
+                st.dropped,
+                st.bad,
+                st.latency_us.p50,
+                st.latency_us.p99,
+                st.latency_us.max,
+                st.restarts
+            );
+        }
+    }
+    println!(
+        "end to end (capture to map): p50 {:.0} µs, p99 {:.0} µs, max {:.0} µs; {} frames captured",
+        s.end_to_end_us.p50, s.end_to_end_us.p99, s.end_to_end_us.max, s.frames_captured
+    );
+    println!("map: {} gates", s.map.len());
+    for g in &s.map {
         println!(
-            "{:<10} {:>5}% {:>7} {:>6} {:>8} {:>9.1} {:>11.1} {:>9.1} µs {:>11.4} px",
-            name,
-            light,
-            st.frames,
-            st.gates,
-            st.decoded,
-            st.mean_gray / n,
-            st.mean_pencil / n,
-            p50,
-            st.worst_codec_px
+            "  gate {:>2}: ({:6.2}, {:6.2}, {:5.2}) m, yaw {:5.2} rad, {} observations",
+            g.id, g.x, g.y, g.z, g.yaw, g.observations
         );
     }
-    println!(
-        "recording: {}  pencil frames (160x120): {}  skipped frames: {skipped}",
-        recording.display(),
-        args.out.join("pencil").display()
-    );
-    Ok(ExitCode::SUCCESS)
+    match &s.map_error_m {
+        Some(e) => println!(
+            "map against the truth: mean {:.2} m, max {:.2} m",
+            e.mean, e.max
+        ),
+        None => println!("map against the truth: no gate mapped"),
+    }
+    for g in &s.given_up {
+        println!("stage {g} was given up after too many restarts");
+    }
 }

@@ -31,6 +31,12 @@ pub struct SynthArgs {
     /// Exposure time for motion blur, seconds.
     #[arg(long, default_value_t = 0.01)]
     pub exposure: f64,
+    /// Frames per second of the recordings.
+    #[arg(long, default_value_t = SynthConfig::default().frame_rate_hz)]
+    pub frame_rate: f64,
+    /// Frames per continuous flight (clip); a recording for the stack is one long clip.
+    #[arg(long, default_value_t = SynthConfig::default().clip_frames)]
+    pub clip_frames: usize,
     /// Fly the same layouts and poses at every level (paired comparisons, figures).
     #[arg(long)]
     pub same_flights: bool,
@@ -50,6 +56,8 @@ impl SynthArgs {
             blur_samples: self.blur_samples,
             exposure_s: self.exposure,
             same_flights: self.same_flights,
+            frame_rate_hz: self.frame_rate,
+            clip_frames: self.clip_frames,
             ..SynthConfig::default()
         }
     }

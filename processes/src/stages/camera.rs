@@ -1,0 +1,178 @@
+//! The file camera: replays a recorded sequence (at its frame rate, as fast as possible,
+//! or looped), decoding ahead on a thread so that decoding is not latency, and publishes
+//! each frame straight into loaned memory with its drone pose and the truth.
+
+use std::path::PathBuf;
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use gatelight_dataset::sequence::{Sequence, load_frame};
+use gatelight_ipc::messages::{
+    DronePose, FrameHeader, LAYOUT_VERSION, MAX_GATES, Stamps, Truth, TruthGate, now_ns,
+};
+use gatelight_ipc::{Sender, SliceSender, Stream};
+
+use super::{Stage, StageCommon, signals};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Rate {
+    /// At the recording's frame rate.
+    Realtime,
+    /// As fast as frames decode.
+    Max,
+}
+
+#[derive(Debug, Args, Clone)]
+pub struct CameraArgs {
+    #[command(flatten)]
+    pub common: StageCommon,
+    /// The recorded sequence (a folder with sequence.toml, frames/, poses.csv, gates.csv).
+    #[arg(long)]
+    pub recording: PathBuf,
+    #[arg(long, value_enum, default_value = "realtime")]
+    pub rate: Rate,
+    /// Start again at the first frame after the last.
+    #[arg(long = "loop")]
+    pub looped: bool,
+    /// Frames decoded ahead of publication.
+    #[arg(long, default_value_t = 4)]
+    pub decode_ahead: usize,
+}
+
+struct Decoded {
+    frame: usize,
+    rgb: image::RgbImage,
+}
+
+pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
+    let seq = Sequence::open(&args.recording)
+        .with_context(|| format!("opening the recording {}", args.recording.display()))?;
+    let mut stage = Stage::open("camera", &args.common)?;
+    let (w, h) = (
+        seq.meta.camera.width as usize,
+        seq.meta.camera.height as usize,
+    );
+    let frames_tx = SliceSender::<FrameHeader>::open(&stage.node, Stream::Frames, w * h * 3)?;
+    let pose_tx = Sender::<DronePose>::open(&stage.node, Stream::DronePose)?;
+    let truth_tx = Sender::<Truth>::open(&stage.node, Stream::Truth)?;
+    let period = Duration::from_secs_f64(1.0 / seq.meta.frame_rate_hz.max(1e-3));
+    let (tx, rx) = mpsc::sync_channel::<Decoded>(args.decode_ahead.max(1));
+    let decoder = {
+        let seq = seq.clone();
+        let looped = args.looped;
+        std::thread::spawn(move || {
+            loop {
+                for frame in 0..seq.frame_count {
+                    if seq.bad_frames.contains(&frame) {
+                        continue;
+                    }
+                    let path = seq.frame_path(frame);
+                    match load_frame(&path, &seq.meta.camera) {
+                        Ok(rgb) => {
+                            if tx.send(Decoded { frame, rgb }).is_err() {
+                                return;
+                            }
+                        }
+                        Err(e) => tracing::warn!("camera: skipped {}: {e}", path.display()),
+                    }
+                }
+                if !looped {
+                    return;
+                }
+            }
+        })
+    };
+    stage.beat()?;
+    tracing::info!(
+        "camera ready (pid {}): {}",
+        std::process::id(),
+        args.recording.display()
+    );
+    let start = Instant::now();
+    let mut last_beat = Instant::now();
+    let mut seq_no: u64 = 0;
+    while !signals::terminated() {
+        let Ok(d) = rx.recv_timeout(Duration::from_millis(500)) else {
+            if decoder.is_finished() {
+                break;
+            }
+            continue;
+        };
+        if args.rate == Rate::Realtime {
+            let due = start + period * seq_no as u32;
+            let now = Instant::now();
+            if due > now {
+                std::thread::sleep(due - now);
+            }
+        }
+        let capture = now_ns();
+        let stamps = Stamps {
+            capture_ns: capture,
+            camera_ns: capture,
+            ..Stamps::default()
+        };
+        stage.frame_in(seq_no);
+        let header = FrameHeader {
+            version: LAYOUT_VERSION,
+            width: d.rgb.width(),
+            height: d.rgb.height(),
+            channels: 3,
+            seq: seq_no,
+            stamps,
+            light_percent: seq.meta.light_percent as f32,
+            frame: d.frame as u32,
+        };
+        let bytes = d.rgb.as_raw();
+        // The pose and the truth first: a consumer of the frame finds them waiting.
+        let t_ns = seq
+            .poses
+            .as_ref()
+            .and_then(|p| p.get(d.frame))
+            .map(|p| p.t_ns)
+            .unwrap_or(0);
+        if let Some(p) = seq.poses.as_ref().and_then(|p| p.get(d.frame)) {
+            let q = p.pose.orientation;
+            pose_tx.send(&DronePose {
+                version: LAYOUT_VERSION,
+                _reserved: 0,
+                seq: seq_no,
+                stamps,
+                position: [p.pose.position.x, p.pose.position.y, p.pose.position.z],
+                orientation: [q.w, q.i, q.j, q.k],
+            })?;
+        }
+        let gates = seq.gates.at(t_ns);
+        if !gates.is_empty() {
+            let mut truth = Truth {
+                version: LAYOUT_VERSION,
+                count: gates.len().min(MAX_GATES) as u32,
+                seq: seq_no,
+                stamps,
+                ..Truth::default()
+            };
+            for (slot, g) in truth.items.iter_mut().zip(gates) {
+                *slot = TruthGate {
+                    id: g.id,
+                    _reserved: 0,
+                    position: [g.position.x, g.position.y, g.position.z],
+                    yaw: g.yaw,
+                };
+            }
+            truth_tx.send(&truth)?;
+        }
+        frames_tx.send_with(header, bytes.len(), |buf, _| buf.copy_from_slice(bytes))?;
+        stage.frame_out(capture, capture);
+        seq_no += 1;
+        if last_beat.elapsed() >= super::HEARTBEAT {
+            stage.beat()?;
+            last_beat = Instant::now();
+        }
+    }
+    stage.beat()?;
+    // Let the consumers take the last frames before this publisher's memory goes.
+    std::thread::sleep(Duration::from_millis(300));
+    tracing::info!("camera: {seq_no} frames published");
+    Ok(())
+}

@@ -1,0 +1,149 @@
+//! The infer stage: PencilNet on every pencil frame (the CPU fast path), decoded cells
+//! above the threshold published as detections with the model version that made them.
+//! It never waits for anything but the next frame.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, anyhow};
+use clap::Args;
+use gatelight_dataset::sequence::Sequence;
+use gatelight_ipc::messages::{
+    Detection, Detections, FrameHeader, LAYOUT_VERSION, MAX_DETECTIONS, fnv1a64, now_ns,
+};
+use gatelight_ipc::{Sender, SliceReceiver, Stream};
+use gatelight_perception::folded::FoldedPencilNet;
+use gatelight_perception::grid::{Detection as Cell, GridSpec};
+use gatelight_perception::pencilnet::PencilNetConfig;
+
+use super::{Stage, StageCommon, event_loop, waitset};
+
+#[derive(Debug, Args, Clone)]
+pub struct InferArgs {
+    #[command(flatten)]
+    pub common: StageCommon,
+    /// PencilNet weights (safetensors). The weights service (the online learner) will
+    /// replace them while running.
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Cells with a confidence above this are detections.
+    #[arg(long, default_value_t = 0.5)]
+    pub threshold: f32,
+    /// Publish this recording's true labels instead of the network's detections (what
+    /// the map would be with a perfect detector; for diagnosis and tests).
+    #[arg(long)]
+    pub oracle: Option<PathBuf>,
+}
+
+pub fn run(args: &InferArgs) -> anyhow::Result<()> {
+    let bytes = std::fs::read(&args.weights)
+        .with_context(|| format!("reading the weights {}", args.weights.display()))?;
+    let config = PencilNetConfig::default();
+    let mut net = FoldedPencilNet::from_safetensors(&bytes, &config)
+        .with_context(|| format!("loading the weights {}", args.weights.display()))?;
+    // A file's weights: version 1 of the generation named by its checksum.
+    let (model_version, model_generation) = (1u64, fnv1a64(&bytes));
+    let oracle = match &args.oracle {
+        Some(dir) => Some(
+            Sequence::open(dir)
+                .with_context(|| format!("opening the oracle's recording {}", dir.display()))?,
+        ),
+        None => None,
+    };
+    let mut stage = Stage::open("infer", &args.common)?;
+    stage.stats.model_version = model_version;
+    let spec: GridSpec = config.grid;
+    let rx = SliceReceiver::<FrameHeader>::open(&stage.node, Stream::Pencil)?;
+    let tx = Sender::<Detections>::open(&stage.node, Stream::Detections)?;
+    let (mut x, mut y, mut cells) = (
+        vec![0f32; spec.width * spec.height],
+        vec![0f32; spec.len()],
+        Vec::with_capacity(MAX_DETECTIONS),
+    );
+    let ws = waitset()?;
+    let input = ws
+        .attach_notification(&rx)
+        .map_err(|e| anyhow!("attaching the pencil frames: {e:?}"))?;
+    event_loop(&mut stage, &ws, |stage, id| {
+        if !id.has_event_from(&input) {
+            return Ok(());
+        }
+        rx.clear_events()?;
+        let (Some(frame), _) = rx.latest()? else {
+            return Ok(());
+        };
+        let started = now_ns();
+        let h = *frame.user_header();
+        stage.frame_in(h.seq);
+        if (h.width as usize, h.height as usize, h.channels) != (spec.width, spec.height, 1)
+            || frame.payload().len() != x.len()
+        {
+            stage.bad_input(format_args!(
+                "pencil frame {} is {}x{}x{}, not {}x{}x1",
+                h.seq, h.width, h.height, h.channels, spec.width, spec.height
+            ));
+            return Ok(());
+        }
+        for (d, s) in x.iter_mut().zip(frame.payload()) {
+            *d = *s as f32 / 255.0;
+        }
+        drop(frame);
+        match &oracle {
+            Some(seq) => oracle_cells(seq, h.frame as usize, &spec, &mut cells),
+            None => {
+                net.forward(&x, &mut y)?;
+                spec.decode_into(&y, args.threshold, &mut cells)?;
+            }
+        }
+        let mut out = Detections {
+            version: LAYOUT_VERSION,
+            count: cells.len().min(MAX_DETECTIONS) as u32,
+            seq: h.seq,
+            stamps: h.stamps,
+            model_version,
+            model_generation,
+            ..Detections::default()
+        };
+        for (slot, c) in out.items.iter_mut().zip(&cells) {
+            *slot = Detection {
+                row: c.row as u32,
+                col: c.col as u32,
+                confidence: c.confidence,
+                u_px: c.u,
+                v_px: c.v,
+                distance_m: c.distance,
+                orientation_rad: c.orientation,
+                _reserved: 0,
+            };
+        }
+        out.stamps.infer_ns = now_ns();
+        tx.send(&out)?;
+        stage.frame_out(started, h.stamps.capture_ns);
+        Ok(())
+    })
+}
+
+/// The recording's labels of `frame` as detections in model-input pixels.
+fn oracle_cells(seq: &Sequence, frame: usize, spec: &GridSpec, cells: &mut Vec<Cell>) {
+    cells.clear();
+    let (sx, sy) = (
+        spec.width as f64 / seq.meta.camera.width as f64,
+        spec.height as f64 / seq.meta.camera.height as f64,
+    );
+    for l in seq
+        .frame_labels(frame)
+        .unwrap_or(&[])
+        .iter()
+        .take(MAX_DETECTIONS)
+    {
+        let (u, v) = (l.u * sx, l.v * sy);
+        cells.push(Cell {
+            row: ((v / spec.cell_height()) as usize).min(spec.rows - 1),
+            col: ((u / spec.cell_width()) as usize).min(spec.cols - 1),
+            confidence: 1.0,
+            u: u as f32,
+            v: v as f32,
+            distance: l.distance as f32,
+            orientation: l.orientation as f32,
+        });
+    }
+}

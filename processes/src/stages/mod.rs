@@ -1,0 +1,235 @@
+//! The stage processes (`gatelight stage NAME`): each is a loop over library calls that
+//! waits in a WaitSet for its input, publishes its output straight into loaned shared
+//! memory, and reports a heartbeat with its statistics.
+
+pub mod camera;
+pub mod infer;
+pub mod mapper;
+pub mod pencil;
+pub mod pose;
+pub mod signals;
+
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use gatelight_ipc::histogram::Histogram;
+use gatelight_ipc::messages::{LAYOUT_VERSION, StageStats, now_ns};
+use gatelight_ipc::{Domain, Sender, Stream};
+use iceoryx2::prelude::*;
+
+/// How often a stage reports (its heartbeat).
+pub const HEARTBEAT: Duration = Duration::from_millis(250);
+
+#[derive(Debug, Args, Clone)]
+pub struct StageCommon {
+    /// The deployment's iceoryx2 domain (a-z, 0-9, `_`, `-`).
+    #[arg(long, default_value = "gatelight")]
+    pub domain: String,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum StageCommand {
+    /// Replay a recorded sequence: frames, drone poses and the truth.
+    Camera(camera::CameraArgs),
+    /// Resize to the model input and pencil-filter every frame.
+    Pencil(pencil::PencilArgs),
+    /// PencilNet on every pencil frame; publish the detections.
+    Infer(infer::InferArgs),
+    /// Back-project detections into the world with the drone pose of their frame.
+    Pose(pose::PoseArgs),
+    /// Associate and filter gate observations into the gate map.
+    Mapper(mapper::MapperArgs),
+}
+
+pub fn run(cmd: &StageCommand) -> anyhow::Result<std::process::ExitCode> {
+    signals::install();
+    match cmd {
+        StageCommand::Camera(a) => camera::run(a),
+        StageCommand::Pencil(a) => pencil::run(a),
+        StageCommand::Infer(a) => infer::run(a),
+        StageCommand::Pose(a) => pose::run(a),
+        StageCommand::Mapper(a) => mapper::run(a),
+    }?;
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+/// What every stage has: its node, its statistics and their publisher.
+pub struct Stage {
+    pub name: &'static str,
+    pub domain: Domain,
+    pub node: Node<ipc::Service>,
+    stats_tx: Sender<StageStats>,
+    pub stats: StageStats,
+    latency: Histogram,
+    since_capture: Histogram,
+    last_seq: Option<u64>,
+}
+
+impl Stage {
+    pub fn open(name: &'static str, common: &StageCommon) -> anyhow::Result<Self> {
+        let domain = Domain::new(&common.domain)?;
+        let node = domain
+            .node(name)
+            .with_context(|| format!("starting stage {name}"))?;
+        let stats_tx = Sender::open(&node, Stream::Stats)?;
+        let mut stats = StageStats {
+            version: LAYOUT_VERSION,
+            pid: std::process::id(),
+            ..StageStats::default()
+        };
+        stats.set_stage_name(name);
+        Ok(Self {
+            name,
+            domain,
+            node,
+            stats_tx,
+            stats,
+            latency: Histogram::new(),
+            since_capture: Histogram::new(),
+            last_seq: None,
+        })
+    }
+
+    /// A frame came in: counts it, and the frames skipped since the last one (a
+    /// latest-wins input overwrote them).
+    pub fn frame_in(&mut self, seq: u64) {
+        self.stats.frames_in += 1;
+        if let Some(last) = self.last_seq
+            && seq > last + 1
+        {
+            self.stats.dropped += seq - last - 1;
+        }
+        self.last_seq = Some(seq);
+    }
+
+    /// A frame went out: its processing started at `started_ns` and it was captured at
+    /// `capture_ns`.
+    pub fn frame_out(&mut self, started_ns: u64, capture_ns: u64) {
+        let now = now_ns();
+        self.stats.frames_out += 1;
+        self.latency.record(now.saturating_sub(started_ns));
+        if capture_ns > 0 {
+            self.since_capture.record(now.saturating_sub(capture_ns));
+        }
+    }
+
+    pub fn bad_input(&mut self, what: impl std::fmt::Display) {
+        self.stats.bad += 1;
+        tracing::warn!("{}: skipped: {what}", self.name);
+    }
+
+    /// Publishes the heartbeat with the statistics so far.
+    pub fn beat(&mut self) -> anyhow::Result<()> {
+        let s = &mut self.stats;
+        s.beat += 1;
+        s.sent_ns = now_ns();
+        s.latency_p50_ns = self.latency.percentile_ns(0.5);
+        s.latency_p99_ns = self.latency.percentile_ns(0.99);
+        s.latency_max_ns = self.latency.max_ns();
+        s.since_capture_p50_ns = self.since_capture.percentile_ns(0.5);
+        s.since_capture_p99_ns = self.since_capture.percentile_ns(0.99);
+        s.since_capture_max_ns = self.since_capture.max_ns();
+        self.stats_tx.send(s)?;
+        Ok(())
+    }
+}
+
+/// Waits on `waitset` until a termination request: `on_wake` runs for each wake-up with
+/// the attachment that woke it; every [`HEARTBEAT`] the stage beats. An error of
+/// `on_wake` ends the loop and is returned.
+pub fn event_loop(
+    stage: &mut Stage,
+    waitset: &WaitSet<ipc::Service>,
+    mut on_wake: impl FnMut(&mut Stage, &WaitSetAttachmentId<ipc::Service>) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    let tick = waitset
+        .attach_interval(HEARTBEAT)
+        .map_err(|e| anyhow::anyhow!("attaching the heartbeat: {e:?}"))?;
+    stage.beat()?;
+    tracing::info!("{} ready (pid {})", stage.name, std::process::id());
+    let fault = Fault::from_env(stage.name);
+    let ready = std::time::Instant::now();
+    let mut failure = None;
+    while !signals::terminated() && failure.is_none() {
+        if let Some(f) = fault {
+            f.strike(ready);
+        }
+        let result = waitset.wait_and_process_once_with_timeout(
+            |id| {
+                let r = if id.has_event_from(&tick) {
+                    stage.beat()
+                } else {
+                    on_wake(stage, &id)
+                };
+                if let Err(e) = r {
+                    failure = Some(e);
+                    return CallbackProgression::Stop;
+                }
+                CallbackProgression::Continue
+            },
+            HEARTBEAT,
+        );
+        match result {
+            Ok(_) => {}
+            // An interrupted wait (a signal) is retried; the flag says whether to stop.
+            Err(e) => tracing::debug!("{}: wait: {e:?}", stage.name),
+        }
+    }
+    stage.beat()?;
+    match failure {
+        Some(e) => Err(e),
+        None => {
+            tracing::info!("{} stopped", stage.name);
+            Ok(())
+        }
+    }
+}
+
+pub fn waitset() -> anyhow::Result<WaitSet<ipc::Service>> {
+    WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("creating a waitset: {e:?}"))
+}
+
+/// A misbehaviour injected by `GATELIGHT_FAULT=STAGE:crash|hang:AFTER_MS` (for the
+/// supervisor's tests, as dora-rs tests its daemon with misbehaving nodes).
+#[derive(Debug, Clone, Copy)]
+struct Fault {
+    hang: bool,
+    after: Duration,
+}
+
+impl Fault {
+    fn from_env(stage: &str) -> Option<Self> {
+        let spec = std::env::var("GATELIGHT_FAULT").ok()?;
+        let mut parts = spec.split(':');
+        let (name, kind, ms) = (parts.next()?, parts.next()?, parts.next()?);
+        if name != stage {
+            return None;
+        }
+        let after = Duration::from_millis(ms.parse().ok()?);
+        match kind {
+            "crash" => Some(Self { hang: false, after }),
+            "hang" => Some(Self { hang: true, after }),
+            _ => None,
+        }
+    }
+
+    fn strike(self, since: std::time::Instant) {
+        if since.elapsed() < self.after {
+            return;
+        }
+        tracing::warn!(
+            "injected fault: {}",
+            if self.hang { "hanging" } else { "crashing" }
+        );
+        if self.hang {
+            loop {
+                std::thread::sleep(Duration::from_secs(3600));
+            }
+        }
+        std::process::abort();
+    }
+}

@@ -1,0 +1,80 @@
+//! The pencil stage: resize each frame to the model input and pencil-filter it, straight
+//! into the loaned output.
+
+use anyhow::anyhow;
+use clap::Args;
+use gatelight_ipc::messages::{FrameHeader, LAYOUT_VERSION, now_ns};
+use gatelight_ipc::{SliceReceiver, SliceSender, Stream};
+use gatelight_perception::grid::GridSpec;
+use gatelight_perception::pencil::{FrameView, PencilPipeline, PixelFormat};
+
+use super::{Stage, StageCommon, event_loop, waitset};
+
+#[derive(Debug, Args, Clone)]
+pub struct PencilArgs {
+    #[command(flatten)]
+    pub common: StageCommon,
+}
+
+pub fn run(args: &PencilArgs) -> anyhow::Result<()> {
+    let mut stage = Stage::open("pencil", &args.common)?;
+    let spec = GridSpec::default();
+    let rx = SliceReceiver::<FrameHeader>::open(&stage.node, Stream::Frames)?;
+    let tx =
+        SliceSender::<FrameHeader>::open(&stage.node, Stream::Pencil, spec.width * spec.height)?;
+    let mut pipeline = PencilPipeline::new(spec.width, spec.height);
+    let ws = waitset()?;
+    let input = ws
+        .attach_notification(&rx)
+        .map_err(|e| anyhow!("attaching the frames: {e:?}"))?;
+    event_loop(&mut stage, &ws, |stage, id| {
+        if !id.has_event_from(&input) {
+            return Ok(());
+        }
+        rx.clear_events()?;
+        let (Some(frame), _) = rx.latest()? else {
+            return Ok(());
+        };
+        let started = now_ns();
+        let h = *frame.user_header();
+        stage.frame_in(h.seq);
+        let format = match h.channels {
+            1 => PixelFormat::Mono8,
+            3 => PixelFormat::Rgb8,
+            c => {
+                stage.bad_input(format_args!("frame {} has {c} channels", h.seq));
+                return Ok(());
+            }
+        };
+        if h.version != LAYOUT_VERSION {
+            stage.bad_input(format_args!(
+                "frame {} has layout version {}",
+                h.seq, h.version
+            ));
+            return Ok(());
+        }
+        let view =
+            match FrameView::new(frame.payload(), h.width as usize, h.height as usize, format) {
+                Ok(v) => v,
+                Err(e) => {
+                    stage.bad_input(format_args!("frame {}: {e}", h.seq));
+                    return Ok(());
+                }
+            };
+        let mut out = h;
+        out.width = spec.width as u32;
+        out.height = spec.height as u32;
+        out.channels = 1;
+        let mut failed = None;
+        tx.send_with(out, spec.width * spec.height, |buf, header| {
+            failed = pipeline.process(&view, buf).err();
+            header.stamps.pencil_ns = now_ns();
+        })?;
+        if let Some(e) = failed {
+            stage.bad_input(format_args!("frame {}: {e}", h.seq));
+            return Ok(());
+        }
+        stage.frame_out(started, h.stamps.capture_ns);
+        Ok(())
+    })
+}

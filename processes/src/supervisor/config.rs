@@ -1,0 +1,159 @@
+//! config/pipeline.toml: the stages, their arguments and restart policies.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("{path}: {message}")]
+    Invalid { path: String, message: String },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Restart {
+    Never,
+    OnFailure,
+    Always,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageConfig {
+    /// One of camera, pencil, infer, pose, mapper.
+    pub name: String,
+    #[serde(default)]
+    pub args: Vec<String>,
+    pub restart: Restart,
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+    #[serde(default = "default_window_s")]
+    pub window_s: u64,
+    #[serde(default = "default_backoff_ms")]
+    pub backoff_ms: u64,
+    #[serde(default = "default_backoff_max_ms")]
+    pub backoff_max_ms: u64,
+}
+
+fn default_max_restarts() -> u32 {
+    3
+}
+fn default_window_s() -> u64 {
+    60
+}
+fn default_backoff_ms() -> u64 {
+    100
+}
+fn default_backoff_max_ms() -> u64 {
+    5000
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SupervisorConfig {
+    pub heartbeat_timeout_ms: u64,
+    pub ready_timeout_ms: u64,
+    /// After SIGTERM, how long a stage may take before SIGKILL.
+    pub grace_ms: u64,
+    /// After the camera's last frame, how long the others get to finish theirs.
+    pub drain_ms: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pipeline {
+    pub supervisor: SupervisorConfig,
+    #[serde(rename = "stage")]
+    pub stages: Vec<StageConfig>,
+}
+
+pub const STAGES: [&str; 5] = ["camera", "pencil", "infer", "pose", "mapper"];
+
+impl Pipeline {
+    pub fn parse(text: &str, path: &Path) -> Result<Self, PipelineError> {
+        let err = |message: String| PipelineError::Invalid {
+            path: path.display().to_string(),
+            message,
+        };
+        let p: Pipeline = toml::from_str(text).map_err(|e| err(e.to_string()))?;
+        for s in &p.stages {
+            if !STAGES.contains(&s.name.as_str()) {
+                return Err(err(format!(
+                    "stage `{}` is not one of {}",
+                    s.name,
+                    STAGES.join(", ")
+                )));
+            }
+        }
+        for (i, s) in p.stages.iter().enumerate() {
+            if p.stages[..i].iter().any(|t| t.name == s.name) {
+                return Err(err(format!("stage `{}` is listed twice", s.name)));
+            }
+        }
+        if !p.stages.iter().any(|s| s.name == "camera") {
+            return Err(err("no `camera` stage: nothing would produce frames".into()));
+        }
+        if p.supervisor.heartbeat_timeout_ms == 0 {
+            return Err(err(
+                "`supervisor.heartbeat_timeout_ms` must be positive".into()
+            ));
+        }
+        Ok(p)
+    }
+
+    pub fn load(path: &Path) -> Result<Self, PipelineError> {
+        let text = std::fs::read_to_string(path).map_err(|e| PipelineError::Invalid {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// The shipped pipeline (config/pipeline.toml, built in).
+    pub fn shipped() -> Self {
+        Self::parse(
+            include_str!("../../../config/pipeline.toml"),
+            Path::new("config/pipeline.toml"),
+        )
+        .unwrap_or_else(|e| panic!("the shipped pipeline is invalid: {e}"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_pipeline_parses() {
+        let p = Pipeline::shipped();
+        assert_eq!(p.stages.len(), 5);
+        assert_eq!(p.stages[4].name, "camera");
+        assert_eq!(p.stages[0].max_restarts, 3);
+    }
+
+    #[test]
+    fn bad_pipelines_name_the_key() {
+        let shipped = include_str!("../../../config/pipeline.toml");
+        for (bad, needle) in [
+            (shipped.replace("grace_ms", "grace"), "grace"),
+            (
+                shipped.replace("name = \"pose\"", "name = \"poser\""),
+                "poser",
+            ),
+            (
+                shipped.replace("\"on-failure\"", "\"sometimes\""),
+                "sometimes",
+            ),
+            (
+                shipped.replace("name = \"pose\"", "name = \"mapper\""),
+                "twice",
+            ),
+        ] {
+            let e = Pipeline::parse(&bad, Path::new("p.toml"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("p.toml") && e.contains(needle), "{e}");
+        }
+    }
+}

@@ -1,0 +1,449 @@
+//! The supervisor: starts every stage of config/pipeline.toml as a child in its own
+//! process group (that dies with the supervisor), waits for each to report ready,
+//! detects a dead stage (its exit) and a hung one (missed heartbeats), cleans up the dead
+//! node's resources and restarts it by policy, and stops everything cleanly.
+
+pub mod config;
+
+use std::collections::BTreeMap;
+use std::os::unix::process::CommandExt;
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use gatelight_ipc::messages::{GateMap, StageStats, Truth};
+use gatelight_ipc::{Domain, Receiver, Stream};
+use serde::Serialize;
+
+pub use config::{Pipeline, Restart, StageConfig};
+
+use crate::stages::signals;
+
+/// What the run needs besides the pipeline.
+pub struct RunSpec {
+    pub domain: String,
+    pub recording: std::path::PathBuf,
+    pub weights: std::path::PathBuf,
+}
+
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Percentiles {
+    pub p50: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StageSummary {
+    pub frames_in: u64,
+    pub frames_out: u64,
+    pub dropped: u64,
+    pub bad: u64,
+    pub restarts: u32,
+    pub latency_us: Percentiles,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct MapGateSummary {
+    pub id: u32,
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub yaw: f64,
+    pub observations: u32,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RunSummary {
+    pub frames_captured: u64,
+    pub stages: BTreeMap<String, StageSummary>,
+    pub end_to_end_us: Percentiles,
+    pub map: Vec<MapGateSummary>,
+    pub map_error_m: Option<MapError>,
+    /// Stages given up after too many restarts.
+    pub given_up: Vec<String>,
+}
+
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct MapError {
+    pub mean: f64,
+    pub max: f64,
+}
+
+struct Running {
+    config: StageConfig,
+    child: Option<Child>,
+    pid: u32,
+    started: Instant,
+    last_beat: Option<Instant>,
+    /// Restart times within the window.
+    restarts: Vec<Instant>,
+    total_restarts: u32,
+    /// Statistics of earlier incarnations, added up.
+    previous: StageSummary,
+    last: Option<StageStats>,
+    /// The last statistics of the previous incarnation.
+    previous_last: Option<StageStats>,
+    restart_at: Option<Instant>,
+    finished: bool,
+}
+
+fn us(ns: u64) -> f64 {
+    ns as f64 / 1000.0
+}
+
+impl Running {
+    fn summary(&self) -> StageSummary {
+        let mut s = self.previous.clone();
+        if let Some(l) = &self.last {
+            s.frames_in += l.frames_in;
+            s.frames_out += l.frames_out;
+            s.dropped += l.dropped;
+            s.bad += l.bad;
+            s.latency_us = Percentiles {
+                p50: us(l.latency_p50_ns),
+                p99: us(l.latency_p99_ns),
+                max: us(l.latency_max_ns),
+            };
+        }
+        s.restarts = self.total_restarts;
+        s
+    }
+
+    fn retire(&mut self) {
+        let s = self.summary();
+        self.previous = StageSummary { restarts: 0, ..s };
+        self.previous_last = self.last.take().or(self.previous_last);
+    }
+}
+
+fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
+    let exe = std::env::current_exe().context("finding the gatelight executable")?;
+    let args: Vec<String> = stage
+        .args
+        .iter()
+        .map(|a| {
+            a.replace("{recording}", &spec.recording.display().to_string())
+                .replace("{weights}", &spec.weights.display().to_string())
+                .replace("{domain}", &spec.domain)
+        })
+        .collect();
+    let mut cmd = Command::new(exe);
+    cmd.arg("stage")
+        .arg(&stage.name)
+        .args(["--domain", &spec.domain])
+        .args(&args);
+    // SAFETY: between fork and exec only async-signal-safe calls: a process group of its
+    // own (signals to the supervisor's group do not reach it twice) and death with the
+    // supervisor.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::setpgid(0, 0);
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+            Ok(())
+        });
+    }
+    cmd.spawn()
+        .with_context(|| format!("starting stage {}", stage.name))
+}
+
+fn signal_group(pid: u32, sig: libc::c_int) {
+    // SAFETY: kill on a process group id we created; harmless if it is gone.
+    unsafe {
+        libc::kill(-(pid as libc::pid_t), sig);
+    }
+}
+
+/// Runs the pipeline until the camera finishes its recording, a termination request, or
+/// a stage given up; then stops everything and returns what happened.
+pub fn run(pipeline: &Pipeline, spec: &RunSpec) -> anyhow::Result<RunSummary> {
+    signals::install();
+    let domain = Domain::new(&spec.domain)?;
+    // Leftovers of an earlier, killed run of this domain go first.
+    domain.alive_nodes()?;
+    let node = domain.node("supervisor")?;
+    let stats_rx = Receiver::<StageStats>::open(&node, Stream::Stats)?;
+    let map_rx = Receiver::<GateMap>::open(&node, Stream::Map)?;
+    let truth_rx = Receiver::<Truth>::open(&node, Stream::Truth)?;
+    let sup = &pipeline.supervisor;
+    let mut running: Vec<Running> = Vec::new();
+    let mut last_map: Option<GateMap> = None;
+    let mut last_truth: Option<Truth> = None;
+    let mut given_up = Vec::new();
+
+    let poll = |running: &mut Vec<Running>,
+                last_map: &mut Option<GateMap>,
+                last_truth: &mut Option<Truth>|
+     -> anyhow::Result<()> {
+        while let Some(s) = stats_rx.next()? {
+            let s = *s.payload();
+            if let Some(r) = running.iter_mut().find(|r| r.pid == s.pid) {
+                r.last_beat = Some(Instant::now());
+                r.last = Some(s);
+            }
+        }
+        if let (Some(m), _) = map_rx.latest()? {
+            *last_map = Some(*m.payload());
+        }
+        if let (Some(t), _) = truth_rx.latest()? {
+            *last_truth = Some(*t.payload());
+        }
+        Ok(())
+    };
+
+    // Start in order, each ready before the next.
+    for stage in &pipeline.stages {
+        let child = spawn(stage, spec)?;
+        let pid = child.id();
+        running.push(Running {
+            config: stage.clone(),
+            child: Some(child),
+            pid,
+            started: Instant::now(),
+            last_beat: None,
+            restarts: Vec::new(),
+            total_restarts: 0,
+            previous: StageSummary::default(),
+            last: None,
+            previous_last: None,
+            restart_at: None,
+            finished: false,
+        });
+        let deadline = Instant::now() + Duration::from_millis(sup.ready_timeout_ms);
+        loop {
+            poll(&mut running, &mut last_map, &mut last_truth)?;
+            let r = running.last_mut().expect("just pushed");
+            if r.last_beat.is_some() {
+                tracing::info!("stage {} ready (pid {pid})", stage.name);
+                break;
+            }
+            if let Some(status) = r.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
+                stop_all(&mut running, sup.grace_ms);
+                bail!("stage {} exited before it was ready: {status}", stage.name);
+            }
+            if Instant::now() > deadline || signals::terminated() {
+                stop_all(&mut running, sup.grace_ms);
+                bail!(
+                    "stage {} did not report ready within {} ms",
+                    stage.name,
+                    sup.ready_timeout_ms
+                );
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    let heartbeat = Duration::from_millis(sup.heartbeat_timeout_ms);
+    let mut camera_done: Option<Instant> = None;
+    while !signals::terminated() {
+        std::thread::sleep(Duration::from_millis(20));
+        poll(&mut running, &mut last_map, &mut last_truth)?;
+        if let Some(t) = camera_done
+            && t.elapsed() >= Duration::from_millis(sup.drain_ms)
+        {
+            break;
+        }
+        let mut give_up = None;
+        for r in running.iter_mut() {
+            if r.finished {
+                continue;
+            }
+            // A pending restart whose backoff is over.
+            if let Some(at) = r.restart_at
+                && Instant::now() >= at
+            {
+                // The dead node's shared memory goes before its successor comes.
+                domain.alive_nodes()?;
+                let child = spawn(&r.config, spec)?;
+                r.pid = child.id();
+                r.child = Some(child);
+                r.started = Instant::now();
+                r.last_beat = None;
+                r.restart_at = None;
+                tracing::info!("stage {} restarted (pid {})", r.config.name, r.pid);
+                continue;
+            }
+            let Some(child) = r.child.as_mut() else {
+                continue;
+            };
+            let exited = child.try_wait().context("waiting for a stage")?;
+            let hung = exited.is_none() && r.last_beat.unwrap_or(r.started).elapsed() > heartbeat;
+            if hung {
+                tracing::warn!(
+                    "stage {} (pid {}) missed its heartbeat for {} ms: killing it",
+                    r.config.name,
+                    r.pid,
+                    sup.heartbeat_timeout_ms
+                );
+                signal_group(r.pid, libc::SIGKILL);
+                let _ = child.wait();
+            }
+            let Some(status) = exited.or(if hung { Some(failed_status()) } else { None }) else {
+                continue;
+            };
+            r.child = None;
+            r.retire();
+            if r.config.name == "camera" && status.success() && !hung {
+                tracing::info!("camera finished its recording");
+                r.finished = true;
+                camera_done = Some(Instant::now());
+                continue;
+            }
+            let restart = match r.config.restart {
+                Restart::Never => false,
+                Restart::OnFailure => hung || !status.success(),
+                Restart::Always => true,
+            };
+            if !restart {
+                tracing::warn!("stage {} ended ({status}); not restarted", r.config.name);
+                r.finished = true;
+                continue;
+            }
+            let window = Duration::from_secs(r.config.window_s);
+            r.restarts.retain(|t| t.elapsed() < window);
+            if r.restarts.len() as u32 >= r.config.max_restarts {
+                tracing::error!(
+                    "stage {} failed {} times within {} s: given up",
+                    r.config.name,
+                    r.restarts.len() + 1,
+                    r.config.window_s
+                );
+                give_up = Some(r.config.name.clone());
+                r.finished = true;
+                continue;
+            }
+            let backoff =
+                (r.config.backoff_ms << r.restarts.len().min(16)).min(r.config.backoff_max_ms);
+            r.restarts.push(Instant::now());
+            r.total_restarts += 1;
+            tracing::warn!(
+                "stage {} ended ({}); restarting in {backoff} ms",
+                r.config.name,
+                if hung {
+                    "hung".to_string()
+                } else {
+                    status.to_string()
+                }
+            );
+            r.restart_at = Some(Instant::now() + Duration::from_millis(backoff));
+        }
+        if let Some(name) = give_up {
+            given_up.push(name);
+            break;
+        }
+    }
+    poll(&mut running, &mut last_map, &mut last_truth)?;
+    stop_all(&mut running, sup.grace_ms);
+    drop((stats_rx, map_rx, truth_rx, node));
+    domain.alive_nodes()?;
+    if let Err(e) = domain.tear_down() {
+        tracing::warn!("{e}");
+    }
+    let left = domain.leftover_files();
+    if !left.is_empty() {
+        tracing::warn!("files of domain {} left behind: {left:?}", spec.domain);
+    }
+    Ok(summarise(&running, last_map, last_truth, given_up))
+}
+
+fn failed_status() -> std::process::ExitStatus {
+    use std::os::unix::process::ExitStatusExt;
+    std::process::ExitStatus::from_raw(libc::SIGKILL)
+}
+
+/// SIGTERM to every stage's group, SIGKILL to what is left after the grace period, and
+/// waits until they are gone.
+fn stop_all(running: &mut [Running], grace_ms: u64) {
+    for r in running.iter() {
+        if r.child.is_some() {
+            signal_group(r.pid, libc::SIGTERM);
+        }
+    }
+    let deadline = Instant::now() + Duration::from_millis(grace_ms);
+    for r in running.iter_mut() {
+        if let Some(child) = r.child.as_mut() {
+            loop {
+                match child.try_wait() {
+                    Ok(Some(_)) | Err(_) => break,
+                    Ok(None) if Instant::now() > deadline => {
+                        tracing::warn!("stage {} ignored SIGTERM: killing it", r.config.name);
+                        signal_group(r.pid, libc::SIGKILL);
+                        let _ = child.wait();
+                        break;
+                    }
+                    Ok(None) => std::thread::sleep(Duration::from_millis(10)),
+                }
+            }
+            r.child = None;
+        }
+    }
+}
+
+fn summarise(
+    running: &[Running],
+    map: Option<GateMap>,
+    truth: Option<Truth>,
+    given_up: Vec<String>,
+) -> RunSummary {
+    let mut s = RunSummary {
+        given_up,
+        ..RunSummary::default()
+    };
+    for r in running {
+        let sum = r.summary();
+        if r.config.name == "camera" {
+            s.frames_captured = sum.frames_out;
+        }
+        if r.config.name == "mapper" {
+            if let Some(l) = r.last.or(r.previous_last) {
+                s.end_to_end_us = Percentiles {
+                    p50: us(l.since_capture_p50_ns),
+                    p99: us(l.since_capture_p99_ns),
+                    max: us(l.since_capture_max_ns),
+                };
+            }
+        }
+        s.stages.insert(r.config.name.clone(), sum);
+    }
+    if let Some(m) = map {
+        let gates = &m.items[..(m.count as usize).min(m.items.len())];
+        s.map = gates
+            .iter()
+            .map(|g| MapGateSummary {
+                id: g.id,
+                x: g.position[0],
+                y: g.position[1],
+                z: g.position[2],
+                yaw: g.yaw,
+                observations: g.observations,
+            })
+            .collect();
+        if let Some(t) = truth {
+            let truth = &t.items[..(t.count as usize).min(t.items.len())];
+            // Each gate of the map (seen a few times: one false detection is not a gate
+            // yet) against the nearest true gate.
+            let d: Vec<f64> = gates
+                .iter()
+                .filter(|g| g.observations >= 3)
+                .map(|g| {
+                    truth
+                        .iter()
+                        .map(|t| {
+                            let dx = g.position[0] - t.position[0];
+                            let dy = g.position[1] - t.position[1];
+                            let dz = g.position[2] - t.position[2];
+                            (dx * dx + dy * dy + dz * dz).sqrt()
+                        })
+                        .fold(f64::INFINITY, f64::min)
+                })
+                .collect();
+            if !d.is_empty() && !truth.is_empty() {
+                s.map_error_m = Some(MapError {
+                    mean: d.iter().sum::<f64>() / d.len() as f64,
+                    max: d.iter().copied().fold(0.0, f64::max),
+                });
+            }
+        }
+    }
+    s
+}

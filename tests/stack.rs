@@ -1,0 +1,319 @@
+//! The onboard stack under its supervisor, with real processes and real iceoryx2 (each
+//! test its own domain): end to end, a killed stage, a hung stage, a stage that keeps
+//! crashing, SIGTERM to the supervisor, a bad pipeline.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Output, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use common::*;
+
+/// One recording for every test: 150 frames, 30 Hz, one continuous flight at full light.
+fn recording() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("gatelight-stack-{}", std::process::id()));
+        ok(&[
+            "synth",
+            "--out",
+            path_str(&dir),
+            "--samples",
+            "150",
+            "--levels",
+            "100",
+            "--seed",
+            "7",
+            "--frame-rate",
+            "30",
+            "--clip-frames",
+            "150",
+        ]);
+        dir.join("light-100")
+    })
+}
+
+fn weights() -> PathBuf {
+    workspace().join("models/pencilnet-synth.safetensors")
+}
+
+fn domain(test: &str) -> String {
+    format!("s{}-{test}", std::process::id())
+}
+
+/// The shipped pipeline with `edit` applied, written into `dir`.
+fn pipeline(dir: &Path, edit: impl Fn(String) -> String) -> PathBuf {
+    let text = std::fs::read_to_string(workspace().join("config/pipeline.toml")).unwrap();
+    let path = dir.join("pipeline.toml");
+    std::fs::write(&path, edit(text)).unwrap();
+    path
+}
+
+fn start(domain: &str, pipeline: &Path, summary: &Path, env: &[(&str, &str)]) -> Child {
+    let mut c = bin();
+    c.env("RUST_LOG", "info")
+        .args(["run", "--domain", domain, "--recording"])
+        .arg(recording())
+        .arg("--weights")
+        .arg(weights())
+        .arg("--pipeline")
+        .arg(pipeline)
+        .arg("--summary-json")
+        .arg(summary)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    c.spawn().unwrap()
+}
+
+fn finish(child: Child) -> Output {
+    child.wait_with_output().unwrap()
+}
+
+fn summary(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// Pids of the processes running `stage NAME` in `domain`.
+fn stage_pids(domain: &str, name: &str) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = cmd
+            .split(|b| *b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        let has = |w: &[&str]| args.windows(w.len()).any(|x| x == w);
+        if has(&["stage", name]) && has(&["--domain", domain]) {
+            // A zombie has an empty cmdline, so this is a live process.
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+fn wait_for_pid(domain: &str, name: &str) -> i32 {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        if let Some(p) = stage_pids(domain, name).first() {
+            return *p;
+        }
+        assert!(Instant::now() < deadline, "stage {name} never started");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn leftovers(domain: &str) -> Vec<String> {
+    let prefix = format!("gl_{domain}_");
+    let mut out = Vec::new();
+    for dir in [
+        "/dev/shm",
+        "/tmp/iceoryx2",
+        "/tmp/iceoryx2/services",
+        "/tmp/iceoryx2/nodes",
+    ] {
+        if let Ok(entries) = std::fs::read_dir(dir) {
+            for e in entries.flatten() {
+                let n = e.file_name().to_string_lossy().into_owned();
+                if n.starts_with(&prefix) {
+                    out.push(n);
+                }
+            }
+        }
+    }
+    out
+}
+
+fn kill(pid: i32, sig: i32) {
+    // SAFETY: a signal to a process the test found by its command line.
+    unsafe {
+        libc::kill(pid, sig);
+    }
+}
+
+#[test]
+fn the_stack_moves_every_frame_through_every_stage_and_cleans_up() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("e2e");
+    let p = pipeline(tmp.path(), |t| t);
+    let sum = tmp.path().join("summary.json");
+    let out = finish(start(&d, &p, &sum, &[]));
+    let text = stdout(&out);
+    assert!(out.status.success(), "{text}\n{}", stderr(&out));
+    let s = summary(&sum);
+    assert_eq!(s["frames_captured"], 150);
+    for stage in ["camera", "pencil", "infer", "pose", "mapper"] {
+        let st = &s["stages"][stage];
+        assert!(st["frames_out"].as_u64().unwrap() > 100, "{stage}: {st}");
+        assert_eq!(st["restarts"], 0, "{stage}");
+        assert!(st["latency_us"]["p50"].as_f64().unwrap() > 0.0, "{stage}");
+        assert!(text.contains(stage), "the table lacks {stage}:\n{text}");
+    }
+    assert!(s["end_to_end_us"]["p50"].as_f64().unwrap() > 0.0);
+    assert!(!s["map"].as_array().unwrap().is_empty(), "nothing mapped");
+    assert!(s["map_error_m"]["mean"].is_number());
+    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+    assert!(stage_pids(&d, "infer").is_empty());
+}
+
+/// With the recording's true labels in place of the network, the map is exact: the
+/// back-projection and the map are right, and what the shipped weights get wrong is
+/// theirs (docs/RESULTS.md).
+#[test]
+fn with_a_perfect_detector_the_map_converges_to_the_true_gates() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("oracle");
+    let rec = recording().display().to_string();
+    let p = pipeline(tmp.path(), |t| {
+        t.replace(
+            "args = [\"--weights\", \"{weights}\"]",
+            &format!("args = [\"--weights\", \"{{weights}}\", \"--oracle\", \"{rec}\"]"),
+        )
+    });
+    let sum = tmp.path().join("summary.json");
+    let out = finish(start(&d, &p, &sum, &[]));
+    assert!(out.status.success(), "{}", stderr(&out));
+    let s = summary(&sum);
+    let mean = s["map_error_m"]["mean"].as_f64().unwrap();
+    assert!(mean <= 0.3, "map error {mean} m: {}", s["map"]);
+}
+
+#[test]
+fn a_killed_stage_is_restarted_and_frames_flow_again() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("kill");
+    let p = pipeline(tmp.path(), |t| t);
+    let sum = tmp.path().join("summary.json");
+    let child = start(&d, &p, &sum, &[]);
+    let pid = wait_for_pid(&d, "camera");
+    let _ = pid;
+    std::thread::sleep(Duration::from_millis(1500));
+    let pencil = wait_for_pid(&d, "pencil");
+    kill(pencil, libc::SIGKILL);
+    let out = finish(child);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let s = summary(&sum);
+    assert_eq!(s["stages"]["pencil"]["restarts"], 1, "{}", s["stages"]);
+    for other in ["camera", "infer", "pose", "mapper"] {
+        assert_eq!(s["stages"][other]["restarts"], 0, "{other} stopped too");
+    }
+    // The restarted pencil stage carried frames to the end of the recording.
+    let mapper_in = s["stages"]["mapper"]["frames_in"].as_u64().unwrap();
+    assert!(mapper_in > 60, "only {mapper_in} frames reached the mapper");
+    assert!(
+        stderr(&out).contains("stage pencil ended"),
+        "{}",
+        stderr(&out)
+    );
+    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+}
+
+#[test]
+fn a_hung_stage_is_found_by_its_heartbeat_and_restarted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("hang");
+    let p = pipeline(tmp.path(), |t| {
+        t.replace("heartbeat_timeout_ms = 2000", "heartbeat_timeout_ms = 1000")
+    });
+    let sum = tmp.path().join("summary.json");
+    let child = start(&d, &p, &sum, &[]);
+    wait_for_pid(&d, "camera");
+    std::thread::sleep(Duration::from_millis(800));
+    let pose = wait_for_pid(&d, "pose");
+    kill(pose, libc::SIGSTOP);
+    let out = finish(child);
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("missed its heartbeat"), "{err}");
+    let s = summary(&sum);
+    assert_eq!(s["stages"]["pose"]["restarts"], 1, "{}", s["stages"]);
+    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+}
+
+#[test]
+fn a_stage_that_keeps_crashing_is_given_up() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("crash");
+    let p = pipeline(tmp.path(), |t| {
+        t.replace(
+            "name = \"mapper\"\nrestart = \"on-failure\"",
+            "name = \"mapper\"\nrestart = \"on-failure\"\nmax_restarts = 2\nbackoff_ms = 20",
+        )
+    });
+    let sum = tmp.path().join("summary.json");
+    let out = finish(start(
+        &d,
+        &p,
+        &sum,
+        &[("GATELIGHT_FAULT", "mapper:crash:300")],
+    ));
+    assert!(!out.status.success(), "a given-up stage must fail the run");
+    let text = stdout(&out);
+    assert!(text.contains("stage mapper was given up"), "{text}");
+    let s = summary(&sum);
+    assert_eq!(s["given_up"], serde_json::json!(["mapper"]));
+    assert_eq!(s["stages"]["mapper"]["restarts"], 2);
+    assert!(
+        stage_pids(&d, "camera").is_empty(),
+        "the others were not stopped"
+    );
+    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+}
+
+#[test]
+fn sigterm_to_the_supervisor_stops_everything_and_leaves_no_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("term");
+    let p = pipeline(tmp.path(), |t| t);
+    let sum = tmp.path().join("summary.json");
+    let child = start(&d, &p, &sum, &[]);
+    wait_for_pid(&d, "camera");
+    std::thread::sleep(Duration::from_millis(500));
+    let stages: Vec<i32> = ["camera", "pencil", "infer", "pose", "mapper"]
+        .iter()
+        .flat_map(|s| stage_pids(&d, s))
+        .collect();
+    assert_eq!(stages.len(), 5);
+    kill(child.id() as i32, libc::SIGTERM);
+    let started = Instant::now();
+    let out = finish(child);
+    assert!(started.elapsed() < Duration::from_secs(10));
+    assert!(out.status.success(), "{}", stderr(&out));
+    for pid in stages {
+        assert!(
+            !Path::new(&format!("/proc/{pid}/cmdline")).exists()
+                || std::fs::read(format!("/proc/{pid}/cmdline"))
+                    .unwrap()
+                    .is_empty(),
+            "stage pid {pid} survived"
+        );
+    }
+    assert!(summary(&sum)["frames_captured"].as_u64().unwrap() < 150);
+    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+}
+
+#[test]
+fn a_bad_pipeline_stops_before_anything_starts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("bad");
+    let p = pipeline(tmp.path(), |t| t.replace("grace_ms", "grace_period_ms"));
+    let sum = tmp.path().join("summary.json");
+    let out = finish(start(&d, &p, &sum, &[]));
+    assert!(!out.status.success());
+    let err = stderr(&out);
+    assert!(
+        err.contains("pipeline.toml") && err.contains("grace_period_ms"),
+        "{err}"
+    );
+    assert!(stage_pids(&d, "mapper").is_empty());
+    assert!(!sum.exists());
+}

@@ -148,3 +148,19 @@ fn bench_model_reports_every_figure() {
     }
     assert!(v["peer_error"].as_str().unwrap().contains("--no-peer"));
 }
+
+#[test]
+fn bench_ipc_measures_both_transports_and_sizes() {
+    let text = ok(&["bench", "ipc", "--frames", "20", "--rate", "200", "--json"]);
+    let cases: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let cases = cases.as_array().unwrap();
+    assert_eq!(cases.len(), 2);
+    assert_eq!(cases[1]["bytes"], 1440 * 1080 * 3);
+    for c in cases {
+        for t in ["iceoryx2", "unix_socket"] {
+            assert_eq!(c[t]["received"], 20, "{t}: {c}");
+            assert!(c[t]["p50_us"].as_f64().unwrap() > 0.0, "{t}: {c}");
+        }
+        assert!(c["p50_ratio"].as_f64().unwrap() > 0.0);
+    }
+}

@@ -79,6 +79,12 @@ pub enum BenchCommand {
     /// One measurement of `bench model`, in its own process.
     #[command(hide = true)]
     ModelPart(commands::bench_model::ModelPartArgs),
+    /// One-way latency of a frame between two processes, iceoryx2 against a Unix
+    /// socket in the same run.
+    Ipc(commands::bench_ipc::IpcBenchArgs),
+    /// The receiving side of `bench ipc`.
+    #[command(hide = true)]
+    IpcPart(commands::bench_ipc::IpcPartArgs),
     /// Set up the peers' Python venv ($GATELIGHT_PEERS_VENV or .venv-peers) and print
     /// its python.
     Peers(commands::bench::PeersArgs),
@@ -128,6 +134,8 @@ pub fn main() -> ExitCode {
         Command::Calib(a) => commands::calib::run(&a),
         Command::Bench(BenchCommand::Filter(a)) => commands::bench::run_filter(&a),
         Command::Bench(BenchCommand::Peers(a)) => commands::bench::run_setup(&a),
+        Command::Bench(BenchCommand::Ipc(a)) => commands::bench_ipc::run(&a),
+        Command::Bench(BenchCommand::IpcPart(a)) => commands::bench_ipc::run_part(&a),
         Command::Bench(BenchCommand::Model(a)) => commands::bench_model::run(&a),
         Command::Bench(BenchCommand::ModelPart(a)) => commands::bench_model::run_part(&a),
     };

@@ -4,8 +4,9 @@
 //! in place) against a Unix-socket copy in the same run.
 //!
 //! The receiver is this binary again (`bench ipc-part`); both read `CLOCK_MONOTONIC`, so
-//! the latency is the receiver's clock at the end of its read minus the stamp the sender
-//! took before writing.
+//! the latency is the receiver's clock when it has the frame minus the sender's stamp:
+//! taken when the frame is ready to send (iceoryx2: written into the loaned sample;
+//! socket: before the write that copies it).
 
 use std::io::{Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
@@ -183,8 +184,13 @@ fn case(transport: Transport, bytes: usize, frames: usize, rate: f64) -> anyhow:
                     },
                     ..FrameHeader::default()
                 };
-                // The frame is produced in place, as the camera stage decodes into it.
-                tx.send_with(header, bytes, |buf, _| buf.copy_from_slice(&payload))?;
+                // The frame is produced in place (as the camera writes it into the loan);
+                // the clock starts when it is ready to go, as the socket's starts
+                // before its copy.
+                tx.send_with(header, bytes, |buf, h| {
+                    buf.copy_from_slice(&payload);
+                    h.stamps.capture_ns = now_ns();
+                })?;
             }
             let mut rest = String::new();
             out.read_to_string(&mut rest)?;

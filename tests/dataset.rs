@@ -233,18 +233,29 @@ fn bad_frames_are_named_and_skipped_and_counted() {
         ],
     );
     assert!(all.contains("3 problems found"), "{all}");
-    // The rest still runs end to end; the bad frames are skipped and counted.
-    let run_out = dir.path().join("run");
+    // The stack still replays the rest: the camera names and skips the bad frames.
+    let summary = dir.path().join("summary.json");
+    let domain = format!("ds{}", std::process::id());
     let o = run(&[
         "run",
-        "--frames",
-        "5",
-        "--levels",
-        "100",
-        "--out",
-        path_str(&run_out),
+        "--recording",
+        path_str(&seq),
+        "--domain",
+        &domain,
+        "--cache",
+        path_str(&dir.path().join("cache")),
+        "--summary-json",
+        path_str(&summary),
     ]);
-    assert!(o.status.success());
+    let err = stderr(&o);
+    assert!(o.status.success(), "{err}");
+    for bad in ["000001.png", "000002.png", "000004.png"] {
+        assert!(err.contains(bad), "the camera did not name {bad}:\n{err}");
+    }
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert_eq!(s["frames_captured"], 3, "6 frames, 3 of them bad");
+    assert_eq!(s["stages"]["camera"]["bad"], 3, "{}", s["stages"]["camera"]);
 }
 
 #[test]

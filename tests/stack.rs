@@ -317,3 +317,60 @@ fn a_bad_pipeline_stops_before_anything_starts() {
     assert!(stage_pids(&d, "mapper").is_empty());
     assert!(!sum.exists());
 }
+
+/// `gatelight weights publish` into a running stack: bad weights (wrong checksum,
+/// truncated, NaN) are rejected while detections go on; good ones are swapped in.
+#[test]
+fn new_weights_are_checked_and_swapped_in_while_frames_flow() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("swap");
+    let p = pipeline(tmp.path(), |t| t);
+    let sum = tmp.path().join("summary.json");
+    let child = start(&d, &p, &sum, &[]);
+    wait_for_pid(&d, "camera");
+    let good = std::fs::read(weights()).unwrap();
+    let truncated = tmp.path().join("truncated.safetensors");
+    std::fs::write(&truncated, &good[..good.len() - 100]).unwrap();
+    let nan = tmp.path().join("nan.safetensors");
+    let mut bytes = good.clone();
+    let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    bytes[8 + header..8 + header + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    std::fs::write(&nan, &bytes).unwrap();
+    let publish = |file: &Path, version: &str, extra: &[&str]| {
+        let mut args = vec![
+            "weights",
+            "publish",
+            path_str(file),
+            "--domain",
+            &d,
+            "--version",
+            version,
+            "--generation",
+            "77",
+            "--hold-s",
+            "0.5",
+        ];
+        args.extend_from_slice(extra);
+        ok(&args)
+    };
+    publish(&weights(), "1", &["--bad-checksum"]);
+    publish(&truncated, "2", &[]);
+    publish(&nan, "3", &[]);
+    publish(&weights(), "4", &[]);
+    let out = finish(child);
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("weights version 1: checksum"), "{err}");
+    assert!(err.contains("weights version 2:"), "{err}");
+    assert!(err.contains("weights version 3:"), "{err}");
+    assert!(
+        err.contains("weights version 4 (generation 0x4d) in use"),
+        "{err}"
+    );
+    let s = summary(&sum);
+    let infer = &s["stages"]["infer"];
+    assert_eq!(infer["model_version"], 4, "{infer}");
+    assert_eq!(infer["bad"], 3, "{infer}");
+    assert_eq!(infer["restarts"], 0);
+    assert!(infer["frames_out"].as_u64().unwrap() > 100, "{infer}");
+}

@@ -54,6 +54,9 @@ pub enum Command {
     Import(ImportCommand),
     /// Show or convert a camera calibration (gatelight TOML, Kalibr camchain, OpenCV K/D).
     Calib(commands::calib::CalibArgs),
+    /// Weights for a running stack (the weights service).
+    #[command(subcommand)]
+    Weights(commands::weights::WeightsCommand),
     /// One stage of the onboard stack (the supervisor starts them; by hand for
     /// debugging).
     #[command(subcommand)]
@@ -130,6 +133,7 @@ pub fn main() -> ExitCode {
         Command::Eval(a) => commands::eval::run(&a),
         Command::Experiment(a) => commands::experiment::run(&a),
         Command::Stage(s) => crate::stages::run(&s),
+        Command::Weights(w) => commands::weights::run(&w),
         Command::Import(ImportCommand::Pencilnet(a)) => commands::import::run(&a),
         Command::Calib(a) => commands::calib::run(&a),
         Command::Bench(BenchCommand::Filter(a)) => commands::bench::run_filter(&a),

@@ -105,7 +105,9 @@ pub fn run_part(args: &IpcPartArgs) -> anyhow::Result<ExitCode> {
                                 // Touch the payload's ends: the frame is there.
                                 let p = s.payload();
                                 let _ = (p[0], p[p.len() - 1]);
-                                h.record(now_ns().saturating_sub(s.user_header().stamps.capture_ns));
+                                h.record(
+                                    now_ns().saturating_sub(s.user_header().stamps.capture_ns),
+                                );
                                 received += 1;
                             }
                         }
@@ -137,7 +139,12 @@ pub fn run_part(args: &IpcPartArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn case(transport: Transport, bytes: usize, frames: usize, rate: f64) -> anyhow::Result<PartReport> {
+fn case(
+    transport: Transport,
+    bytes: usize,
+    frames: usize,
+    rate: f64,
+) -> anyhow::Result<PartReport> {
     let exe = std::env::current_exe()?;
     let tag = format!("bench{}", std::process::id());
     let endpoint = match transport {
@@ -160,7 +167,8 @@ fn case(transport: Transport, bytes: usize, frames: usize, rate: f64) -> anyhow:
         .spawn()?;
     let mut out = child.stdout.take().context("the receiver's stdout")?;
     let mut line = [0u8; 6];
-    out.read_exact(&mut line).context("waiting for the receiver")?;
+    out.read_exact(&mut line)
+        .context("waiting for the receiver")?;
     let period = Duration::from_secs_f64(1.0 / rate);
     let payload = vec![7u8; bytes];
     match transport {
@@ -221,9 +229,13 @@ fn case(transport: Transport, bytes: usize, frames: usize, rate: f64) -> anyhow:
 }
 
 fn parse(text: &str) -> anyhow::Result<PartReport> {
-    let line = text.lines().rev().find(|l| l.starts_with('{')).unwrap_or("");
-    let r: PartReport = serde_json::from_str(line)
-        .with_context(|| format!("the receiver's report: {text}"))?;
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('{'))
+        .unwrap_or("");
+    let r: PartReport =
+        serde_json::from_str(line).with_context(|| format!("the receiver's report: {text}"))?;
     Ok(r)
 }
 
@@ -232,7 +244,10 @@ pub fn run(args: &IpcBenchArgs) -> anyhow::Result<ExitCode> {
         bail!("--frames and --rate must be positive");
     }
     let mut cases = Vec::new();
-    for (frame, bytes) in [("160x120 u8", 160 * 120), ("1440x1080 RGB", 1440 * 1080 * 3)] {
+    for (frame, bytes) in [
+        ("160x120 u8", 160 * 120),
+        ("1440x1080 RGB", 1440 * 1080 * 3),
+    ] {
         let iceoryx2 = case(Transport::Iceoryx2, bytes, args.frames, args.rate)?;
         let unix_socket = case(Transport::UnixSocket, bytes, args.frames, args.rate)?;
         cases.push(Case {

@@ -13,3 +13,4 @@ pub mod label;
 pub mod run;
 pub mod synth;
 pub mod train;
+pub mod weights;

@@ -3,6 +3,8 @@
 //! each frame straight into loaned memory with its drone pose and the truth.
 
 use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
@@ -59,8 +61,10 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
     let truth_tx = Sender::<Truth>::open(&stage.node, Stream::Truth)?;
     let period = Duration::from_secs_f64(1.0 / seq.meta.frame_rate_hz.max(1e-3));
     let (tx, rx) = mpsc::sync_channel::<Decoded>(args.decode_ahead.max(1));
+    let bad = Arc::new(AtomicU64::new(0));
     let decoder = {
         let seq = seq.clone();
+        let bad = bad.clone();
         let looped = args.looped;
         std::thread::spawn(move || {
             loop {
@@ -75,7 +79,10 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
                                 return;
                             }
                         }
-                        Err(e) => tracing::warn!("camera: skipped {}: {e}", path.display()),
+                        Err(e) => {
+                            bad.fetch_add(1, Ordering::Relaxed);
+                            tracing::warn!("camera: skipped {}: {e}", path.display());
+                        }
                     }
                 }
                 if !looped {
@@ -166,10 +173,12 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
         stage.frame_out(capture, capture);
         seq_no += 1;
         if last_beat.elapsed() >= super::HEARTBEAT {
+            stage.stats.bad = bad.load(Ordering::Relaxed);
             stage.beat()?;
             last_beat = Instant::now();
         }
     }
+    stage.stats.bad = bad.load(Ordering::Relaxed);
     stage.beat()?;
     // Let the consumers take the last frames before this publisher's memory goes.
     std::thread::sleep(Duration::from_millis(300));

@@ -8,21 +8,23 @@ use anyhow::{Context, anyhow};
 use clap::Args;
 use gatelight_dataset::sequence::Sequence;
 use gatelight_ipc::messages::{
-    Detection, Detections, FrameHeader, LAYOUT_VERSION, MAX_DETECTIONS, fnv1a64, now_ns,
+    Detection, Detections, FrameHeader, LAYOUT_VERSION, MAX_DETECTIONS, WeightsHeader, fnv1a64,
+    now_ns,
 };
 use gatelight_ipc::{Sender, SliceReceiver, Stream};
 use gatelight_perception::folded::FoldedPencilNet;
 use gatelight_perception::grid::{Detection as Cell, GridSpec};
 use gatelight_perception::pencilnet::PencilNetConfig;
 
+use super::weights::{Builder, ModelId, check};
 use super::{Stage, StageCommon, event_loop, waitset};
 
 #[derive(Debug, Args, Clone)]
 pub struct InferArgs {
     #[command(flatten)]
     pub common: StageCommon,
-    /// PencilNet weights (safetensors). The weights service (the online learner) will
-    /// replace them while running.
+    /// PencilNet weights (safetensors) to start with; weights published on the weights
+    /// service (the learner, `gatelight weights publish`) replace them while running.
     #[arg(long)]
     pub weights: PathBuf,
     /// Cells with a confidence above this are detections.
@@ -40,8 +42,11 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
     let config = PencilNetConfig::default();
     let mut net = FoldedPencilNet::from_safetensors(&bytes, &config)
         .with_context(|| format!("loading the weights {}", args.weights.display()))?;
-    // A file's weights: version 1 of the generation named by its checksum.
-    let (model_version, model_generation) = (1u64, fnv1a64(&bytes));
+    // A file's weights: version 0 of the generation named by its checksum.
+    let mut model = ModelId {
+        version: 0,
+        generation: fnv1a64(&bytes),
+    };
     let oracle = match &args.oracle {
         Some(dir) => Some(
             Sequence::open(dir)
@@ -50,7 +55,9 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         None => None,
     };
     let mut stage = Stage::open("infer", &args.common)?;
-    stage.stats.model_version = model_version;
+    stage.stats.model_version = model.version;
+    let builder = Builder::start(config);
+    let weights_rx = SliceReceiver::<WeightsHeader>::open(&stage.node, Stream::Weights)?;
     let spec: GridSpec = config.grid;
     let rx = SliceReceiver::<FrameHeader>::open(&stage.node, Stream::Pencil)?;
     let tx = Sender::<Detections>::open(&stage.node, Stream::Detections)?;
@@ -63,7 +70,44 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
     let input = ws
         .attach_notification(&rx)
         .map_err(|e| anyhow!("attaching the pencil frames: {e:?}"))?;
+    let weights_in = ws
+        .attach_notification(&weights_rx)
+        .map_err(|e| anyhow!("attaching the weights: {e:?}"))?;
     event_loop(&mut stage, &ws, |stage, id| {
+        // A model built since the last frame goes in now, between two frames.
+        while let Some((new, built)) = builder.poll() {
+            match built {
+                Ok(n) => {
+                    net = n;
+                    model = new;
+                    stage.stats.model_version = new.version;
+                    tracing::info!(
+                        "infer: weights version {} (generation {:#x}) in use",
+                        new.version,
+                        new.generation
+                    );
+                }
+                Err(e) => stage.bad_input(format_args!("weights version {}: {e}", new.version)),
+            }
+        }
+        if id.has_event_from(&weights_in) {
+            weights_rx.clear_events()?;
+            if let (Some(w), _) = weights_rx.latest()? {
+                let h = *w.user_header();
+                match check(&h, w.payload(), model) {
+                    Ok(()) => builder.build(
+                        ModelId {
+                            version: h.weights_version,
+                            generation: h.generation,
+                        },
+                        w.payload().to_vec(),
+                    ),
+                    Err(e) => {
+                        stage.bad_input(format_args!("weights version {}: {e}", h.weights_version))
+                    }
+                }
+            }
+        }
         if !id.has_event_from(&input) {
             return Ok(());
         }
@@ -99,8 +143,8 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
             count: cells.len().min(MAX_DETECTIONS) as u32,
             seq: h.seq,
             stamps: h.stamps,
-            model_version,
-            model_generation,
+            model_version: model.version,
+            model_generation: model.generation,
             ..Detections::default()
         };
         for (slot, c) in out.items.iter_mut().zip(&cells) {

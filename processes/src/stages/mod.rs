@@ -8,6 +8,7 @@ pub mod mapper;
 pub mod pencil;
 pub mod pose;
 pub mod signals;
+pub mod weights;
 
 use std::time::Duration;
 

@@ -41,6 +41,8 @@ pub struct StageSummary {
     pub bad: u64,
     pub restarts: u32,
     pub latency_us: Percentiles,
+    /// The weights version in use at the end (infer).
+    pub model_version: u64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -105,6 +107,7 @@ impl Running {
                 p99: us(l.latency_p99_ns),
                 max: us(l.latency_max_ns),
             };
+            s.model_version = l.model_version;
         }
         s.restarts = self.total_restarts;
         s

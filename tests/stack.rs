@@ -374,3 +374,31 @@ fn new_weights_are_checked_and_swapped_in_while_frames_flow() {
     assert_eq!(infer["restarts"], 0);
     assert!(infer["frames_out"].as_u64().unwrap() > 100, "{infer}");
 }
+
+#[test]
+fn the_monitor_shows_every_running_stage() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("monitor");
+    let p = pipeline(tmp.path(), |t| t);
+    let sum = tmp.path().join("summary.json");
+    let child = start(&d, &p, &sum, &[]);
+    wait_for_pid(&d, "camera");
+    let text = ok(&["monitor", "--plain", "--domain", &d, "--seconds", "2.5"]);
+    let out = finish(child);
+    assert!(out.status.success(), "{}", stderr(&out));
+    for stage in ["camera", "pencil", "infer", "pose", "mapper"] {
+        let line = text
+            .lines()
+            .rev()
+            .find(|l| l.starts_with(&format!("{stage} ")))
+            .unwrap_or_else(|| panic!("no line for {stage}:\n{text}"));
+        let fps: f64 = line
+            .split_whitespace()
+            .find_map(|w| w.strip_prefix("fps="))
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert!(fps > 10.0, "{stage} at {fps} fps at 30 Hz:\n{text}");
+    }
+    assert!(text.contains("model=0"), "infer's model version:\n{text}");
+}

@@ -54,6 +54,8 @@ pub enum Command {
     Import(ImportCommand),
     /// Show or convert a camera calibration (gatelight TOML, Kalibr camchain, OpenCV K/D).
     Calib(commands::calib::CalibArgs),
+    /// A live view of a running stack: per stage fps, latency, drops, restarts, model.
+    Monitor(commands::monitor::MonitorArgs),
     /// Weights for a running stack (the weights service).
     #[command(subcommand)]
     Weights(commands::weights::WeightsCommand),
@@ -134,6 +136,7 @@ pub fn main() -> ExitCode {
         Command::Experiment(a) => commands::experiment::run(&a),
         Command::Stage(s) => crate::stages::run(&s),
         Command::Weights(w) => commands::weights::run(&w),
+        Command::Monitor(a) => commands::monitor::run(&a),
         Command::Import(ImportCommand::Pencilnet(a)) => commands::import::run(&a),
         Command::Calib(a) => commands::calib::run(&a),
         Command::Bench(BenchCommand::Filter(a)) => commands::bench::run_filter(&a),

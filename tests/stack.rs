@@ -402,3 +402,44 @@ fn the_monitor_shows_every_running_stage() {
     }
     assert!(text.contains("model=0"), "infer's model version:\n{text}");
 }
+
+/// A consumer slower than the camera (infer at 100 ms a frame against 30 Hz) only loses
+/// frames: the camera keeps its rate, the drops are counted, and nothing queues up.
+#[test]
+fn a_slow_consumer_never_slows_the_camera() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("slow");
+    let p = pipeline(tmp.path(), |t| t);
+    let sum = tmp.path().join("summary.json");
+    let started = Instant::now();
+    let out = finish(start(
+        &d,
+        &p,
+        &sum,
+        &[("GATELIGHT_FAULT", "infer:slow:100")],
+    ));
+    let elapsed = started.elapsed();
+    assert!(out.status.success(), "{}", stderr(&out));
+    let s = summary(&sum);
+    assert_eq!(
+        s["frames_captured"], 150,
+        "the camera published every frame"
+    );
+    let infer = &s["stages"]["infer"];
+    let (inn, dropped) = (
+        infer["frames_in"].as_u64().unwrap(),
+        infer["dropped"].as_u64().unwrap(),
+    );
+    assert!(
+        dropped >= 60,
+        "infer took {inn} frames and dropped only {dropped}"
+    );
+    assert!(inn + dropped >= 140, "{infer}");
+    // 150 frames at 30 Hz are 5 s; start-up and the drain come on top.
+    assert!(elapsed < Duration::from_secs(20), "{elapsed:?}");
+    let cam_p99 = s["stages"]["camera"]["latency_us"]["p99"].as_f64().unwrap();
+    assert!(
+        cam_p99 < 20_000.0,
+        "the camera's publish p99 is {cam_p99} µs"
+    );
+}

@@ -194,12 +194,20 @@ pub fn waitset() -> anyhow::Result<WaitSet<ipc::Service>> {
         .map_err(|e| anyhow::anyhow!("creating a waitset: {e:?}"))
 }
 
-/// A misbehaviour injected by `GATELIGHT_FAULT=STAGE:crash|hang:AFTER_MS` (for the
-/// supervisor's tests, as dora-rs tests its daemon with misbehaving nodes).
+/// A misbehaviour injected by `GATELIGHT_FAULT=STAGE:crash|hang:AFTER_MS` or
+/// `STAGE:slow:MS` (every wake-up takes that much longer) for the supervisor's tests, as
+/// dora-rs tests its daemon with misbehaving nodes.
 #[derive(Debug, Clone, Copy)]
 struct Fault {
-    hang: bool,
+    kind: FaultKind,
     after: Duration,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum FaultKind {
+    Crash,
+    Hang,
+    Slow,
 }
 
 impl Fault {
@@ -211,22 +219,25 @@ impl Fault {
             return None;
         }
         let after = Duration::from_millis(ms.parse().ok()?);
-        match kind {
-            "crash" => Some(Self { hang: false, after }),
-            "hang" => Some(Self { hang: true, after }),
-            _ => None,
-        }
+        let kind = match kind {
+            "crash" => FaultKind::Crash,
+            "hang" => FaultKind::Hang,
+            "slow" => FaultKind::Slow,
+            _ => return None,
+        };
+        Some(Self { kind, after })
     }
 
     fn strike(self, since: std::time::Instant) {
+        if self.kind == FaultKind::Slow {
+            std::thread::sleep(self.after);
+            return;
+        }
         if since.elapsed() < self.after {
             return;
         }
-        tracing::warn!(
-            "injected fault: {}",
-            if self.hang { "hanging" } else { "crashing" }
-        );
-        if self.hang {
+        tracing::warn!("injected fault: {:?}", self.kind);
+        if self.kind == FaultKind::Hang {
             loop {
                 std::thread::sleep(Duration::from_secs(3600));
             }

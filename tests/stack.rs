@@ -443,3 +443,38 @@ fn a_slow_consumer_never_slows_the_camera() {
         "the camera's publish p99 is {cam_p99} µs"
     );
 }
+
+/// The learner in the stack: it labels the stream from the truth and the drone poses,
+/// steps DER++ under its budget, publishes weights, and infer swaps them in without
+/// missing frames.
+#[test]
+fn the_learner_publishes_weights_that_infer_swaps_in() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("learn");
+    // The learner goes in before the camera, which starts last.
+    let learner = "[[stage]]\nname = \"learner\"\nargs = [\"--recording\", \"{recording}\", \"--weights\", \"{weights}\", \"--batch\", \"4\", \"--buffer\", \"16\", \"--steps-per-s\", \"4\", \"--publish-every\", \"2\"]\nrestart = \"on-failure\"\n\n";
+    let p = pipeline(tmp.path(), |t| {
+        let cam = t.rfind("[[stage]]\nname = \"camera\"").unwrap();
+        format!("{}{learner}{}", &t[..cam], &t[cam..])
+    });
+    let sum = tmp.path().join("summary.json");
+    let out = finish(start(&d, &p, &sum, &[]));
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    let s = summary(&sum);
+    let learner = &s["stages"]["learner"];
+    assert!(learner["frames_in"].as_u64().unwrap() > 50, "{learner}");
+    assert!(
+        learner["model_version"].as_u64().unwrap() >= 2,
+        "{learner}\n{err}"
+    );
+    let infer = &s["stages"]["infer"];
+    assert!(
+        infer["model_version"].as_u64().unwrap() >= 1,
+        "infer never swapped: {infer}\n{err}"
+    );
+    assert_eq!(infer["bad"], 0, "{infer}");
+    assert_eq!(infer["restarts"], 0);
+    assert!(err.contains("in use"), "{err}");
+    assert!(infer["frames_out"].as_u64().unwrap() > 100, "{infer}");
+}

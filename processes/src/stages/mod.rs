@@ -4,6 +4,7 @@
 
 pub mod camera;
 pub mod infer;
+pub mod learner;
 pub mod mapper;
 pub mod pencil;
 pub mod pose;
@@ -41,6 +42,8 @@ pub enum StageCommand {
     Pose(pose::PoseArgs),
     /// Associate and filter gate observations into the gate map.
     Mapper(mapper::MapperArgs),
+    /// Learn from the stream (DER++, ER or naive) and publish new weights.
+    Learner(learner::LearnerArgs),
 }
 
 pub fn run(cmd: &StageCommand) -> anyhow::Result<std::process::ExitCode> {
@@ -51,6 +54,7 @@ pub fn run(cmd: &StageCommand) -> anyhow::Result<std::process::ExitCode> {
         StageCommand::Infer(a) => infer::run(a),
         StageCommand::Pose(a) => pose::run(a),
         StageCommand::Mapper(a) => mapper::run(a),
+        StageCommand::Learner(a) => learner::run(a),
     }?;
     Ok(std::process::ExitCode::SUCCESS)
 }

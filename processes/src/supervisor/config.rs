@@ -21,7 +21,7 @@ pub enum Restart {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StageConfig {
-    /// One of camera, pencil, infer, pose, mapper.
+    /// One of camera, pencil, infer, pose, mapper, learner.
     pub name: String,
     #[serde(default)]
     pub args: Vec<String>,
@@ -68,7 +68,7 @@ pub struct Pipeline {
     pub stages: Vec<StageConfig>,
 }
 
-pub const STAGES: [&str; 5] = ["camera", "pencil", "infer", "pose", "mapper"];
+pub const STAGES: [&str; 6] = ["camera", "pencil", "infer", "pose", "mapper", "learner"];
 
 impl Pipeline {
     pub fn parse(text: &str, path: &Path) -> Result<Self, PipelineError> {

@@ -51,6 +51,31 @@ fn pipeline(dir: &Path, edit: impl Fn(String) -> String) -> PathBuf {
     path
 }
 
+/// At most three stacks at once: each is six processes with a real-time camera, and on
+/// a 2-core machine more would starve their heartbeats into false hangs.
+struct Slot;
+
+static RUNNING: (std::sync::Mutex<usize>, std::sync::Condvar) =
+    (std::sync::Mutex::new(0), std::sync::Condvar::new());
+
+impl Slot {
+    fn take() -> Self {
+        let mut n = RUNNING.0.lock().unwrap_or_else(|e| e.into_inner());
+        while *n >= 3 {
+            n = RUNNING.1.wait(n).unwrap_or_else(|e| e.into_inner());
+        }
+        *n += 1;
+        Slot
+    }
+}
+
+impl Drop for Slot {
+    fn drop(&mut self) {
+        *RUNNING.0.lock().unwrap_or_else(|e| e.into_inner()) -= 1;
+        RUNNING.1.notify_one();
+    }
+}
+
 fn start(domain: &str, pipeline: &Path, summary: &Path, env: &[(&str, &str)]) -> Child {
     let mut c = bin();
     c.env("RUST_LOG", "info")
@@ -142,6 +167,7 @@ fn kill(pid: i32, sig: i32) {
 
 #[test]
 fn the_stack_moves_every_frame_through_every_stage_and_cleans_up() {
+    let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain("e2e");
     let p = pipeline(tmp.path(), |t| t);
@@ -170,6 +196,7 @@ fn the_stack_moves_every_frame_through_every_stage_and_cleans_up() {
 /// theirs (docs/RESULTS.md).
 #[test]
 fn with_a_perfect_detector_the_map_converges_to_the_true_gates() {
+    let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain("oracle");
     let rec = recording().display().to_string();
@@ -189,6 +216,7 @@ fn with_a_perfect_detector_the_map_converges_to_the_true_gates() {
 
 #[test]
 fn a_killed_stage_is_restarted_and_frames_flow_again() {
+    let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain("kill");
     let p = pipeline(tmp.path(), |t| t);
@@ -219,6 +247,7 @@ fn a_killed_stage_is_restarted_and_frames_flow_again() {
 
 #[test]
 fn a_hung_stage_is_found_by_its_heartbeat_and_restarted() {
+    let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain("hang");
     let p = pipeline(tmp.path(), |t| {
@@ -241,6 +270,7 @@ fn a_hung_stage_is_found_by_its_heartbeat_and_restarted() {
 
 #[test]
 fn a_stage_that_keeps_crashing_is_given_up() {
+    let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain("crash");
     let p = pipeline(tmp.path(), |t| {
@@ -271,6 +301,7 @@ fn a_stage_that_keeps_crashing_is_given_up() {
 
 #[test]
 fn sigterm_to_the_supervisor_stops_everything_and_leaves_no_file() {
+    let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain("term");
     let p = pipeline(tmp.path(), |t| t);
@@ -303,6 +334,7 @@ fn sigterm_to_the_supervisor_stops_everything_and_leaves_no_file() {
 
 #[test]
 fn a_bad_pipeline_stops_before_anything_starts() {
+    let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain("bad");
     let p = pipeline(tmp.path(), |t| t.replace("grace_ms", "grace_period_ms"));
@@ -322,6 +354,7 @@ fn a_bad_pipeline_stops_before_anything_starts() {
 /// truncated, NaN) are rejected while detections go on; good ones are swapped in.
 #[test]
 fn new_weights_are_checked_and_swapped_in_while_frames_flow() {
+    let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain("swap");
     let p = pipeline(tmp.path(), |t| t);
@@ -377,6 +410,7 @@ fn new_weights_are_checked_and_swapped_in_while_frames_flow() {
 
 #[test]
 fn the_monitor_shows_every_running_stage() {
+    let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain("monitor");
     let p = pipeline(tmp.path(), |t| t);
@@ -407,6 +441,7 @@ fn the_monitor_shows_every_running_stage() {
 /// frames: the camera keeps its rate, the drops are counted, and nothing queues up.
 #[test]
 fn a_slow_consumer_never_slows_the_camera() {
+    let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain("slow");
     let p = pipeline(tmp.path(), |t| t);
@@ -449,6 +484,7 @@ fn a_slow_consumer_never_slows_the_camera() {
 /// missing frames.
 #[test]
 fn the_learner_publishes_weights_that_infer_swaps_in() {
+    let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain("learn");
     // The learner goes in before the camera, which starts last.

@@ -137,25 +137,8 @@ fn wait_for_pid(domain: &str, name: &str) -> i32 {
     }
 }
 
-fn leftovers(domain: &str) -> Vec<String> {
-    let prefix = format!("gl_{domain}_");
-    let mut out = Vec::new();
-    for dir in [
-        "/dev/shm",
-        "/tmp/iceoryx2",
-        "/tmp/iceoryx2/services",
-        "/tmp/iceoryx2/nodes",
-    ] {
-        if let Ok(entries) = std::fs::read_dir(dir) {
-            for e in entries.flatten() {
-                let n = e.file_name().to_string_lossy().into_owned();
-                if n.starts_with(&prefix) {
-                    out.push(n);
-                }
-            }
-        }
-    }
-    out
+fn leftovers(domain: &str) -> Vec<PathBuf> {
+    gatelight_ipc::Domain::new(domain).unwrap().leftover_files()
 }
 
 fn kill(pid: i32, sig: i32) {

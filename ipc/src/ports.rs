@@ -259,6 +259,16 @@ macro_rules! receiver_common {
                 Ok((last, replaced))
             }
 
+            /// After a wake-up: consumes the wake-ups and returns the newest sample (older
+            /// pending ones are dropped; a consumer counts them from `seq` gaps).
+            #[allow(clippy::type_complexity)]
+            pub fn newest(
+                &self,
+            ) -> Result<Option<Sample<ipc::Service, $payload, $header>>, PortError> {
+                self.clear_events()?;
+                Ok(self.latest()?.0)
+            }
+
             /// The next pending sample, oldest first.
             #[allow(clippy::type_complexity)]
             pub fn next(

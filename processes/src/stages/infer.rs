@@ -111,8 +111,7 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         if !id.has_event_from(&input) {
             return Ok(());
         }
-        rx.clear_events()?;
-        let (Some(frame), _) = rx.latest()? else {
+        let Some(frame) = rx.newest()? else {
             return Ok(());
         };
         let started = now_ns();

@@ -20,11 +20,11 @@ use gatelight_learning::methods::{MethodKind, MethodParams, build};
 use gatelight_learning::optim::Schedule;
 use gatelight_learning::train::{Batch, Joined, TrainConfig, TrainableModel, step_groups, stepper};
 use gatelight_perception::grid::GridSpec;
-use gatelight_perception::labels::{GatePose, Pose, label_frame};
+use gatelight_perception::labels::{GatePose, label_frame};
 use gatelight_perception::pencilnet::{PencilNetConfig, to_safetensors};
-use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 
-use super::{Stage, StageCommon, event_loop, waitset};
+use super::{PoseRing, Stage, StageCommon, event_loop, waitset};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum OnlineMethod {
@@ -65,8 +65,6 @@ pub struct LearnerArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
-
-const POSES_KEPT: usize = 64;
 
 pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     // Before any pool starts: the learner's share of the cores.
@@ -111,7 +109,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     let pose_rx = Receiver::<DronePose>::open(&stage.node, Stream::DronePose)?;
     let truth_rx = Receiver::<Truth>::open(&stage.node, Stream::Truth)?;
     let weights_tx = SliceSender::<WeightsHeader>::open(&stage.node, Stream::Weights, max_len)?;
-    let mut poses: VecDeque<(u64, Pose)> = VecDeque::with_capacity(POSES_KEPT);
+    let mut poses = PoseRing::new();
     let mut gates: Vec<GatePose> = Vec::new();
     let mut recent: VecDeque<(Vec<f32>, Vec<f32>)> = VecDeque::with_capacity(args.batch);
     let (mut images, mut grids) = (Vec::new(), Vec::new());
@@ -129,21 +127,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         .attach_notification(&pose_rx)
         .map_err(|e| anyhow!("attaching the drone poses: {e:?}"))?;
     event_loop(&mut stage, &ws, |stage, id| {
-        pose_rx.clear_events()?;
-        while let Some(p) = pose_rx.next()? {
-            let p = *p.payload();
-            let [w, x, y, z] = p.orientation;
-            if poses.len() == POSES_KEPT {
-                poses.pop_front();
-            }
-            poses.push_back((
-                p.seq,
-                Pose {
-                    position: Vector3::from(p.position),
-                    orientation: UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
-                },
-            ));
-        }
+        poses.drain(&pose_rx)?;
         if let (Some(t), _) = truth_rx.latest()? {
             let t = *t.payload();
             gates = t.items[..(t.count as usize).min(MAX_GATES)]
@@ -158,14 +142,13 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         if !id.has_event_from(&frames) {
             return Ok(());
         }
-        pencil_rx.clear_events()?;
-        let (Some(frame), _) = pencil_rx.latest()? else {
+        let Some(frame) = pencil_rx.newest()? else {
             return Ok(());
         };
         let started = now_ns();
         let h = *frame.user_header();
         stage.frame_in(h.seq);
-        let Some((_, drone)) = poses.iter().rev().find(|(s, _)| *s == h.seq) else {
+        let Some(drone) = poses.get(h.seq) else {
             stage.bad_input(format_args!("no drone pose for frame {}", h.seq));
             return Ok(());
         };

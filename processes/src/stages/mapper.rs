@@ -44,8 +44,7 @@ pub fn run(args: &MapperArgs) -> anyhow::Result<()> {
         if !id.has_event_from(&input) {
             return Ok(());
         }
-        rx.clear_events()?;
-        let (Some(g), _) = rx.latest()? else {
+        let Some(g) = rx.newest()? else {
             return Ok(());
         };
         let started = now_ns();

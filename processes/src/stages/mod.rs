@@ -16,7 +16,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use gatelight_ipc::histogram::Histogram;
-use gatelight_ipc::messages::{LAYOUT_VERSION, StageStats, now_ns};
+use gatelight_ipc::messages::{DronePose, LAYOUT_VERSION, StageStats, now_ns};
 use gatelight_ipc::{Domain, Sender, Stream};
 use iceoryx2::prelude::*;
 
@@ -188,6 +188,57 @@ pub fn event_loop(
             tracing::info!("{} stopped", stage.name);
             Ok(())
         }
+    }
+}
+
+/// The drone poses of the last frames, by frame sequence number, for outputs that arrive
+/// after the pose of their frame.
+pub struct PoseRing {
+    poses: std::collections::VecDeque<(u64, gatelight_perception::labels::Pose)>,
+}
+
+impl PoseRing {
+    const KEPT: usize = 64;
+
+    pub fn new() -> Self {
+        Self {
+            poses: std::collections::VecDeque::with_capacity(Self::KEPT),
+        }
+    }
+
+    /// Takes every pending pose of `rx`.
+    pub fn drain(&mut self, rx: &gatelight_ipc::Receiver<DronePose>) -> anyhow::Result<()> {
+        use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+        rx.clear_events()?;
+        while let Some(p) = rx.next()? {
+            let p = *p.payload();
+            let [w, x, y, z] = p.orientation;
+            if self.poses.len() == Self::KEPT {
+                self.poses.pop_front();
+            }
+            self.poses.push_back((
+                p.seq,
+                gatelight_perception::labels::Pose {
+                    position: Vector3::from(p.position),
+                    orientation: UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
+                },
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn get(&self, seq: u64) -> Option<&gatelight_perception::labels::Pose> {
+        self.poses
+            .iter()
+            .rev()
+            .find(|(s, _)| *s == seq)
+            .map(|(_, p)| p)
+    }
+}
+
+impl Default for PoseRing {
+    fn default() -> Self {
+        Self::new()
     }
 }
 

@@ -1,7 +1,6 @@
 //! The pose stage: each detection back-projected into the world with the camera model,
 //! the extrinsics and the drone pose of its frame.
 
-use std::collections::VecDeque;
 use std::path::PathBuf;
 
 use anyhow::{Context, anyhow};
@@ -12,14 +11,9 @@ use gatelight_ipc::messages::{
 };
 use gatelight_ipc::{Receiver, Sender, Stream};
 use gatelight_perception::grid::{Detection, GridSpec};
-use gatelight_perception::labels::Pose;
 use gatelight_perception::mapping::back_project;
-use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
-use super::{Stage, StageCommon, event_loop, waitset};
-
-/// Drone poses kept for detections that arrive later than their pose.
-const POSES_KEPT: usize = 64;
+use super::{PoseRing, Stage, StageCommon, event_loop, waitset};
 
 #[derive(Debug, Args, Clone)]
 pub struct PoseArgs {
@@ -43,42 +37,27 @@ pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
     let det_rx = Receiver::<Detections>::open(&stage.node, Stream::Detections)?;
     let pose_rx = Receiver::<DronePose>::open(&stage.node, Stream::DronePose)?;
     let tx = Sender::<GatePoses>::open(&stage.node, Stream::GatePoses)?;
-    let mut poses: VecDeque<(u64, Pose)> = VecDeque::with_capacity(POSES_KEPT);
+    let mut poses = PoseRing::new();
     let ws = waitset()?;
     let detections = ws
         .attach_notification(&det_rx)
         .map_err(|e| anyhow!("attaching the detections: {e:?}"))?;
-    let drone = ws
+    let _drone = ws
         .attach_notification(&pose_rx)
         .map_err(|e| anyhow!("attaching the drone poses: {e:?}"))?;
     event_loop(&mut stage, &ws, |stage, id| {
-        if id.has_event_from(&drone) {
-            pose_rx.clear_events()?;
-        }
         // Poses first, so that a detection finds the pose of its frame.
-        while let Some(p) = pose_rx.next()? {
-            let p = *p.payload();
-            let [w, x, y, z] = p.orientation;
-            let pose = Pose {
-                position: Vector3::from(p.position),
-                orientation: UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
-            };
-            if poses.len() == POSES_KEPT {
-                poses.pop_front();
-            }
-            poses.push_back((p.seq, pose));
-        }
+        poses.drain(&pose_rx)?;
         if !id.has_event_from(&detections) {
             return Ok(());
         }
-        det_rx.clear_events()?;
-        let (Some(d), _) = det_rx.latest()? else {
+        let Some(d) = det_rx.newest()? else {
             return Ok(());
         };
         let started = now_ns();
         let d = *d.payload();
         stage.frame_in(d.seq);
-        let Some((_, drone_pose)) = poses.iter().rev().find(|(s, _)| *s == d.seq) else {
+        let Some(drone_pose) = poses.get(d.seq) else {
             stage.bad_input(format_args!("no drone pose for frame {}", d.seq));
             return Ok(());
         };

@@ -90,21 +90,23 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
                 Err(e) => stage.bad_input(format_args!("weights version {}: {e}", new.version)),
             }
         }
+        // Looked at on every wake-up, not only on the weights' own event: a late joiner's
+        // history sample arrives without one.
         if id.has_event_from(&weights_in) {
             weights_rx.clear_events()?;
-            if let (Some(w), _) = weights_rx.latest()? {
-                let h = *w.user_header();
-                match check(&h, w.payload(), model) {
-                    Ok(()) => builder.build(
-                        ModelId {
-                            version: h.weights_version,
-                            generation: h.generation,
-                        },
-                        w.payload().to_vec(),
-                    ),
-                    Err(e) => {
-                        stage.bad_input(format_args!("weights version {}: {e}", h.weights_version))
-                    }
+        }
+        if let (Some(w), _) = weights_rx.latest()? {
+            let h = *w.user_header();
+            match check(&h, w.payload(), model) {
+                Ok(()) => builder.build(
+                    ModelId {
+                        version: h.weights_version,
+                        generation: h.generation,
+                    },
+                    w.payload().to_vec(),
+                ),
+                Err(e) => {
+                    stage.bad_input(format_args!("weights version {}: {e}", h.weights_version))
                 }
             }
         }

@@ -127,6 +127,8 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         .attach_notification(&pose_rx)
         .map_err(|e| anyhow!("attaching the drone poses: {e:?}"))?;
     event_loop(&mut stage, &ws, |stage, id| {
+        // A restarted infer gets the current weights (history 1) at the next frame.
+        weights_tx.update_connections()?;
         poses.drain(&pose_rx)?;
         if let (Some(t), _) = truth_rx.latest()? {
             let t = *t.payload();

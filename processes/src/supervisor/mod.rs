@@ -162,6 +162,10 @@ fn signal_group(pid: u32, sig: libc::c_int) {
 pub fn run(pipeline: &Pipeline, spec: &RunSpec) -> anyhow::Result<RunSummary> {
     signals::install();
     let domain = Domain::new(&spec.domain)?;
+    tracing::info!(
+        "stack on domain {0}: watch it with `gatelight monitor --domain {0}`",
+        spec.domain
+    );
     // Leftovers of an earlier, killed run of this domain go first.
     domain.alive_nodes()?;
     let node = domain.node("supervisor")?;

@@ -128,13 +128,6 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
             .map(|_| ())
             .map_err(|e| send_err(self.stream, e))
     }
-
-    /// Delivers the history to late subscribers now (iceoryx2 connects lazily).
-    pub fn update_connections(&self) -> Result<(), PortError> {
-        self.publisher
-            .update_connections()
-            .map_err(|e| send_err(self.stream, e))
-    }
 }
 
 /// Publishes byte slices with a user header (frames, weights).
@@ -277,10 +270,6 @@ macro_rules! receiver_common {
                 self.subscriber
                     .receive()
                     .map_err(|e| receive_err(self.stream, e))
-            }
-
-            pub fn stream(&self) -> Stream {
-                self.stream
             }
         }
 

@@ -156,35 +156,25 @@ impl GateMap {
             }
         }
     }
+}
 
-    /// Mean and largest distance from each true gate to the nearest mapped gate with at
-    /// least `min_observations` (gates never mapped count at the distance to the nearest
-    /// mapped one); `None` without mapped gates.
-    pub fn error_against(
-        &self,
-        truth: &[Vector3<f64>],
-        min_observations: u32,
-    ) -> Option<(f64, f64)> {
-        let mapped: Vec<&MappedGate> = self
-            .gates
-            .iter()
-            .filter(|g| g.observations >= min_observations)
-            .collect();
-        if mapped.is_empty() || truth.is_empty() {
-            return None;
-        }
-        let d: Vec<f64> = truth
-            .iter()
-            .map(|t| {
-                mapped
-                    .iter()
-                    .map(|g| (g.position - t).norm())
-                    .fold(f64::INFINITY, f64::min)
-            })
-            .collect();
-        let mean = d.iter().sum::<f64>() / d.len() as f64;
-        Some((mean, d.iter().copied().fold(0.0, f64::max)))
+/// Mean and largest distance from each mapped gate to the nearest true gate; `None`
+/// when either list is empty.
+pub fn map_error(mapped: &[Vector3<f64>], truth: &[Vector3<f64>]) -> Option<(f64, f64)> {
+    if mapped.is_empty() || truth.is_empty() {
+        return None;
     }
+    let d: Vec<f64> = mapped
+        .iter()
+        .map(|g| {
+            truth
+                .iter()
+                .map(|t| (g - t).norm())
+                .fold(f64::INFINITY, f64::min)
+        })
+        .collect();
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    Some((mean, d.iter().copied().fold(0.0, f64::max)))
 }
 
 #[cfg(test)]
@@ -287,12 +277,17 @@ mod tests {
         // Yaw near pi/2 observed from both sides stays one estimate.
         assert!(wrap_half_turn(a.yaw - 1.5).abs() < 0.1, "{}", a.yaw);
         assert!(a.variance[0] < map.config.sigma_per_m.powi(2) * 9.0 / 4.0);
-        let (mean, max) = map
-            .error_against(
-                &[Vector3::new(2.0, 1.0, 1.5), Vector3::new(6.0, 1.0, 1.5)],
-                2,
-            )
-            .unwrap();
+        let mapped = map
+            .gates()
+            .iter()
+            .filter(|g| g.observations >= 2)
+            .map(|g| g.position)
+            .collect::<Vec<_>>();
+        let (mean, max) = map_error(
+            &mapped,
+            &[Vector3::new(2.0, 1.0, 1.5), Vector3::new(6.0, 1.0, 1.5)],
+        )
+        .unwrap();
         assert!(mean < 0.05 && max < 0.05, "{mean} {max}");
     }
 

@@ -179,10 +179,7 @@ fn case(
             std::thread::sleep(Duration::from_millis(200));
             let start = Instant::now();
             for i in 0..frames {
-                let due = start + period * i as u32;
-                if let Some(wait) = due.checked_duration_since(Instant::now()) {
-                    std::thread::sleep(wait);
-                }
+                pace(start, period, i);
                 let header = FrameHeader {
                     version: LAYOUT_VERSION,
                     seq: i as u64,
@@ -212,10 +209,7 @@ fn case(
             let mut sock = UnixStream::connect(&endpoint)?;
             let start = Instant::now();
             for i in 0..frames {
-                let due = start + period * i as u32;
-                if let Some(wait) = due.checked_duration_since(Instant::now()) {
-                    std::thread::sleep(wait);
-                }
+                pace(start, period, i);
                 sock.write_all(&now_ns().to_le_bytes())?;
                 sock.write_all(&payload)?;
             }
@@ -225,6 +219,14 @@ fn case(
             let _ = std::fs::remove_file(&endpoint);
             parse(&rest)
         }
+    }
+}
+
+/// Sleeps until frame `i` is due.
+fn pace(start: Instant, period: Duration, i: usize) {
+    let due = start + period * i as u32;
+    if let Some(wait) = due.checked_duration_since(Instant::now()) {
+        std::thread::sleep(wait);
     }
 }
 

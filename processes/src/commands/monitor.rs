@@ -70,7 +70,7 @@ impl MonitorState {
     /// One row per stage: name, fps, p50, p99, max (µs), dropped, bad, restarts, model,
     /// seconds since its last heartbeat.
     pub fn rows(&self, now: Instant) -> Vec<[String; 10]> {
-        const ORDER: [&str; 5] = ["camera", "pencil", "infer", "pose", "mapper"];
+        use crate::supervisor::config::STAGES as ORDER;
         let mut names: Vec<&String> = self.stages.keys().collect();
         names.sort_by_key(|n| {
             (

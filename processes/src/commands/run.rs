@@ -132,7 +132,7 @@ fn print_table(s: &RunSummary) {
         "{:<8} {:>8} {:>8} {:>8} {:>5} {:>9} {:>10} {:>10} {:>9}",
         "stage", "in", "out", "dropped", "bad", "p50 µs", "p99 µs", "max µs", "restarts"
     );
-    for name in ["camera", "pencil", "infer", "pose", "mapper", "learner"] {
+    for name in supervisor::config::STAGES {
         if let Some(st) = s.stages.get(name) {
             println!(
                 "{:<8} {:>8} {:>8} {:>8} {:>5} {:>9.0} {:>10.0} {:>10.0} {:>9}",

@@ -133,13 +133,9 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
         };
         let bytes = d.rgb.as_raw();
         // The pose and the truth first: a consumer of the frame finds them waiting.
-        let t_ns = seq
-            .poses
-            .as_ref()
-            .and_then(|p| p.get(d.frame))
-            .map(|p| p.t_ns)
-            .unwrap_or(0);
-        if let Some(p) = seq.poses.as_ref().and_then(|p| p.get(d.frame)) {
+        let pose = seq.poses.as_ref().and_then(|p| p.get(d.frame));
+        let t_ns = pose.map_or(0, |p| p.t_ns);
+        if let Some(p) = pose {
             let q = p.pose.orientation;
             pose_tx.send(&DronePose {
                 version: LAYOUT_VERSION,

@@ -62,7 +62,6 @@ pub fn run(cmd: &StageCommand) -> anyhow::Result<std::process::ExitCode> {
 /// What every stage has: its node, its statistics and their publisher.
 pub struct Stage {
     pub name: &'static str,
-    pub domain: Domain,
     pub node: Node<ipc::Service>,
     stats_tx: Sender<StageStats>,
     pub stats: StageStats,
@@ -86,7 +85,6 @@ impl Stage {
         stats.set_stage_name(name);
         Ok(Self {
             name,
-            domain,
             node,
             stats_tx,
             stats,

@@ -13,6 +13,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use gatelight_ipc::messages::{GateMap, StageStats, Truth};
 use gatelight_ipc::{Domain, Receiver, Stream};
+use gatelight_perception::mapping::map_error;
+use nalgebra::Vector3;
 use serde::Serialize;
 
 pub use config::{Pipeline, Restart, StageConfig};
@@ -427,29 +429,16 @@ fn summarise(
             .collect();
         if let Some(t) = truth {
             let truth = &t.items[..(t.count as usize).min(t.items.len())];
-            // Each gate of the map (seen a few times: one false detection is not a gate
+            // Each gate of the map seen a few times (one false detection is not a gate
             // yet) against the nearest true gate.
-            let d: Vec<f64> = gates
+            let mapped: Vec<Vector3<f64>> = gates
                 .iter()
                 .filter(|g| g.observations >= 3)
-                .map(|g| {
-                    truth
-                        .iter()
-                        .map(|t| {
-                            let dx = g.position[0] - t.position[0];
-                            let dy = g.position[1] - t.position[1];
-                            let dz = g.position[2] - t.position[2];
-                            (dx * dx + dy * dy + dz * dz).sqrt()
-                        })
-                        .fold(f64::INFINITY, f64::min)
-                })
+                .map(|g| Vector3::from(g.position))
                 .collect();
-            if !d.is_empty() && !truth.is_empty() {
-                s.map_error_m = Some(MapError {
-                    mean: d.iter().sum::<f64>() / d.len() as f64,
-                    max: d.iter().copied().fold(0.0, f64::max),
-                });
-            }
+            let truth: Vec<Vector3<f64>> =
+                truth.iter().map(|t| Vector3::from(t.position)).collect();
+            s.map_error_m = map_error(&mapped, &truth).map(|(mean, max)| MapError { mean, max });
         }
     }
     s

@@ -376,11 +376,7 @@ impl Study {
             .filter_map(|l| tasks.iter().find(|t| t.level == *l))
             .map(|t| t.train.len().div_ceil(b))
             .sum();
-        let passes = match key.method {
-            MethodKind::Er | MethodKind::Der => 2,
-            MethodKind::DerPp => 3,
-            _ => 1,
-        };
+        let passes = passes(key.method);
         (batches * self.profile.train.max_epochs * passes) as u64
     }
 
@@ -396,18 +392,13 @@ impl Study {
                     .with_context(|| format!("no task for light level {l} %"))
             })
             .collect::<anyhow::Result<_>>()?;
-        let passes = match key.method {
-            MethodKind::Er | MethodKind::Der => 2,
-            MethodKind::DerPp => 3,
-            _ => 1,
-        };
+        let passes = passes(key.method);
         let mut progress = Bar {
             bar: bar.clone(),
             passes,
             max_epochs: self.profile.train.max_epochs,
             task_end: bar.position(),
             per_task: Vec::new(),
-            last_epoch: None,
         };
         let b = self.profile.train.batch_size;
         progress.per_task = if key.method == MethodKind::Offline {
@@ -456,6 +447,15 @@ impl Study {
     }
 }
 
+/// Forward passes per step: the share of a method's step in the progress bar.
+fn passes(method: MethodKind) -> usize {
+    match method {
+        MethodKind::Er | MethodKind::Der => 2,
+        MethodKind::DerPp => 3,
+        _ => 1,
+    }
+}
+
 /// Renders the profile's dataset into `dir` unless it holds that rendering already.
 fn render_once(config: &SynthConfig, dir: &Path) -> anyhow::Result<()> {
     let marker = dir.join(DATA_MARKER);
@@ -490,7 +490,6 @@ struct Bar {
     /// Where the current task's share of the bar ends.
     task_end: u64,
     per_task: Vec<usize>,
-    last_epoch: Option<EpochReport>,
 }
 
 impl SequenceProgress for Bar {
@@ -521,6 +520,5 @@ impl Progress for Bar {
             report.val_loss,
             report.val_ap
         );
-        self.last_epoch = Some(report.clone());
     }
 }

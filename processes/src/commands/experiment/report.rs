@@ -7,8 +7,8 @@ use std::path::Path;
 use anyhow::Context;
 use gatelight_learning::methods::MethodKind;
 use gatelight_learning::study::{
-    MethodResults, Order, OrderResults, Profile, RunFile, StudyResults, aggregate, paper_final,
-    paper_le_fm,
+    MeanStd, MethodResults, Order, OrderResults, Profile, RunFile, StudyResults, aggregate,
+    paper_final, paper_le_fm,
 };
 
 use super::plots;
@@ -94,13 +94,17 @@ fn orders_of(runs: &[RunFile]) -> anyhow::Result<Vec<Order>> {
     names.iter().map(|n| Ok(n.parse::<Order>()?)).collect()
 }
 
+/// A figure of one section of the results: `final`, `LE` or `FM`.
+fn figure_of<'a>(m: &'a MethodResults, section: &str, key: &str) -> Option<&'a MeanStd> {
+    match section {
+        "final" => m.final_figures.get(key),
+        "LE" => m.le.get(key),
+        _ => m.fm.get(key),
+    }
+}
+
 fn ms(m: &MethodResults, section: &str, key: &str, digits: usize) -> String {
-    let map = match section {
-        "final" => &m.final_figures,
-        "LE" => &m.le,
-        _ => &m.fm,
-    };
-    match map.get(key) {
+    match figure_of(m, section, key) {
         Some(s) if m.seeds.len() > 1 => format!("{:.*} ± {:.*}", digits, s.mean, digits, s.std),
         Some(s) => format!("{:.*}", digits, s.mean),
         None => "–".into(),
@@ -108,12 +112,7 @@ fn ms(m: &MethodResults, section: &str, key: &str, digits: usize) -> String {
 }
 
 fn mean_of(m: &MethodResults, section: &str, key: &str) -> Option<f64> {
-    match section {
-        "final" => m.final_figures.get(key),
-        "LE" => m.le.get(key),
-        _ => m.fm.get(key),
-    }
-    .map(|s| s.mean)
+    figure_of(m, section, key).map(|s| s.mean)
 }
 
 fn markdown(

@@ -30,11 +30,19 @@ fn run_with_no_arguments_runs_the_stack_on_the_default_recording() {
     ] {
         assert!(text.contains(needle), "the table lacks `{needle}`:\n{text}");
     }
-    assert!(
-        dir.path()
-            .join("recording-30-v1/light-100/sequence.toml")
-            .is_file()
-    );
+    // Cached under its kind, length and a hash of its settings.
+    let cached: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("recording-30-"))
+        })
+        .collect();
+    assert_eq!(cached.len(), 1, "{cached:?}");
+    assert!(cached[0].join("light-100/sequence.toml").is_file());
+    assert!(cached[0].join("complete").is_file());
     assert!(dir.path().join("pencilnet-synth.safetensors").is_file());
 }
 

@@ -528,3 +528,133 @@ fn a_restarted_infer_gets_the_current_weights() {
     );
     assert_eq!(s["stages"]["infer"]["model_version"], 5);
 }
+
+/// kill -9 of the learner: infer serves on with the weights it has, the supervisor
+/// restarts the learner, which resumes from its checkpoint (step, memory, optimiser,
+/// the same publisher generation) and publishes the next versions; the versions infer
+/// used, frame by frame, only go up.
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint_and_infer_serves_on() {
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("resume");
+    let ckpt = tmp.path().join("learner.ckpt");
+    let trace = tmp.path().join("trace.csv");
+    let (ck, tr) = (path_str(&ckpt).to_string(), path_str(&trace).to_string());
+    let p = pipeline(tmp.path(), |t| {
+        let t = with_learner(t)
+            .replace(
+                "\"--steps-per-s\", \"4\", \"--publish-every\", \"2\"",
+                &format!("\"--steps-per-s\", \"8\", \"--publish-every\", \"1\", \"--checkpoint\", \"{ck}\""),
+            )
+            .replace(
+                "args = [\"--weights\", \"{weights}\"]",
+                &format!("args = [\"--weights\", \"{{weights}}\", \"--trace\", \"{tr}\"]"),
+            );
+        assert!(t.contains("--checkpoint") && t.contains("--trace"), "{t}");
+        t
+    });
+    let sum = tmp.path().join("summary.json");
+    let child = start(&d, &p, &sum, &[]);
+    let learner = wait_for_pid(&d, "learner");
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !ckpt.exists() {
+        assert!(Instant::now() < deadline, "no checkpoint was written");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    kill(learner, libc::SIGKILL);
+    let out = finish(child);
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    let s = summary(&sum);
+    assert_eq!(s["stages"]["learner"]["restarts"], 1, "{}", s["stages"]);
+    assert_eq!(s["stages"]["infer"]["restarts"], 0, "{}", s["stages"]);
+    assert_eq!(s["stages"]["infer"]["bad"], 0, "{}", s["stages"]);
+    let at = err
+        .find("learner: resumed from")
+        .unwrap_or_else(|| panic!("the learner did not resume:\n{err}"));
+    let line = err[at..].lines().next().unwrap();
+    let resumed_version: u64 = line
+        .rsplit("weights version ")
+        .next()
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("{line}"));
+    assert!(resumed_version >= 1, "{line}");
+    assert!(!line.contains("at step 0,"), "{line}");
+    // Infer took later versions of the same generation.
+    let rows = std::fs::read_to_string(&trace).unwrap();
+    let versions: Vec<(u64, u64)> = rows
+        .lines()
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            Some((f.get(3)?.parse().ok()?, f.get(2)?.parse().ok()?))
+        })
+        .collect();
+    assert!(versions.len() > 100, "{} traced frames", versions.len());
+    let learnt: Vec<&(u64, u64)> = versions.iter().filter(|(_, v)| *v > 0).collect();
+    assert!(
+        learnt
+            .windows(2)
+            .all(|w| w[0].0 == w[1].0 && w[0].1 <= w[1].1),
+        "versions went down or the generation changed: {learnt:?}"
+    );
+    let last = versions.last().unwrap().1;
+    assert!(
+        last > resumed_version,
+        "infer ended on version {last}, the learner resumed at {resumed_version}\n{err}"
+    );
+    assert!(
+        s["weights"]["published"].as_u64().unwrap() >= last,
+        "{}",
+        s["weights"]
+    );
+    assert_eq!(s["weights"]["rejected"], 0);
+    assert!(
+        s["weights"]["swapped"].as_u64().unwrap() >= 2,
+        "{}",
+        s["weights"]
+    );
+}
+
+/// In flight there is no truth: the learner labels frames from the gate map (here built
+/// from a perfect detector, so its gates are the true ones) and publishes only when the
+/// loss on its held-out slice improves, with the held-out figures in the header.
+#[test]
+fn the_learner_labels_from_the_map_and_publishes_on_improvement() {
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("maplabels");
+    let rec = recording().display().to_string();
+    let p = pipeline(tmp.path(), |t| {
+        with_learner(t)
+            .replace(
+                "\"--publish-every\", \"2\"",
+                "\"--publish-every\", \"2\", \"--labels\", \"map\", \"--publish\", \"improved\", \"--holdout-every\", \"3\"",
+            )
+            .replace(
+                "args = [\"--weights\", \"{weights}\"]",
+                &format!("args = [\"--weights\", \"{{weights}}\", \"--oracle\", \"{rec}\"]"),
+            )
+    });
+    let sum = tmp.path().join("summary.json");
+    let out = finish(start(&d, &p, &sum, &[]));
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    let s = summary(&sum);
+    let published = s["weights"]["published"].as_u64().unwrap();
+    assert!(published >= 1, "nothing published: {}\n{err}", s["weights"]);
+    assert_eq!(
+        s["stages"]["learner"]["bad"], 0,
+        "{}",
+        s["stages"]["learner"]
+    );
+    // Gates in the held-out labels (projected from the map): the figures are real.
+    let aps: Vec<f64> = err
+        .lines()
+        .filter(|l| l.contains("learner: published weights version"))
+        .filter_map(|l| l.rsplit("AP ").next()?.trim_end_matches(')').parse().ok())
+        .collect();
+    assert!(!aps.is_empty(), "{err}");
+    assert!(aps.iter().all(|ap| *ap > 0.0), "held-out AP {aps:?}");
+}

@@ -217,7 +217,7 @@ impl SampleLoader {
         Some(Sample {
             pencil,
             grid,
-            light_percent: seq.meta.light_percent,
+            light_percent: seq.meta.light_at(r.frame as f64 / seq.meta.frame_rate_hz),
         })
     }
 }

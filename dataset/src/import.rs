@@ -189,6 +189,7 @@ pub fn import_pencilnet(
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| "imported".into()),
         light_percent,
+        light_steps: Vec::new(),
         frame_rate_hz: 30.0,
         camera,
         extrinsics: Extrinsics::lab_default().to_file(),

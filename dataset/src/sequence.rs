@@ -39,6 +39,11 @@ pub struct SequenceMeta {
     pub name: String,
     /// Light level of the arena, percent of full (the paper: 100, 50, 40, 20, 10).
     pub light_percent: f64,
+    /// Where the light changes during the recording (a scenario such as lights-down):
+    /// from `from_s` seconds after the first frame on, the arena is at `percent`.
+    /// Empty: `light_percent` throughout.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub light_steps: Vec<LightStep>,
     pub frame_rate_hz: f64,
     pub camera: KannalaBrandt,
     pub extrinsics: ExtrinsicsFile,
@@ -47,6 +52,30 @@ pub struct SequenceMeta {
     #[serde(default)]
     pub label: LabelConfig,
     pub provenance: Provenance,
+}
+
+/// From `from_s` seconds after the first frame on, the light is at `percent`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LightStep {
+    pub from_s: f64,
+    pub percent: f64,
+}
+
+/// The light at `t_s` seconds into a recording of `base` percent with `steps` (sorted).
+pub fn light_at(base: f64, steps: &[LightStep], t_s: f64) -> f64 {
+    steps
+        .iter()
+        .rev()
+        .find(|s| s.from_s <= t_s)
+        .map_or(base, |s| s.percent)
+}
+
+impl SequenceMeta {
+    /// The light at `t_s` seconds after the first frame.
+    pub fn light_at(&self, t_s: f64) -> f64 {
+        light_at(self.light_percent, &self.light_steps, t_s)
+    }
 }
 
 /// The square gates of the arena.
@@ -380,6 +409,16 @@ fn read_meta(path: &Path) -> Result<SequenceMeta, OpenError> {
             "key `light_percent`: {} is not in (0, 100]",
             meta.light_percent
         )));
+    }
+    for (i, step) in meta.light_steps.iter().enumerate() {
+        let ordered = i == 0 || meta.light_steps[i - 1].from_s < step.from_s;
+        let percent_ok = step.percent.is_finite() && step.percent > 0.0 && step.percent <= 100.0;
+        let time_ok = step.from_s.is_finite() && step.from_s >= 0.0 && ordered;
+        if !(percent_ok && time_ok) {
+            return Err(bad(format!(
+                "key `light_steps`, entry {i}: percent in (0, 100] and from_s >= 0, increasing"
+            )));
+        }
     }
     if !(meta.frame_rate_hz.is_finite() && meta.frame_rate_hz > 0.0) {
         return Err(bad("key `frame_rate_hz`: must be positive".into()));

@@ -9,7 +9,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// The layout version every message carries; a reader refuses another.
-pub const LAYOUT_VERSION: u32 = 1;
+pub const LAYOUT_VERSION: u32 = 2;
 /// Grid cells of PencilNet's output (3 x 4): at most one detection per cell.
 pub const MAX_DETECTIONS: usize = 12;
 /// Gates in a map or a recording's truth.
@@ -229,6 +229,19 @@ pub struct StageStats {
     pub since_capture_p99_ns: u64,
     pub since_capture_max_ns: u64,
     pub model_version: u64,
+    /// Weights: published (learner), swapped in and rejected (infer).
+    pub weights_published: u64,
+    pub weights_swapped: u64,
+    pub weights_rejected: u64,
+    /// Processing latency split: frames with no model being built or swapped in
+    /// (`steady`), and frames while one was (`swap`, infer only).
+    pub steady_p50_ns: u64,
+    pub steady_p99_ns: u64,
+    pub steady_max_ns: u64,
+    pub swap_frames: u64,
+    pub swap_p50_ns: u64,
+    pub swap_p99_ns: u64,
+    pub swap_max_ns: u64,
 }
 
 impl StageStats {
@@ -280,7 +293,7 @@ mod tests {
         assert_eq!(size_of::<TruthGate>(), 40);
         assert_eq!(size_of::<Truth>(), 64 + 16 * 40);
         assert_eq!(size_of::<WeightsHeader>(), 64);
-        assert_eq!(size_of::<StageStats>(), 128);
+        assert_eq!(size_of::<StageStats>(), 208);
     }
 
     #[test]

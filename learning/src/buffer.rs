@@ -72,6 +72,32 @@ impl<T> Reservoir<T> {
         }
     }
 
+    /// Everything that decides the reservoir's future: counter, items and generator.
+    pub fn parts(&self) -> (u64, &[T], RngState) {
+        (self.seen, &self.items, RngState::of(&self.rng))
+    }
+
+    /// A reservoir continuing exactly where the one that gave these parts stood.
+    pub fn from_parts(
+        capacity: usize,
+        seen: u64,
+        items: Vec<T>,
+        rng: &RngState,
+    ) -> Result<Self, String> {
+        if items.len() > capacity || items.len() as u64 != seen.min(capacity as u64) {
+            return Err(format!(
+                "{} items for capacity {capacity} after {seen} offers",
+                items.len()
+            ));
+        }
+        Ok(Self {
+            capacity,
+            seen,
+            items,
+            rng: rng.restore()?,
+        })
+    }
+
     /// `k` distinct slots, uniform without replacement, clamped to the filled part.
     pub fn sample(&mut self, k: usize) -> Vec<usize> {
         let k = k.min(self.items.len());
@@ -79,9 +105,55 @@ impl<T> Reservoir<T> {
     }
 }
 
+/// A ChaCha generator's position: seed, stream and word position.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct RngState {
+    pub seed: [u8; 32],
+    pub stream: u64,
+    /// As a decimal string: JSON numbers do not hold 128 bits everywhere.
+    pub word_pos: String,
+}
+
+impl RngState {
+    pub fn of(rng: &ChaCha8Rng) -> Self {
+        Self {
+            seed: rng.get_seed(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
+    }
+
+    pub fn restore(&self) -> Result<ChaCha8Rng, String> {
+        let pos: u128 = self
+            .word_pos
+            .parse()
+            .map_err(|e| format!("word position `{}`: {e}", self.word_pos))?;
+        let mut rng = ChaCha8Rng::from_seed(self.seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(pos);
+        Ok(rng)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_reservoir_rebuilt_from_its_parts_continues_identically() {
+        let mut a = Reservoir::new(5, 3);
+        for i in 0..40 {
+            a.offer(i);
+        }
+        let (seen, items, rng) = a.parts();
+        let mut b = Reservoir::from_parts(5, seen, items.to_vec(), &rng).unwrap();
+        for i in 40..80 {
+            assert_eq!(a.offer(i), b.offer(i));
+        }
+        assert_eq!(a.sample(3), b.sample(3));
+        assert_eq!(a.items(), b.items());
+        assert!(Reservoir::from_parts(5, 2, vec![1, 2, 3], &rng).is_err());
+    }
 
     #[test]
     fn the_first_offers_fill_slots_in_order() {

@@ -10,6 +10,7 @@
 //! - [`metrics`]: E_c, E_d, E_theta, the cell-averaged figures, AP and AP_centre.
 //!
 //! - [`buffer`]: the reservoir (Algorithm R) of the rehearsal methods;
+//! - [`checkpoint`]: the online learner's checkpoint (weights, optimiser, memory);
 //! - [`methods`]: Offline, Naive, PredKD, FeatKD, ER, DER, DER++;
 //! - [`protocol`]: tasks (light levels) learnt in order, judged after each on every task;
 //! - [`error_matrix`]: LE, FM and AE of the error matrices;
@@ -18,6 +19,7 @@
 //! Nothing here knows about processes.
 
 pub mod buffer;
+pub mod checkpoint;
 pub mod data;
 pub mod error_matrix;
 pub mod loss;

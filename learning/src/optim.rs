@@ -25,6 +25,22 @@ impl Default for AdamConfig {
     }
 }
 
+/// What a checkpoint holds of an Adam: the step count and both moments, flat (the
+/// variables' order for [`Adam`], the parameters' for [`FlatAdam`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct OptimiserState {
+    pub step: u64,
+    pub m: Vec<f32>,
+    pub v: Vec<f32>,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("optimiser state of {got} values, this optimiser has {want}")]
+pub struct StateMismatch {
+    pub got: usize,
+    pub want: usize,
+}
+
 pub struct Adam {
     config: AdamConfig,
     vars: Vec<(Var, Tensor, Tensor)>,
@@ -65,6 +81,41 @@ impl Adam {
     /// checkpoint must hold besides the weights and the step count).
     pub fn moments(&self) -> impl Iterator<Item = (&Tensor, &Tensor)> {
         self.vars.iter().map(|(_, m, v)| (m, v))
+    }
+
+    pub fn state(&self) -> Result<OptimiserState> {
+        let (mut m, mut v) = (Vec::new(), Vec::new());
+        for (_, mt, vt) in &self.vars {
+            m.extend(mt.flatten_all()?.to_vec1::<f32>()?);
+            v.extend(vt.flatten_all()?.to_vec1::<f32>()?);
+        }
+        Ok(OptimiserState {
+            step: self.step,
+            m,
+            v,
+        })
+    }
+
+    pub fn restore(&mut self, state: &OptimiserState) -> Result<()> {
+        let want: usize = self.vars.iter().map(|(x, _, _)| x.elem_count()).sum();
+        if state.m.len() != want || state.v.len() != want {
+            return Err(candle_core::Error::Msg(
+                StateMismatch {
+                    got: state.m.len(),
+                    want,
+                }
+                .to_string(),
+            ));
+        }
+        let mut at = 0;
+        for (var, m, v) in &mut self.vars {
+            let (n, shape, dev) = (var.elem_count(), var.shape().clone(), var.device().clone());
+            *m = Tensor::from_slice(&state.m[at..at + n], shape.clone(), &dev)?;
+            *v = Tensor::from_slice(&state.v[at..at + n], shape, &dev)?;
+            at += n;
+        }
+        self.step = state.step;
+        Ok(())
     }
 
     /// One update from the gradients of `loss`.
@@ -114,6 +165,27 @@ impl FlatAdam {
 
     pub fn step_count(&self) -> u64 {
         self.step
+    }
+
+    pub fn state(&self) -> OptimiserState {
+        OptimiserState {
+            step: self.step,
+            m: self.m.clone(),
+            v: self.v.clone(),
+        }
+    }
+
+    pub fn restore(&mut self, state: &OptimiserState) -> std::result::Result<(), StateMismatch> {
+        if state.m.len() != self.m.len() || state.v.len() != self.v.len() {
+            return Err(StateMismatch {
+                got: state.m.len(),
+                want: self.m.len(),
+            });
+        }
+        self.m.copy_from_slice(&state.m);
+        self.v.copy_from_slice(&state.v);
+        self.step = state.step;
+        Ok(())
     }
 
     /// One update of the parameters in `ranges` from `grads`, at learning rate `lr`.

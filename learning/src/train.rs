@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::data::SampleSet;
 use crate::loss::{LossWeights, gate_loss, gate_loss_grad, gate_loss_with_indicator, mse_grad};
 use crate::metrics::{Metrics, MetricsBuilder};
-use crate::optim::{Adam, AdamConfig, FlatAdam, Schedule};
+use crate::optim::{Adam, AdamConfig, FlatAdam, OptimiserState, Schedule};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -45,6 +45,10 @@ pub struct TrainConfig {
     /// validation AP.
     #[serde(default)]
     pub select: Selection,
+    /// Batch norm normalises with its running statistics and keeps them (inference's
+    /// network is the one trained): for online learning from small, correlated batches.
+    #[serde(default)]
+    pub freeze_norms: bool,
 }
 
 /// The criterion of early stopping and of the weights kept.
@@ -69,6 +73,7 @@ impl Default for TrainConfig {
             seed: 0,
             hflip: false,
             select: Selection::Loss,
+            freeze_norms: false,
         }
     }
 }
@@ -141,6 +146,13 @@ pub trait Method {
     fn after_step(&mut self, _batch: &Batch<'_>, _outputs: &[f32]) -> Result<()> {
         Ok(())
     }
+    /// The rehearsal memory, for methods that keep one (what a checkpoint must hold).
+    fn memory(&self) -> Option<&crate::methods::MemoryBuffer> {
+        None
+    }
+    fn memory_mut(&mut self) -> Option<&mut crate::methods::MemoryBuffer> {
+        None
+    }
 }
 
 /// Plain training (offline, or naive fine-tuning).
@@ -183,6 +195,9 @@ pub trait Stepper {
     fn outputs(&self) -> &[f32];
     fn snapshot(&self) -> Result<Vec<(String, Tensor)>>;
     fn restore(&mut self, snapshot: &[(String, Tensor)]) -> Result<()>;
+    /// The optimiser's step count and moments (for a checkpoint).
+    fn optimiser_state(&self) -> Result<OptimiserState>;
+    fn restore_optimiser(&mut self, state: &OptimiserState) -> Result<()>;
 }
 
 /// The fast path on the CPU ([`CpuStepper`]), candle's autograd elsewhere.
@@ -236,6 +251,8 @@ impl CpuStepper {
         };
         let (trainable, regularised) = (ranges(is_trainable), ranges(is_regularised));
         let g = model.config.grid;
+        let mut net = net;
+        net.set_frozen_norms(config.freeze_norms);
         Ok(Self {
             adam: FlatAdam::new(net.params().len(), config.adam),
             net,
@@ -360,6 +377,14 @@ impl Stepper for CpuStepper {
     fn restore(&mut self, snapshot: &[(String, Tensor)]) -> Result<()> {
         self.net.load_tensors(snapshot).map_err(msg)
     }
+
+    fn optimiser_state(&self) -> Result<OptimiserState> {
+        Ok(self.adam.state())
+    }
+
+    fn restore_optimiser(&mut self, state: &OptimiserState) -> Result<()> {
+        self.adam.restore(state).map_err(msg)
+    }
 }
 
 /// Training through candle's autograd on the model's own variables (the CUDA path).
@@ -370,6 +395,7 @@ pub struct CandleStepper<'m> {
     l2: f64,
     loss: LossWeights,
     outputs: Vec<f32>,
+    train_mode: bool,
 }
 
 impl<'m> CandleStepper<'m> {
@@ -381,6 +407,7 @@ impl<'m> CandleStepper<'m> {
             l2: config.l2,
             loss: config.loss,
             outputs: Vec::new(),
+            train_mode: !config.freeze_norms,
         })
     }
 }
@@ -399,7 +426,7 @@ impl Stepper for CandleStepper<'_> {
                 .objectives
                 .iter()
                 .any(|o| matches!(o, Objective::Features { .. }));
-            let features = m.net.forward_features(&x, true, keep)?;
+            let features = m.net.forward_features(&x, self.train_mode, keep)?;
             let out = features.output;
             for o in &group.objectives {
                 let term = match *o {
@@ -461,6 +488,14 @@ impl Stepper for CandleStepper<'_> {
 
     fn restore(&mut self, snapshot: &[(String, Tensor)]) -> Result<()> {
         self.model.restore(snapshot)
+    }
+
+    fn optimiser_state(&self) -> Result<OptimiserState> {
+        self.adam.state()
+    }
+
+    fn restore_optimiser(&mut self, state: &OptimiserState) -> Result<()> {
+        self.adam.restore(state)
     }
 }
 

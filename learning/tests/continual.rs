@@ -102,7 +102,7 @@ fn der_replays_the_stored_outputs_and_the_memory_stores_what_the_step_saw() {
             .is_empty()
     );
     der.after_step(&batch_of(&x, &y, &[0, 1, 2]), &out).unwrap();
-    let items = der.memory().reservoir().items().to_vec();
+    let items = der.memory().unwrap().reservoir().items().to_vec();
     assert_eq!(items.len(), 3);
     for (i, m) in items.iter().enumerate() {
         assert_eq!(m.image, x[i * px..(i + 1) * px]);

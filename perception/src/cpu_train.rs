@@ -142,6 +142,7 @@ pub struct CpuPencilNet {
     first_kernel: Vec<f32>,
     workers: Vec<Worker>,
     forward_done: bool,
+    frozen_norms: bool,
 }
 
 impl CpuPencilNet {
@@ -236,6 +237,7 @@ impl CpuPencilNet {
             first_kernel: Vec::new(),
             workers,
             forward_done: false,
+            frozen_norms: false,
         })
     }
 
@@ -296,6 +298,15 @@ impl CpuPencilNet {
                 ))
             })
             .collect()
+    }
+
+    /// Batch norm normalises with its running statistics and leaves them alone (as in
+    /// inference), instead of using and folding in each group's batch statistics: for
+    /// fine-tuning on small, correlated batches of a stream, whose statistics would
+    /// drag the running ones away from what infer sees. The conv biases then get their
+    /// gradient.
+    pub fn set_frozen_norms(&mut self, frozen: bool) {
+        self.frozen_norms = frozen;
     }
 
     /// Overwrites every parameter from named tensors (checked as in `from_tensors`).
@@ -530,6 +541,21 @@ impl CpuPencilNet {
         let momentum = self.config.bn_momentum;
         let mut norms = std::mem::take(&mut self.norms[l]);
         norms.clear();
+        if self.frozen_norms {
+            for _ in &self.groups {
+                for c in 0..cout {
+                    let bias = self.params[b.bias.start + c];
+                    let rv = self.params[b.running_var.start + c] as f64;
+                    norms.push(Norm {
+                        // z has no bias; the running mean includes it.
+                        mean: self.params[b.running_mean.start + c] - bias,
+                        inv_std: (1.0 / (rv + BN_EPS).sqrt()) as f32,
+                    });
+                }
+            }
+            self.norms[l] = norms;
+            return;
+        }
         for g in &self.groups {
             let m = (g.len() * hw) as f64;
             for c in 0..cout {
@@ -765,6 +791,17 @@ impl CpuPencilNet {
                 self.grads[b.beta.start + c] += sdy as f32;
                 let nm = self.norms[l][gi * cout + c];
                 let kk = self.params[b.gamma.start + c] as f64 * nm.inv_std as f64;
+                if self.frozen_norms {
+                    // An affine map: no batch statistics to differentiate.
+                    self.grads[b.bias.start + c] += (kk * sdy) as f32;
+                    coefs.push(Coef {
+                        k: kk as f32,
+                        c: 0.0,
+                        s: 0.0,
+                        mean: nm.mean,
+                    });
+                    continue;
+                }
                 let (mdy, mdyx) = (sdy / m, sdyx / m);
                 let inv = nm.inv_std as f64;
                 coefs.push(Coef {
@@ -1147,10 +1184,16 @@ mod tests {
     /// `sum(out * r)` so that the output gradient is `r`, and compares outputs, every
     /// gradient and the updated running statistics.
     fn compare(config: PencilNetConfig, groups: &[usize], seed: u64) -> bool {
+        compare_in(config, groups, seed, false)
+    }
+
+    /// [`compare`], with batch norm in train mode or frozen (candle's eval mode).
+    fn compare_in(config: PencilNetConfig, groups: &[usize], seed: u64, frozen: bool) -> bool {
         let dev = Device::Cpu;
         let vm = trained_like(&config, seed);
         let tensors = named_tensors(&vm, &config).unwrap();
         let mut fast = CpuPencilNet::from_tensors(&tensors, &config).unwrap();
+        fast.set_frozen_norms(frozen);
         // The reference runs in f64, so that the comparison measures our error alone.
         let vm64 = VarMap::new();
         {
@@ -1180,7 +1223,7 @@ mod tests {
                 .unwrap()
                 .to_dtype(DType::F64)
                 .unwrap();
-            let out = net.forward_t(&xt, true).unwrap().flatten_all().unwrap();
+            let out = net.forward_t(&xt, !frozen).unwrap().flatten_all().unwrap();
             let rt = Tensor::from_slice(
                 &r[start * config.grid.len()..(start + g) * config.grid.len()],
                 g * config.grid.len(),
@@ -1221,7 +1264,8 @@ mod tests {
             let want = match grads.get(var.as_tensor()) {
                 Some(g) => to_f32(g),
                 // The detached conv bias: no gradient in train mode.
-                None => vec![0.0; slot.range.len()],
+                None if !frozen => vec![0.0; slot.range.len()],
+                None => panic!("no reference gradient of {}", slot.name),
             };
             close(&format!("d {}", slot.name), mine, &want);
         }
@@ -1250,6 +1294,15 @@ mod tests {
     #[test]
     fn equals_candle_autograd_at_batch_3() {
         compare_on_some_seed(PencilNetConfig::default(), &[3], 11);
+    }
+
+    #[test]
+    fn with_frozen_norms_equals_candle_autograd_in_eval_mode() {
+        let checked =
+            (0..8).any(|i| compare_in(PencilNetConfig::default(), &[3, 2], 91 + 1000 * i, true));
+        assert!(checked, "every seed gave a near tie in a pool");
+        let checked = (0..8).any(|i| compare_in(odd(), &[1], 92 + 1000 * i, true));
+        assert!(checked, "every seed gave a near tie in a pool");
     }
 
     #[test]

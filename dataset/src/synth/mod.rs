@@ -20,8 +20,8 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::sequence::{
-    FORMAT, FRAMES_DIR, GateGeometry, GateTrack, Provenance, Sequence, SequenceMeta, TimedPose,
-    frame_path, write_gates, write_labels, write_meta, write_poses,
+    FORMAT, FRAMES_DIR, GateGeometry, GateTrack, LightStep, Provenance, Sequence, SequenceMeta,
+    TimedPose, frame_path, light_at, write_gates, write_labels, write_meta, write_poses,
 };
 use arena::{Arena, GateShape, V3};
 use flight::{Clip, Layout};
@@ -60,6 +60,10 @@ pub struct SynthConfig {
     /// Every level flies the same layouts and poses (paired comparisons, figures); by
     /// default each level has flights of its own, like recordings made at other times.
     pub same_flights: bool,
+    /// The light changes during the recording (one level only: the light before the
+    /// first step); see [`LightStep`].
+    #[serde(default)]
+    pub light_steps: Vec<LightStep>,
 }
 
 impl Default for SynthConfig {
@@ -79,6 +83,7 @@ impl Default for SynthConfig {
             exposure_s: 0.01,
             label: LabelConfig::default(),
             same_flights: false,
+            light_steps: Vec::new(),
         }
     }
 }
@@ -262,6 +267,20 @@ impl SynthConfig {
         {
             return bad("frame_rate_hz must be positive and race_share in [0, 1]");
         }
+        if !self.light_steps.is_empty() && self.levels.len() != 1 {
+            return bad("light steps need exactly one level (the light before the first step)");
+        }
+        if self
+            .light_steps
+            .iter()
+            .any(|l| !(l.percent > 0.0 && l.percent <= 100.0 && l.from_s >= 0.0))
+            || self
+                .light_steps
+                .windows(2)
+                .any(|w| w[0].from_s >= w[1].from_s)
+        {
+            return bad("light steps: percent in (0, 100], from_s >= 0 and increasing");
+        }
         Ok(())
     }
 
@@ -322,7 +341,7 @@ pub fn render_dataset(
                     &rays,
                     &extrinsics,
                     &f.poses,
-                    (level / 100.0) as f32,
+                    (light_at(level, &config.light_steps, f.t_ns as f64 * 1e-9) / 100.0) as f32,
                     &config.sensor,
                     &mut rng,
                     &mut rgb,
@@ -357,6 +376,7 @@ pub fn render_dataset(
             format: FORMAT.into(),
             name: name.clone(),
             light_percent: level,
+            light_steps: config.light_steps.clone(),
             frame_rate_hz: config.frame_rate_hz,
             camera,
             extrinsics: extrinsics.to_file(),

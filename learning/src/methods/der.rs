@@ -25,10 +25,6 @@ impl Der {
             beta,
         }
     }
-
-    pub fn memory(&self) -> &MemoryBuffer {
-        &self.memory
-    }
 }
 
 impl Method for Der {
@@ -62,5 +58,13 @@ impl Method for Der {
     fn after_step(&mut self, batch: &Batch<'_>, outputs: &[f32]) -> Result<()> {
         self.memory.offer_batch(batch, outputs);
         Ok(())
+    }
+
+    fn memory(&self) -> Option<&MemoryBuffer> {
+        Some(&self.memory)
+    }
+
+    fn memory_mut(&mut self) -> Option<&mut MemoryBuffer> {
+        Some(&mut self.memory)
     }
 }

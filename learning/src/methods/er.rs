@@ -15,10 +15,6 @@ impl Er {
     pub fn new(memory: MemoryBuffer, replay: usize) -> Self {
         Self { memory, replay }
     }
-
-    pub fn memory(&self) -> &MemoryBuffer {
-        &self.memory
-    }
 }
 
 impl Method for Er {
@@ -41,5 +37,13 @@ impl Method for Er {
     fn after_step(&mut self, batch: &Batch<'_>, outputs: &[f32]) -> Result<()> {
         self.memory.offer_batch(batch, outputs);
         Ok(())
+    }
+
+    fn memory(&self) -> Option<&MemoryBuffer> {
+        Some(&self.memory)
+    }
+
+    fn memory_mut(&mut self) -> Option<&mut MemoryBuffer> {
+        Some(&mut self.memory)
     }
 }

@@ -61,6 +61,16 @@ impl MemoryBuffer {
         }
     }
 
+    /// A memory continuing where the one that gave `reservoir`'s parts stood.
+    pub fn from_reservoir(reservoir: Reservoir<Memory>) -> Self {
+        Self { reservoir }
+    }
+
+    /// Offers one sample.
+    pub fn offer(&mut self, memory: Memory) -> Offer {
+        self.reservoir.offer(memory)
+    }
+
     /// Up to `k` distinct samples, uniform without replacement.
     pub fn draw(&mut self, k: usize) -> Drawn {
         let slots = self.reservoir.sample(k);

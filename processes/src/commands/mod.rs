@@ -12,6 +12,7 @@ pub mod import;
 pub mod label;
 pub mod monitor;
 pub mod run;
+pub mod scenario;
 pub mod synth;
 pub mod train;
 pub mod weights;

@@ -10,6 +10,7 @@ use anyhow::Context;
 use clap::Args;
 use gatelight_dataset::synth::{self, SynthConfig};
 
+use super::scenario::{self, Scenario, ScenarioRun};
 use crate::supervisor::{self, Pipeline, RunSpec, RunSummary};
 
 /// The shipped Offline weights, built in so that the default run needs no files.
@@ -41,6 +42,15 @@ pub struct RunArgs {
     /// Also write the summary as JSON.
     #[arg(long)]
     pub summary_json: Option<PathBuf>,
+    /// Fly a scenario instead (a built-in name such as `lights-down`, or a TOML file like
+    /// config/scenarios/lights-down.toml): the stack once per run the scenario names,
+    /// scored per time window on the live frames and on a held-out set, with a plot.
+    #[arg(long, conflicts_with_all = ["pipeline", "recording", "weights"])]
+    pub scenario: Option<String>,
+    /// Where a scenario's traces, published weights, per-run summaries and plot go
+    /// [default: ./scenario-NAME].
+    #[arg(long, requires = "scenario")]
+    pub out: Option<PathBuf>,
 }
 
 fn cache_dir(args: &RunArgs) -> PathBuf {
@@ -64,26 +74,42 @@ fn default_recording(cache: &Path, frames: usize) -> anyhow::Result<PathBuf> {
         clip_frames: frames,
         ..SynthConfig::default()
     };
-    let key = format!("recording-{frames}-v1");
+    cached_render(cache, "recording", &config)
+}
+
+/// A one-level synthetic recording rendered once into `cache`, under a key made of
+/// `kind` and a hash of its settings; returns its sequence folder.
+pub fn cached_render(cache: &Path, kind: &str, config: &SynthConfig) -> anyhow::Result<PathBuf> {
+    config.validate()?;
+    anyhow::ensure!(config.levels.len() == 1, "a cached recording has one level");
+    let settings = serde_json::to_vec(config)?;
+    let key = format!(
+        "{kind}-{}-{:016x}",
+        config.samples,
+        gatelight_ipc::messages::fnv1a64(&settings)
+    );
     let root = cache.join(key);
-    let seq = root.join("light-100");
+    let seq = root.join(synth::sequence_name(config.levels[0]));
     if seq.join(gatelight_dataset::sequence::META_FILE).is_file() && root.join("complete").is_file()
     {
         return Ok(seq);
     }
-    config.validate()?;
     tracing::info!(
-        "rendering the default recording ({frames} frames) into {}",
+        "rendering the {kind} ({} frames) into {}",
+        config.samples,
         root.display()
     );
     let _ = std::fs::remove_dir_all(&root);
-    synth::render_dataset(&config, &root, &|| {})
+    synth::render_dataset(config, &root, &|| {})
         .with_context(|| format!("rendering into {}", root.display()))?;
     std::fs::write(root.join("complete"), b"")?;
     Ok(seq)
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
+    if let Some(name) = &args.scenario {
+        return run_scenario(args, name);
+    }
     let pipeline = match &args.pipeline {
         Some(p) => Pipeline::load(p)?,
         None => Pipeline::shipped(),
@@ -127,6 +153,37 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     })
 }
 
+fn run_scenario(args: &RunArgs, name: &str) -> anyhow::Result<ExitCode> {
+    // A bad scenario stops before anything is rendered or started.
+    let (scenario, base) = Scenario::load(name)?;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("scenario-{}", scenario.name)));
+    let prefix = args
+        .domain
+        .clone()
+        .unwrap_or_else(|| format!("scn-{}", std::process::id()));
+    let summary = ScenarioRun {
+        scenario: &scenario,
+        base: base.as_deref(),
+        cache: &cache_dir(args),
+        out: &out,
+        domain_prefix: &prefix,
+    }
+    .run()?;
+    scenario::print_table(&summary);
+    if let Some(path) = &args.summary_json {
+        scenario::write_json(path, &summary)?;
+    }
+    let given_up = summary.runs.iter().any(|r| !r.stack.given_up.is_empty());
+    Ok(if given_up {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
 fn print_table(s: &RunSummary) {
     println!(
         "{:<8} {:>8} {:>8} {:>8} {:>5} {:>9} {:>10} {:>10} {:>9}",
@@ -152,6 +209,22 @@ fn print_table(s: &RunSummary) {
         "end to end (capture to map): p50 {:.0} µs, p99 {:.0} µs, max {:.0} µs; {} frames captured",
         s.end_to_end_us.p50, s.end_to_end_us.p99, s.end_to_end_us.max, s.frames_captured
     );
+    let (w, l) = (&s.weights, &s.infer_latency_us);
+    if w.published + w.swapped + w.rejected > 0 {
+        println!(
+            "weights: {} published, {} swapped in, {} rejected; infer p50/p99/max {:.0}/{:.0}/{:.0} µs steady, {:.0}/{:.0}/{:.0} µs during swaps ({} frames)",
+            w.published,
+            w.swapped,
+            w.rejected,
+            l.steady.p50,
+            l.steady.p99,
+            l.steady.max,
+            l.during_swap.p50,
+            l.during_swap.p99,
+            l.during_swap.max,
+            l.swap_frames
+        );
+    }
     println!("map: {} gates", s.map.len());
     for g in &s.map {
         println!(

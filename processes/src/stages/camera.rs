@@ -128,7 +128,7 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
             channels: 3,
             seq: seq_no,
             stamps,
-            light_percent: seq.meta.light_percent as f32,
+            light_percent: seq.meta.light_at(d.frame as f64 / seq.meta.frame_rate_hz) as f32,
             frame: d.frame as u32,
         };
         let bytes = d.rgb.as_raw();

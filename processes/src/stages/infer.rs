@@ -16,6 +16,7 @@ use gatelight_perception::folded::FoldedPencilNet;
 use gatelight_perception::grid::{Detection as Cell, GridSpec};
 use gatelight_perception::pencilnet::PencilNetConfig;
 
+use super::trace::{TraceRow, TraceWriter};
 use super::weights::{Builder, ModelId, check};
 use super::{Stage, StageCommon, event_loop, waitset};
 
@@ -34,6 +35,10 @@ pub struct InferArgs {
     /// the map would be with a perfect detector; for diagnosis and tests).
     #[arg(long)]
     pub oracle: Option<PathBuf>,
+    /// Append one line per frame to this file: the model that ran and its raw output grid
+    /// (see stages/trace.rs), for scoring a run afterwards.
+    #[arg(long)]
+    pub trace: Option<PathBuf>,
 }
 
 pub fn run(args: &InferArgs) -> anyhow::Result<()> {
@@ -52,6 +57,10 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
             Sequence::open(dir)
                 .with_context(|| format!("opening the oracle's recording {}", dir.display()))?,
         ),
+        None => None,
+    };
+    let mut trace = match &args.trace {
+        Some(p) => Some(TraceWriter::create(p)?),
         None => None,
     };
     let mut stage = Stage::open("infer", &args.common)?;
@@ -73,21 +82,31 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
     let weights_in = ws
         .attach_notification(&weights_rx)
         .map_err(|e| anyhow!("attaching the weights: {e:?}"))?;
-    event_loop(&mut stage, &ws, |stage, id| {
+    // Models being built on the builder's thread, and whether one was swapped in since the
+    // last frame: the frames of those moments are the swap split of the latency.
+    let mut building = 0usize;
+    let mut swapped = false;
+    let result = event_loop(&mut stage, &ws, |stage, id| {
         // A model built since the last frame goes in now, between two frames.
         while let Some((new, built)) = builder.poll() {
+            building = building.saturating_sub(1);
             match built {
                 Ok(n) => {
                     net = n;
                     model = new;
+                    swapped = true;
                     stage.stats.model_version = new.version;
+                    stage.stats.weights_swapped += 1;
                     tracing::info!(
                         "infer: weights version {} (generation {:#x}) in use",
                         new.version,
                         new.generation
                     );
                 }
-                Err(e) => stage.bad_input(format_args!("weights version {}: {e}", new.version)),
+                Err(e) => {
+                    stage.stats.weights_rejected += 1;
+                    stage.bad_input(format_args!("weights version {}: {e}", new.version))
+                }
             }
         }
         // Looked at on every wake-up, not only on the weights' own event: a late joiner's
@@ -98,14 +117,18 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         if let (Some(w), _) = weights_rx.latest()? {
             let h = *w.user_header();
             match check(&h, w.payload(), model) {
-                Ok(()) => builder.build(
-                    ModelId {
-                        version: h.weights_version,
-                        generation: h.generation,
-                    },
-                    w.payload().to_vec(),
-                ),
+                Ok(()) => {
+                    building += 1;
+                    builder.build(
+                        ModelId {
+                            version: h.weights_version,
+                            generation: h.generation,
+                        },
+                        w.payload().to_vec(),
+                    )
+                }
                 Err(e) => {
+                    stage.stats.weights_rejected += 1;
                     stage.bad_input(format_args!("weights version {}: {e}", h.weights_version))
                 }
             }
@@ -117,6 +140,8 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
             return Ok(());
         };
         let started = now_ns();
+        let during_swap = swapped || building > 0;
+        swapped = false;
         let h = *frame.user_header();
         stage.frame_in(h.seq);
         if (h.width as usize, h.height as usize, h.channels) != (spec.width, spec.height, 1)
@@ -162,9 +187,24 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         }
         out.stamps.infer_ns = now_ns();
         tx.send(&out)?;
-        stage.frame_out(started, h.stamps.capture_ns);
+        let latency_ns = stage.frame_out_during(started, h.stamps.capture_ns, during_swap);
+        if let Some(t) = trace.as_mut() {
+            t.record(&TraceRow {
+                seq: h.seq,
+                frame: h.frame,
+                model_version: model.version,
+                model_generation: model.generation,
+                latency_ns,
+                swap: during_swap,
+                output: y.clone(),
+            })?;
+        }
         Ok(())
-    })
+    });
+    if let Some(t) = trace.as_mut() {
+        t.flush()?;
+    }
+    result
 }
 
 /// The recording's labels of `frame` as detections in model-input pixels.

@@ -11,14 +11,23 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, anyhow};
 use candle_core::Device;
 use clap::{Args, ValueEnum};
-use gatelight_dataset::sequence::Sequence;
+use gatelight_dataset::collection::{Dataset, SampleRef};
+use gatelight_dataset::sequence::{Sequence, write_atomic};
 use gatelight_ipc::messages::{
-    DronePose, FrameHeader, LAYOUT_VERSION, MAX_GATES, Truth, WeightsHeader, fnv1a64, now_ns,
+    DronePose, FrameHeader, GateMap, LAYOUT_VERSION, MAX_GATES, Truth, WeightsHeader, fnv1a64,
+    now_ns,
 };
 use gatelight_ipc::{Receiver, SliceReceiver, SliceSender, Stream};
-use gatelight_learning::methods::{MethodKind, MethodParams, build};
+use gatelight_learning::checkpoint::{self, CheckpointMeta};
+use gatelight_learning::data::SampleSet;
+use gatelight_learning::loss::gate_loss_grad;
+use gatelight_learning::methods::{Memory, MemoryBuffer, MethodKind, MethodParams, build};
+use gatelight_learning::metrics::MetricsBuilder;
 use gatelight_learning::optim::Schedule;
-use gatelight_learning::train::{Batch, Joined, TrainConfig, TrainableModel, step_groups, stepper};
+use gatelight_learning::train::{
+    Batch, Joined, Method, Stepper, TrainConfig, TrainableModel, step_groups, stepper,
+};
+use gatelight_perception::folded::FoldedPencilNet;
 use gatelight_perception::grid::GridSpec;
 use gatelight_perception::labels::{GatePose, label_frame};
 use gatelight_perception::pencilnet::{PencilNetConfig, to_safetensors};
@@ -33,6 +42,25 @@ pub enum OnlineMethod {
     Naive,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LabelSource {
+    Truth,
+    Map,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PublishRule {
+    /// Every `--publish-every` steps.
+    Every,
+    /// When the loss on the held-out slice is lower than at the last publication.
+    Improved,
+}
+
+/// Map gates seen this often are used as labels.
+const MAP_LABEL_MIN_OBSERVATIONS: u32 = 5;
+/// Frames kept between two steps, the batch is spread over.
+const RECENT_FRAMES: usize = 64;
+
 #[derive(Debug, Args, Clone)]
 pub struct LearnerArgs {
     #[command(flatten)]
@@ -45,12 +73,21 @@ pub struct LearnerArgs {
     pub weights: PathBuf,
     #[arg(long, value_enum, default_value = "derpp")]
     pub method: OnlineMethod,
-    /// Frames per step (the newest ones).
+    /// Frames per step, spread evenly over those that came since the last step.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
+    /// Where the labels come from: the recording's truth, or (in flight) the gate map
+    /// projected into each frame with the drone pose.
+    #[arg(long, value_enum, default_value = "truth")]
+    pub labels: LabelSource,
     /// Reservoir size.
     #[arg(long, default_value_t = 200)]
     pub buffer: usize,
+    /// Fill the replay memory first from this dataset or recording (what the starting
+    /// weights were trained on), each sample with the starting model's outputs, so that
+    /// DER++ and ER also rehearse what was learnt before the flight. Naive ignores it.
+    #[arg(long)]
+    pub memory_from: Option<PathBuf>,
     /// Compute budget: at most this many steps a second.
     #[arg(long, default_value_t = 2.0)]
     pub steps_per_s: f64,
@@ -59,11 +96,152 @@ pub struct LearnerArgs {
     pub threads: usize,
     #[arg(long, default_value_t = 1e-4)]
     pub lr: f64,
-    /// Publish the weights every this many steps.
+    /// Publish the weights every this many steps (with `--publish improved`: look every
+    /// this many steps, publish if the held-out loss improved).
     #[arg(long, default_value_t = 20)]
     pub publish_every: u64,
+    #[arg(long, value_enum, default_value = "every")]
+    pub publish: PublishRule,
+    /// One labelled frame in this many goes to the held-out slice instead of training.
+    #[arg(long, default_value_t = 10)]
+    pub holdout_every: u64,
+    /// Frames in the held-out slice (a reservoir of the stream).
+    #[arg(long, default_value_t = 32)]
+    pub holdout: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Let batch norm learn its statistics from the stream's batches (by default it
+    /// keeps infer's running statistics: the newest frames of a stream are too few and
+    /// too alike to normalise by).
+    #[arg(long)]
+    pub train_norms: bool,
+    /// Checkpoint everything needed to resume (weights, optimiser, memory with its stored
+    /// outputs, counters, generator) to FILE every `--checkpoint-every` steps; a learner
+    /// that finds FILE at its start resumes from it.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Steps between checkpoints [default: --publish-every].
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
+    /// Also write every published version to DIR/vNNNNNN.safetensors (to score a run
+    /// afterwards on what infer was given).
+    #[arg(long)]
+    pub keep_published: Option<PathBuf>,
+}
+
+/// Offers up to `count` samples of `dir` (chosen at random, seeded) to `memory`, each
+/// with the outputs of the model in `weights`; returns how many.
+fn seed_memory(
+    memory: &mut MemoryBuffer,
+    dir: &std::path::Path,
+    weights: &[u8],
+    count: usize,
+    seed: u64,
+) -> anyhow::Result<usize> {
+    use rand::SeedableRng;
+    use rand::seq::SliceRandom;
+    let ds =
+        Dataset::open(dir).with_context(|| format!("opening the memory set {}", dir.display()))?;
+    let mut refs: Vec<SampleRef> = ds
+        .sequences
+        .iter()
+        .enumerate()
+        .flat_map(|(si, s)| {
+            (0..s.frame_count).map(move |frame| SampleRef {
+                sequence: si,
+                frame,
+            })
+        })
+        .collect();
+    refs.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x3E3));
+    refs.truncate(count);
+    let config = PencilNetConfig::default();
+    let mut skipped = Vec::new();
+    let set = SampleSet::load(&ds, &refs, config.grid, &mut skipped);
+    for issue in &skipped {
+        tracing::warn!("learner: memory set: skipped {issue}");
+    }
+    let mut net = FoldedPencilNet::from_safetensors(weights, &config)?;
+    let mut logits = vec![0f32; config.grid.len()];
+    for (pencil, grid) in set.pencil.iter().zip(&set.grids) {
+        let image: Vec<f32> = pencil.iter().map(|&v| v as f32 / 255.0).collect();
+        net.forward(&image, &mut logits)?;
+        memory.offer(Memory {
+            image,
+            labels: grid.clone(),
+            logits: logits.clone(),
+        });
+    }
+    Ok(set.len())
+}
+
+/// `k` items spread evenly over `recent`, oldest first (all of them if fewer).
+fn spread<T>(recent: &VecDeque<T>, k: usize) -> impl Iterator<Item = &T> {
+    let n = recent.len();
+    let k = k.min(n);
+    (0..k).map(move |i| &recent[i * n / k.max(1)])
+}
+
+/// The eval-mode gate loss and AP of `weights` on the held-out slice (NaN and 0 while
+/// it is empty: nothing is an improvement then).
+fn validate(
+    weights: &[u8],
+    config: &PencilNetConfig,
+    held_out: &[Memory],
+    loss: &gatelight_learning::loss::LossWeights,
+) -> anyhow::Result<(f64, f64)> {
+    if held_out.is_empty() {
+        return Ok((f64::NAN, 0.0));
+    }
+    let mut net = FoldedPencilNet::from_safetensors(weights, config)?;
+    let spec = config.grid;
+    let mut out = vec![0f32; spec.len()];
+    let mut grad = vec![0f32; spec.len()];
+    let mut metrics = MetricsBuilder::new(spec);
+    let mut total = 0.0;
+    for Memory {
+        image,
+        labels: grid,
+        ..
+    } in held_out
+    {
+        net.forward(image, &mut out)?;
+        total += gate_loss_grad(&out, grid, None, spec.cols, loss, 0.0, &mut grad);
+        metrics.add(&out, grid);
+    }
+    Ok((total / held_out.len() as f64, metrics.finish().ap))
+}
+
+/// Restores the stepper and the method from a checkpoint of the same method.
+fn resume(
+    path: &std::path::Path,
+    method_key: &str,
+    stepper: &mut dyn Stepper,
+    method: &mut dyn Method,
+) -> anyhow::Result<(CheckpointMeta, Option<MemoryBuffer>)> {
+    let mut ck = checkpoint::load(path)?;
+    anyhow::ensure!(
+        ck.meta.method == method_key,
+        "it is a checkpoint of {}, this learner runs {method_key}",
+        ck.meta.method
+    );
+    stepper.restore(&ck.weights)?;
+    stepper.restore_optimiser(&ck.optimiser)?;
+    match (method.memory_mut(), ck.memories.remove(REPLAY)) {
+        (Some(m), Some(saved)) => *m = saved,
+        (None, None) => {}
+        _ => anyhow::bail!("its replay memory does not match the method's"),
+    }
+    Ok((ck.meta, ck.memories.remove(HOLDOUT)))
+}
+
+/// The memories' names in a checkpoint.
+const REPLAY: &str = "replay";
+const HOLDOUT: &str = "holdout";
+
+/// Where `--keep-published` puts version `version`.
+pub fn published_path(dir: &std::path::Path, version: u64) -> PathBuf {
+    dir.join(format!("v{version:06}.safetensors"))
 }
 
 pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
@@ -71,6 +249,9 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads.max(1))
         .build_global();
+    if let Some(dir) = &args.keep_published {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
     let seq = Sequence::open(&args.recording)
         .with_context(|| format!("opening the recording {}", args.recording.display()))?;
     let bytes = std::fs::read(&args.weights)
@@ -88,6 +269,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
             steps: vec![(0, args.lr)],
         },
         seed: args.seed,
+        freeze_norms: !args.train_norms,
         ..TrainConfig::default()
     };
     let mut steps_run = stepper(&model, &train)?;
@@ -101,24 +283,71 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         ..MethodParams::default()
     };
     let mut method = build(kind, &params, args.batch, args.seed);
-    let generation = now_ns();
+    let method_key = format!("{:?}", args.method).to_lowercase();
+    let mut generation = now_ns();
+    let mut steps: u64 = 0;
+    let mut version: u64 = 0;
+    // The held-out slice: a reservoir of the stream's frames never trained on.
+    let mut held_out = MemoryBuffer::new(args.holdout.max(1), args.seed ^ 0x4E1D);
+    let mut labelled: u64 = 0;
+    let mut published_loss = f64::INFINITY;
+    let mut resumed = false;
+    if let Some(path) = args.checkpoint.as_deref().filter(|p| p.exists()) {
+        match resume(path, &method_key, steps_run.as_mut(), method.as_mut()) {
+            Ok((meta, holdout)) => {
+                (steps, version, generation) = (meta.step, meta.weights_version, meta.generation);
+                labelled = meta.frames;
+                published_loss = meta.published_loss.unwrap_or(f64::INFINITY);
+                if let Some(h) = holdout {
+                    held_out = h;
+                }
+                resumed = true;
+                tracing::info!(
+                    "learner: resumed from {} at step {steps}, weights version {version}",
+                    path.display()
+                );
+            }
+            Err(e) => {
+                // Kept for a look; the learner starts again from its weights.
+                let bad = path.with_extension("bad");
+                let _ = std::fs::rename(path, &bad);
+                tracing::error!(
+                    "learner: checkpoint not used ({e:#}); moved to {}",
+                    bad.display()
+                );
+            }
+        }
+    }
+    if !resumed && let Some(dir) = &args.memory_from {
+        match method.memory_mut() {
+            Some(memory) => {
+                let n = seed_memory(memory, dir, &bytes, args.buffer, args.seed)?;
+                tracing::info!(
+                    "learner: memory seeded with {n} samples of {}",
+                    dir.display()
+                );
+            }
+            None => tracing::info!("learner: {method_key} keeps no memory; --memory-from ignored"),
+        }
+    }
+    let checkpoint_every = args.checkpoint_every.unwrap_or(args.publish_every).max(1);
     let max_len = to_safetensors(&steps_run.snapshot()?)?.len() + 4096;
 
     let mut stage = Stage::open("learner", &args.common)?;
     let pencil_rx = SliceReceiver::<FrameHeader>::open(&stage.node, Stream::Pencil)?;
     let pose_rx = Receiver::<DronePose>::open(&stage.node, Stream::DronePose)?;
     let truth_rx = Receiver::<Truth>::open(&stage.node, Stream::Truth)?;
+    let map_rx = Receiver::<GateMap>::open(&stage.node, Stream::Map)?;
     let weights_tx = SliceSender::<WeightsHeader>::open(&stage.node, Stream::Weights, max_len)?;
     let mut poses = PoseRing::new();
     let mut gates: Vec<GatePose> = Vec::new();
-    let mut recent: VecDeque<(Vec<f32>, Vec<f32>)> = VecDeque::with_capacity(args.batch);
+    let mut recent: VecDeque<(Vec<f32>, Vec<f32>)> = VecDeque::with_capacity(RECENT_FRAMES);
+    let eval_config = PencilNetConfig::default();
     let (mut images, mut grids) = (Vec::new(), Vec::new());
     let mut joined = Joined::default();
     let mut grid = vec![0f32; spec.len()];
     let period = Duration::from_secs_f64(1.0 / args.steps_per_s.max(1e-3));
     let mut next_step = Instant::now();
-    let mut steps: u64 = 0;
-    let mut version: u64 = 0;
     let ws = waitset()?;
     let frames = ws
         .attach_notification(&pencil_rx)
@@ -130,16 +359,34 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         // A restarted infer gets the current weights (history 1) at the next frame.
         weights_tx.update_connections()?;
         poses.drain(&pose_rx)?;
-        if let (Some(t), _) = truth_rx.latest()? {
-            let t = *t.payload();
-            gates = t.items[..(t.count as usize).min(MAX_GATES)]
-                .iter()
-                .map(|g| GatePose {
-                    id: g.id,
-                    position: Vector3::from(g.position),
-                    yaw: g.yaw,
-                })
-                .collect();
+        match args.labels {
+            LabelSource::Truth => {
+                if let (Some(t), _) = truth_rx.latest()? {
+                    let t = *t.payload();
+                    gates = t.items[..(t.count as usize).min(MAX_GATES)]
+                        .iter()
+                        .map(|g| GatePose {
+                            id: g.id,
+                            position: Vector3::from(g.position),
+                            yaw: g.yaw,
+                        })
+                        .collect();
+                }
+            }
+            LabelSource::Map => {
+                if let (Some(m), _) = map_rx.latest()? {
+                    let m = *m.payload();
+                    gates = m.items[..(m.count as usize).min(m.items.len())]
+                        .iter()
+                        .filter(|g| g.observations >= MAP_LABEL_MIN_OBSERVATIONS)
+                        .map(|g| GatePose {
+                            id: g.id,
+                            position: Vector3::from(g.position),
+                            yaw: g.yaw,
+                        })
+                        .collect();
+                }
+            }
         }
         if !id.has_event_from(&frames) {
             return Ok(());
@@ -177,22 +424,32 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         )?;
         let image: Vec<f32> = frame.payload().iter().map(|&v| v as f32 / 255.0).collect();
         drop(frame);
-        if recent.len() == args.batch {
+        labelled += 1;
+        stage.frame_out(started, h.stamps.capture_ns);
+        if labelled % args.holdout_every.max(2) == 0 {
+            held_out.offer(Memory {
+                image,
+                labels: grid.clone(),
+                logits: Vec::new(),
+            });
+            return Ok(());
+        }
+        if recent.len() == RECENT_FRAMES {
             recent.pop_front();
         }
         recent.push_back((image, grid.clone()));
-        stage.frame_out(started, h.stamps.capture_ns);
         if recent.len() < args.batch || Instant::now() < next_step {
             return Ok(());
         }
         next_step = Instant::now() + period;
         images.clear();
         grids.clear();
-        for (im, g) in &recent {
+        for (im, g) in spread(&recent, args.batch) {
             images.extend_from_slice(im);
             grids.extend_from_slice(g);
         }
-        let indices: Vec<usize> = (0..recent.len()).collect();
+        recent.clear();
+        let indices: Vec<usize> = (0..grids.len() / spec.len()).collect();
         let batch = Batch {
             images: &images,
             grids: &grids,
@@ -205,6 +462,20 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         steps += 1;
         if steps % args.publish_every.max(1) == 0 {
             let bytes = to_safetensors(&steps_run.snapshot()?)?;
+            let (validation_loss, validation_ap) = validate(
+                &bytes,
+                &eval_config,
+                held_out.reservoir().items(),
+                &train.loss,
+            )?;
+            let improved = validation_loss < published_loss;
+            if args.publish == PublishRule::Improved && !improved {
+                tracing::debug!(
+                    "learner: held-out loss {validation_loss:.4} not below {published_loss:.4}; not published"
+                );
+                return Ok(());
+            }
+            published_loss = validation_loss;
             version += 1;
             let header = WeightsHeader {
                 version: LAYOUT_VERSION,
@@ -213,12 +484,64 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
                 length: bytes.len() as u64,
                 checksum: fnv1a64(&bytes),
                 step: steps,
+                validation_ap,
+                validation_loss,
                 ..WeightsHeader::default()
             };
             weights_tx.send_with(header, bytes.len(), |buf, _| buf.copy_from_slice(&bytes))?;
+            if let Some(dir) = &args.keep_published {
+                let path = published_path(dir, version);
+                write_atomic(&path, &bytes)
+                    .with_context(|| format!("keeping the weights in {}", path.display()))?;
+            }
             stage.stats.model_version = version;
-            tracing::info!("learner: published weights version {version} after {steps} steps");
+            stage.stats.weights_published += 1;
+            tracing::info!(
+                "learner: published weights version {version} after {steps} steps (held-out loss {validation_loss:.4}, AP {validation_ap:.3})"
+            );
+        }
+        if let Some(path) = &args.checkpoint
+            && steps % checkpoint_every == 0
+        {
+            let meta = CheckpointMeta {
+                format: checkpoint::FORMAT.into(),
+                method: method_key.clone(),
+                step: steps,
+                weights_version: version,
+                generation,
+                frames: labelled,
+                published_loss: published_loss.is_finite().then_some(published_loss),
+                memories: Default::default(),
+            };
+            let mut memories = vec![(HOLDOUT, &held_out)];
+            if let Some(m) = method.memory() {
+                memories.push((REPLAY, m));
+            }
+            checkpoint::save(
+                path,
+                &meta,
+                &steps_run.snapshot()?,
+                &steps_run.optimiser_state()?,
+                &memories,
+            )?;
         }
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_batch_spreads_over_the_frames_since_the_last_step() {
+        let recent: VecDeque<u32> = (0..15).collect();
+        assert_eq!(
+            spread(&recent, 5).copied().collect::<Vec<_>>(),
+            [0, 3, 6, 9, 12]
+        );
+        let few: VecDeque<u32> = (0..3).collect();
+        assert_eq!(spread(&few, 8).copied().collect::<Vec<_>>(), [0, 1, 2]);
+        assert_eq!(spread(&VecDeque::<u32>::new(), 4).count(), 0);
+    }
 }

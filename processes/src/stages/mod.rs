@@ -9,6 +9,7 @@ pub mod mapper;
 pub mod pencil;
 pub mod pose;
 pub mod signals;
+pub mod trace;
 pub mod weights;
 
 use std::time::Duration;
@@ -66,6 +67,8 @@ pub struct Stage {
     stats_tx: Sender<StageStats>,
     pub stats: StageStats,
     latency: Histogram,
+    steady: Histogram,
+    swap: Histogram,
     since_capture: Histogram,
     last_seq: Option<u64>,
 }
@@ -89,6 +92,8 @@ impl Stage {
             stats_tx,
             stats,
             latency: Histogram::new(),
+            steady: Histogram::new(),
+            swap: Histogram::new(),
             since_capture: Histogram::new(),
             last_seq: None,
         })
@@ -109,12 +114,26 @@ impl Stage {
     /// A frame went out: its processing started at `started_ns` and it was captured at
     /// `capture_ns`.
     pub fn frame_out(&mut self, started_ns: u64, capture_ns: u64) {
+        self.frame_out_during(started_ns, capture_ns, false);
+    }
+
+    /// [`Stage::frame_out`], saying whether a model was being built or swapped in while
+    /// the frame was processed (its latency goes to the swap split). Returns the latency.
+    pub fn frame_out_during(&mut self, started_ns: u64, capture_ns: u64, swap: bool) -> u64 {
         let now = now_ns();
+        let latency = now.saturating_sub(started_ns);
         self.stats.frames_out += 1;
-        self.latency.record(now.saturating_sub(started_ns));
+        self.latency.record(latency);
+        if swap {
+            self.stats.swap_frames += 1;
+            self.swap.record(latency);
+        } else {
+            self.steady.record(latency);
+        }
         if capture_ns > 0 {
             self.since_capture.record(now.saturating_sub(capture_ns));
         }
+        latency
     }
 
     pub fn bad_input(&mut self, what: impl std::fmt::Display) {
@@ -130,6 +149,12 @@ impl Stage {
         s.latency_p50_ns = self.latency.percentile_ns(0.5);
         s.latency_p99_ns = self.latency.percentile_ns(0.99);
         s.latency_max_ns = self.latency.max_ns();
+        s.steady_p50_ns = self.steady.percentile_ns(0.5);
+        s.steady_p99_ns = self.steady.percentile_ns(0.99);
+        s.steady_max_ns = self.steady.max_ns();
+        s.swap_p50_ns = self.swap.percentile_ns(0.5);
+        s.swap_p99_ns = self.swap.percentile_ns(0.99);
+        s.swap_max_ns = self.swap.max_ns();
         s.since_capture_p50_ns = self.since_capture.percentile_ns(0.5);
         s.since_capture_p99_ns = self.since_capture.percentile_ns(0.99);
         s.since_capture_max_ns = self.since_capture.max_ns();

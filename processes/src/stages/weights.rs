@@ -138,8 +138,11 @@ mod tests {
             Err(Rejection::Length { .. })
         ));
         let mut h = header(&p, 4, 9);
-        h.version = 2;
-        assert_eq!(check(&h, &p, cur), Err(Rejection::Layout(2)));
+        h.version = LAYOUT_VERSION + 1;
+        assert_eq!(
+            check(&h, &p, cur),
+            Err(Rejection::Layout(LAYOUT_VERSION + 1))
+        );
     }
 
     #[test]

@@ -43,8 +43,31 @@ pub struct StageSummary {
     pub bad: u64,
     pub restarts: u32,
     pub latency_us: Percentiles,
-    /// The weights version in use at the end (infer).
+    /// The weights version in use at the end (infer), the last published (learner).
     pub model_version: u64,
+    pub weights_published: u64,
+    pub weights_swapped: u64,
+    pub weights_rejected: u64,
+    /// Latency of frames with no model being built or swapped in, and of those with one
+    /// (infer), in the last incarnation.
+    pub steady_latency_us: Percentiles,
+    pub swap_latency_us: Percentiles,
+    pub swap_frames: u64,
+}
+
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct WeightsSummary {
+    pub published: u64,
+    pub swapped: u64,
+    pub rejected: u64,
+}
+
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct InferLatency {
+    pub steady: Percentiles,
+    pub during_swap: Percentiles,
+    /// Frames processed while a model was built or swapped in.
+    pub swap_frames: u64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -64,6 +87,8 @@ pub struct RunSummary {
     pub end_to_end_us: Percentiles,
     pub map: Vec<MapGateSummary>,
     pub map_error_m: Option<MapError>,
+    pub weights: WeightsSummary,
+    pub infer_latency_us: InferLatency,
     /// Stages given up after too many restarts.
     pub given_up: Vec<String>,
 }
@@ -96,6 +121,14 @@ fn us(ns: u64) -> f64 {
     ns as f64 / 1000.0
 }
 
+fn percentiles_us(p50_ns: u64, p99_ns: u64, max_ns: u64) -> Percentiles {
+    Percentiles {
+        p50: us(p50_ns),
+        p99: us(p99_ns),
+        max: us(max_ns),
+    }
+}
+
 impl Running {
     fn summary(&self) -> StageSummary {
         let mut s = self.previous.clone();
@@ -104,12 +137,14 @@ impl Running {
             s.frames_out += l.frames_out;
             s.dropped += l.dropped;
             s.bad += l.bad;
-            s.latency_us = Percentiles {
-                p50: us(l.latency_p50_ns),
-                p99: us(l.latency_p99_ns),
-                max: us(l.latency_max_ns),
-            };
+            s.latency_us = percentiles_us(l.latency_p50_ns, l.latency_p99_ns, l.latency_max_ns);
             s.model_version = l.model_version;
+            s.weights_published += l.weights_published;
+            s.weights_swapped += l.weights_swapped;
+            s.weights_rejected += l.weights_rejected;
+            s.swap_frames += l.swap_frames;
+            s.steady_latency_us = percentiles_us(l.steady_p50_ns, l.steady_p99_ns, l.steady_max_ns);
+            s.swap_latency_us = percentiles_us(l.swap_p50_ns, l.swap_p99_ns, l.swap_max_ns);
         }
         s.restarts = self.total_restarts;
         s
@@ -405,12 +440,25 @@ fn summarise(
         }
         if r.config.name == "mapper" {
             if let Some(l) = r.last.or(r.previous_last) {
-                s.end_to_end_us = Percentiles {
-                    p50: us(l.since_capture_p50_ns),
-                    p99: us(l.since_capture_p99_ns),
-                    max: us(l.since_capture_max_ns),
+                s.end_to_end_us = percentiles_us(
+                    l.since_capture_p50_ns,
+                    l.since_capture_p99_ns,
+                    l.since_capture_max_ns,
+                );
+            }
+        }
+        match r.config.name.as_str() {
+            "learner" => s.weights.published = sum.weights_published,
+            "infer" => {
+                s.weights.swapped = sum.weights_swapped;
+                s.weights.rejected = sum.weights_rejected;
+                s.infer_latency_us = InferLatency {
+                    steady: sum.steady_latency_us,
+                    during_swap: sum.swap_latency_us,
+                    swap_frames: sum.swap_frames,
                 };
             }
+            _ => {}
         }
         s.stages.insert(r.config.name.clone(), sum);
     }

@@ -6,7 +6,7 @@
 //! `results.json`, `report.md` and `plots/`. A re-run skips the finished runs, so a
 //! killed study resumes where it stopped.
 
-mod plots;
+pub(crate) mod plots;
 mod report;
 
 use std::collections::BTreeSet;

@@ -10,10 +10,10 @@ use plotters::prelude::*;
 /// processes/assets/DejaVu-LICENSE), so that plots have text on any machine.
 const FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans-ascii.ttf");
 
-const WIDTH: u32 = 720;
-const HEIGHT: u32 = 480;
+pub(crate) const WIDTH: u32 = 720;
+pub(crate) const HEIGHT: u32 = 480;
 
-fn register_font() -> anyhow::Result<()> {
+pub(crate) fn register_font() -> anyhow::Result<()> {
     static REGISTERED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     let ok = *REGISTERED.get_or_init(|| {
         plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).is_ok()
@@ -26,7 +26,7 @@ fn register_font() -> anyhow::Result<()> {
 }
 
 /// Colours after the paper's figures.
-fn colour(method: &str) -> RGBColor {
+pub(crate) fn colour(method: &str) -> RGBColor {
     match method {
         "offline" => RGBColor(0, 0, 0),
         "naive" => RGBColor(214, 39, 40),

@@ -181,8 +181,8 @@ fn shipped_weights_run_and_their_provenance_matches_the_docs() {
     let ap = provenance["final_validation"]["AP"].as_f64().unwrap();
     let readme = std::fs::read_to_string(root.join("models").join("README.md")).unwrap();
     assert!(
-        (ap - 0.658).abs() < 5e-4,
-        "validation AP {ap}: models/README.md and docs/RESULTS.md quote 0.658"
+        (ap - 0.750).abs() < 5e-4,
+        "validation AP {ap}: docs/RESULTS.md quotes 0.750"
     );
     assert!(readme.contains("config/train/synth-offline.toml"));
     let shipped: toml::Value = toml::from_str(
@@ -192,5 +192,10 @@ fn shipped_weights_run_and_their_provenance_matches_the_docs() {
     assert_eq!(
         shipped["max_epochs"].as_integer(),
         provenance["config"]["max_epochs"].as_i64()
+    );
+    assert_eq!(
+        shipped["loss"]["noobj"].as_float(),
+        provenance["config"]["loss"]["noobj"].as_f64(),
+        "the shipped config's loss is the one the weights were trained with"
     );
 }

@@ -23,8 +23,9 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Run the perception path end to end on a synthetic recording and report what it
-    /// produced (render, pencil-filter, label, check).
+    /// The onboard stack under its supervisor (camera, pencil, infer, pose, mapper, and a
+    /// learner if the pipeline names one), then a table per stage and the map against
+    /// the truth; or, with --scenario, a scenario such as lights-down.
     Run(commands::run::RunArgs),
     /// Render a synthetic dataset: one recorded sequence per light level.
     Synth(commands::synth::SynthArgs),

@@ -460,7 +460,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         steps_run.step(&groups, args.lr)?;
         method.after_step(&batch, &steps_run.outputs()[..grids.len()])?;
         steps += 1;
-        if steps % args.publish_every.max(1) == 0 {
+        let to_publish = if steps % args.publish_every.max(1) == 0 {
             let bytes = to_safetensors(&steps_run.snapshot()?)?;
             let (validation_loss, validation_ap) = validate(
                 &bytes,
@@ -469,12 +469,17 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
                 &train.loss,
             )?;
             let improved = validation_loss < published_loss;
-            if args.publish == PublishRule::Improved && !improved {
+            let publish = args.publish == PublishRule::Every || improved;
+            if !publish {
                 tracing::debug!(
                     "learner: held-out loss {validation_loss:.4} not below {published_loss:.4}; not published"
                 );
-                return Ok(());
             }
+            publish.then_some((bytes, validation_loss, validation_ap))
+        } else {
+            None
+        };
+        if let Some((bytes, validation_loss, validation_ap)) = to_publish {
             published_loss = validation_loss;
             version += 1;
             let header = WeightsHeader {

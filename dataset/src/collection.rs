@@ -64,6 +64,21 @@ impl Dataset {
         })
     }
 
+    /// Every frame of every sequence, in order (bad frames included: loading skips
+    /// and counts them).
+    pub fn all_frames(&self) -> Vec<SampleRef> {
+        self.sequences
+            .iter()
+            .enumerate()
+            .flat_map(|(si, s)| {
+                (0..s.frame_count).map(move |frame| SampleRef {
+                    sequence: si,
+                    frame,
+                })
+            })
+            .collect()
+    }
+
     /// The distinct light levels, brightest first.
     pub fn light_levels(&self) -> Vec<f64> {
         let mut levels: Vec<f64> = self

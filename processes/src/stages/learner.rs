@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, anyhow};
 use candle_core::Device;
 use clap::{Args, ValueEnum};
-use gatelight_dataset::collection::{Dataset, SampleRef};
+use gatelight_dataset::collection::Dataset;
 use gatelight_dataset::sequence::{Sequence, write_atomic};
 use gatelight_ipc::messages::{
     DronePose, FrameHeader, GateMap, LAYOUT_VERSION, MAX_GATES, Truth, WeightsHeader, fnv1a64,
@@ -142,17 +142,7 @@ fn seed_memory(
     use rand::seq::SliceRandom;
     let ds =
         Dataset::open(dir).with_context(|| format!("opening the memory set {}", dir.display()))?;
-    let mut refs: Vec<SampleRef> = ds
-        .sequences
-        .iter()
-        .enumerate()
-        .flat_map(|(si, s)| {
-            (0..s.frame_count).map(move |frame| SampleRef {
-                sequence: si,
-                frame,
-            })
-        })
-        .collect();
+    let mut refs = ds.all_frames();
     refs.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x3E3));
     refs.truncate(count);
     let config = PencilNetConfig::default();

@@ -10,7 +10,7 @@ pub mod score;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use gatelight_dataset::collection::{Dataset, SampleRef};
+use gatelight_dataset::collection::Dataset;
 use gatelight_dataset::sequence::Sequence;
 use gatelight_learning::data::SampleSet;
 use serde::Serialize;
@@ -228,17 +228,7 @@ fn light_story(steps: &[(f64, f64)]) -> String {
 
 fn load_all(dir: &Path) -> anyhow::Result<SampleSet> {
     let ds = Dataset::open(dir).with_context(|| format!("opening {}", dir.display()))?;
-    let refs: Vec<SampleRef> = ds
-        .sequences
-        .iter()
-        .enumerate()
-        .flat_map(|(si, s)| {
-            (0..s.frame_count).map(move |frame| SampleRef {
-                sequence: si,
-                frame,
-            })
-        })
-        .collect();
+    let refs = ds.all_frames();
     let mut skipped = Vec::new();
     let set = SampleSet::load(
         &ds,

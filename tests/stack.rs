@@ -350,6 +350,16 @@ fn new_weights_are_checked_and_swapped_in_while_frames_flow() {
     let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
     bytes[8 + header..8 + header + 4].copy_from_slice(&f32::NAN.to_le_bytes());
     std::fs::write(&nan, &bytes).unwrap();
+    // The same values under a transposed shape: a well-formed file of the wrong model.
+    let shape = tmp.path().join("shape.safetensors");
+    let text = String::from_utf8_lossy(&good[8..8 + header]).into_owned();
+    let from = "\"block2.conv.weight\":{\"dtype\":\"F32\",\"shape\":[32,16,3,3]";
+    assert!(text.contains(from), "{text}");
+    let swapped = text.replace(from, &from.replace("[32,16,3,3]", "[16,32,3,3]"));
+    let mut bytes = good[..8].to_vec();
+    bytes.extend_from_slice(swapped.as_bytes());
+    bytes.extend_from_slice(&good[8 + header..]);
+    std::fs::write(&shape, &bytes).unwrap();
     let publish = |file: &Path, version: &str, extra: &[&str]| {
         let mut args = vec![
             "weights",
@@ -370,21 +380,25 @@ fn new_weights_are_checked_and_swapped_in_while_frames_flow() {
     publish(&weights(), "1", &["--bad-checksum"]);
     publish(&truncated, "2", &[]);
     publish(&nan, "3", &[]);
-    publish(&weights(), "4", &[]);
+    publish(&shape, "4", &[]);
+    publish(&weights(), "5", &[]);
     let out = finish(child);
     let err = stderr(&out);
     assert!(out.status.success(), "{err}");
     assert!(err.contains("weights version 1: checksum"), "{err}");
     assert!(err.contains("weights version 2:"), "{err}");
     assert!(err.contains("weights version 3:"), "{err}");
+    assert!(err.contains("weights version 4:"), "{err}");
     assert!(
-        err.contains("weights version 4 (generation 0x4d) in use"),
+        err.contains("weights version 5 (generation 0x4d) in use"),
         "{err}"
     );
     let s = summary(&sum);
     let infer = &s["stages"]["infer"];
-    assert_eq!(infer["model_version"], 4, "{infer}");
-    assert_eq!(infer["bad"], 3, "{infer}");
+    assert_eq!(infer["model_version"], 5, "{infer}");
+    assert_eq!(infer["bad"], 4, "{infer}");
+    assert_eq!(s["weights"]["rejected"], 4, "{}", s["weights"]);
+    assert_eq!(s["weights"]["swapped"], 1, "{}", s["weights"]);
     assert_eq!(infer["restarts"], 0);
     assert!(infer["frames_out"].as_u64().unwrap() > 100, "{infer}");
 }

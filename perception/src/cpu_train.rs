@@ -21,7 +21,8 @@ use crate::kernels::{
     conv3x3_plane, gemm, gemm_to_rows, im2col3x3_rows, pad_plane, sum_and_squares,
 };
 use crate::pencilnet::{
-    BN_EPS, FILTERS, PencilNetConfig, STORED_INPUT_CHANNELS, WeightsError, read_tensor,
+    BN_EPS, FILTERS, PencilNetConfig, STORED_INPUT_CHANNELS, WeightsError, check_shapes,
+    read_tensor,
 };
 
 #[derive(Debug, Error)]
@@ -152,6 +153,7 @@ impl CpuPencilNet {
         tensors: &[(String, Tensor)],
         config: &PencilNetConfig,
     ) -> Result<Self, WeightsError> {
+        check_shapes(tensors, config)?;
         let mut slots = Vec::new();
         let mut params = Vec::new();
         for (name, shape) in config.tensor_shapes() {
@@ -311,6 +313,7 @@ impl CpuPencilNet {
 
     /// Overwrites every parameter from named tensors (checked as in `from_tensors`).
     pub fn load_tensors(&mut self, tensors: &[(String, Tensor)]) -> Result<(), WeightsError> {
+        check_shapes(tensors, &self.config)?;
         let mut values = Vec::with_capacity(self.slots.len());
         for s in &self.slots {
             values.push(read_tensor(tensors, &s.name, s.range.len())?);

@@ -9,7 +9,7 @@ use crate::grid::GridSpec;
 use crate::kernels::{
     Mat, band_rows, conv3x3_relu_pool, gemm_to_rows, im2col3x3_rows, max2, pad_plane,
 };
-use crate::pencilnet::{BN_EPS, FILTERS, PencilNetConfig, WeightsError, read_tensor};
+use crate::pencilnet::{BN_EPS, FILTERS, PencilNetConfig, WeightsError, check_shapes, read_tensor};
 
 struct Layer {
     cin: usize,
@@ -39,6 +39,7 @@ impl FoldedPencilNet {
         tensors: &[(String, Tensor)],
         config: &PencilNetConfig,
     ) -> Result<Self, WeightsError> {
+        check_shapes(tensors, config)?;
         let get = |name: &str, expected: usize| read_tensor(tensors, name, expected);
         let mut layers = Vec::new();
         let mut stored_cin = crate::pencilnet::STORED_INPUT_CHANNELS;

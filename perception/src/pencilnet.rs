@@ -242,6 +242,12 @@ pub enum WeightsError {
     },
     #[error("tensor `{name}` holds a non-finite value")]
     NotFinite { name: String },
+    #[error("tensor `{name}` has shape {got:?}, expected {expected:?}")]
+    Shape {
+        name: String,
+        got: Vec<usize>,
+        expected: Vec<usize>,
+    },
     #[error("reading tensor `{name}`: {message}")]
     Read { name: String, message: String },
     #[error("input holds {got} values, expected {expected}")]
@@ -249,6 +255,29 @@ pub enum WeightsError {
 }
 
 /// The values of tensor `name` as f32, checked for presence, size and finite values.
+/// Checks that every tensor the model needs is there with its exact shape (a file of
+/// another model can hold the same number of values in another arrangement).
+pub fn check_shapes(
+    tensors: &[(String, Tensor)],
+    config: &PencilNetConfig,
+) -> std::result::Result<(), WeightsError> {
+    for (name, expected) in config.tensor_shapes() {
+        let t = tensors
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, t)| t)
+            .ok_or_else(|| WeightsError::Missing(name.clone()))?;
+        if t.dims() != expected.as_slice() {
+            return Err(WeightsError::Shape {
+                name,
+                got: t.dims().to_vec(),
+                expected,
+            });
+        }
+    }
+    Ok(())
+}
+
 pub fn read_tensor(
     tensors: &[(String, Tensor)],
     name: &str,

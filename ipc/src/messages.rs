@@ -258,6 +258,25 @@ impl StageStats {
     }
 }
 
+/// The filled part of a fixed-size list message: its first `count` items (no more than
+/// it holds, whatever `count` a writer put there).
+macro_rules! filled_items {
+    ($($t:ty => $item:ty),* $(,)?) => {$(
+        impl $t {
+            pub fn filled(&self) -> &[$item] {
+                &self.items[..(self.count as usize).min(self.items.len())]
+            }
+        }
+    )*};
+}
+
+filled_items!(
+    Detections => Detection,
+    GatePoses => GatePose,
+    GateMap => MapGate,
+    Truth => TruthGate,
+);
+
 /// FNV-1a, 64 bit: a checksum any client can compute in a few lines (not a MAC).
 pub fn fnv1a64(bytes: &[u8]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;

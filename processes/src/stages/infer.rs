@@ -59,6 +59,16 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         ),
         None => None,
     };
+    // One row, refilled for every frame.
+    let mut row = TraceRow {
+        seq: 0,
+        frame: 0,
+        model_version: 0,
+        model_generation: 0,
+        latency_ns: 0,
+        swap: false,
+        output: Vec::with_capacity(config.grid.len()),
+    };
     let mut trace = match &args.trace {
         Some(p) => Some(TraceWriter::create(p)?),
         None => None,
@@ -189,15 +199,14 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         tx.send(&out)?;
         let latency_ns = stage.frame_out_during(started, h.stamps.capture_ns, during_swap);
         if let Some(t) = trace.as_mut() {
-            t.record(&TraceRow {
-                seq: h.seq,
-                frame: h.frame,
-                model_version: model.version,
-                model_generation: model.generation,
-                latency_ns,
-                swap: during_swap,
-                output: y.clone(),
-            })?;
+            row.seq = h.seq;
+            row.frame = h.frame;
+            row.model_version = model.version;
+            row.model_generation = model.generation;
+            row.latency_ns = latency_ns;
+            row.swap = during_swap;
+            row.output.clone_from(&y);
+            t.record(&row)?;
         }
         Ok(())
     });

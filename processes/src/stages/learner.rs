@@ -14,8 +14,7 @@ use clap::{Args, ValueEnum};
 use gatelight_dataset::collection::Dataset;
 use gatelight_dataset::sequence::{Sequence, write_atomic};
 use gatelight_ipc::messages::{
-    DronePose, FrameHeader, GateMap, LAYOUT_VERSION, MAX_GATES, Truth, WeightsHeader, fnv1a64,
-    now_ns,
+    DronePose, FrameHeader, GateMap, LAYOUT_VERSION, Truth, WeightsHeader, fnv1a64, now_ns,
 };
 use gatelight_ipc::{Receiver, SliceReceiver, SliceSender, Stream};
 use gatelight_learning::checkpoint::{self, CheckpointMeta};
@@ -153,12 +152,12 @@ fn seed_memory(
     }
     let mut net = FoldedPencilNet::from_safetensors(weights, &config)?;
     let mut logits = vec![0f32; config.grid.len()];
-    for (pencil, grid) in set.pencil.iter().zip(&set.grids) {
-        let image: Vec<f32> = pencil.iter().map(|&v| v as f32 / 255.0).collect();
+    for i in 0..set.len() {
+        let (image, labels) = set.batch_values(&[i]);
         net.forward(&image, &mut logits)?;
         memory.offer(Memory {
             image,
-            labels: grid.clone(),
+            labels,
             logits: logits.clone(),
         });
     }
@@ -273,28 +272,37 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         ..MethodParams::default()
     };
     let mut method = build(kind, &params, args.batch, args.seed);
-    let method_key = format!("{:?}", args.method).to_lowercase();
-    let mut generation = now_ns();
-    let mut steps: u64 = 0;
-    let mut version: u64 = 0;
+    let method_key = args
+        .method
+        .to_possible_value()
+        .map_or_else(String::new, |v| v.get_name().to_string());
+    // Where the learner stands: what a checkpoint holds besides the tensors.
+    let mut progress = CheckpointMeta {
+        format: checkpoint::FORMAT.into(),
+        method: method_key.clone(),
+        step: 0,
+        weights_version: 0,
+        generation: now_ns(),
+        frames: 0,
+        published_loss: None,
+        memories: Default::default(),
+    };
     // The held-out slice: a reservoir of the stream's frames never trained on.
     let mut held_out = MemoryBuffer::new(args.holdout.max(1), args.seed ^ 0x4E1D);
-    let mut labelled: u64 = 0;
-    let mut published_loss = f64::INFINITY;
     let mut resumed = false;
     if let Some(path) = args.checkpoint.as_deref().filter(|p| p.exists()) {
         match resume(path, &method_key, steps_run.as_mut(), method.as_mut()) {
             Ok((meta, holdout)) => {
-                (steps, version, generation) = (meta.step, meta.weights_version, meta.generation);
-                labelled = meta.frames;
-                published_loss = meta.published_loss.unwrap_or(f64::INFINITY);
+                progress = meta;
                 if let Some(h) = holdout {
                     held_out = h;
                 }
                 resumed = true;
                 tracing::info!(
-                    "learner: resumed from {} at step {steps}, weights version {version}",
-                    path.display()
+                    "learner: resumed from {} at step {}, weights version {}",
+                    path.display(),
+                    progress.step,
+                    progress.weights_version
                 );
             }
             Err(e) => {
@@ -332,7 +340,6 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     let mut poses = PoseRing::new();
     let mut gates: Vec<GatePose> = Vec::new();
     let mut recent: VecDeque<(Vec<f32>, Vec<f32>)> = VecDeque::with_capacity(RECENT_FRAMES);
-    let eval_config = PencilNetConfig::default();
     let (mut images, mut grids) = (Vec::new(), Vec::new());
     let mut joined = Joined::default();
     let mut grid = vec![0f32; spec.len()];
@@ -349,31 +356,30 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         // A restarted infer gets the current weights (history 1) at the next frame.
         weights_tx.update_connections()?;
         poses.drain(&pose_rx)?;
+        let as_label = |id: u32, position: [f64; 3], yaw: f64| GatePose {
+            id,
+            position: Vector3::from(position),
+            yaw,
+        };
         match args.labels {
             LabelSource::Truth => {
                 if let (Some(t), _) = truth_rx.latest()? {
-                    let t = *t.payload();
-                    gates = t.items[..(t.count as usize).min(MAX_GATES)]
+                    let t = t.payload();
+                    gates = t
+                        .filled()
                         .iter()
-                        .map(|g| GatePose {
-                            id: g.id,
-                            position: Vector3::from(g.position),
-                            yaw: g.yaw,
-                        })
+                        .map(|g| as_label(g.id, g.position, g.yaw))
                         .collect();
                 }
             }
             LabelSource::Map => {
                 if let (Some(m), _) = map_rx.latest()? {
-                    let m = *m.payload();
-                    gates = m.items[..(m.count as usize).min(m.items.len())]
+                    gates = m
+                        .payload()
+                        .filled()
                         .iter()
                         .filter(|g| g.observations >= MAP_LABEL_MIN_OBSERVATIONS)
-                        .map(|g| GatePose {
-                            id: g.id,
-                            position: Vector3::from(g.position),
-                            yaw: g.yaw,
-                        })
+                        .map(|g| as_label(g.id, g.position, g.yaw))
                         .collect();
                 }
             }
@@ -414,9 +420,9 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         )?;
         let image: Vec<f32> = frame.payload().iter().map(|&v| v as f32 / 255.0).collect();
         drop(frame);
-        labelled += 1;
+        progress.frames += 1;
         stage.frame_out(started, h.stamps.capture_ns);
-        if labelled % args.holdout_every.max(2) == 0 {
+        if progress.frames % args.holdout_every.max(2) == 0 {
             held_out.offer(Memory {
                 image,
                 labels: grid.clone(),
@@ -449,73 +455,62 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         let groups = step_groups(&images, &grids, &terms, &mut joined)?;
         steps_run.step(&groups, args.lr)?;
         method.after_step(&batch, &steps_run.outputs()[..grids.len()])?;
-        steps += 1;
-        let to_publish = if steps % args.publish_every.max(1) == 0 {
-            let bytes = to_safetensors(&steps_run.snapshot()?)?;
-            let (validation_loss, validation_ap) = validate(
-                &bytes,
-                &eval_config,
-                held_out.reservoir().items(),
-                &train.loss,
-            )?;
-            let improved = validation_loss < published_loss;
-            let publish = args.publish == PublishRule::Every || improved;
-            if !publish {
+        progress.step += 1;
+        let steps = progress.step;
+        let publish_due = steps % args.publish_every.max(1) == 0;
+        let checkpoint_due = args.checkpoint.is_some() && steps % checkpoint_every == 0;
+        if !(publish_due || checkpoint_due) {
+            return Ok(());
+        }
+        let snapshot = steps_run.snapshot()?;
+        if publish_due {
+            let bytes = to_safetensors(&snapshot)?;
+            let (validation_loss, validation_ap) =
+                validate(&bytes, &config, held_out.reservoir().items(), &train.loss)?;
+            let last = progress.published_loss.unwrap_or(f64::INFINITY);
+            if args.publish == PublishRule::Every || validation_loss < last {
+                if validation_loss.is_finite() {
+                    progress.published_loss = Some(validation_loss);
+                }
+                progress.weights_version += 1;
+                let version = progress.weights_version;
+                let header = WeightsHeader {
+                    version: LAYOUT_VERSION,
+                    weights_version: version,
+                    generation: progress.generation,
+                    length: bytes.len() as u64,
+                    checksum: fnv1a64(&bytes),
+                    step: steps,
+                    validation_ap,
+                    validation_loss,
+                    ..WeightsHeader::default()
+                };
+                weights_tx.send_with(header, bytes.len(), |buf, _| buf.copy_from_slice(&bytes))?;
+                if let Some(dir) = &args.keep_published {
+                    let path = published_path(dir, version);
+                    write_atomic(&path, &bytes)
+                        .with_context(|| format!("keeping the weights in {}", path.display()))?;
+                }
+                stage.stats.model_version = version;
+                stage.stats.weights_published += 1;
+                tracing::info!(
+                    "learner: published weights version {version} after {steps} steps (held-out loss {validation_loss:.4}, AP {validation_ap:.3})"
+                );
+            } else {
                 tracing::debug!(
-                    "learner: held-out loss {validation_loss:.4} not below {published_loss:.4}; not published"
+                    "learner: held-out loss {validation_loss:.4} not below {last:.4}; not published"
                 );
             }
-            publish.then_some((bytes, validation_loss, validation_ap))
-        } else {
-            None
-        };
-        if let Some((bytes, validation_loss, validation_ap)) = to_publish {
-            published_loss = validation_loss;
-            version += 1;
-            let header = WeightsHeader {
-                version: LAYOUT_VERSION,
-                weights_version: version,
-                generation,
-                length: bytes.len() as u64,
-                checksum: fnv1a64(&bytes),
-                step: steps,
-                validation_ap,
-                validation_loss,
-                ..WeightsHeader::default()
-            };
-            weights_tx.send_with(header, bytes.len(), |buf, _| buf.copy_from_slice(&bytes))?;
-            if let Some(dir) = &args.keep_published {
-                let path = published_path(dir, version);
-                write_atomic(&path, &bytes)
-                    .with_context(|| format!("keeping the weights in {}", path.display()))?;
-            }
-            stage.stats.model_version = version;
-            stage.stats.weights_published += 1;
-            tracing::info!(
-                "learner: published weights version {version} after {steps} steps (held-out loss {validation_loss:.4}, AP {validation_ap:.3})"
-            );
         }
-        if let Some(path) = &args.checkpoint
-            && steps % checkpoint_every == 0
-        {
-            let meta = CheckpointMeta {
-                format: checkpoint::FORMAT.into(),
-                method: method_key.clone(),
-                step: steps,
-                weights_version: version,
-                generation,
-                frames: labelled,
-                published_loss: published_loss.is_finite().then_some(published_loss),
-                memories: Default::default(),
-            };
+        if let (Some(path), true) = (&args.checkpoint, checkpoint_due) {
             let mut memories = vec![(HOLDOUT, &held_out)];
             if let Some(m) = method.memory() {
                 memories.push((REPLAY, m));
             }
             checkpoint::save(
                 path,
-                &meta,
-                &steps_run.snapshot()?,
+                &progress,
+                &snapshot,
                 &steps_run.optimiser_state()?,
                 &memories,
             )?;

@@ -51,7 +51,7 @@ pub fn run(args: &MapperArgs) -> anyhow::Result<()> {
         let g = *g.payload();
         stage.frame_in(g.seq);
         obs.clear();
-        for p in g.items.iter().take((g.count as usize).min(MAX_DETECTIONS)) {
+        for p in g.filled() {
             obs.push(Observation {
                 position: Vector3::from(p.position),
                 yaw: p.yaw,

@@ -6,9 +6,7 @@ use std::path::PathBuf;
 use anyhow::{Context, anyhow};
 use clap::Args;
 use gatelight_dataset::sequence::Sequence;
-use gatelight_ipc::messages::{
-    Detections, DronePose, GatePose, GatePoses, LAYOUT_VERSION, MAX_DETECTIONS, now_ns,
-};
+use gatelight_ipc::messages::{Detections, DronePose, GatePose, GatePoses, LAYOUT_VERSION, now_ns};
 use gatelight_ipc::{Receiver, Sender, Stream};
 use gatelight_perception::grid::{Detection, GridSpec};
 use gatelight_perception::mapping::back_project;
@@ -69,7 +67,7 @@ pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
             ..GatePoses::default()
         };
         let mut n = 0;
-        for det in d.items.iter().take((d.count as usize).min(MAX_DETECTIONS)) {
+        for det in d.filled() {
             let cell = Detection {
                 row: det.row as usize,
                 col: det.col as usize,

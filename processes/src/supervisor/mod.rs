@@ -463,7 +463,7 @@ fn summarise(
         s.stages.insert(r.config.name.clone(), sum);
     }
     if let Some(m) = map {
-        let gates = &m.items[..(m.count as usize).min(m.items.len())];
+        let gates = m.filled();
         s.map = gates
             .iter()
             .map(|g| MapGateSummary {
@@ -476,7 +476,7 @@ fn summarise(
             })
             .collect();
         if let Some(t) = truth {
-            let truth = &t.items[..(t.count as usize).min(t.items.len())];
+            let truth = t.filled();
             // Each gate of the map seen a few times (one false detection is not a gate
             // yet) against the nearest true gate.
             let mapped: Vec<Vector3<f64>> = gates

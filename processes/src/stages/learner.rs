@@ -486,13 +486,16 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
                     ..WeightsHeader::default()
                 };
                 weights_tx.send_with(header, bytes.len(), |buf, _| buf.copy_from_slice(&bytes))?;
+                stage.stats.model_version = version;
+                stage.stats.weights_published += 1;
+                // At once, not at the next heartbeat: a learner killed in between would
+                // leave the supervisor short of what it published.
+                stage.beat()?;
                 if let Some(dir) = &args.keep_published {
                     let path = published_path(dir, version);
                     write_atomic(&path, &bytes)
                         .with_context(|| format!("keeping the weights in {}", path.display()))?;
                 }
-                stage.stats.model_version = version;
-                stage.stats.weights_published += 1;
                 tracing::info!(
                     "learner: published weights version {version} after {steps} steps (held-out loss {validation_loss:.4}, AP {validation_ap:.3})"
                 );

@@ -16,22 +16,7 @@ fn recording() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let dir = std::env::temp_dir().join(format!("gatelight-stack-{}", std::process::id()));
-        ok(&[
-            "synth",
-            "--out",
-            path_str(&dir),
-            "--samples",
-            "150",
-            "--levels",
-            "100",
-            "--seed",
-            "7",
-            "--frame-rate",
-            "30",
-            "--clip-frames",
-            "150",
-        ]);
-        dir.join("light-100")
+        synth_flight(&dir, 150)
     })
 }
 
@@ -101,51 +86,6 @@ fn finish(child: Child) -> Output {
 
 fn summary(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
-/// Pids of the processes running `stage NAME` in `domain`.
-fn stage_pids(domain: &str, name: &str) -> Vec<i32> {
-    let mut pids = Vec::new();
-    for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
-            continue;
-        };
-        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<String> = cmd
-            .split(|b| *b == 0)
-            .map(|a| String::from_utf8_lossy(a).into_owned())
-            .collect();
-        let has = |w: &[&str]| args.windows(w.len()).any(|x| x == w);
-        if has(&["stage", name]) && has(&["--domain", domain]) {
-            // A zombie has an empty cmdline, so this is a live process.
-            pids.push(pid);
-        }
-    }
-    pids
-}
-
-fn wait_for_pid(domain: &str, name: &str) -> i32 {
-    let deadline = Instant::now() + Duration::from_secs(20);
-    loop {
-        if let Some(p) = stage_pids(domain, name).first() {
-            return *p;
-        }
-        assert!(Instant::now() < deadline, "stage {name} never started");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
-fn leftovers(domain: &str) -> Vec<PathBuf> {
-    gatelight_ipc::Domain::new(domain).unwrap().leftover_files()
-}
-
-fn kill(pid: i32, sig: i32) {
-    // SAFETY: a signal to a process the test found by its command line.
-    unsafe {
-        libc::kill(pid, sig);
-    }
 }
 
 #[test]

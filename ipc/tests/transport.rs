@@ -1,7 +1,7 @@
 //! Real iceoryx2 services between real processes: the test binary starts itself again as
 //! the publisher (`GATELIGHT_IPC_CHILD`), each test in its own domain.
 
-use std::process::{Child, Command};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
 use gatelight_ipc::messages::{FrameHeader, LAYOUT_VERSION, Stamps, now_ns};
@@ -18,7 +18,7 @@ fn domain(test: &str) -> Domain {
 
 /// Runs `name` of this test binary in a child process with `env`.
 fn spawn(name: &str, env: &[(&str, String)]) -> Child {
-    let mut c = Command::new(std::env::current_exe().unwrap());
+    let mut c = gatelight_ipc::exec::current_exe_command().unwrap();
     c.args(["--exact", name, "--nocapture", "--test-threads=1"]);
     for (k, v) in env {
         c.env(k, v);
@@ -56,7 +56,11 @@ fn child_frame_publisher() {
             .unwrap();
         std::thread::sleep(Duration::from_millis(period));
     }
-    // Stay until the parent has read what it needs.
+    // Says it is done where the parent asked (`GL_DONE`), then stays until the parent has
+    // read what it needs.
+    if let Ok(done) = std::env::var("GL_DONE") {
+        std::fs::write(done, b"").unwrap();
+    }
     std::thread::sleep(Duration::from_millis(500));
 }
 
@@ -113,16 +117,25 @@ fn a_slow_subscriber_gets_only_the_latest_frame_and_never_slows_the_publisher() 
     let d = domain("latest");
     let node = d.node("infer").unwrap();
     let rx = SliceReceiver::<FrameHeader>::open(&node, Stream::Pencil).unwrap();
+    let tmp = std::env::temp_dir().join(format!("gatelight-latest-{}", std::process::id()));
+    let _ = std::fs::remove_file(&tmp);
     let mut child = spawn(
         "child_frame_publisher",
         &[
             (CHILD, d.name().to_string()),
             ("GL_FRAMES", "30".into()),
             ("GL_PERIOD_MS", "5".into()),
+            ("GL_DONE", tmp.display().to_string()),
         ],
     );
-    // Read only after the publisher is done: a latest-wins buffer of one holds the last.
-    std::thread::sleep(Duration::from_millis(300 + 30 * 5 + 250));
+    // Read only after the publisher is done (however slowly it started: under an
+    // emulator it takes seconds): a latest-wins buffer of one holds the last.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !tmp.exists() {
+        assert!(Instant::now() < deadline, "the publisher never finished");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let _ = std::fs::remove_file(&tmp);
     let (latest, replaced) = rx.latest().unwrap();
     let latest = latest.expect("the newest frame is there");
     assert_eq!(latest.user_header().seq, 29);

@@ -6,6 +6,7 @@
 //! - [`grid`]: encoding labels into the 3x4x5 output grid and decoding network outputs;
 //! - [`pencilnet`]: the detector in candle, its seeded initialisation and weights files;
 //! - [`folded`]: the CPU inference fast path (batch norm folded, im2col + GEMM);
+//! - [`detector`]: what infer runs: the fast path on the CPU, candle's model on a GPU;
 //! - [`cpu_train`]: the CPU training passes, forward and backward written out by hand;
 //! - [`kernels`]: the im2col, GEMM, direct-convolution and vector loops both share.
 //!
@@ -51,6 +52,7 @@ macro_rules! simd_kernel {
 
 pub mod camera;
 pub mod cpu_train;
+pub mod detector;
 pub mod folded;
 pub mod grid;
 pub mod kernels;

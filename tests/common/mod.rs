@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
+use std::time::{Duration, Instant};
 
 pub fn bin() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_gatelight"));
@@ -63,6 +64,28 @@ pub fn synth(dir: &Path, samples: usize, levels: &str, seed: u64) {
     ]);
 }
 
+/// Renders one continuous 30 Hz flight of `frames` frames at full light (seed 7) into
+/// `dir`: a recording for the stack, in `dir/light-100`.
+pub fn synth_flight(dir: &Path, frames: usize) -> PathBuf {
+    let frames = frames.to_string();
+    ok(&[
+        "synth",
+        "--out",
+        path_str(dir),
+        "--samples",
+        &frames,
+        "--levels",
+        "100",
+        "--seed",
+        "7",
+        "--frame-rate",
+        "30",
+        "--clip-frames",
+        &frames,
+    ]);
+    dir.join("light-100")
+}
+
 /// Python with OpenCV, numpy and matplotlib (for its sample photos), in the workspace's
 /// `target/peers-venv`; `None` only when GATELIGHT_SKIP_PEERS is set.
 pub fn peer_python() -> Option<PathBuf> {
@@ -115,4 +138,49 @@ pub fn write_gray_png(path: &Path, w: u32, h: u32, data: &[u8]) {
         .expect("buffer size")
         .save(path)
         .expect("writing a PNG");
+}
+
+/// Pids of the processes running `stage NAME` in `domain`.
+pub fn stage_pids(domain: &str, name: &str) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = cmd
+            .split(|b| *b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        let has = |w: &[&str]| args.windows(w.len()).any(|x| x == w);
+        if has(&["stage", name]) && has(&["--domain", domain]) {
+            // A zombie has an empty cmdline, so this is a live process.
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+pub fn wait_for_pid(domain: &str, name: &str) -> i32 {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        if let Some(p) = stage_pids(domain, name).first() {
+            return *p;
+        }
+        assert!(Instant::now() < deadline, "stage {name} never started");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+pub fn leftovers(domain: &str) -> Vec<PathBuf> {
+    gatelight_ipc::Domain::new(domain).unwrap().leftover_files()
+}
+
+pub fn kill(pid: i32, sig: i32) {
+    // SAFETY: a signal to a process the test found by its command line.
+    unsafe {
+        libc::kill(pid, sig);
+    }
 }

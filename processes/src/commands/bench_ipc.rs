@@ -10,7 +10,7 @@
 
 use std::io::{Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
-use std::process::{Command, ExitCode, Stdio};
+use std::process::{ExitCode, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
@@ -145,7 +145,6 @@ fn case(
     frames: usize,
     rate: f64,
 ) -> anyhow::Result<PartReport> {
-    let exe = std::env::current_exe()?;
     let tag = format!("bench{}", std::process::id());
     let endpoint = match transport {
         Transport::Iceoryx2 => tag.clone(),
@@ -155,7 +154,7 @@ fn case(
             .to_string(),
     };
     let _ = std::fs::remove_file(&endpoint);
-    let mut child = Command::new(exe)
+    let mut child = gatelight_ipc::exec::current_exe_command()?
         .args(["bench", "ipc-part", "--transport"])
         .arg(match transport {
             Transport::Iceoryx2 => "iceoryx2",

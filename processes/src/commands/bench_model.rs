@@ -4,7 +4,7 @@
 //! before any pool starts and the peak memory is that of the measured work alone.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, ExitCode};
+use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::Context;
@@ -246,8 +246,8 @@ fn ours(
     input: &Path,
     iterations: usize,
 ) -> anyhow::Result<Value> {
-    let exe = std::env::current_exe().context("finding the gatelight binary")?;
-    let o = Command::new(exe)
+    let o = gatelight_ipc::exec::current_exe_command()
+        .context("finding the gatelight binary")?
         .args([
             "bench",
             "model-part",

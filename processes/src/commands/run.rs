@@ -42,6 +42,10 @@ pub struct RunArgs {
     /// Also write the summary as JSON.
     #[arg(long)]
     pub summary_json: Option<PathBuf>,
+    /// Where stages keep what outlives a run ({state} in the pipeline's arguments: the
+    /// learner's checkpoint on the drone) [default: the cache folder's `state`].
+    #[arg(long)]
+    pub state_dir: Option<PathBuf>,
     /// Fly a scenario instead (a built-in name such as `lights-down`, or a TOML file like
     /// config/scenarios/lights-down.toml): the stack once per run the scenario names,
     /// scored per time window on the live frames and on a held-out set, with a plot.
@@ -132,7 +136,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
             w
         }
     };
+    let state = args
+        .state_dir
+        .clone()
+        .unwrap_or_else(|| cache.join("state"));
+    std::fs::create_dir_all(&state).with_context(|| format!("creating {}", state.display()))?;
     let spec = RunSpec {
+        state,
         domain: args
             .domain
             .clone()

@@ -5,14 +5,15 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, anyhow};
-use clap::Args;
+use candle_core::Device;
+use clap::{Args, ValueEnum};
 use gatelight_dataset::sequence::Sequence;
 use gatelight_ipc::messages::{
     Detection, Detections, FrameHeader, LAYOUT_VERSION, MAX_DETECTIONS, WeightsHeader, fnv1a64,
     now_ns,
 };
 use gatelight_ipc::{Sender, SliceReceiver, Stream};
-use gatelight_perception::folded::FoldedPencilNet;
+use gatelight_perception::detector::Detector;
 use gatelight_perception::grid::{Detection as Cell, GridSpec};
 use gatelight_perception::pencilnet::PencilNetConfig;
 
@@ -39,14 +40,38 @@ pub struct InferArgs {
     /// (see stages/trace.rs), for scoring a run afterwards.
     #[arg(long)]
     pub trace: Option<PathBuf>,
+    /// Where the network runs: `cpu`, the hand-written fast path; `cuda`, candle's model
+    /// on GPU 0 (a binary built with `--features cuda`, the Jetson's), falling back to the
+    /// CPU fast path, with a warning, where there is no GPU or no CUDA in the binary.
+    #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
+    pub device: DeviceArg,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DeviceArg {
+    Cpu,
+    Cuda,
+}
+
+/// The device `arg` asks for, or the CPU where it cannot be had.
+pub fn pick_device(arg: DeviceArg) -> Device {
+    match arg {
+        DeviceArg::Cpu => Device::Cpu,
+        DeviceArg::Cuda => Device::new_cuda(0).unwrap_or_else(|e| {
+            tracing::warn!("infer: no CUDA device ({e}); running on the CPU fast path");
+            Device::Cpu
+        }),
+    }
 }
 
 pub fn run(args: &InferArgs) -> anyhow::Result<()> {
     let bytes = std::fs::read(&args.weights)
         .with_context(|| format!("reading the weights {}", args.weights.display()))?;
     let config = PencilNetConfig::default();
-    let mut net = FoldedPencilNet::from_safetensors(&bytes, &config)
+    let device = pick_device(args.device);
+    let mut net = Detector::load(&bytes, &config, &device)
         .with_context(|| format!("loading the weights {}", args.weights.display()))?;
+    tracing::info!("infer: PencilNet on {}", net.device_name());
     // A file's weights: version 0 of the generation named by its checksum.
     let mut model = ModelId {
         version: 0,
@@ -75,7 +100,7 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
     };
     let mut stage = Stage::open("infer", &args.common)?;
     stage.stats.model_version = model.version;
-    let builder = Builder::start(config);
+    let builder = Builder::start(config, device);
     let weights_rx = SliceReceiver::<WeightsHeader>::open(&stage.node, Stream::Weights)?;
     let spec: GridSpec = config.grid;
     let rx = SliceReceiver::<FrameHeader>::open(&stage.node, Stream::Pencil)?;

@@ -5,8 +5,9 @@
 
 use std::sync::mpsc;
 
+use candle_core::Device;
 use gatelight_ipc::messages::{LAYOUT_VERSION, WeightsHeader, fnv1a64};
-use gatelight_perception::folded::FoldedPencilNet;
+use gatelight_perception::detector::Detector;
 use gatelight_perception::pencilnet::PencilNetConfig;
 
 /// Why weights were not taken.
@@ -66,16 +67,17 @@ pub fn check(header: &WeightsHeader, payload: &[u8], current: ModelId) -> Result
 /// Builds models on its own thread; the inference loop only ever polls.
 pub struct Builder {
     requests: mpsc::Sender<(ModelId, Vec<u8>)>,
-    results: mpsc::Receiver<(ModelId, Result<FoldedPencilNet, Rejection>)>,
+    results: mpsc::Receiver<(ModelId, Result<Detector, Rejection>)>,
 }
 
 impl Builder {
-    pub fn start(config: PencilNetConfig) -> Self {
+    /// Models for `device` (the running model's).
+    pub fn start(config: PencilNetConfig, device: Device) -> Self {
         let (requests, inbox) = mpsc::channel::<(ModelId, Vec<u8>)>();
         let (outbox, results) = mpsc::channel();
         std::thread::spawn(move || {
             for (id, bytes) in inbox {
-                let built = FoldedPencilNet::from_safetensors(&bytes, &config)
+                let built = Detector::load(&bytes, &config, &device)
                     .map_err(|e| Rejection::Model(e.to_string()));
                 if outbox.send((id, built)).is_err() {
                     return;
@@ -90,7 +92,7 @@ impl Builder {
     }
 
     /// A finished build, if any (never blocks).
-    pub fn poll(&self) -> Option<(ModelId, Result<FoldedPencilNet, Rejection>)> {
+    pub fn poll(&self) -> Option<(ModelId, Result<Detector, Rejection>)> {
         self.results.try_recv().ok()
     }
 }
@@ -147,7 +149,7 @@ mod tests {
 
     #[test]
     fn the_builder_rejects_bad_models_and_builds_good_ones() {
-        let b = Builder::start(PencilNetConfig::default());
+        let b = Builder::start(PencilNetConfig::default(), Device::Cpu);
         let id = ModelId {
             version: 1,
             generation: 1,

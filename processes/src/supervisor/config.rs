@@ -34,6 +34,13 @@ pub struct StageConfig {
     pub backoff_ms: u64,
     #[serde(default = "default_backoff_max_ms")]
     pub backoff_max_ms: u64,
+    /// The CPUs the stage may run on (its affinity); empty: the supervisor's.
+    #[serde(default)]
+    pub cpus: Vec<usize>,
+    /// Run under SCHED_FIFO at this priority (1 to 99), for the camera → pencil → infer
+    /// chain on the drone; needs CAP_SYS_NICE or an RLIMIT_RTPRIO (docs/DEPLOY.md).
+    #[serde(default)]
+    pub realtime_priority: Option<i32>,
 }
 
 fn default_max_restarts() -> u32 {
@@ -68,6 +75,9 @@ pub struct Pipeline {
     pub stages: Vec<StageConfig>,
 }
 
+/// The CPUs an affinity mask can name.
+pub const MAX_CPUS: usize = libc::CPU_SETSIZE as usize;
+
 pub const STAGES: [&str; 6] = ["camera", "pencil", "infer", "pose", "mapper", "learner"];
 
 impl Pipeline {
@@ -93,6 +103,23 @@ impl Pipeline {
         }
         if !p.stages.iter().any(|s| s.name == "camera") {
             return Err(err("no `camera` stage: nothing would produce frames".into()));
+        }
+        for s in &p.stages {
+            if let Some(prio) = s.realtime_priority
+                && !(1..=99).contains(&prio)
+            {
+                return Err(err(format!(
+                    "stage `{}`: `realtime_priority` {prio} is not within 1 to 99",
+                    s.name
+                )));
+            }
+            if let Some(cpu) = s.cpus.iter().find(|&&c| c >= MAX_CPUS) {
+                return Err(err(format!(
+                    "stage `{}`: cpu {cpu} in `cpus` is beyond the {MAX_CPUS} an affinity \
+                     mask holds",
+                    s.name
+                )));
+            }
         }
         if p.supervisor.heartbeat_timeout_ms == 0 {
             return Err(err(
@@ -148,6 +175,21 @@ mod tests {
             (
                 shipped.replace("name = \"pose\"", "name = \"mapper\""),
                 "twice",
+            ),
+            (
+                shipped.replace(
+                    "name = \"infer\"",
+                    "name = \"infer\"\nrealtime_priority = 100",
+                ),
+                "realtime_priority",
+            ),
+            (
+                shipped.replace("name = \"infer\"", "name = \"infer\"\ncpus = [1, 4096]"),
+                "4096",
+            ),
+            (
+                shipped.replace("name = \"infer\"", "name = \"infer\"\ncpus = 3"),
+                "cpus",
             ),
         ] {
             let e = Pipeline::parse(&bad, Path::new("p.toml"))

@@ -4,10 +4,11 @@
 //! node's resources and restarts it by policy, and stops everything cleanly.
 
 pub mod config;
+pub mod systemd;
 
 use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt;
-use std::process::{Child, Command};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
@@ -26,6 +27,8 @@ pub struct RunSpec {
     pub domain: String,
     pub recording: std::path::PathBuf,
     pub weights: std::path::PathBuf,
+    /// What outlives a run ({state}).
+    pub state: std::path::PathBuf,
 }
 
 #[derive(Debug, Clone, Copy, Default, Serialize)]
@@ -158,7 +161,6 @@ impl Running {
 }
 
 fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
-    let exe = std::env::current_exe().context("finding the gatelight executable")?;
     let args: Vec<String> = stage
         .args
         .iter()
@@ -166,25 +168,67 @@ fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
             a.replace("{recording}", &spec.recording.display().to_string())
                 .replace("{weights}", &spec.weights.display().to_string())
                 .replace("{domain}", &spec.domain)
+                .replace("{state}", &spec.state.display().to_string())
         })
         .collect();
-    let mut cmd = Command::new(exe);
+    let mut cmd =
+        gatelight_ipc::exec::current_exe_command().context("finding the gatelight executable")?;
+    // systemd's notification socket is the supervisor's to use.
+    for var in ["NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"] {
+        cmd.env_remove(var);
+    }
     cmd.arg("stage")
         .arg(&stage.name)
         .args(["--domain", &spec.domain])
         .args(&args);
+    // Made before the fork: nothing is allocated between fork and exec.
+    let cpus = (!stage.cpus.is_empty()).then(|| cpu_set(&stage.cpus));
+    let realtime = stage
+        .realtime_priority
+        .map(|p| libc::sched_param { sched_priority: p });
     // SAFETY: between fork and exec only async-signal-safe calls: a process group of its
-    // own (signals to the supervisor's group do not reach it twice) and death with the
-    // supervisor.
+    // own (signals to the supervisor's group do not reach it twice), death with the
+    // supervisor, and the stage's CPUs and scheduling, which its threads inherit.
     unsafe {
-        cmd.pre_exec(|| {
+        cmd.pre_exec(move || {
             libc::setpgid(0, 0);
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+            if let Some(set) = &cpus
+                && libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), set) != 0
+            {
+                return Err(std::io::Error::last_os_error());
+            }
+            if let Some(param) = &realtime
+                && libc::sched_setscheduler(0, libc::SCHED_FIFO, param) != 0
+            {
+                return Err(std::io::Error::last_os_error());
+            }
             Ok(())
         });
     }
-    cmd.spawn()
-        .with_context(|| format!("starting stage {}", stage.name))
+    cmd.spawn().with_context(|| {
+        let mut what = format!("starting stage {}", stage.name);
+        if !stage.cpus.is_empty() {
+            what += &format!(" on cpus {:?}", stage.cpus);
+        }
+        if let Some(p) = stage.realtime_priority {
+            what += &format!(
+                " at real-time priority {p} (SCHED_FIFO needs CAP_SYS_NICE or \
+                 LimitRTPRIO; docs/DEPLOY.md)"
+            );
+        }
+        what
+    })
+}
+
+fn cpu_set(cpus: &[usize]) -> libc::cpu_set_t {
+    // SAFETY: cpu_set_t is a plain bit mask; all zeros is the empty set.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    for &c in cpus {
+        // SAFETY: the pipeline's parser keeps every cpu below CPU_SETSIZE.
+        unsafe { libc::CPU_SET(c, &mut set) };
+    }
+    set
 }
 
 fn signal_group(pid: u32, sig: libc::c_int) {
@@ -198,6 +242,7 @@ fn signal_group(pid: u32, sig: libc::c_int) {
 /// a stage given up; then stops everything and returns what happened.
 pub fn run(pipeline: &Pipeline, spec: &RunSpec) -> anyhow::Result<RunSummary> {
     signals::install();
+    let mut systemd = systemd::Notifier::from_env();
     let domain = Domain::new(&spec.domain)?;
     tracing::info!(
         "stack on domain {0}: watch it with `gatelight monitor --domain {0}`",
@@ -205,12 +250,35 @@ pub fn run(pipeline: &Pipeline, spec: &RunSpec) -> anyhow::Result<RunSummary> {
     );
     // Leftovers of an earlier, killed run of this domain go first.
     domain.alive_nodes()?;
+    let mut running: Vec<Running> = Vec::new();
+    // However supervising ends (a stage that cannot start included), every stage is
+    // stopped and the domain's shared memory removed.
+    let result = supervise(pipeline, spec, &domain, &mut running, &mut systemd);
+    systemd.stopping();
+    stop_all(&mut running, pipeline.supervisor.grace_ms);
+    domain.alive_nodes()?;
+    if let Err(e) = domain.tear_down() {
+        tracing::warn!("{e}");
+    }
+    let left = domain.leftover_files();
+    if !left.is_empty() {
+        tracing::warn!("files of domain {} left behind: {left:?}", spec.domain);
+    }
+    result
+}
+
+fn supervise(
+    pipeline: &Pipeline,
+    spec: &RunSpec,
+    domain: &Domain,
+    running: &mut Vec<Running>,
+    systemd: &mut systemd::Notifier,
+) -> anyhow::Result<RunSummary> {
     let node = domain.node("supervisor")?;
     let stats_rx = Receiver::<StageStats>::open(&node, Stream::Stats)?;
     let map_rx = Receiver::<GateMap>::open(&node, Stream::Map)?;
     let truth_rx = Receiver::<Truth>::open(&node, Stream::Truth)?;
     let sup = &pipeline.supervisor;
-    let mut running: Vec<Running> = Vec::new();
     let mut last_map: Option<GateMap> = None;
     let mut last_truth: Option<Truth> = None;
     let mut given_up = Vec::new();
@@ -255,18 +323,17 @@ pub fn run(pipeline: &Pipeline, spec: &RunSpec) -> anyhow::Result<RunSummary> {
         });
         let deadline = Instant::now() + Duration::from_millis(sup.ready_timeout_ms);
         loop {
-            poll(&mut running, &mut last_map, &mut last_truth)?;
+            systemd.tick();
+            poll(running, &mut last_map, &mut last_truth)?;
             let r = running.last_mut().expect("just pushed");
             if r.last_beat.is_some() {
                 tracing::info!("stage {} ready (pid {pid})", stage.name);
                 break;
             }
             if let Some(status) = r.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
-                stop_all(&mut running, sup.grace_ms);
                 bail!("stage {} exited before it was ready: {status}", stage.name);
             }
             if Instant::now() > deadline || signals::terminated() {
-                stop_all(&mut running, sup.grace_ms);
                 bail!(
                     "stage {} did not report ready within {} ms",
                     stage.name,
@@ -277,11 +344,17 @@ pub fn run(pipeline: &Pipeline, spec: &RunSpec) -> anyhow::Result<RunSummary> {
         }
     }
 
+    systemd.ready(&format!(
+        "{} stages running on domain {}",
+        running.len(),
+        spec.domain
+    ));
     let heartbeat = Duration::from_millis(sup.heartbeat_timeout_ms);
     let mut camera_done: Option<Instant> = None;
     while !signals::terminated() {
         std::thread::sleep(Duration::from_millis(20));
-        poll(&mut running, &mut last_map, &mut last_truth)?;
+        systemd.tick();
+        poll(running, &mut last_map, &mut last_truth)?;
         if let Some(t) = camera_done
             && t.elapsed() >= Duration::from_millis(sup.drain_ms)
         {
@@ -370,24 +443,18 @@ pub fn run(pipeline: &Pipeline, spec: &RunSpec) -> anyhow::Result<RunSummary> {
                 }
             );
             r.restart_at = Some(Instant::now() + Duration::from_millis(backoff));
+            systemd.status(&format!(
+                "stage {} restarting ({} restarts)",
+                r.config.name, r.total_restarts
+            ));
         }
         if let Some(name) = give_up {
             given_up.push(name);
             break;
         }
     }
-    poll(&mut running, &mut last_map, &mut last_truth)?;
-    stop_all(&mut running, sup.grace_ms);
-    drop((stats_rx, map_rx, truth_rx, node));
-    domain.alive_nodes()?;
-    if let Err(e) = domain.tear_down() {
-        tracing::warn!("{e}");
-    }
-    let left = domain.leftover_files();
-    if !left.is_empty() {
-        tracing::warn!("files of domain {} left behind: {left:?}", spec.domain);
-    }
-    Ok(summarise(&running, last_map, last_truth, given_up))
+    poll(running, &mut last_map, &mut last_truth)?;
+    Ok(summarise(running, last_map, last_truth, given_up))
 }
 
 fn failed_status() -> std::process::ExitStatus {

@@ -102,6 +102,8 @@ pub fn pipeline_for(
         window_s: 60,
         backoff_ms: 100,
         backoff_max_ms: 5000,
+        cpus: Vec::new(),
+        realtime_priority: None,
     };
     // Before the camera, so that its first frame finds the learner subscribed.
     let at = p
@@ -162,6 +164,7 @@ impl ScenarioRun<'_> {
                     domain: format!("{}-{}", self.domain_prefix, variant.key()),
                     recording: live.clone(),
                     weights: weights.clone(),
+                    state: dir.clone(),
                 },
             )?;
             if crate::stages::signals::terminated() {

@@ -1,0 +1,289 @@
+//! The Jetson deployment, on this machine: deploy/jetson/install.sh into a staging root,
+//! the unit checked by `systemd-analyze verify`, and the unit's own command run the way
+//! systemd runs it (NOTIFY_SOCKET, WATCHDOG_USEC) with the board's pipeline: READY=1 once
+//! the stages are up, the watchdog petted, STOPPING=1 on SIGTERM, the camera pinned and
+//! real-time, infer falling back from CUDA to the CPU, nothing left behind. A pipeline
+//! naming a CPU that does not exist stops before anything runs.
+
+mod common;
+
+use std::os::unix::net::UnixDatagram;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::*;
+
+const UNIT: &str = "deploy/jetson/gatelight.service";
+
+/// install.sh into `root` with the binary under test.
+fn install(root: &Path) {
+    let out = Command::new(workspace().join("deploy/jetson/install.sh"))
+        .args(["--root", path_str(root), "--no-recording"])
+        .env("GATELIGHT_BIN", env!("CARGO_BIN_EXE_gatelight"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+}
+
+/// The unit's absolute paths moved into the staging root.
+fn staged(text: &str, root: &Path) -> String {
+    let r = path_str(root);
+    text.replace("/opt/gatelight", &format!("{r}/opt/gatelight"))
+        .replace("/etc/gatelight", &format!("{r}/etc/gatelight"))
+        .replace("/var/lib/gatelight", &format!("{r}/var/lib/gatelight"))
+}
+
+/// ExecStart= of a unit, its continuation lines joined, split into words.
+fn exec_start(unit: &str) -> Vec<String> {
+    let joined = unit.replace("\\\n", " ");
+    let line = joined
+        .lines()
+        .find_map(|l| l.strip_prefix("ExecStart="))
+        .expect("the unit has an ExecStart");
+    line.split_whitespace().map(String::from).collect()
+}
+
+fn systemd_analyze() -> Option<PathBuf> {
+    let found = Command::new("systemd-analyze")
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !found {
+        // CI installs systemd (.ci/run); elsewhere this check needs it too.
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "systemd-analyze is needed (Debian: apt-get install systemd)"
+        );
+        eprintln!("systemd-analyze not found: the unit is not verified here");
+        return None;
+    }
+    Some(PathBuf::from("systemd-analyze"))
+}
+
+#[test]
+fn the_installed_unit_verifies() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("root");
+    install(&root);
+    for f in [
+        "opt/gatelight/bin/gatelight",
+        "opt/gatelight/bin/gatelight-check-shm",
+        "opt/gatelight/models/pencilnet-synth.safetensors",
+        "etc/gatelight/pipeline.toml",
+        "etc/systemd/system/gatelight.service",
+    ] {
+        assert!(root.join(f).is_file(), "install.sh left out {f}");
+    }
+    let Some(analyze) = systemd_analyze() else {
+        return;
+    };
+    let unit = std::fs::read_to_string(root.join("etc/systemd/system/gatelight.service")).unwrap();
+    let verify = |text: &str| {
+        let path = tmp.path().join("gatelight.service");
+        std::fs::write(&path, text).unwrap();
+        Command::new(&analyze)
+            .arg("verify")
+            .arg(&path)
+            .output()
+            .unwrap()
+    };
+    let out = verify(&staged(&unit, &root));
+    let said = format!("{}{}", stdout(&out), stderr(&out));
+    assert!(out.status.success() && said.trim().is_empty(), "{said}");
+    // The check is real: a unit whose binary is missing and a misspelt key are caught.
+    let out = verify(&staged(&unit, &root).replace("bin/gatelight ", "bin/gatelite "));
+    assert!(!out.status.success(), "{}", stderr(&out));
+    let out = verify(&staged(&unit, &root).replace("WatchdogSec", "WatchdogSecs"));
+    assert!(stderr(&out).contains("WatchdogSecs"), "{}", stderr(&out));
+}
+
+/// Field `n` (1-based, as proc(5) counts) of /proc/PID/stat.
+fn stat_field(pid: i32, n: usize) -> i64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // After the command's closing parenthesis come fields 3 on.
+    let rest = &stat[stat.rfind(')').unwrap() + 2..];
+    rest.split(' ').nth(n - 3).unwrap().parse().unwrap()
+}
+
+fn cpus_allowed(pid: i32) -> String {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+        .unwrap()
+        .trim()
+        .to_string()
+}
+
+fn realtime_allowed() -> bool {
+    Command::new("chrt")
+        .args(["-f", "1", "true"])
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+#[test]
+fn the_units_command_runs_as_systemd_runs_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("root");
+    install(&root);
+    // A short looped recording where the unit expects one.
+    let flight = synth_flight(&tmp.path().join("synth"), 90);
+    let state = root.join("var/lib/gatelight");
+    std::fs::rename(flight, state.join("recording")).unwrap();
+    // The board's pipeline names cores 0 to 5; this machine may have fewer, so each is
+    // taken modulo the cores here (everything else as shipped).
+    let cores = std::thread::available_parallelism().unwrap().get();
+    let pipeline = root.join("etc/gatelight/pipeline.toml");
+    let text = std::fs::read_to_string(&pipeline).unwrap();
+    let text: String = text
+        .lines()
+        .map(|l| match l.strip_prefix("cpus = [") {
+            Some(list) => {
+                let cpus: Vec<String> = list
+                    .trim_end_matches(']')
+                    .split(',')
+                    .map(|c| (c.trim().parse::<usize>().unwrap() % cores).to_string())
+                    .collect();
+                format!("cpus = [{}]\n", cpus.join(", "))
+            }
+            None => format!("{l}\n"),
+        })
+        .collect();
+    std::fs::write(&pipeline, text).unwrap();
+
+    let unit = std::fs::read_to_string(workspace().join(UNIT)).unwrap();
+    let domain = format!("deploy{}", std::process::id());
+    let args: Vec<String> = exec_start(&staged(&unit, &root))
+        .into_iter()
+        .map(|a| if a == "gatelight" { domain.clone() } else { a })
+        .collect();
+    assert!(args.contains(&domain), "{args:?}");
+    let socket_path = tmp.path().join("notify.sock");
+    let socket = UnixDatagram::bind(&socket_path).unwrap();
+    socket
+        .set_read_timeout(Some(Duration::from_millis(50)))
+        .unwrap();
+    let log = tmp.path().join("stderr.log");
+    let mut child = Command::new(&args[0])
+        .args(&args[1..])
+        .env("NOTIFY_SOCKET", &socket_path)
+        .env("WATCHDOG_USEC", "300000")
+        .env("XDG_CACHE_HOME", tmp.path().join("cache"))
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let log_text = || std::fs::read_to_string(&log).unwrap_or_default();
+
+    if !realtime_allowed() {
+        // Without CAP_SYS_NICE the pipeline's SCHED_FIFO cannot be had: the run stops
+        // at once and says why.
+        let status = child.wait().unwrap();
+        assert!(!status.success());
+        assert!(log_text().contains("real-time priority"), "{}", log_text());
+        return;
+    }
+
+    let mut messages: Vec<String> = Vec::new();
+    let mut buf = [0u8; 4096];
+    // One datagram if one comes within the socket's timeout; whether one came.
+    let mut receive = |messages: &mut Vec<String>| match socket.recv(&mut buf) {
+        Ok(n) => {
+            messages.extend(String::from_utf8_lossy(&buf[..n]).lines().map(String::from));
+            true
+        }
+        Err(_) => false,
+    };
+    let deadline = Instant::now() + Duration::from_secs(90);
+    while !messages.iter().any(|m| m == "READY=1") {
+        assert!(
+            Instant::now() < deadline,
+            "no READY=1 from the supervisor: {messages:?}\n{}",
+            log_text()
+        );
+        assert!(child.try_wait().unwrap().is_none(), "{}", log_text());
+        receive(&mut messages);
+    }
+    assert!(
+        messages
+            .iter()
+            .any(|m| m.starts_with("STATUS=6 stages running")),
+        "{messages:?}"
+    );
+    let pets_before = messages.iter().filter(|m| *m == "WATCHDOG=1").count();
+    let until = Instant::now() + Duration::from_secs(2);
+    while Instant::now() < until {
+        receive(&mut messages);
+    }
+    let pets = messages.iter().filter(|m| *m == "WATCHDOG=1").count() - pets_before;
+    // Every 150 ms at half the 300 ms period: some 13 in 2 s.
+    assert!(pets >= 6, "{pets} watchdog pets in 2 s: {messages:?}");
+
+    let camera = wait_for_pid(&domain, "camera");
+    assert_eq!(stat_field(camera, 41), libc::SCHED_FIFO as i64, "policy");
+    assert_eq!(stat_field(camera, 40), 70, "rt_priority");
+    assert_eq!(cpus_allowed(camera), (1 % cores).to_string());
+    let pose = wait_for_pid(&domain, "pose");
+    assert_eq!(stat_field(pose, 41), libc::SCHED_OTHER as i64);
+    assert!(
+        log_text().contains("no CUDA device"),
+        "infer did not say it fell back to the CPU:\n{}",
+        log_text()
+    );
+
+    kill(child.id() as i32, libc::SIGTERM);
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{}", log_text());
+    while receive(&mut messages) {}
+    assert!(
+        messages.iter().any(|m| m.starts_with("STOPPING=1")),
+        "{messages:?}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(state.join("last-run.json")).unwrap())
+            .unwrap();
+    for stage in ["camera", "pencil", "infer", "pose", "mapper", "learner"] {
+        assert!(summary["stages"][stage].is_object(), "{stage}: {summary}");
+    }
+    assert!(summary["stages"]["infer"]["frames_out"].as_u64().unwrap() > 0);
+    assert!(leftovers(&domain).is_empty(), "{:?}", leftovers(&domain));
+}
+
+#[test]
+fn a_stage_on_a_cpu_that_does_not_exist_stops_the_run_at_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let flight = synth_flight(&tmp.path().join("synth"), 90);
+    let text = std::fs::read_to_string(workspace().join("config/pipeline.toml")).unwrap();
+    let pipeline = tmp.path().join("pipeline.toml");
+    std::fs::write(
+        &pipeline,
+        text.replace("name = \"pencil\"", "name = \"pencil\"\ncpus = [1023]"),
+    )
+    .unwrap();
+    let domain = format!("deploycpu{}", std::process::id());
+    let started = Instant::now();
+    let out = run(&[
+        "run",
+        "--domain",
+        &domain,
+        "--pipeline",
+        path_str(&pipeline),
+        "--recording",
+        path_str(&flight),
+        "--weights",
+        path_str(&workspace().join("models/pencilnet-synth.safetensors")),
+    ]);
+    assert!(!out.status.success());
+    let e = stderr(&out);
+    assert!(e.contains("stage pencil on cpus [1023]"), "{e}");
+    assert!(started.elapsed() < Duration::from_secs(20));
+    // The stages already started were stopped, and nothing of the domain is left.
+    for stage in ["mapper", "pose", "infer"] {
+        assert!(stage_pids(&domain, stage).is_empty(), "{stage} survived");
+    }
+    assert!(leftovers(&domain).is_empty(), "{:?}", leftovers(&domain));
+}

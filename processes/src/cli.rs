@@ -26,6 +26,9 @@ pub enum Command {
     /// The onboard stack under its supervisor (camera, pencil, infer, pose, mapper, and a
     /// learner if the pipeline names one), then a table per stage and the map against
     /// the truth; or, with --scenario, a scenario such as lights-down.
+    ///
+    /// Under systemd (Type=notify) it reports READY=1 once every stage is ready and pets
+    /// the watchdog (WatchdogSec); deploy/jetson/gatelight.service, docs/DEPLOY.md.
     Run(commands::run::RunArgs),
     /// Render a synthetic dataset: one recorded sequence per light level.
     Synth(commands::synth::SynthArgs),

@@ -49,6 +49,11 @@ pub struct TrainConfig {
     /// network is the one trained): for online learning from small, correlated batches.
     #[serde(default)]
     pub freeze_norms: bool,
+    /// Validate and keep an exponential moving average of the weights (Polyak
+    /// averaging, updated after every step with this decay, batch-norm statistics
+    /// included) instead of the weights of the last step. Not in the paper; off by default.
+    #[serde(default)]
+    pub ema_decay: Option<f64>,
 }
 
 /// The criterion of early stopping and of the weights kept.
@@ -74,7 +79,59 @@ impl Default for TrainConfig {
             hflip: false,
             select: Selection::Loss,
             freeze_norms: false,
+            ema_decay: None,
         }
+    }
+}
+
+/// An exponential moving average of every tensor of the model: `a = d a + (1 - d) w`.
+struct WeightAverage {
+    decay: f32,
+    tensors: Vec<(String, Vec<usize>, Vec<f32>)>,
+    device: Device,
+}
+
+impl WeightAverage {
+    fn new(decay: f64, start: &[(String, Tensor)]) -> Result<Self> {
+        if !(0.0..1.0).contains(&decay) {
+            candle_core::bail!("ema_decay {decay} is not within [0, 1)");
+        }
+        let tensors = start
+            .iter()
+            .map(|(n, t)| Ok((n.clone(), t.dims().to_vec(), t.flatten_all()?.to_vec1()?)))
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            decay: decay as f32,
+            tensors,
+            device: start
+                .first()
+                .map_or(Device::Cpu, |(_, t)| t.device().clone()),
+        })
+    }
+
+    fn update(&mut self, now: &[(String, Tensor)]) -> Result<()> {
+        let d = self.decay;
+        for ((name, _, a), (n, t)) in self.tensors.iter_mut().zip(now) {
+            if name != n {
+                candle_core::bail!("weights changed order: {name} against {n}");
+            }
+            for (a, w) in a.iter_mut().zip(t.flatten_all()?.to_vec1::<f32>()?) {
+                *a = d * *a + (1.0 - d) * w;
+            }
+        }
+        Ok(())
+    }
+
+    fn snapshot(&self) -> Result<Vec<(String, Tensor)>> {
+        self.tensors
+            .iter()
+            .map(|(n, dims, v)| {
+                Ok((
+                    n.clone(),
+                    Tensor::from_slice(v, dims.as_slice(), &self.device)?,
+                ))
+            })
+            .collect()
     }
 }
 
@@ -818,6 +875,10 @@ pub fn train(
         candle_core::bail!("no training samples");
     }
     let mut stepper = stepper(model, config)?;
+    let mut average = match config.ema_decay {
+        Some(d) => Some(WeightAverage::new(d, &stepper.snapshot()?)?),
+        None => None,
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x5EED_5A3B_1E5D);
     let mut flips = ChaCha8Rng::seed_from_u64(config.seed ^ 0xF11F_5EED);
     let (mut images, mut grids) = (Vec::new(), Vec::new());
@@ -855,10 +916,18 @@ pub fn train(
             let groups = step_groups(&images, &grids, &terms, &mut joined)?;
             let task_loss = stepper.step(&groups, lr)?;
             method.after_step(&batch, &stepper.outputs()[..grids.len()])?;
+            if let Some(a) = average.as_mut() {
+                a.update(&stepper.snapshot()?)?;
+            }
             sum += task_loss;
             progress.batch(epoch, b, batches, task_loss);
         }
-        model.restore(&stepper.snapshot()?)?;
+        // What is validated and kept: the averaged weights, or the last step's.
+        let weights = match &average {
+            Some(a) => a.snapshot()?,
+            None => stepper.snapshot()?,
+        };
+        model.restore(&weights)?;
         let (val_loss, val_metrics) = if val.is_empty() {
             (sum / batches as f64, Metrics::default())
         } else {
@@ -876,7 +945,7 @@ pub fn train(
                 score,
                 loss: val_loss,
                 epoch,
-                weights: stepper.snapshot()?,
+                weights,
             });
         }
         let report = EpochReport {
@@ -905,4 +974,44 @@ pub fn train(
         stopped_early,
         epochs,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tensors(values: &[f32]) -> Vec<(String, Tensor)> {
+        vec![(
+            "w".into(),
+            Tensor::from_slice(values, (2, 2), &Device::Cpu).unwrap(),
+        )]
+    }
+
+    #[test]
+    fn the_weight_average_moves_a_fraction_towards_each_step() {
+        let mut a = WeightAverage::new(0.75, &tensors(&[0.0, 4.0, -8.0, 1.0])).unwrap();
+        a.update(&tensors(&[4.0, 4.0, 8.0, 1.0])).unwrap();
+        let got = a.snapshot().unwrap();
+        assert_eq!(got[0].1.dims(), &[2, 2]);
+        let v: Vec<f32> = got[0].1.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(v, [1.0, 4.0, -4.0, 1.0]);
+        a.update(&tensors(&[1.0, 0.0, -4.0, 1.0])).unwrap();
+        let v: Vec<f32> = a.snapshot().unwrap()[0]
+            .1
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(v, [1.0, 3.0, -4.0, 1.0]);
+    }
+
+    #[test]
+    fn a_decay_outside_zero_to_one_or_renamed_weights_are_refused() {
+        for d in [1.0, 1.5, -0.1, f64::NAN] {
+            assert!(WeightAverage::new(d, &tensors(&[0.0; 4])).is_err(), "{d}");
+        }
+        let mut a = WeightAverage::new(0.5, &tensors(&[0.0; 4])).unwrap();
+        let renamed = vec![("v".to_string(), tensors(&[0.0; 4]).remove(0).1)];
+        assert!(a.update(&renamed).is_err());
+    }
 }

@@ -185,6 +185,45 @@ fn same_seed_gives_bit_identical_weights() {
 }
 
 #[test]
+fn a_weight_average_with_decay_zero_is_the_last_step_and_otherwise_is_not() {
+    let (set, _dir) = tiny_set(20, 4);
+    let dev = Device::Cpu;
+    let run = |ema_decay: Option<f64>| {
+        let model = TrainableModel::new(PencilNetConfig::default(), 3, &dev).unwrap();
+        let report = train(
+            &model,
+            &set,
+            &set,
+            &TrainConfig {
+                max_epochs: 2,
+                patience: 2,
+                batch_size: 8,
+                seed: 3,
+                ema_decay,
+                ..TrainConfig::default()
+            },
+            &mut Plain,
+            &mut Silent,
+        )
+        .unwrap();
+        (model.to_safetensors().unwrap(), report.epochs[0].val_loss)
+    };
+    let (plain, plain_loss) = run(None);
+    let (zero, zero_loss) = run(Some(0.0));
+    assert_eq!(
+        plain, zero,
+        "decay 0 must keep exactly the last step's weights"
+    );
+    assert_eq!(plain_loss, zero_loss);
+    let (averaged, averaged_loss) = run(Some(0.9));
+    assert_ne!(plain, averaged);
+    assert_ne!(
+        plain_loss, averaged_loss,
+        "validation must see the averaged weights"
+    );
+}
+
+#[test]
 fn weights_load_back_with_identical_outputs() {
     let (set, _dir) = tiny_set(4, 6);
     let dev = Device::Cpu;

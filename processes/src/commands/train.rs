@@ -48,6 +48,10 @@ pub struct TrainArgs {
     /// paper). The config key is `hflip`.
     #[arg(long)]
     pub hflip: bool,
+    /// Validate and keep an exponential moving average of the weights with this decay
+    /// per step (e.g. 0.998; not in the paper). The config key is `ema_decay`.
+    #[arg(long)]
+    pub ema_decay: Option<f64>,
     /// Named learning-rate schedule: `authors` (1e-3, 1e-4 from epoch 5, 1e-5 from 8; the
     /// default) or `paper` (0.1, x0.1 after epochs 5 and 10).
     #[arg(long)]
@@ -151,6 +155,13 @@ pub fn train_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     }
     if args.hflip {
         config.hflip = true;
+    }
+    if let Some(d) = args.ema_decay {
+        anyhow::ensure!(
+            (0.0..1.0).contains(&d),
+            "--ema-decay {d}: expected 0 <= d < 1"
+        );
+        config.ema_decay = Some(d);
     }
     if let Some(v) = &args.select {
         config.select = match v.as_str() {

@@ -168,6 +168,65 @@ fn a_killed_stage_is_restarted_and_frames_flow_again() {
     assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
 }
 
+/// Pids of `name`'s gatelight processes in `domain`, not the wrappers around them.
+fn stage_processes(domain: &str, name: &str) -> Vec<i32> {
+    stage_pids(domain, name)
+        .into_iter()
+        .filter(|p| {
+            std::fs::read_to_string(format!("/proc/{p}/comm"))
+                .is_ok_and(|c| c.trim() == "gatelight")
+        })
+        .collect()
+}
+
+#[test]
+fn a_stage_dead_behind_a_wrapper_that_lives_on_is_found_by_its_dead_node() {
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("deadnode");
+    // Runs the stage as a child of its own and, when a signal killed it, stays, as a
+    // container shim can: the supervisor's child does not exit. (A clean end it passes
+    // on: that is how the supervisor learns that the camera's recording is over.)
+    let wrapper = tmp.path().join("fork-wrapper.sh");
+    std::fs::write(
+        &wrapper,
+        "\"$@\" &\nwait $!\nstatus=$?\n[ $status -gt 128 ] && sleep 600\nexit $status\n",
+    )
+    .unwrap();
+    // A heartbeat deadline longer than the run: only the dead node can tell.
+    let p = pipeline(tmp.path(), |t| {
+        t.replace(
+            "heartbeat_timeout_ms = 2000",
+            "heartbeat_timeout_ms = 600000",
+        )
+    });
+    let sum = tmp.path().join("summary.json");
+    let exec_wrapper = format!("sh {}", path_str(&wrapper));
+    let child = start(&d, &p, &sum, &[("GATELIGHT_EXEC_WRAPPER", &exec_wrapper)]);
+    wait_for_pid(&d, "camera");
+    std::thread::sleep(Duration::from_millis(1500));
+    let pencil = stage_processes(&d, "pencil");
+    assert_eq!(pencil.len(), 1, "{pencil:?}");
+    assert_ne!(
+        stage_pids(&d, "pencil").len(),
+        1,
+        "the wrapper should be a process of its own"
+    );
+    kill(pencil[0], libc::SIGKILL);
+    let out = finish(child);
+    let log = stderr(&out);
+    assert!(out.status.success(), "{log}");
+    assert!(log.contains("is dead by its iceoryx2 node"), "{log}");
+    let s = summary(&sum);
+    assert_eq!(s["stages"]["pencil"]["restarts"], 1, "{}", s["stages"]);
+    for other in ["camera", "infer", "pose", "mapper"] {
+        assert_eq!(s["stages"][other]["restarts"], 0, "{other} stopped too");
+    }
+    let mapper_in = s["stages"]["mapper"]["frames_in"].as_u64().unwrap();
+    assert!(mapper_in > 60, "only {mapper_in} frames reached the mapper");
+    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+}
+
 #[test]
 fn a_hung_stage_is_found_by_its_heartbeat_and_restarted() {
     let _slot = Slot::take();

@@ -19,6 +19,21 @@ pub struct Domain {
     config: Config,
 }
 
+/// What [`Domain::scan`] found.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct NodeScan {
+    /// Names of the nodes whose processes are alive.
+    pub alive: Vec<String>,
+    pub dead: Vec<DeadNode>,
+}
+
+/// A node whose process is gone (its resources now removed).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DeadNode {
+    pub name: String,
+    pub pid: Option<u32>,
+}
+
 impl Domain {
     pub fn new(name: &str) -> Result<Self, DomainError> {
         let ok = !name.is_empty()
@@ -71,17 +86,35 @@ impl Domain {
     /// Names of the domain's nodes whose processes are alive, and removes the resources
     /// of dead ones (a killed stage's shared memory).
     pub fn alive_nodes(&self) -> Result<Vec<String>, DomainError> {
-        let mut alive = Vec::new();
+        Ok(self.scan()?.alive)
+    }
+
+    /// The domain's nodes, alive and dead; the resources of the dead ones are removed.
+    /// A dead node is a process that ended without removing its node, whoever started
+    /// it: the supervisor's second signal of a dead stage beside its child's exit.
+    pub fn scan(&self) -> Result<NodeScan, DomainError> {
+        let name_of = |details: &Option<iceoryx2::node::NodeDetails>| {
+            details
+                .as_ref()
+                .map(|d| d.name().to_string())
+                .unwrap_or_else(|| "?".into())
+        };
+        let mut scan = NodeScan::default();
         let mut dead = Vec::new();
         Node::<ipc::Service>::list(&self.config, |state| {
             match state {
-                NodeState::Alive(view) => alive.push(
-                    view.details()
-                        .as_ref()
-                        .map(|d| d.name().to_string())
-                        .unwrap_or_else(|| "?".into()),
-                ),
-                NodeState::Dead(view) => dead.push(view),
+                NodeState::Alive(view) => scan.alive.push(name_of(view.details())),
+                NodeState::Dead(view) => {
+                    scan.dead.push(DeadNode {
+                        name: name_of(view.details()),
+                        pid: view
+                            .id()
+                            .pid::<ipc::Service>()
+                            .ok()
+                            .map(|p| p.value() as u32),
+                    });
+                    dead.push(view);
+                }
                 _ => {}
             }
             CallbackProgression::Continue
@@ -93,7 +126,7 @@ impl Domain {
         for view in dead {
             let _ = view.blocking_remove_stale_resources(std::time::Duration::from_secs(1));
         }
-        Ok(alive)
+        Ok(scan)
     }
 
     /// Removes what the domain keeps between nodes (its node counter), once no node of it

@@ -5,7 +5,9 @@
 //! (a cross-built aarch64 gatelight on an x86-64 host, docs/DEPLOY.md), the kernel cannot
 //! execute that file itself: `GATELIGHT_EXEC_WRAPPER` names the command that runs it
 //! (`qemu-aarch64-static -L /usr/aarch64-linux-gnu`), and every child goes through it.
-//! The wrapper runs in the child's own process, so its pid is the child's.
+//! qemu-user runs in the child's own process (so does taskset or chrt); a wrapper that
+//! forks the stage instead is fine too: the supervisor knows a stage by the pid of its
+//! heartbeats and by its iceoryx2 node, not by its child's pid.
 
 use std::path::Path;
 use std::process::Command;

@@ -191,3 +191,53 @@ fn domains_do_not_see_each_other_and_leave_nothing_behind() {
         );
     }
 }
+
+/// The child side of the dead-node test: holds a node until it is killed.
+#[test]
+fn child_node_holder() {
+    let Ok(name) = std::env::var(CHILD) else {
+        return;
+    };
+    let d = Domain::new(&name).unwrap();
+    let _node = d.node("pencil").unwrap();
+    std::fs::write(std::env::var("GL_DONE").unwrap(), b"").unwrap();
+    std::thread::sleep(Duration::from_secs(60));
+}
+
+#[test]
+fn a_killed_process_is_found_as_a_dead_node_by_name_and_pid_then_cleaned() {
+    let d = domain("deadnode");
+    let ready = std::env::temp_dir().join(format!("gatelight-deadnode-{}", std::process::id()));
+    let _ = std::fs::remove_file(&ready);
+    let mut child = spawn(
+        "child_node_holder",
+        &[
+            (CHILD, d.name().to_string()),
+            ("GL_DONE", ready.display().to_string()),
+        ],
+    );
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !ready.exists() {
+        assert!(Instant::now() < deadline, "the child never made its node");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let _ = std::fs::remove_file(&ready);
+    let scan = d.scan().unwrap();
+    assert_eq!(scan.alive, ["pencil"]);
+    assert!(scan.dead.is_empty());
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let scan = d.scan().unwrap();
+    assert!(scan.alive.is_empty(), "{scan:?}");
+    assert_eq!(
+        scan.dead,
+        [gatelight_ipc::domain::DeadNode {
+            name: "pencil".into(),
+            pid: Some(child.id()),
+        }]
+    );
+    // Its resources went with the first scan.
+    assert!(d.scan().unwrap().dead.is_empty());
+    d.tear_down().unwrap();
+    assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
+}

@@ -1,7 +1,8 @@
 //! The supervisor: starts every stage of config/pipeline.toml as a child in its own
 //! process group (that dies with the supervisor), waits for each to report ready,
-//! detects a dead stage (its exit) and a hung one (missed heartbeats), cleans up the dead
-//! node's resources and restarts it by policy, and stops everything cleanly.
+//! detects a dead stage (its exit, or its dead iceoryx2 node) and a hung one (missed
+//! heartbeats), cleans up the dead node's resources and restarts it by policy, and stops
+//! everything cleanly.
 
 pub mod config;
 pub mod systemd;
@@ -105,7 +106,11 @@ pub struct MapError {
 struct Running {
     config: StageConfig,
     child: Option<Child>,
+    /// The process the supervisor started (the stage, or the wrapper around it).
     pid: u32,
+    /// The stage's own pid, from its first heartbeat: the child's unless a wrapper
+    /// forked it.
+    stage_pid: Option<u32>,
     started: Instant,
     last_beat: Option<Instant>,
     /// Restart times within the window.
@@ -289,7 +294,13 @@ fn supervise(
      -> anyhow::Result<()> {
         while let Some(s) = stats_rx.next()? {
             let s = *s.payload();
-            if let Some(r) = running.iter_mut().find(|r| r.pid == s.pid) {
+            // By name, then by the pid its first heartbeat gave: a stage started through a
+            // forking wrapper reports a pid of its own.
+            let name = s.stage_name();
+            if let Some(r) = running.iter_mut().find(|r| {
+                r.config.name == name && r.child.is_some() && r.stage_pid.is_none_or(|p| p == s.pid)
+            }) {
+                r.stage_pid = Some(s.pid);
                 r.last_beat = Some(Instant::now());
                 r.last = Some(s);
             }
@@ -311,6 +322,7 @@ fn supervise(
             config: stage.clone(),
             child: Some(child),
             pid,
+            stage_pid: None,
             started: Instant::now(),
             last_beat: None,
             restarts: Vec::new(),
@@ -351,10 +363,19 @@ fn supervise(
     ));
     let heartbeat = Duration::from_millis(sup.heartbeat_timeout_ms);
     let mut camera_done: Option<Instant> = None;
+    let mut last_scan = Instant::now();
     while !signals::terminated() {
         std::thread::sleep(Duration::from_millis(20));
         systemd.tick();
         poll(running, &mut last_map, &mut last_truth)?;
+        // iceoryx2's dead nodes, a heartbeat period apart: a stage that died while the
+        // process started for it lives on (a wrapper that forked it) is seen here.
+        let dead = if last_scan.elapsed() >= Duration::from_millis(250) {
+            last_scan = Instant::now();
+            domain.scan()?.dead
+        } else {
+            Vec::new()
+        };
         if let Some(t) = camera_done
             && t.elapsed() >= Duration::from_millis(sup.drain_ms)
         {
@@ -373,6 +394,7 @@ fn supervise(
                 domain.alive_nodes()?;
                 let child = spawn(&r.config, spec)?;
                 r.pid = child.id();
+                r.stage_pid = None;
                 r.child = Some(child);
                 r.started = Instant::now();
                 r.last_beat = None;
@@ -384,7 +406,22 @@ fn supervise(
                 continue;
             };
             let exited = child.try_wait().context("waiting for a stage")?;
-            let hung = exited.is_none() && r.last_beat.unwrap_or(r.started).elapsed() > heartbeat;
+            let node_dead = exited.is_none()
+                && dead
+                    .iter()
+                    .any(|d| d.name == r.config.name && d.pid.is_some() && d.pid == r.stage_pid);
+            let hung = exited.is_none()
+                && !node_dead
+                && r.last_beat.unwrap_or(r.started).elapsed() > heartbeat;
+            if node_dead {
+                tracing::warn!(
+                    "stage {} (pid {:?}) is dead by its iceoryx2 node, the process started \
+                     for it (pid {}) is not: killing that",
+                    r.config.name,
+                    r.stage_pid,
+                    r.pid
+                );
+            }
             if hung {
                 tracing::warn!(
                     "stage {} (pid {}) missed its heartbeat for {} ms: killing it",
@@ -392,15 +429,18 @@ fn supervise(
                     r.pid,
                     sup.heartbeat_timeout_ms
                 );
+            }
+            let failed = hung || node_dead;
+            if failed {
                 signal_group(r.pid, libc::SIGKILL);
                 let _ = child.wait();
             }
-            let Some(status) = exited.or(if hung { Some(failed_status()) } else { None }) else {
+            let Some(status) = exited.or(if failed { Some(failed_status()) } else { None }) else {
                 continue;
             };
             r.child = None;
             r.retire();
-            if r.config.name == "camera" && status.success() && !hung {
+            if r.config.name == "camera" && status.success() && !failed {
                 tracing::info!("camera finished its recording");
                 r.finished = true;
                 camera_done = Some(Instant::now());
@@ -408,7 +448,7 @@ fn supervise(
             }
             let restart = match r.config.restart {
                 Restart::Never => false,
-                Restart::OnFailure => hung || !status.success(),
+                Restart::OnFailure => failed || !status.success(),
                 Restart::Always => true,
             };
             if !restart {
@@ -438,6 +478,8 @@ fn supervise(
                 r.config.name,
                 if hung {
                     "hung".to_string()
+                } else if node_dead {
+                    "dead node".to_string()
                 } else {
                     status.to_string()
                 }

@@ -8,7 +8,7 @@
 mod common;
 
 use std::os::unix::net::UnixDatagram;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -44,7 +44,8 @@ fn exec_start(unit: &str) -> Vec<String> {
     line.split_whitespace().map(String::from).collect()
 }
 
-fn systemd_analyze() -> Option<PathBuf> {
+/// Whether `systemd-analyze` is here to run.
+fn systemd_analyze_found() -> bool {
     let found = Command::new("systemd-analyze")
         .arg("--version")
         .output()
@@ -56,9 +57,8 @@ fn systemd_analyze() -> Option<PathBuf> {
             "systemd-analyze is needed (Debian: apt-get install systemd)"
         );
         eprintln!("systemd-analyze not found: the unit is not verified here");
-        return None;
     }
-    Some(PathBuf::from("systemd-analyze"))
+    found
 }
 
 #[test]
@@ -75,14 +75,14 @@ fn the_installed_unit_verifies() {
     ] {
         assert!(root.join(f).is_file(), "install.sh left out {f}");
     }
-    let Some(analyze) = systemd_analyze() else {
+    if !systemd_analyze_found() {
         return;
-    };
+    }
     let unit = std::fs::read_to_string(root.join("etc/systemd/system/gatelight.service")).unwrap();
     let verify = |text: &str| {
         let path = tmp.path().join("gatelight.service");
         std::fs::write(&path, text).unwrap();
-        Command::new(&analyze)
+        Command::new("systemd-analyze")
             .arg("verify")
             .arg(&path)
             .output()

@@ -137,6 +137,17 @@ fn with_a_perfect_detector_the_map_converges_to_the_true_gates() {
     assert!(mean <= 0.3, "map error {mean} m: {}", s["map"]);
 }
 
+/// The summary of a run in which pencil died once: restarted once, the others never,
+/// and the restarted pencil carried frames to the end of the recording.
+fn pencil_alone_restarted(s: &serde_json::Value) {
+    assert_eq!(s["stages"]["pencil"]["restarts"], 1, "{}", s["stages"]);
+    for other in ["camera", "infer", "pose", "mapper"] {
+        assert_eq!(s["stages"][other]["restarts"], 0, "{other} stopped too");
+    }
+    let mapper_in = s["stages"]["mapper"]["frames_in"].as_u64().unwrap();
+    assert!(mapper_in > 60, "only {mapper_in} frames reached the mapper");
+}
+
 #[test]
 fn a_killed_stage_is_restarted_and_frames_flow_again() {
     let _slot = Slot::take();
@@ -152,14 +163,7 @@ fn a_killed_stage_is_restarted_and_frames_flow_again() {
     kill(pencil, libc::SIGKILL);
     let out = finish(child);
     assert!(out.status.success(), "{}", stderr(&out));
-    let s = summary(&sum);
-    assert_eq!(s["stages"]["pencil"]["restarts"], 1, "{}", s["stages"]);
-    for other in ["camera", "infer", "pose", "mapper"] {
-        assert_eq!(s["stages"][other]["restarts"], 0, "{other} stopped too");
-    }
-    // The restarted pencil stage carried frames to the end of the recording.
-    let mapper_in = s["stages"]["mapper"]["frames_in"].as_u64().unwrap();
-    assert!(mapper_in > 60, "only {mapper_in} frames reached the mapper");
+    pencil_alone_restarted(&summary(&sum));
     assert!(
         stderr(&out).contains("stage pencil ended"),
         "{}",
@@ -217,13 +221,7 @@ fn a_stage_dead_behind_a_wrapper_that_lives_on_is_found_by_its_dead_node() {
     let log = stderr(&out);
     assert!(out.status.success(), "{log}");
     assert!(log.contains("is dead by its iceoryx2 node"), "{log}");
-    let s = summary(&sum);
-    assert_eq!(s["stages"]["pencil"]["restarts"], 1, "{}", s["stages"]);
-    for other in ["camera", "infer", "pose", "mapper"] {
-        assert_eq!(s["stages"][other]["restarts"], 0, "{other} stopped too");
-    }
-    let mapper_in = s["stages"]["mapper"]["frames_in"].as_u64().unwrap();
-    assert!(mapper_in > 60, "only {mapper_in} frames reached the mapper");
+    pencil_alone_restarted(&summary(&sum));
     assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
 }
 

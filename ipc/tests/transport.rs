@@ -26,6 +26,24 @@ fn spawn(name: &str, env: &[(&str, String)]) -> Child {
     c.spawn().unwrap()
 }
 
+/// A fresh path for a child to say it got somewhere (`GL_DONE`).
+fn marker(test: &str) -> std::path::PathBuf {
+    let path = std::env::temp_dir().join(format!("gatelight-{test}-{}", std::process::id()));
+    let _ = std::fs::remove_file(&path);
+    path
+}
+
+/// Waits until the child has written `marker` (however slowly it started: under an
+/// emulator it takes seconds), then removes it.
+fn wait_for(marker: &std::path::Path, what: &str) {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !marker.exists() {
+        assert!(Instant::now() < deadline, "{what}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let _ = std::fs::remove_file(marker);
+}
+
 /// The child side: publishes `GL_FRAMES` pencil frames, frame `i` filled with `i`, one
 /// every `GL_PERIOD_MS` (after waiting for a subscriber).
 #[test]
@@ -117,25 +135,18 @@ fn a_slow_subscriber_gets_only_the_latest_frame_and_never_slows_the_publisher() 
     let d = domain("latest");
     let node = d.node("infer").unwrap();
     let rx = SliceReceiver::<FrameHeader>::open(&node, Stream::Pencil).unwrap();
-    let tmp = std::env::temp_dir().join(format!("gatelight-latest-{}", std::process::id()));
-    let _ = std::fs::remove_file(&tmp);
+    let done = marker("latest");
     let mut child = spawn(
         "child_frame_publisher",
         &[
             (CHILD, d.name().to_string()),
             ("GL_FRAMES", "30".into()),
             ("GL_PERIOD_MS", "5".into()),
-            ("GL_DONE", tmp.display().to_string()),
+            ("GL_DONE", done.display().to_string()),
         ],
     );
-    // Read only after the publisher is done (however slowly it started: under an
-    // emulator it takes seconds): a latest-wins buffer of one holds the last.
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while !tmp.exists() {
-        assert!(Instant::now() < deadline, "the publisher never finished");
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let _ = std::fs::remove_file(&tmp);
+    // Read only after the publisher is done: a latest-wins buffer of one holds the last.
+    wait_for(&done, "the publisher never finished");
     let (latest, replaced) = rx.latest().unwrap();
     let latest = latest.expect("the newest frame is there");
     assert_eq!(latest.user_header().seq, 29);
@@ -207,8 +218,7 @@ fn child_node_holder() {
 #[test]
 fn a_killed_process_is_found_as_a_dead_node_by_name_and_pid_then_cleaned() {
     let d = domain("deadnode");
-    let ready = std::env::temp_dir().join(format!("gatelight-deadnode-{}", std::process::id()));
-    let _ = std::fs::remove_file(&ready);
+    let ready = marker("deadnode");
     let mut child = spawn(
         "child_node_holder",
         &[
@@ -216,12 +226,7 @@ fn a_killed_process_is_found_as_a_dead_node_by_name_and_pid_then_cleaned() {
             ("GL_DONE", ready.display().to_string()),
         ],
     );
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while !ready.exists() {
-        assert!(Instant::now() < deadline, "the child never made its node");
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let _ = std::fs::remove_file(&ready);
+    wait_for(&ready, "the child never made its node");
     let scan = d.scan().unwrap();
     assert_eq!(scan.alive, ["pencil"]);
     assert!(scan.dead.is_empty());

@@ -6,7 +6,7 @@
 use candle_core::{DType, Device, Tensor};
 
 use crate::folded::FoldedPencilNet;
-use crate::pencilnet::{PencilNet, PencilNetConfig, WeightsError, check_shapes, read_tensor};
+use crate::pencilnet::{PencilNet, PencilNetConfig, WeightsError};
 
 pub enum Detector {
     Cpu(FoldedPencilNet),
@@ -46,12 +46,8 @@ impl Detector {
         config: &PencilNetConfig,
         device: &Device,
     ) -> Result<Self, WeightsError> {
-        let map = candle_core::safetensors::load_buffer(bytes, &Device::Cpu).map_err(read_error)?;
-        let tensors: Vec<(String, Tensor)> = map.into_iter().collect();
-        check_shapes(&tensors, config)?;
-        for (name, t) in &tensors {
-            read_tensor(&tensors, name, t.elem_count())?;
-        }
+        // The fast path's loader is the one check of names, shapes and values.
+        FoldedPencilNet::from_safetensors(bytes, config)?;
         let net = PencilNet::from_safetensors(bytes, *config, device).map_err(read_error)?;
         Ok(Self::Candle(CandleDetector {
             net,

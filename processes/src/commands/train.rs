@@ -156,12 +156,8 @@ pub fn train_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     if args.hflip {
         config.hflip = true;
     }
-    if let Some(d) = args.ema_decay {
-        anyhow::ensure!(
-            (0.0..1.0).contains(&d),
-            "--ema-decay {d}: expected 0 <= d < 1"
-        );
-        config.ema_decay = Some(d);
+    if args.ema_decay.is_some() {
+        config.ema_decay = args.ema_decay;
     }
     if let Some(v) = &args.select {
         config.select = match v.as_str() {
@@ -192,6 +188,13 @@ pub fn train_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
                 .all(|(_, lr)| *lr > 0.0 && lr.is_finite()),
         "the schedule needs at least one step and positive learning rates"
     );
+    // Whether from the file or the flag: wrong before any data is read.
+    if let Some(d) = config.ema_decay {
+        anyhow::ensure!(
+            (0.0..1.0).contains(&d),
+            "ema_decay (--ema-decay or the config's key) is {d}: expected 0 <= d < 1"
+        );
+    }
     Ok(config)
 }
 

@@ -505,7 +505,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
                 );
             }
         }
-        if let (Some(path), true) = (&args.checkpoint, checkpoint_due) {
+        if checkpoint_due && let Some(path) = &args.checkpoint {
             let mut memories = vec![(HOLDOUT, &held_out)];
             if let Some(m) = method.memory() {
                 memories.push((REPLAY, m));

@@ -407,9 +407,10 @@ fn supervise(
             };
             let exited = child.try_wait().context("waiting for a stage")?;
             let node_dead = exited.is_none()
+                && r.stage_pid.is_some()
                 && dead
                     .iter()
-                    .any(|d| d.name == r.config.name && d.pid.is_some() && d.pid == r.stage_pid);
+                    .any(|d| d.name == r.config.name && d.pid == r.stage_pid);
             let hung = exited.is_none()
                 && !node_dead
                 && r.last_beat.unwrap_or(r.started).elapsed() > heartbeat;

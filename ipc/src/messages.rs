@@ -9,7 +9,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// The layout version every message carries; a reader refuses another.
-pub const LAYOUT_VERSION: u32 = 2;
+pub const LAYOUT_VERSION: u32 = 3;
 /// Grid cells of PencilNet's output (3 x 4): at most one detection per cell.
 pub const MAX_DETECTIONS: usize = 12;
 /// Gates in a map or a recording's truth.
@@ -131,6 +131,9 @@ pub struct GatePoses {
     pub seq: u64,
     pub stamps: Stamps,
     pub model_version: u64,
+    /// Where the camera was (world, metres): the ray of each gate, along which its
+    /// distance is the least certain.
+    pub camera_position: [f64; 3],
     pub items: [GatePose; MAX_DETECTIONS],
 }
 
@@ -305,7 +308,9 @@ mod tests {
         assert_eq!(size_of::<Detections>(), 80 + 12 * 32);
         assert_eq!(offset_of!(Detections, items), 80);
         assert_eq!(size_of::<GatePose>(), 40);
-        assert_eq!(size_of::<GatePoses>(), 72 + 12 * 40);
+        assert_eq!(size_of::<GatePoses>(), 96 + 12 * 40);
+        assert_eq!(offset_of!(GatePoses, camera_position), 72);
+        assert_eq!(offset_of!(GatePoses, items), 96);
         assert_eq!(size_of::<MapGate>(), 72);
         assert_eq!(size_of::<GateMap>(), 72 + 16 * 72);
         assert_eq!(offset_of!(GateMap, items), 72);

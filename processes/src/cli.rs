@@ -40,6 +40,9 @@ pub enum Command {
     Train(commands::train::TrainArgs),
     /// The paper's metrics (E_c, E_d, E_theta, AP) of weights on recorded sequences.
     Eval(commands::eval::EvalArgs),
+    /// The stack's perception chain (pencil, PencilNet, back-projection, gate map) on one
+    /// recording, in process and frame by frame, and the map against its gates.
+    Map(commands::map::MapArgs),
     /// The paper's continual-learning study: Offline, Naive, PredKD, FeatKD, ER, DER and
     /// DER++ over Bright-to-Dark and Dark-to-Bright, with its tables and plots.
     ///
@@ -137,6 +140,7 @@ pub fn main() -> ExitCode {
         Command::Filter(a) => commands::filter::run(&a),
         Command::Train(a) => commands::train::run(&a),
         Command::Eval(a) => commands::eval::run(&a),
+        Command::Map(a) => commands::map::run(&a),
         Command::Experiment(a) => commands::experiment::run(&a),
         Command::Stage(s) => crate::stages::run(&s),
         Command::Weights(w) => commands::weights::run(&w),

@@ -10,6 +10,7 @@ pub mod experiment;
 pub mod filter;
 pub mod import;
 pub mod label;
+pub mod map;
 pub mod monitor;
 pub mod run;
 pub mod scenario;

@@ -14,7 +14,7 @@ use super::scenario::{self, Scenario, ScenarioRun};
 use crate::supervisor::{self, Pipeline, RunSpec, RunSummary};
 
 /// The shipped Offline weights, built in so that the default run needs no files.
-const SHIPPED_WEIGHTS: &[u8] = include_bytes!("../../../models/pencilnet-synth.safetensors");
+pub const SHIPPED_WEIGHTS: &[u8] = include_bytes!("../../../models/pencilnet-synth.safetensors");
 
 #[derive(Debug, Args)]
 pub struct RunArgs {

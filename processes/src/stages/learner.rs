@@ -55,8 +55,6 @@ pub enum PublishRule {
     Improved,
 }
 
-/// Map gates seen this often are used as labels.
-const MAP_LABEL_MIN_OBSERVATIONS: u32 = 5;
 /// Frames kept between two steps, the batch is spread over.
 const RECENT_FRAMES: usize = 64;
 
@@ -378,7 +376,6 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
                         .payload()
                         .filled()
                         .iter()
-                        .filter(|g| g.observations >= MAP_LABEL_MIN_OBSERVATIONS)
                         .map(|g| as_label(g.id, g.position, g.yaw))
                         .collect();
                 }

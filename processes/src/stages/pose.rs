@@ -9,6 +9,7 @@ use gatelight_dataset::sequence::Sequence;
 use gatelight_ipc::messages::{Detections, DronePose, GatePose, GatePoses, LAYOUT_VERSION, now_ns};
 use gatelight_ipc::{Receiver, Sender, Stream};
 use gatelight_perception::grid::{Detection, GridSpec};
+use gatelight_perception::labels::camera_pose;
 use gatelight_perception::mapping::back_project;
 
 use super::{PoseRing, Stage, StageCommon, event_loop, waitset};
@@ -64,6 +65,7 @@ pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
             seq: d.seq,
             stamps: d.stamps,
             model_version: d.model_version,
+            camera_position: camera_pose(drone_pose, &extrinsics).position.into(),
             ..GatePoses::default()
         };
         let mut n = 0;

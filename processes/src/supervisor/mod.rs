@@ -587,13 +587,9 @@ fn summarise(
             .collect();
         if let Some(t) = truth {
             let truth = t.filled();
-            // Each gate of the map seen a few times (one false detection is not a gate
-            // yet) against the nearest true gate.
-            let mapped: Vec<Vector3<f64>> = gates
-                .iter()
-                .filter(|g| g.observations >= 3)
-                .map(|g| Vector3::from(g.position))
-                .collect();
+            // The map carries its confirmed gates only: each against the nearest true gate.
+            let mapped: Vec<Vector3<f64>> =
+                gates.iter().map(|g| Vector3::from(g.position)).collect();
             let truth: Vec<Vector3<f64>> =
                 truth.iter().map(|t| Vector3::from(t.position)).collect();
             s.map_error_m = map_error(&mapped, &truth).map(|(mean, max)| MapError { mean, max });

@@ -181,8 +181,8 @@ fn shipped_weights_run_and_their_provenance_matches_the_docs() {
     let ap = provenance["final_validation"]["AP"].as_f64().unwrap();
     let readme = std::fs::read_to_string(root.join("models").join("README.md")).unwrap();
     assert!(
-        (ap - 0.750).abs() < 5e-4,
-        "validation AP {ap}: docs/RESULTS.md quotes 0.750"
+        (ap - 0.797).abs() < 5e-4,
+        "validation AP {ap}: docs/RESULTS.md quotes 0.797"
     );
     assert!(readme.contains("config/train/synth-offline.toml"));
     let shipped: toml::Value = toml::from_str(
@@ -193,9 +193,11 @@ fn shipped_weights_run_and_their_provenance_matches_the_docs() {
         shipped["max_epochs"].as_integer(),
         provenance["config"]["max_epochs"].as_i64()
     );
-    assert_eq!(
-        shipped["loss"]["noobj"].as_float(),
-        provenance["config"]["loss"]["noobj"].as_f64(),
-        "the shipped config's loss is the one the weights were trained with"
-    );
+    for term in ["xy", "obj", "noobj", "distance", "orientation"] {
+        assert_eq!(
+            shipped["loss"][term].as_float(),
+            provenance["config"]["loss"][term].as_f64(),
+            "the shipped config's loss ({term}) is the one the weights were trained with"
+        );
+    }
 }

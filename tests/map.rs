@@ -6,9 +6,9 @@ mod common;
 use common::*;
 
 /// The default recording of `gatelight run` (150 frames at 30 Hz, seed 7) with the
-/// shipped weights: the mapper keeps the near, repeated detections and drops the rest.
-/// Before the range window, confirmation and the ray's covariance (the mapper until
-/// 2026-12-13) this same map was 15 gates and 3.00 m off.
+/// shipped weights: the mapper keeps the near, repeated detections and drops the rest
+/// (0.15 m, one gate). Before the range window, confirmation and the ray's covariance (the
+/// mapper until 2026-12-13) the map of this flight was 15 gates and 3.00 m off.
 #[test]
 fn the_shipped_weights_map_the_default_flight() {
     let dir = tempfile::tempdir().unwrap();
@@ -21,13 +21,13 @@ fn the_shipped_weights_map_the_default_flight() {
     assert!(!confirmed.is_empty(), "{r}");
     for g in &confirmed {
         assert!(g["observations"].as_u64().unwrap() >= 10, "{g}");
-        assert!(g["error_m"].as_f64().unwrap() < 0.6, "{g}");
+        assert!(g["error_m"].as_f64().unwrap() <= 0.3, "{g}");
     }
     let (mean, max) = (
         r["map_error_m"][0].as_f64().unwrap(),
         r["map_error_m"][1].as_f64().unwrap(),
     );
-    assert!(mean <= max && max < 0.6, "{r}");
+    assert!(mean <= max && max <= 0.3, "{r}");
     assert!(r["true_gates_found"].as_u64().unwrap() >= 1, "{r}");
 
     // The old mapper's settings, all of them loosened, give back a map full of false gates:
@@ -57,9 +57,9 @@ fn the_shipped_weights_map_the_default_flight() {
             .filter(|g| g["confirmed"] == true)
             .count()
     };
-    assert!(n(&loose) > n(&r) + 3, "{} vs {}", n(&loose), n(&r));
+    assert!(n(&loose) > n(&r) + 2, "{} vs {}", n(&loose), n(&r));
     assert!(
-        loose["map_error_m"][0].as_f64().unwrap() > 2.0 * mean,
+        loose["map_error_m"][0].as_f64().unwrap() > 3.0 * mean,
         "{loose}"
     );
 

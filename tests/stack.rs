@@ -109,7 +109,10 @@ fn the_stack_moves_every_frame_through_every_stage_and_cleans_up() {
     }
     assert!(s["end_to_end_us"]["p50"].as_f64().unwrap() > 0.0);
     assert!(!s["map"].as_array().unwrap().is_empty(), "nothing mapped");
-    assert!(s["map_error_m"]["mean"].is_number());
+    // The bar. The shipped weights on this flight: 0.15 m in process (`gatelight
+    // map`, tests/map.rs) and through the stack; the first mapper gave 3.00 m.
+    let mean = s["map_error_m"]["mean"].as_f64().unwrap();
+    assert!(mean <= 0.3, "map error {mean} m: {}", s["map"]);
     assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
     assert!(stage_pids(&d, "infer").is_empty());
 }

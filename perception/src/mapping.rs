@@ -122,8 +122,8 @@ pub struct MapConfig {
     pub max_gates: usize,
 }
 
-/// The noise figures and the range window are the shipped weights' own, measured
-/// against the truth on six 30 s flights (docs/RESULTS.md, "The gate map"): along the
+/// The noise figures and the range window are the Offline detector's, measured against
+/// the truth on six 30 s flights (docs/RESULTS.md, "The stack's gate map"): along the
 /// ray 0.5 to 0.7 m at every range, across it about 0.12 rad; beyond 4 m fewer than two
 /// detections in three lie within 1.5 m of a gate, below 1 m the distance is biased.
 impl Default for MapConfig {

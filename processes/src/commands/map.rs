@@ -19,6 +19,7 @@ use nalgebra::Vector3;
 use serde::Serialize;
 
 use crate::stages::mapper::MapOptions;
+use crate::supervisor::MapGateSummary;
 
 #[derive(Debug, Args)]
 pub struct MapArgs {
@@ -40,12 +41,8 @@ pub struct MapArgs {
 
 #[derive(Debug, Serialize)]
 pub struct MapGateReport {
-    pub id: u32,
-    pub x: f64,
-    pub y: f64,
-    pub z: f64,
-    pub yaw: f64,
-    pub observations: u32,
+    #[serde(flatten)]
+    pub gate: MapGateSummary,
     pub confirmed: bool,
     /// Distance to the nearest true gate, metres.
     pub error_m: Option<f64>,
@@ -82,12 +79,12 @@ pub fn run(args: &MapArgs) -> anyhow::Result<ExitCode> {
     for g in &report.gates {
         println!(
             "{:>4} {:>8.2} {:>8.2} {:>7.2} {:>7.2} {:>6} {:>9} {:>8}",
-            g.id,
-            g.x,
-            g.y,
-            g.z,
-            g.yaw,
-            g.observations,
+            g.gate.id,
+            g.gate.x,
+            g.gate.y,
+            g.gate.z,
+            g.gate.yaw,
+            g.gate.observations,
             if g.confirmed { "yes" } else { "no" },
             g.error_m.map(|e| format!("{e:.2}")).unwrap_or_default()
         );
@@ -180,12 +177,14 @@ pub fn replay(args: &MapArgs) -> anyhow::Result<MapReport> {
         .gates()
         .iter()
         .map(|g| MapGateReport {
-            id: g.id,
-            x: g.position.x,
-            y: g.position.y,
-            z: g.position.z,
-            yaw: g.yaw,
-            observations: g.observations,
+            gate: MapGateSummary {
+                id: g.id,
+                x: g.position.x,
+                y: g.position.y,
+                z: g.position.z,
+                yaw: g.yaw,
+                observations: g.observations,
+            },
             confirmed: map.is_confirmed(g),
             error_m: nearest(&g.position),
         })

@@ -67,6 +67,20 @@ fn the_shipped_weights_map_the_default_flight() {
     let text = ok(&["map", "--recording", path_str(&rec)]);
     assert!(text.contains("map against the truth: mean"), "{text}");
     assert!(text.contains("confirmed"), "{text}");
+
+    // A reader that goes away (`gatelight map ... | head`) ends the report quietly.
+    let mut child = bin()
+        .args(["map", "--recording", path_str(&rec), "--json"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    let err = stderr(&o);
+    assert!(!err.contains("panicked"), "{err}");
+    use std::os::unix::process::ExitStatusExt;
+    assert_eq!(o.status.signal(), Some(libc::SIGPIPE), "{:?}", o.status);
 }
 
 #[test]

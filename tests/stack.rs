@@ -632,8 +632,9 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_infer_serves_on() {
 }
 
 /// In flight there is no truth: the learner labels frames from the gate map (here built
-/// from a perfect detector, so its gates are the true ones) and publishes only when the
-/// loss on its held-out slice improves, with the held-out figures in the header.
+/// from a perfect detector, so its gates are the true ones) and publishes only weights
+/// that beat the running ones on its held-out slice, with the held-out figures in the
+/// header; its loss is the shipped training configuration's (`--loss-from`).
 #[test]
 fn the_learner_labels_from_the_map_and_publishes_on_improvement() {
     let _slot = Slot::take();
@@ -644,7 +645,10 @@ fn the_learner_labels_from_the_map_and_publishes_on_improvement() {
         with_learner(t)
             .replace(
                 "\"--publish-every\", \"2\"",
-                "\"--publish-every\", \"2\", \"--labels\", \"map\", \"--publish\", \"improved\", \"--holdout-every\", \"3\"",
+                &format!(
+                    "\"--publish-every\", \"2\", \"--labels\", \"map\", \"--publish\", \"improved\", \"--holdout-every\", \"3\", \"--loss-from\", \"{}\"",
+                    workspace().join("config/train/synth-offline.toml").display()
+                ),
             )
             .replace(
                 "args = [\"--weights\", \"{weights}\"]",
@@ -671,4 +675,36 @@ fn the_learner_labels_from_the_map_and_publishes_on_improvement() {
         .collect();
     assert!(!aps.is_empty(), "{err}");
     assert!(aps.iter().all(|ap| *ap > 0.0), "held-out AP {aps:?}");
+    assert!(
+        err.contains("loss weights xy 5 obj 5 noobj 5 distance 1 orientation 5"),
+        "{err}"
+    );
+}
+
+/// A learner told to take its loss from a file it cannot use stops at once, naming it.
+#[test]
+fn a_learner_with_a_bad_loss_file_stops_naming_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bad = tmp.path().join("loss.toml");
+    std::fs::write(&bad, "[loss]\nxy = \"five\"\n").unwrap();
+    for file in [bad.clone(), tmp.path().join("missing.toml")] {
+        let o = bin()
+            .args([
+                "stage",
+                "learner",
+                "--domain",
+                &domain("badloss"),
+                "--recording",
+            ])
+            .arg(recording())
+            .arg("--weights")
+            .arg(weights())
+            .arg("--loss-from")
+            .arg(&file)
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        let err = stderr(&o);
+        assert!(err.contains(&file.display().to_string()), "{err}");
+    }
 }

@@ -132,6 +132,16 @@ impl std::str::FromStr for Size {
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logging();
+    if prints_a_report(&cli.command) {
+        // Rust ignores SIGPIPE, so a report piped into `head` would end in a panic
+        // ("failed printing to stdout"); a command-line tool ends quietly instead. Not
+        // for the stack's commands: a closed pipe must never stop a supervisor before it
+        // has cleaned up.
+        // SAFETY: setting a signal's disposition to its default, before any thread.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
     let result = match cli.command {
         Command::Run(a) => commands::run::run(&a),
         Command::Synth(a) => commands::synth::run(&a),
@@ -161,6 +171,17 @@ pub fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+fn prints_a_report(command: &Command) -> bool {
+    matches!(
+        command,
+        Command::Eval(_)
+            | Command::Map(_)
+            | Command::Check(_)
+            | Command::Calib(_)
+            | Command::Bench(BenchCommand::Filter(_) | BenchCommand::Model(_))
+    )
 }
 
 /// The error and its causes, leaving out a cause whose text its parent already shows

@@ -51,7 +51,9 @@ pub enum LabelSource {
 pub enum PublishRule {
     /// Every `--publish-every` steps.
     Every,
-    /// When the loss on the held-out slice is lower than at the last publication.
+    /// When the held-out slice's loss is lower than that of the weights infer runs,
+    /// both measured on the slice as it is now (it changes with the stream, so a loss
+    /// remembered from an earlier publication would compare two different sets).
     Improved,
 }
 
@@ -94,7 +96,7 @@ pub struct LearnerArgs {
     #[arg(long, default_value_t = 1e-4)]
     pub lr: f64,
     /// Publish the weights every this many steps (with `--publish improved`: look every
-    /// this many steps, publish if the held-out loss improved).
+    /// this many steps, publish if they beat the running weights).
     #[arg(long, default_value_t = 20)]
     pub publish_every: u64,
     #[arg(long, value_enum, default_value = "every")]
@@ -112,6 +114,10 @@ pub struct LearnerArgs {
     /// too alike to normalise by).
     #[arg(long)]
     pub train_norms: bool,
+    /// Take the loss's weights from this training configuration (config/train/*.toml,
+    /// its `[loss]`), as the starting weights were trained [default: the paper's].
+    #[arg(long)]
+    pub loss_from: Option<PathBuf>,
     /// Checkpoint everything needed to resume (weights, optimiser, memory with its stored
     /// outputs, counters, generator) to FILE every `--checkpoint-every` steps; a learner
     /// that finds FILE at its start resumes from it.
@@ -250,7 +256,29 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     let spec: GridSpec = config.grid;
     let model = TrainableModel::from_safetensors(&bytes, config, &Device::Cpu)
         .with_context(|| format!("loading the weights {}", args.weights.display()))?;
+    let loss = match &args.loss_from {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str::<TrainConfig>(&text)
+                .map_err(|e| anyhow!("{}: {e}", path.display()))?
+                .loss
+        }
+        None => TrainConfig::default().loss,
+    };
+    tracing::info!(
+        "learner: loss weights xy {} obj {} noobj {} distance {} orientation {} ({})",
+        loss.xy,
+        loss.obj,
+        loss.noobj,
+        loss.distance,
+        loss.orientation,
+        args.loss_from
+            .as_ref()
+            .map_or_else(|| "the paper's".to_string(), |p| p.display().to_string())
+    );
     let train = TrainConfig {
+        loss,
         batch_size: args.batch,
         schedule: Schedule {
             steps: vec![(0, args.lr)],
@@ -326,6 +354,13 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
             None => tracing::info!("learner: {method_key} keeps no memory; --memory-from ignored"),
         }
     }
+    // The weights infer runs, for `--publish improved`: the starting ones, or after a
+    // resume the ones resumed with (the last checkpoint's, normally a publication's).
+    let mut deployed = if resumed {
+        to_safetensors(&steps_run.snapshot()?)?
+    } else {
+        bytes.clone()
+    };
     let checkpoint_every = args.checkpoint_every.unwrap_or(args.publish_every).max(1);
     let max_len = to_safetensors(&steps_run.snapshot()?)?.len() + 4096;
 
@@ -464,8 +499,19 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
             let bytes = to_safetensors(&snapshot)?;
             let (validation_loss, validation_ap) =
                 validate(&bytes, &config, held_out.reservoir().items(), &train.loss)?;
-            let last = progress.published_loss.unwrap_or(f64::INFINITY);
-            if args.publish == PublishRule::Every || validation_loss < last {
+            let running_loss = match args.publish {
+                PublishRule::Every => f64::INFINITY,
+                PublishRule::Improved => {
+                    validate(
+                        &deployed,
+                        &config,
+                        held_out.reservoir().items(),
+                        &train.loss,
+                    )?
+                    .0
+                }
+            };
+            if args.publish == PublishRule::Every || validation_loss < running_loss {
                 if validation_loss.is_finite() {
                     progress.published_loss = Some(validation_loss);
                 }
@@ -496,9 +542,10 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
                 tracing::info!(
                     "learner: published weights version {version} after {steps} steps (held-out loss {validation_loss:.4}, AP {validation_ap:.3})"
                 );
+                deployed = bytes;
             } else {
                 tracing::debug!(
-                    "learner: held-out loss {validation_loss:.4} not below {last:.4}; not published"
+                    "learner: held-out loss {validation_loss:.4} not below the running weights' {running_loss:.4}; not published"
                 );
             }
         }

@@ -84,6 +84,31 @@ fn the_shipped_weights_map_the_default_flight() {
 }
 
 #[test]
+fn map_settings_that_cannot_work_stop_it_naming_the_flag() {
+    let dir = tempfile::tempdir().unwrap();
+    // Checked before the recording is read: this one does not exist.
+    let rec = dir.path().join("nowhere");
+    for (args, flag) in [
+        (
+            ["--min-range-m", "5", "--max-range-m", "1"],
+            "--min-range-m",
+        ),
+        (
+            ["--confirm-observations", "0", "--merge-m", "1"],
+            "--confirm-observations",
+        ),
+    ] {
+        let mut all = vec!["map", "--recording", path_str(&rec)];
+        all.extend(args);
+        let o = run(&all);
+        assert!(!o.status.success());
+        let err = stderr(&o);
+        assert!(err.contains(flag), "{err}");
+        assert!(!err.contains("nowhere"), "the settings come first: {err}");
+    }
+}
+
+#[test]
 fn a_recording_without_poses_is_refused_by_name() {
     let dir = tempfile::tempdir().unwrap();
     let rec = synth_flight(dir.path(), 12);

@@ -148,6 +148,59 @@ impl Default for MapConfig {
     }
 }
 
+/// A map setting that cannot work, named by its key.
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("map setting {key}: {why}")]
+pub struct MapConfigError {
+    pub key: &'static str,
+    pub why: &'static str,
+}
+
+impl MapConfig {
+    /// Every setting the filter divides by or compares with, checked before a map is
+    /// made.
+    pub fn validate(&self) -> Result<(), MapConfigError> {
+        let bad = |key, why| Err(MapConfigError { key, why });
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        // False for NaN, as every comparison here must be.
+        let non_negative = |v: f64| v >= 0.0;
+        if !positive(self.gating_m) {
+            return bad("gating_m", "must be a positive distance");
+        }
+        if !positive(self.gating_chi2) {
+            return bad("gating_chi2", "must be positive");
+        }
+        if !non_negative(self.sigma_range_m)
+            || !non_negative(self.sigma_range_per_m)
+            || !positive(self.sigma_range_m + self.sigma_range_per_m)
+        {
+            return bad(
+                "sigma_range_m",
+                "with sigma_range_per_m, must give a positive distance noise",
+            );
+        }
+        if !positive(self.sigma_bearing_rad) {
+            return bad("sigma_bearing_rad", "must be positive");
+        }
+        if !positive(self.sigma_yaw_rad) {
+            return bad("sigma_yaw_rad", "must be positive");
+        }
+        if !non_negative(self.min_range_m) || !non_negative(self.max_range_m - self.min_range_m) {
+            return bad("min_range_m", "must be at least 0 and at most max_range_m");
+        }
+        if self.confirm_observations == 0 {
+            return bad("confirm_observations", "must be at least 1");
+        }
+        if self.tentative_frames == 0 {
+            return bad("tentative_frames", "must be at least 1");
+        }
+        if !non_negative(self.merge_m) {
+            return bad("merge_m", "must be 0 (no merging) or a distance");
+        }
+        Ok(())
+    }
+}
+
 /// Gates as independent static states, each filtered by a Kalman update of its position
 /// (a full 3x3 covariance, so views from different directions pin the distance down)
 /// and of its yaw (a gate does not move, so there is no prediction step). Yaw lives
@@ -557,5 +610,26 @@ mod tests {
         let g = &map.gates()[0];
         assert_eq!((g.id, g.observations), (0, 2 * config.confirm_observations));
         assert!((g.position.y - 1.6).abs() < 0.05, "{:?}", g.position);
+    }
+
+    #[test]
+    fn settings_that_cannot_work_are_named() {
+        assert_eq!(MapConfig::default().validate(), Ok(()));
+        type Spoil = fn(&mut MapConfig);
+        let cases: [(&str, Spoil); 5] = [
+            ("min_range_m", |c| c.min_range_m = c.max_range_m + 1.0),
+            ("gating_m", |c| c.gating_m = 0.0),
+            ("sigma_range_m", |c| {
+                c.sigma_range_m = 0.0;
+                c.sigma_range_per_m = 0.0
+            }),
+            ("confirm_observations", |c| c.confirm_observations = 0),
+            ("merge_m", |c| c.merge_m = f64::NAN),
+        ];
+        for (key, spoil) in cases {
+            let mut c = MapConfig::default();
+            spoil(&mut c);
+            assert_eq!(c.validate().map_err(|e| e.key), Err(key));
+        }
     }
 }

@@ -100,6 +100,7 @@ pub fn run(args: &MapArgs) -> anyhow::Result<ExitCode> {
 }
 
 pub fn replay(args: &MapArgs) -> anyhow::Result<MapReport> {
+    let map_config = args.map.config()?;
     let rec = &args.recording;
     let seq = Sequence::open(rec).with_context(|| format!("opening {}", rec.display()))?;
     let poses = seq
@@ -146,7 +147,7 @@ pub fn replay(args: &MapArgs) -> anyhow::Result<MapReport> {
         .meta
         .camera
         .scaled(spec.width as u32, spec.height as u32);
-    let mut map = GateMap::new(args.map.config());
+    let mut map = GateMap::new(map_config);
     let mut image = vec![0f32; spec.width * spec.height];
     let mut out = vec![0f32; spec.len()];
     let mut cells = Vec::new();

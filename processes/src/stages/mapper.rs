@@ -61,8 +61,9 @@ pub struct MapOptions {
 }
 
 impl MapOptions {
-    pub fn config(&self) -> MapConfig {
-        MapConfig {
+    /// The settings, checked (a bad one names its flag).
+    pub fn config(&self) -> anyhow::Result<MapConfig> {
+        let config = MapConfig {
             gating_m: self.gating_m,
             min_confidence: self.min_confidence,
             min_range_m: self.min_range_m,
@@ -76,7 +77,11 @@ impl MapOptions {
             merge_m: self.merge_m,
             max_gates: MAX_GATES,
             ..MapConfig::default()
-        }
+        };
+        config
+            .validate()
+            .map_err(|e| anyhow::anyhow!("--{}: {}", e.key.replace('_', "-"), e.why))?;
+        Ok(config)
     }
 }
 
@@ -84,7 +89,7 @@ pub fn run(args: &MapperArgs) -> anyhow::Result<()> {
     let mut stage = Stage::open("mapper", &args.common)?;
     let rx = Receiver::<GatePoses>::open(&stage.node, Stream::GatePoses)?;
     let tx = Sender::<GateMap>::open(&stage.node, Stream::Map)?;
-    let mut map = Map::new(args.map.config());
+    let mut map = Map::new(args.map.config()?);
     let mut updates = 0u64;
     let mut obs = Vec::with_capacity(MAX_DETECTIONS);
     let ws = waitset()?;

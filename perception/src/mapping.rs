@@ -81,6 +81,11 @@ pub struct MappedGate {
 }
 
 impl MappedGate {
+    /// Seen often enough to be believed.
+    pub fn is_confirmed(&self, config: &MapConfig) -> bool {
+        self.observations >= config.confirm_observations
+    }
+
     /// Variances of x, y, z (m²) and yaw (rad²), as the map message carries them.
     pub fn variances(&self) -> [f64; 4] {
         let c = &self.covariance;
@@ -230,7 +235,7 @@ impl GateMap {
     }
 
     pub fn is_confirmed(&self, gate: &MappedGate) -> bool {
-        gate.observations >= self.config.confirm_observations
+        gate.is_confirmed(&self.config)
     }
 
     /// The gates seen often enough to be believed.
@@ -259,6 +264,7 @@ impl GateMap {
             })
             .collect();
         obs.sort_by(|a, b| a.range.total_cmp(&b.range));
+        let sigma_yaw = config.sigma_yaw_rad.powi(2);
         let mut used = 0;
         for o in obs {
             let r = o.covariance(&config);
@@ -281,7 +287,6 @@ impl GateMap {
                     best = Some((i, d2));
                 }
             }
-            let sigma_yaw = config.sigma_yaw_rad.powi(2);
             match best {
                 Some((i, _)) => {
                     taken[i] = true;
@@ -319,10 +324,8 @@ impl GateMap {
             }
         }
         let frame = self.frame;
-        self.gates.retain(|g| {
-            g.observations >= config.confirm_observations
-                || frame - g.last_seen < config.tentative_frames
-        });
+        self.gates
+            .retain(|g| g.is_confirmed(&config) || frame - g.last_seen < config.tentative_frames);
         self.merge_confirmed();
         used
     }
@@ -336,8 +339,7 @@ impl GateMap {
             let mut j = i + 1;
             while j < self.gates.len() {
                 let (a, b) = (&self.gates[i], &self.gates[j]);
-                let both = a.observations >= c.confirm_observations
-                    && b.observations >= c.confirm_observations;
+                let both = a.is_confirmed(&c) && b.is_confirmed(&c);
                 if both && (a.position - b.position).norm() < c.merge_m {
                     let b = self.gates.remove(j);
                     let a = &mut self.gates[i];

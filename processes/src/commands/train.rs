@@ -135,15 +135,18 @@ pub fn provenance_path(weights: &Path) -> PathBuf {
     weights.with_extension("json")
 }
 
+/// A training configuration file (config/train/*.toml); a bad key or value names the
+/// file.
+pub fn read_train_config(path: &Path) -> anyhow::Result<TrainConfig> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    toml::from_str::<TrainConfig>(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
 /// The configuration file (or the defaults) with the flags applied over it.
 pub fn train_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     let mut config = match &args.config {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading {}", path.display()))?;
-            toml::from_str::<TrainConfig>(&text)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?
-        }
+        Some(path) => read_train_config(path)?,
         None => TrainConfig::default(),
     };
     if let Some(name) = &args.schedule {

@@ -33,6 +33,7 @@ use gatelight_perception::pencilnet::{PencilNetConfig, to_safetensors};
 use nalgebra::Vector3;
 
 use super::{PoseRing, Stage, StageCommon, event_loop, waitset};
+use crate::commands::train::read_train_config;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum OnlineMethod {
@@ -257,13 +258,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     let model = TrainableModel::from_safetensors(&bytes, config, &Device::Cpu)
         .with_context(|| format!("loading the weights {}", args.weights.display()))?;
     let loss = match &args.loss_from {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading {}", path.display()))?;
-            toml::from_str::<TrainConfig>(&text)
-                .map_err(|e| anyhow!("{}: {e}", path.display()))?
-                .loss
-        }
+        Some(path) => read_train_config(path)?.loss,
         None => TrainConfig::default().loss,
     };
     tracing::info!(
@@ -354,15 +349,12 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
             None => tracing::info!("learner: {method_key} keeps no memory; --memory-from ignored"),
         }
     }
+    let current = to_safetensors(&steps_run.snapshot()?)?;
+    let max_len = current.len() + 4096;
     // The weights infer runs, for `--publish improved`: the starting ones, or after a
     // resume the ones resumed with (the last checkpoint's, normally a publication's).
-    let mut deployed = if resumed {
-        to_safetensors(&steps_run.snapshot()?)?
-    } else {
-        bytes.clone()
-    };
+    let mut deployed = if resumed { current } else { bytes };
     let checkpoint_every = args.checkpoint_every.unwrap_or(args.publish_every).max(1);
-    let max_len = to_safetensors(&steps_run.snapshot()?)?.len() + 4096;
 
     let mut stage = Stage::open("learner", &args.common)?;
     let pencil_rx = SliceReceiver::<FrameHeader>::open(&stage.node, Stream::Pencil)?;

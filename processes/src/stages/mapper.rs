@@ -120,7 +120,6 @@ pub fn run(args: &MapperArgs) -> anyhow::Result<()> {
         updates += 1;
         let mut out = GateMap {
             version: LAYOUT_VERSION,
-            count: map.confirmed().count().min(MAX_GATES) as u32,
             seq: g.seq,
             stamps: g.stamps,
             updates,
@@ -134,6 +133,7 @@ pub fn run(args: &MapperArgs) -> anyhow::Result<()> {
                 yaw: m.yaw,
                 variance: m.variances(),
             };
+            out.count += 1;
         }
         out.stamps.mapper_ns = now_ns();
         tx.send(&out)?;

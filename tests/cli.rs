@@ -150,6 +150,8 @@ fn bench_model_reports_every_figure() {
         "infer_b1_t1_p50_ms",
         "train_b32_p50_ms",
         "derpp_b32_p50_ms",
+        "train_b32_paired_p50_ms",
+        "derpp_over_train",
         "train_peak_rss_mb",
     ] {
         assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {text}");

@@ -243,8 +243,8 @@ pub struct Group<'a> {
     pub objectives: Vec<Objective<'a>>,
 }
 
-/// One optimisation step at a time: forward passes of every group, one backward pass,
-/// the L2 penalty, Adam.
+/// One optimisation step at a time: forward passes of every group, the gradient of all
+/// their objectives, the L2 penalty, Adam.
 pub trait Stepper {
     /// Returns the weighted loss of the objectives (without the L2 penalty).
     fn step(&mut self, groups: &[Group<'_>], lr: f64) -> Result<f64>;
@@ -294,6 +294,8 @@ pub struct CpuStepper {
     cols: usize,
     d_out: Vec<f32>,
     d_features: Vec<Vec<f32>>,
+    /// The outputs of every group of the last step.
+    outputs: Vec<f32>,
 }
 
 impl CpuStepper {
@@ -320,86 +322,73 @@ impl CpuStepper {
             cols: g.cols,
             d_out: Vec::new(),
             d_features: Vec::new(),
+            outputs: Vec::new(),
         })
     }
 }
 
-impl Stepper for CpuStepper {
-    fn step(&mut self, groups: &[Group<'_>], lr: f64) -> Result<f64> {
-        let images: Vec<&[f32]> = groups.iter().map(|g| g.images).collect();
-        let (pixels, cells) = (self.net.pixels(), self.net.cells());
-        self.net.forward_train(&images).map_err(msg)?;
+impl CpuStepper {
+    /// Forward and backward pass of one group, its gradients added to the step's
+    /// (`first`: the step's first group, which starts them from zero). Returns the
+    /// group's weighted loss.
+    fn group_pass(&mut self, g: &Group<'_>, first: bool) -> Result<f64> {
+        self.net.forward_train(&[g.images]).map_err(msg)?;
         let outputs = self.net.outputs();
+        self.outputs.extend_from_slice(outputs);
         self.d_out.clear();
         self.d_out.resize(outputs.len(), 0.0);
+        let (out, d) = (outputs, &mut self.d_out[..]);
         let mut used = vec![false; self.d_features.len()];
         let mut total = 0.0;
-        let mut start = 0;
-        for g in groups {
-            let n = g.images.len() / pixels;
-            let samples = start / cells..start / cells + n;
-            let range = start..start + n * cells;
-            let (out, d) = (&outputs[range.clone()], &mut self.d_out[range.clone()]);
-            for o in &g.objectives {
-                if let Objective::Gate { target, .. } | Objective::Match { target, .. } = *o
-                    && target.len() != out.len()
-                {
-                    candle_core::bail!(
-                        "a target of {} values for a group of {} outputs",
-                        target.len(),
-                        out.len()
-                    );
+        for o in &g.objectives {
+            if let Objective::Gate { target, .. } | Objective::Match { target, .. } = *o
+                && target.len() != out.len()
+            {
+                candle_core::bail!(
+                    "a target of {} values for a group of {} outputs",
+                    target.len(),
+                    out.len()
+                );
+            }
+            total += match *o {
+                Objective::Gate {
+                    target,
+                    indicator,
+                    weight,
+                } => {
+                    weight
+                        * gate_loss_grad(out, target, indicator, self.cols, &self.loss, weight, d)
                 }
-                if let Objective::Features {
+                Objective::Match { target, weight } => weight * mse_grad(out, target, weight, d),
+                Objective::Features {
                     block,
                     target,
                     weight,
-                } = *o
-                {
+                } => {
                     let feats = self.net.features(block);
                     if feats.is_empty() {
                         candle_core::bail!("PencilNet has no block {block}");
                     }
-                    let per = feats.len() / self.net.batch_size();
+                    if target.len() != feats.len() {
+                        candle_core::bail!(
+                            "block {block}'s target has {} values, the features {}",
+                            target.len(),
+                            feats.len()
+                        );
+                    }
                     if self.d_features.len() <= block {
                         self.d_features.resize(block + 1, Vec::new());
                         used.resize(block + 1, false);
                     }
-                    let d = &mut self.d_features[block];
+                    let df = &mut self.d_features[block];
                     if !used[block] {
-                        d.clear();
-                        d.resize(feats.len(), 0.0);
+                        df.clear();
+                        df.resize(feats.len(), 0.0);
                         used[block] = true;
                     }
-                    let r = samples.start * per..samples.end * per;
-                    if target.len() != r.len() {
-                        candle_core::bail!(
-                            "block {block}'s target has {} values, the features {}",
-                            target.len(),
-                            r.len()
-                        );
-                    }
-                    total += weight * mse_grad(&feats[r.clone()], target, weight, &mut d[r]);
-                    continue;
+                    weight * mse_grad(feats, target, weight, df)
                 }
-                total += match *o {
-                    Objective::Gate {
-                        target,
-                        indicator,
-                        weight,
-                    } => {
-                        weight
-                            * gate_loss_grad(
-                                out, target, indicator, self.cols, &self.loss, weight, d,
-                            )
-                    }
-                    Objective::Match { target, weight } => {
-                        weight * mse_grad(out, target, weight, d)
-                    }
-                    Objective::Features { .. } => 0.0,
-                };
-            }
-            start = range.end;
+            };
         }
         let d_features: Vec<Option<&[f32]>> = self
             .d_features
@@ -408,8 +397,22 @@ impl Stepper for CpuStepper {
             .map(|(d, &u)| u.then_some(d.as_slice()))
             .collect();
         self.net
-            .backward_with_features(&self.d_out, &d_features)
+            .backward_with_features(&self.d_out, &d_features, !first)
             .map_err(msg)?;
+        Ok(total)
+    }
+}
+
+impl Stepper for CpuStepper {
+    fn step(&mut self, groups: &[Group<'_>], lr: f64) -> Result<f64> {
+        // One group at a time: each has its own batch statistics, so this is the
+        // function of one pass over all of them, and the buffers (and the cache they
+        // occupy) are those of one group, not of the whole step.
+        self.outputs.clear();
+        let mut total = 0.0;
+        for (i, g) in groups.iter().enumerate() {
+            total += self.group_pass(g, i == 0)?;
+        }
         let (params, grads) = self.net.params_and_grads_mut();
         if self.l2 > 0.0 {
             // Keras's coupled L2: the gradient of l2 * sum(w^2).
@@ -424,7 +427,7 @@ impl Stepper for CpuStepper {
     }
 
     fn outputs(&self) -> &[f32] {
-        self.net.outputs()
+        &self.outputs
     }
 
     fn snapshot(&self) -> Result<Vec<(String, Tensor)>> {

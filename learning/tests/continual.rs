@@ -338,7 +338,7 @@ fn feature_gradients_match_candle_autograd() {
         let zeros = vec![0f32; net.outputs().len()];
         let mut inject: Vec<Option<&[f32]>> = vec![None; block + 1];
         inject[block] = Some(&d);
-        net.backward_with_features(&zeros, &inject).unwrap();
+        net.backward_with_features(&zeros, &inject, false).unwrap();
 
         let xt = Tensor::from_slice(&x, (3, 1, g.height, g.width), &dev).unwrap();
         let f = model.net.forward_features(&xt, true, true).unwrap();

@@ -7,8 +7,9 @@
 //! backward computes an input gradient the first layer never needs (REFERENCE §10).
 //!
 //! A batch may hold several groups with their own batch-norm statistics, as separate
-//! forward passes would: DER++ runs the current batch and two replay batches through one
-//! call and one backward pass.
+//! forward passes would; and a backward pass may add its gradients to the last one's, so
+//! that groups can also go one pass each (the trainer's way: DER++'s three batches then
+//! keep the buffers, and the cache, of one).
 
 use std::ops::Range;
 
@@ -393,15 +394,17 @@ impl CpuPencilNet {
     /// Backward pass from the gradient of the loss with respect to the outputs of the
     /// last [`Self::forward_train`]; overwrites [`Self::grads`].
     pub fn backward(&mut self, d_out: &[f32]) -> Result<(), PassError> {
-        self.backward_with_features(d_out, &[])
+        self.backward_with_features(d_out, &[], false)
     }
 
     /// [`Self::backward`] with gradients of further loss terms on block outputs
-    /// (`d_features[l]`, shaped as [`Self::features`]`(l)`; `None` or missing: no term).
+    /// (`d_features[l]`, shaped as [`Self::features`]`(l)`; `None` or missing: no term);
+    /// `accumulate` adds the gradients to [`Self::grads`] instead of overwriting them.
     pub fn backward_with_features(
         &mut self,
         d_out: &[f32],
         d_features: &[Option<&[f32]>],
+        accumulate: bool,
     ) -> Result<(), PassError> {
         if let Some((block, d)) = d_features.iter().enumerate().find_map(|(l, d)| {
             d.filter(|d| d.len() != self.features(l).len())
@@ -422,7 +425,9 @@ impl CpuPencilNet {
                 expected: self.out.len(),
             });
         }
-        self.grads.fill(0.0);
+        if !accumulate {
+            self.grads.fill(0.0);
+        }
         self.dense_backward(d_out);
         for l in (0..self.blocks.len()).rev() {
             if let Some(Some(d)) = d_features.get(l) {
@@ -1187,11 +1192,19 @@ mod tests {
     /// `sum(out * r)` so that the output gradient is `r`, and compares outputs, every
     /// gradient and the updated running statistics.
     fn compare(config: PencilNetConfig, groups: &[usize], seed: u64) -> bool {
-        compare_in(config, groups, seed, false)
+        compare_in(config, groups, seed, false, false)
     }
 
-    /// [`compare`], with batch norm in train mode or frozen (candle's eval mode).
-    fn compare_in(config: PencilNetConfig, groups: &[usize], seed: u64, frozen: bool) -> bool {
+    /// [`compare`], with batch norm in train mode or frozen (candle's eval mode), the
+    /// groups in one pass or (`apart`) one pass each, the later ones adding their
+    /// gradients to the first's.
+    fn compare_in(
+        config: PencilNetConfig,
+        groups: &[usize],
+        seed: u64,
+        frozen: bool,
+        apart: bool,
+    ) -> bool {
         let dev = Device::Cpu;
         let vm = trained_like(&config, seed);
         let tensors = named_tensors(&vm, &config).unwrap();
@@ -1246,15 +1259,31 @@ mod tests {
             parts.push(&x[at * h * w..(at + g) * h * w]);
             at += g;
         }
-        let got = fast.forward_train(&parts).unwrap().to_vec();
         // A pool window whose two best values lie closer than f32 can resolve may pick
         // another winner than the f64 reference: the gradient jumps there (checked by
         // finite differences), so data with such a window proves nothing either way.
-        if min_pool_margin(&fast) < 3e-6 {
-            return false;
+        if apart {
+            let mut got = Vec::new();
+            let mut at = 0;
+            for (i, part) in parts.iter().enumerate() {
+                got.extend_from_slice(fast.forward_train(&[part]).unwrap());
+                if min_pool_margin(&fast) < 3e-6 {
+                    return false;
+                }
+                let cells = fast.outputs().len();
+                fast.backward_with_features(&r[at..at + cells], &[], i > 0)
+                    .unwrap();
+                at += cells;
+            }
+            close("output", &got, &outs);
+        } else {
+            let got = fast.forward_train(&parts).unwrap().to_vec();
+            if min_pool_margin(&fast) < 3e-6 {
+                return false;
+            }
+            close("output", &got, &outs);
+            fast.backward(&r).unwrap();
         }
-        close("output", &got, &outs);
-        fast.backward(&r).unwrap();
         let data = vm.data().lock().unwrap();
         for slot in fast.slots().to_vec() {
             let var = data.get(&slot.name).unwrap();
@@ -1301,10 +1330,17 @@ mod tests {
 
     #[test]
     fn with_frozen_norms_equals_candle_autograd_in_eval_mode() {
-        let checked =
-            (0..8).any(|i| compare_in(PencilNetConfig::default(), &[3, 2], 91 + 1000 * i, true));
+        let checked = (0..8).any(|i| {
+            compare_in(
+                PencilNetConfig::default(),
+                &[3, 2],
+                91 + 1000 * i,
+                true,
+                false,
+            )
+        });
         assert!(checked, "every seed gave a near tie in a pool");
-        let checked = (0..8).any(|i| compare_in(odd(), &[1], 92 + 1000 * i, true));
+        let checked = (0..8).any(|i| compare_in(odd(), &[1], 92 + 1000 * i, true, false));
         assert!(checked, "every seed gave a near tie in a pool");
     }
 
@@ -1317,6 +1353,27 @@ mod tests {
     fn groups_equal_separate_forward_passes() {
         compare_on_some_seed(odd(), &[1, 2, 1], 3);
         compare_on_some_seed(PencilNetConfig::default(), &[1, 2], 12);
+    }
+
+    #[test]
+    fn groups_one_pass_each_add_up_to_the_gradients_of_one_pass() {
+        for (config, groups, seed) in [
+            (odd(), &[2, 1, 3][..], 13),
+            (PencilNetConfig::default(), &[2, 2][..], 14),
+        ] {
+            let checked = (0..8).any(|i| compare_in(config, groups, seed + 1000 * i, false, true));
+            assert!(checked, "every seed gave a near tie in a pool");
+        }
+        let checked = (0..8).any(|i| {
+            compare_in(
+                PencilNetConfig::default(),
+                &[3, 2],
+                91 + 1000 * i,
+                true,
+                true,
+            )
+        });
+        assert!(checked, "every seed gave a near tie in a pool");
     }
 
     #[test]

@@ -43,7 +43,7 @@ pub struct ModelBenchArgs {
     #[arg(long, default_value_t = 300)]
     pub infer_iterations: usize,
     /// Timed training steps per case.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 20)]
     pub train_iterations: usize,
     /// Skip the peers.
     #[arg(long)]
@@ -53,7 +53,7 @@ pub struct ModelBenchArgs {
 /// One measurement in a child process (used by `gatelight bench model`).
 #[derive(Debug, Args)]
 pub struct ModelPartArgs {
-    /// infer, train, derpp or train-candle
+    /// infer, train, derpp, train-derpp (the two alternating) or train-candle
     #[arg(long)]
     pub part: String,
     /// Weights (default: the seeded initialisation that `bench model` uses).
@@ -151,6 +151,67 @@ fn train_batch(seed: u64) -> (Vec<f32>, Vec<f32>) {
     (x, y)
 }
 
+/// The timed steps' data: a batch with its labels, two replay batches and the stored
+/// outputs the logit replay matches (any fixed values do for timing).
+struct Batches {
+    x: Vec<f32>,
+    y: Vec<f32>,
+    bx1: Vec<f32>,
+    bx2: Vec<f32>,
+    by2: Vec<f32>,
+    stored: Vec<f32>,
+}
+
+impl Batches {
+    fn new() -> Self {
+        let (x, y) = train_batch(1);
+        let (bx1, _) = train_batch(2);
+        let (bx2, by2) = train_batch(3);
+        let stored = (0..y.len()).map(|i| (i % 7) as f32 * 0.1).collect();
+        Self {
+            x,
+            y,
+            bx1,
+            bx2,
+            by2,
+            stored,
+        }
+    }
+
+    fn plain(&self) -> Vec<Group<'_>> {
+        vec![Group {
+            images: &self.x,
+            objectives: vec![Objective::Gate {
+                target: &self.y,
+                indicator: None,
+                weight: 1.0,
+            }],
+        }]
+    }
+
+    /// DER++: logit replay (alpha 0.1) and label replay (beta 0.5) on two buffer
+    /// batches: three forward passes, one backward.
+    fn derpp(&self) -> Vec<Group<'_>> {
+        let mut groups = self.plain();
+        groups.push(Group {
+            images: &self.bx1,
+            objectives: vec![Objective::Match {
+                target: &self.stored,
+                weight: 0.1,
+            }],
+        });
+        groups.push(Group {
+            images: &self.bx2,
+            objectives: vec![Objective::Gate {
+                target: &self.by2,
+                indicator: None,
+                weight: 0.5,
+            }],
+        });
+        groups
+    }
+}
+
 /// `gatelight bench model-part`: runs one measurement and prints JSON.
 pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
     let device = Device::Cpu;
@@ -186,45 +247,18 @@ pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
             out["candle_p50_ms"] = json!(c50);
         }
         "train" | "derpp" | "train-candle" => {
-            let (x, y) = train_batch(1);
-            let (bx1, _) = train_batch(2);
-            let (bx2, by2) = train_batch(3);
-            // Logits to replay: any fixed outputs do for timing.
-            let stored: Vec<f32> = (0..y.len()).map(|i| (i % 7) as f32 * 0.1).collect();
+            let batches = Batches::new();
             let train_config = TrainConfig::default();
             let mut stepper: Box<dyn Stepper> = if args.part == "train-candle" {
                 Box::new(CandleStepper::new(&model, &train_config)?)
             } else {
                 stepper(&model, &train_config)?
             };
-            let gate = |t| Objective::Gate {
-                target: t,
-                indicator: None,
-                weight: 1.0,
+            let groups = if args.part == "derpp" {
+                batches.derpp()
+            } else {
+                batches.plain()
             };
-            let mut groups = vec![Group {
-                images: &x,
-                objectives: vec![gate(&y)],
-            }];
-            if args.part == "derpp" {
-                // DER++: logit replay (alpha 0.1) and label replay (beta 0.5) on two
-                // buffer batches: three forward passes, one backward.
-                groups.push(Group {
-                    images: &bx1,
-                    objectives: vec![Objective::Match {
-                        target: &stored,
-                        weight: 0.1,
-                    }],
-                });
-                groups.push(Group {
-                    images: &bx2,
-                    objectives: vec![Objective::Gate {
-                        target: &by2,
-                        indicator: None,
-                        weight: 0.5,
-                    }],
-                });
-            }
             let (p50, p99) = time_ms(1, args.iterations, || {
                 stepper.step(&groups, 1e-3)?;
                 Ok(())
@@ -232,7 +266,35 @@ pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
             out["p50_ms"] = json!(p50);
             out["p99_ms"] = json!(p99);
         }
-        other => anyhow::bail!("--part `{other}`: expected infer, train, derpp or train-candle"),
+        "train-derpp" => {
+            // The plain and the DER++ step alternating, each on its own copy of the
+            // weights: both see the same load on a shared machine, so their ratio is
+            // not the machine's drift between two runs.
+            let batches = Batches::new();
+            let train_config = TrainConfig::default();
+            let mut plain = stepper(&model, &train_config)?;
+            let mut derpp = stepper(&model, &train_config)?;
+            let (plain_groups, derpp_groups) = (batches.plain(), batches.derpp());
+            plain.step(&plain_groups, 1e-3)?;
+            derpp.step(&derpp_groups, 1e-3)?;
+            let (mut tp, mut td) = (Vec::new(), Vec::new());
+            for _ in 0..args.iterations {
+                let s = Instant::now();
+                plain.step(&plain_groups, 1e-3)?;
+                tp.push(s.elapsed().as_secs_f64() * 1e3);
+                let s = Instant::now();
+                derpp.step(&derpp_groups, 1e-3)?;
+                td.push(s.elapsed().as_secs_f64() * 1e3);
+            }
+            let ((p50, p99), (d50, d99)) = (percentiles(tp), percentiles(td));
+            out["p50_ms"] = json!(p50);
+            out["p99_ms"] = json!(p99);
+            out["derpp_p50_ms"] = json!(d50);
+            out["derpp_p99_ms"] = json!(d99);
+        }
+        other => anyhow::bail!(
+            "--part `{other}`: expected infer, train, derpp, train-derpp or train-candle"
+        ),
     }
     out["peak_rss_mb"] = json!(peak_rss_mb());
     println!("{out}");
@@ -334,7 +396,9 @@ pub fn run(args: &ModelBenchArgs) -> anyhow::Result<ExitCode> {
     let infer2 = ours("infer", 2, &weights, &input, ni)?;
     let infer1 = ours("infer", 1, &weights, &input, ni)?;
     let train = ours("train", 2, &weights, &input, nt)?;
-    let derpp = ours("derpp", 2, &weights, &input, nt)?;
+    // The DER++ step against the plain step alternating in one process (their ratio is
+    // the target); the lone plain step above is the one compared with Keras.
+    let paired = ours("train-derpp", 2, &weights, &input, nt)?;
     // candle's autograd, the fallback (CUDA) path, for reference: a few steps suffice.
     let train_candle = ours("train-candle", 2, &weights, &input, 3)?;
 
@@ -400,7 +464,7 @@ pub fn run(args: &ModelBenchArgs) -> anyhow::Result<ExitCode> {
             f(&k[2], "p50_ms"),
             None,
         ),
-        row("derpp_b32_p50_ms", g(&derpp, "p50_ms"), None, None),
+        row("derpp_b32_p50_ms", g(&paired, "derpp_p50_ms"), None, None),
         row(
             "train_b32_candle_p50_ms",
             g(&train_candle, "p50_ms"),
@@ -433,7 +497,11 @@ pub fn run(args: &ModelBenchArgs) -> anyhow::Result<ExitCode> {
         out.insert("peers".into(), json!(rows));
         out.insert(
             "derpp_over_train".into(),
-            json!(g(&derpp, "p50_ms") / g(&train, "p50_ms")),
+            json!(g(&paired, "derpp_p50_ms") / g(&paired, "p50_ms")),
+        );
+        out.insert(
+            "train_b32_paired_p50_ms".into(),
+            json!(g(&paired, "p50_ms")),
         );
         out.insert("equivalence".into(), equivalence);
         out.insert("versions".into(), versions);
@@ -458,8 +526,10 @@ pub fn run(args: &ModelBenchArgs) -> anyhow::Result<ExitCode> {
             );
         }
         println!(
-            "DER++ step / plain step: {:.2}; outputs vs Keras max |diff| {}, vs ONNX Runtime {}",
-            g(&derpp, "p50_ms") / g(&train, "p50_ms"),
+            "DER++ step / plain step, alternating: {:.2} ({:.2} / {:.2} ms); outputs vs Keras max |diff| {}, vs ONNX Runtime {}",
+            g(&paired, "derpp_p50_ms") / g(&paired, "p50_ms"),
+            g(&paired, "derpp_p50_ms"),
+            g(&paired, "p50_ms"),
             equivalence["max_abs_diff_vs_keras"],
             equivalence["max_abs_diff_vs_onnxruntime"]
         );

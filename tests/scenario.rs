@@ -23,6 +23,8 @@ fn short_scenario(dir: &std::path::Path) -> std::path::PathBuf {
         .replace("frames = 200", "frames = 20")
         .replace("\"--steps-per-s\", \"4\"", "\"--steps-per-s\", \"6\"")
         .replace("\"--publish-every\", \"20\"", "\"--publish-every\", \"3\"")
+        // Every third step, whatever the AP: the swaps are what this test checks.
+        .replace("\"--publish\", \"improved-ap\"", "\"--publish\", \"every\"")
         .replace("name = \"lights-down\"", "name = \"short\"");
     for key in [
         "window_s = 4.0",
@@ -31,6 +33,7 @@ fn short_scenario(dir: &std::path::Path) -> std::path::PathBuf {
         "frames = 20",
         "\"6\"",
         "\"3\"",
+        "\"every\"",
         "\"short\"",
     ] {
         assert!(text.contains(key), "{key} not set");
@@ -64,6 +67,8 @@ fn a_short_lights_down_flight_is_scored_frozen_and_with_der_plus_plus() {
             path_str(&json),
         ])
         .args(["--domain", &format!("scn{}", std::process::id())])
+        // The learner says at info which loss it trains with.
+        .env("RUST_LOG", "info")
         .output()
         .unwrap();
     let (text, err) = (stdout(&o), stderr(&o));
@@ -112,6 +117,13 @@ fn a_short_lights_down_flight_is_scored_frozen_and_with_der_plus_plus() {
     let lat = &derpp["stack"]["infer_latency_us"];
     assert!(lat["steady"]["p99"].as_f64().unwrap() > 0.0, "{lat}");
     assert!(lat["swap_frames"].as_u64().unwrap() >= 1, "{lat}");
+    // The scenario's loss reached the learner.
+    let loss = std::fs::read_to_string(out.join("derpp/learner-loss.toml")).unwrap();
+    assert!(loss.contains("distance = 1.0"), "{loss}");
+    assert!(
+        err.contains("learner: loss weights xy 5 obj 5 noobj 5 distance 1 orientation 5"),
+        "{err}"
+    );
     // The kept versions are the ones infer was given, and the plot is a PNG.
     assert!(out.join("derpp/published/v000001.safetensors").is_file());
     assert!(out.join("derpp/trace.csv").is_file() && out.join("frozen/trace.csv").is_file());

@@ -559,7 +559,7 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_infer_serves_on() {
         let t = with_learner(t)
             .replace(
                 "\"--steps-per-s\", \"4\", \"--publish-every\", \"2\"",
-                &format!("\"--steps-per-s\", \"8\", \"--publish-every\", \"1\", \"--checkpoint\", \"{ck}\""),
+                &format!("\"--steps-per-s\", \"8\", \"--publish-every\", \"1\", \"--window\", \"32\", \"--checkpoint\", \"{ck}\""),
             )
             .replace(
                 "args = [\"--weights\", \"{weights}\"]",
@@ -596,6 +596,14 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_infer_serves_on() {
         .unwrap_or_else(|| panic!("{line}"));
     assert!(resumed_version >= 1, "{line}");
     assert!(!line.contains("at step 0,"), "{line}");
+    // The training window came back with the checkpoint: a step needs a batch (4) in it,
+    // and it keeps at most 32.
+    let window: usize = line
+        .split(", window ")
+        .nth(1)
+        .and_then(|w| w.split(' ').next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no window in {line}"));
+    assert!((4..=32).contains(&window), "{line}");
     // Infer took later versions of the same generation.
     let rows = std::fs::read_to_string(&trace).unwrap();
     let versions: Vec<(u64, u64)> = rows
@@ -646,7 +654,7 @@ fn the_learner_labels_from_the_map_and_publishes_on_improvement() {
             .replace(
                 "\"--publish-every\", \"2\"",
                 &format!(
-                    "\"--publish-every\", \"2\", \"--labels\", \"map\", \"--publish\", \"improved\", \"--holdout-every\", \"3\", \"--loss-from\", \"{}\"",
+                    "\"--publish-every\", \"2\", \"--labels\", \"map\", \"--publish\", \"improved\", \"--holdout-every\", \"3\", \"--holdout-recent\", \"--window\", \"16\", \"--loss-from\", \"{}\"",
                     workspace().join("config/train/synth-offline.toml").display()
                 ),
             )
@@ -687,7 +695,9 @@ fn a_learner_with_a_bad_loss_file_stops_naming_it() {
     let tmp = tempfile::tempdir().unwrap();
     let bad = tmp.path().join("loss.toml");
     std::fs::write(&bad, "[loss]\nxy = \"five\"\n").unwrap();
-    for file in [bad.clone(), tmp.path().join("missing.toml")] {
+    let without = tmp.path().join("schedule-only.toml");
+    std::fs::write(&without, "max_epochs = 3\n").unwrap();
+    for file in [bad.clone(), without, tmp.path().join("missing.toml")] {
         let o = bin()
             .args([
                 "stage",

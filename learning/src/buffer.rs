@@ -72,6 +72,22 @@ impl<T> Reservoir<T> {
         }
     }
 
+    /// Keeps the newest `capacity` items instead of a sample of all: the item replaces the
+    /// oldest (slot `seen % capacity`), so the slots hold a sliding window of the stream.
+    pub fn offer_newest(&mut self, item: T) -> Offer {
+        let slot = (self.seen % self.capacity.max(1) as u64) as usize;
+        self.seen += 1;
+        if self.capacity == 0 {
+            return Offer::Rejected;
+        }
+        if self.items.len() < self.capacity {
+            self.items.push(item);
+        } else {
+            self.items[slot] = item;
+        }
+        Offer::Stored { slot }
+    }
+
     /// Everything that decides the reservoir's future: counter, items and generator.
     pub fn parts(&self) -> (u64, &[T], RngState) {
         (self.seen, &self.items, RngState::of(&self.rng))
@@ -153,6 +169,28 @@ mod tests {
         assert_eq!(a.sample(3), b.sample(3));
         assert_eq!(a.items(), b.items());
         assert!(Reservoir::from_parts(5, 2, vec![1, 2, 3], &rng).is_err());
+    }
+
+    #[test]
+    fn offering_the_newest_keeps_a_sliding_window_that_resumes_from_its_parts() {
+        let mut r = Reservoir::new(4, 1);
+        for i in 0..10 {
+            assert_eq!(r.offer_newest(i), Offer::Stored { slot: i % 4 });
+        }
+        let mut kept = r.items().to_vec();
+        kept.sort();
+        assert_eq!(kept, [6, 7, 8, 9]);
+        assert_eq!(r.seen(), 10);
+        let (seen, items, rng) = r.parts();
+        let mut back = Reservoir::from_parts(4, seen, items.to_vec(), &rng).unwrap();
+        for i in 10..13 {
+            assert_eq!(r.offer_newest(i), back.offer_newest(i));
+        }
+        assert_eq!(back.items(), r.items());
+        let mut kept = back.items().to_vec();
+        kept.sort();
+        assert_eq!(kept, [9, 10, 11, 12]);
+        assert_eq!(Reservoir::new(0, 1).offer_newest(1), Offer::Rejected);
     }
 
     #[test]

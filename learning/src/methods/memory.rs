@@ -71,6 +71,11 @@ impl MemoryBuffer {
         self.reservoir.offer(memory)
     }
 
+    /// Stores one sample in place of the oldest (see [`Reservoir::offer_newest`]).
+    pub fn offer_newest(&mut self, memory: Memory) -> Offer {
+        self.reservoir.offer_newest(memory)
+    }
+
     /// Up to `k` distinct samples, uniform without replacement.
     pub fn draw(&mut self, k: usize) -> Drawn {
         let slots = self.reservoir.sample(k);

@@ -7,6 +7,7 @@ use anyhow::Context;
 use clap::Args;
 use gatelight_dataset::collection::SplitFractions;
 use gatelight_learning::data::{SampleSet, content_hash, open_split};
+use gatelight_learning::loss::LossWeights;
 use gatelight_learning::optim::Schedule;
 use gatelight_learning::train::{
     EpochReport, Plain, Progress, Selection, TrainConfig, TrainableModel, train,
@@ -141,6 +142,21 @@ pub fn read_train_config(path: &Path) -> anyhow::Result<TrainConfig> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     toml::from_str::<TrainConfig>(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
+/// The `[loss]` table of a training configuration (the rest of the file is not read, so
+/// a file of that table alone will do).
+pub fn read_loss_weights(path: &Path) -> anyhow::Result<LossWeights> {
+    #[derive(serde::Deserialize)]
+    struct LossOnly {
+        loss: Option<LossWeights>,
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let only: LossOnly =
+        toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    only.loss
+        .ok_or_else(|| anyhow::anyhow!("{}: no `[loss]` table", path.display()))
 }
 
 /// The configuration file (or the defaults) with the flags applied over it.

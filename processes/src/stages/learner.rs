@@ -4,7 +4,7 @@
 //! DER++ (or ER, or naive fine-tuning) steps run under a budget of steps per second, and
 //! every N steps the weights go out on the weights service for infer to swap in.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -31,9 +31,10 @@ use gatelight_perception::grid::GridSpec;
 use gatelight_perception::labels::{GatePose, label_frame};
 use gatelight_perception::pencilnet::{PencilNetConfig, to_safetensors};
 use nalgebra::Vector3;
+use rand::SeedableRng;
 
 use super::{PoseRing, Stage, StageCommon, event_loop, waitset};
-use crate::commands::train::read_train_config;
+use crate::commands::train::read_loss_weights;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum OnlineMethod {
@@ -56,6 +57,23 @@ pub enum PublishRule {
     /// both measured on the slice as it is now (it changes with the stream, so a loss
     /// remembered from an earlier publication would compare two different sets).
     Improved,
+    /// As `improved`, by the held-out slice's AP (higher than the running weights').
+    ImprovedAp,
+}
+
+impl PublishRule {
+    /// Whether a candidate with held-out `(loss, AP)` replaces the running weights,
+    /// whose figures on the same slice are `running` (`None`: not measured, as `every`
+    /// needs none).
+    pub fn publishes(self, candidate: (f64, f64), running: Option<(f64, f64)>) -> bool {
+        match (self, running) {
+            (Self::Every, _) => true,
+            (Self::Improved, Some((loss, _))) => candidate.0 < loss,
+            (Self::ImprovedAp, Some((_, ap))) => candidate.1 > ap,
+            // Nothing to compare with: the running weights were not measured.
+            (Self::Improved | Self::ImprovedAp, None) => true,
+        }
+    }
 }
 
 /// Frames kept between two steps, the batch is spread over.
@@ -73,9 +91,15 @@ pub struct LearnerArgs {
     pub weights: PathBuf,
     #[arg(long, value_enum, default_value = "derpp")]
     pub method: OnlineMethod,
-    /// Frames per step, spread evenly over those that came since the last step.
+    /// Frames per step, spread evenly over those that came since the last step (or,
+    /// with `--window`, drawn from the window).
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
+    /// Keep the newest N training frames across steps and draw each step's batch from
+    /// them at random, so that a step sees seconds of the flight and every frame serves
+    /// several steps, rather than the few frames of the last quarter-second.
+    #[arg(long)]
+    pub window: Option<usize>,
     /// Where the labels come from: the recording's truth, or (in flight) the gate map
     /// projected into each frame with the drone pose.
     #[arg(long, value_enum, default_value = "truth")]
@@ -108,6 +132,10 @@ pub struct LearnerArgs {
     /// Frames in the held-out slice (a reservoir of the stream).
     #[arg(long, default_value_t = 32)]
     pub holdout: usize,
+    /// Keep the newest `--holdout` held-out frames instead of a sample of the whole
+    /// stream, so that publishing judges the weights on the light of the moment.
+    #[arg(long)]
+    pub holdout_recent: bool,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Let batch norm learn its statistics from the stream's batches (by default it
@@ -142,7 +170,6 @@ fn seed_memory(
     count: usize,
     seed: u64,
 ) -> anyhow::Result<usize> {
-    use rand::SeedableRng;
     use rand::seq::SliceRandom;
     let ds =
         Dataset::open(dir).with_context(|| format!("opening the memory set {}", dir.display()))?;
@@ -212,7 +239,7 @@ fn resume(
     method_key: &str,
     stepper: &mut dyn Stepper,
     method: &mut dyn Method,
-) -> anyhow::Result<(CheckpointMeta, Option<MemoryBuffer>)> {
+) -> anyhow::Result<(CheckpointMeta, BTreeMap<String, MemoryBuffer>)> {
     let mut ck = checkpoint::load(path)?;
     anyhow::ensure!(
         ck.meta.method == method_key,
@@ -226,12 +253,13 @@ fn resume(
         (None, None) => {}
         _ => anyhow::bail!("its replay memory does not match the method's"),
     }
-    Ok((ck.meta, ck.memories.remove(HOLDOUT)))
+    Ok((ck.meta, ck.memories))
 }
 
 /// The memories' names in a checkpoint.
 const REPLAY: &str = "replay";
 const HOLDOUT: &str = "holdout";
+const WINDOW: &str = "window";
 
 /// Where `--keep-published` puts version `version`.
 pub fn published_path(dir: &std::path::Path, version: u64) -> PathBuf {
@@ -258,7 +286,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     let model = TrainableModel::from_safetensors(&bytes, config, &Device::Cpu)
         .with_context(|| format!("loading the weights {}", args.weights.display()))?;
     let loss = match &args.loss_from {
-        Some(path) => read_train_config(path)?.loss,
+        Some(path) => read_loss_weights(path)?,
         None => TrainConfig::default().loss,
     };
     tracing::info!(
@@ -310,17 +338,27 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     };
     // The held-out slice: a reservoir of the stream's frames never trained on.
     let mut held_out = MemoryBuffer::new(args.holdout.max(1), args.seed ^ 0x4E1D);
+    // `--window`: the newest training frames, each step's batch drawn from them.
+    let mut window = args
+        .window
+        .map(|n| MemoryBuffer::new(n.max(args.batch).max(1), args.seed ^ 0x5EED_B47C));
     let mut resumed = false;
     if let Some(path) = args.checkpoint.as_deref().filter(|p| p.exists()) {
         match resume(path, &method_key, steps_run.as_mut(), method.as_mut()) {
-            Ok((meta, holdout)) => {
+            Ok((meta, mut memories)) => {
                 progress = meta;
-                if let Some(h) = holdout {
+                if let Some(h) = memories.remove(HOLDOUT) {
                     held_out = h;
                 }
+                if let (Some(w), Some(saved)) = (window.as_mut(), memories.remove(WINDOW)) {
+                    *w = saved;
+                }
                 resumed = true;
+                let window_note = window.as_ref().map_or_else(String::new, |w| {
+                    format!(", window {} frames", w.reservoir().items().len())
+                });
                 tracing::info!(
-                    "learner: resumed from {} at step {}, weights version {}",
+                    "learner: resumed from {} at step {}{window_note}, weights version {}",
                     path.display(),
                     progress.step,
                     progress.weights_version
@@ -447,28 +485,53 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         progress.frames += 1;
         stage.frame_out(started, h.stamps.capture_ns);
         if progress.frames % args.holdout_every.max(2) == 0 {
-            held_out.offer(Memory {
+            let m = Memory {
                 image,
                 labels: grid.clone(),
                 logits: Vec::new(),
-            });
+            };
+            if args.holdout_recent {
+                held_out.offer_newest(m);
+            } else {
+                held_out.offer(m);
+            }
             return Ok(());
         }
-        if recent.len() == RECENT_FRAMES {
-            recent.pop_front();
+        match window.as_mut() {
+            Some(w) => {
+                w.offer_newest(Memory {
+                    image,
+                    labels: grid.clone(),
+                    logits: Vec::new(),
+                });
+            }
+            None => {
+                if recent.len() == RECENT_FRAMES {
+                    recent.pop_front();
+                }
+                recent.push_back((image, grid.clone()));
+            }
         }
-        recent.push_back((image, grid.clone()));
-        if recent.len() < args.batch || Instant::now() < next_step {
+        let available = window
+            .as_ref()
+            .map_or(recent.len(), |w| w.reservoir().items().len());
+        if available < args.batch || Instant::now() < next_step {
             return Ok(());
         }
         next_step = Instant::now() + period;
         images.clear();
         grids.clear();
-        for (im, g) in spread(&recent, args.batch) {
-            images.extend_from_slice(im);
-            grids.extend_from_slice(g);
+        if let Some(w) = window.as_mut() {
+            let drawn = w.draw(args.batch);
+            images.extend_from_slice(&drawn.images);
+            grids.extend_from_slice(&drawn.labels);
+        } else {
+            for (im, g) in spread(&recent, args.batch) {
+                images.extend_from_slice(im);
+                grids.extend_from_slice(g);
+            }
+            recent.clear();
         }
-        recent.clear();
         let indices: Vec<usize> = (0..grids.len() / spec.len()).collect();
         let batch = Batch {
             images: &images,
@@ -491,19 +554,19 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
             let bytes = to_safetensors(&snapshot)?;
             let (validation_loss, validation_ap) =
                 validate(&bytes, &config, held_out.reservoir().items(), &train.loss)?;
-            let running_loss = match args.publish {
-                PublishRule::Every => f64::INFINITY,
-                PublishRule::Improved => {
-                    validate(
-                        &deployed,
-                        &config,
-                        held_out.reservoir().items(),
-                        &train.loss,
-                    )?
-                    .0
-                }
+            let running = match args.publish {
+                PublishRule::Every => None,
+                PublishRule::Improved | PublishRule::ImprovedAp => Some(validate(
+                    &deployed,
+                    &config,
+                    held_out.reservoir().items(),
+                    &train.loss,
+                )?),
             };
-            if args.publish == PublishRule::Every || validation_loss < running_loss {
+            if args
+                .publish
+                .publishes((validation_loss, validation_ap), running)
+            {
                 if validation_loss.is_finite() {
                     progress.published_loss = Some(validation_loss);
                 }
@@ -536,8 +599,9 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
                 );
                 deployed = bytes;
             } else {
+                let (loss, ap) = running.unwrap_or((f64::NAN, f64::NAN));
                 tracing::debug!(
-                    "learner: held-out loss {validation_loss:.4} not below the running weights' {running_loss:.4}; not published"
+                    "learner: held-out loss {validation_loss:.4}, AP {validation_ap:.3} not better than the running weights' {loss:.4}, {ap:.3}; not published"
                 );
             }
         }
@@ -545,6 +609,9 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
             let mut memories = vec![(HOLDOUT, &held_out)];
             if let Some(m) = method.memory() {
                 memories.push((REPLAY, m));
+            }
+            if let Some(w) = &window {
+                memories.push((WINDOW, w));
             }
             checkpoint::save(
                 path,
@@ -561,6 +628,21 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_publish_rule_judges_by_its_own_figure() {
+        let (candidate, running) = ((0.5, 0.40), Some((0.6, 0.45)));
+        assert!(PublishRule::Every.publishes(candidate, running));
+        // Lower loss but lower AP: `improved` takes it, `improved-ap` does not.
+        assert!(PublishRule::Improved.publishes(candidate, running));
+        assert!(!PublishRule::ImprovedAp.publishes(candidate, running));
+        let (candidate, running) = ((0.7, 0.50), Some((0.6, 0.45)));
+        assert!(!PublishRule::Improved.publishes(candidate, running));
+        assert!(PublishRule::ImprovedAp.publishes(candidate, running));
+        // A tie is no improvement.
+        assert!(!PublishRule::ImprovedAp.publishes((0.6, 0.45), running));
+        assert!(!PublishRule::Improved.publishes((0.6, 0.45), running));
+    }
 
     #[test]
     fn a_batch_spreads_over_the_frames_since_the_last_step() {

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use gatelight_dataset::sequence::LightStep;
 use gatelight_dataset::synth::SynthConfig;
+use gatelight_learning::loss::LossWeights;
 use serde::{Deserialize, Serialize};
 
 /// Scenarios built into the binary, by name.
@@ -111,6 +112,10 @@ pub struct LearnerSpec {
     /// Arguments added to `gatelight stage learner` (batch, buffer, budget, rate, ...).
     #[serde(default)]
     pub args: Vec<String>,
+    /// The weights of the learner's loss terms (given to it as `--loss-from`) [default:
+    /// the learner's own, the paper's].
+    #[serde(default)]
+    pub loss: Option<LossWeights>,
 }
 
 impl Scenario {
@@ -225,6 +230,8 @@ mod tests {
         let levels: Vec<f64> = s.recording.light_steps.iter().map(|l| l.percent).collect();
         assert_eq!(levels, [100.0, 50.0, 20.0, 10.0]);
         assert_eq!(s.runs, [Variant::Frozen, Variant::Naive, Variant::Derpp]);
+        let loss = s.learner.loss.unwrap();
+        assert_eq!((loss.noobj, loss.distance), (5.0, 1.0));
     }
 
     #[test]
@@ -239,6 +246,7 @@ mod tests {
             ),
             ("from_s = 0.0", "from_s = 1.0", "light_steps"),
             ("name = ", "colour = \"red\"\nname = ", "colour"),
+            ("distance = 1.0", "distanse = 1.0", "distanse"),
         ];
         for (from, to, key) in cases {
             assert!(good.contains(from), "{from}");

@@ -13,6 +13,7 @@ use anyhow::Context;
 use gatelight_dataset::collection::Dataset;
 use gatelight_dataset::sequence::Sequence;
 use gatelight_learning::data::SampleSet;
+use gatelight_learning::loss::LossWeights;
 use serde::Serialize;
 
 pub use config::{Scenario, Variant};
@@ -59,6 +60,19 @@ fn recordings(s: &Scenario, cache: &Path) -> anyhow::Result<[PathBuf; 3]> {
     ])
 }
 
+/// The scenario's loss weights as a training configuration the learner reads
+/// (`--loss-from`), in `dir`.
+fn write_loss_file(dir: &Path, loss: &LossWeights) -> anyhow::Result<PathBuf> {
+    #[derive(serde::Serialize)]
+    struct LossOnly<'a> {
+        loss: &'a LossWeights,
+    }
+    let path = dir.join("learner-loss.toml");
+    let text = toml::to_string(&LossOnly { loss }).context("writing the learner's loss")?;
+    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}
+
 /// The shipped pipeline, with infer tracing each frame and (unless frozen) the learner.
 pub fn pipeline_for(
     variant: Variant,
@@ -66,6 +80,7 @@ pub fn pipeline_for(
     trace: &Path,
     published: &Path,
     memory: &Path,
+    loss_file: Option<&Path>,
 ) -> Pipeline {
     let mut p = Pipeline::shipped();
     for st in &mut p.stages {
@@ -94,6 +109,9 @@ pub fn pipeline_for(
     args.push(published.display().to_string());
     args.extend(["--memory-from".into(), memory.display().to_string()]);
     args.extend(scenario.learner.args.iter().cloned());
+    if let Some(f) = loss_file {
+        args.extend(["--loss-from".into(), f.display().to_string()]);
+    }
     let learner = StageConfig {
         name: "learner".into(),
         args,
@@ -151,7 +169,18 @@ impl ScenarioRun<'_> {
             std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
             let trace = dir.join("trace.csv");
             let published = dir.join("published");
-            let pipeline = pipeline_for(variant, s, &trace, &published, &memory);
+            let loss_file = match &s.learner.loss {
+                Some(loss) => Some(write_loss_file(&dir, loss)?),
+                None => None,
+            };
+            let pipeline = pipeline_for(
+                variant,
+                s,
+                &trace,
+                &published,
+                &memory,
+                loss_file.as_deref(),
+            );
             tracing::info!(
                 "scenario {}: run {} ({} s)",
                 s.name,

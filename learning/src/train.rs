@@ -16,6 +16,7 @@ use gatelight_perception::pencilnet::{PencilNet, PencilNetConfig, named_tensors,
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::data::SampleSet;
@@ -285,16 +286,33 @@ fn msg(e: impl std::fmt::Display) -> candle_core::Error {
 
 /// Training on the CPU with the hand-written passes of [`CpuPencilNet`] and a flat Adam.
 pub struct CpuStepper {
-    net: CpuPencilNet,
+    main: Lane,
+    /// Copies of the network for the groups beside the first (see [`Self::step`]), made
+    /// at the first step that has them.
+    beside: Vec<Lane>,
+    parallel_groups: bool,
+    config: PencilNetConfig,
     adam: FlatAdam,
     trainable: Vec<Range<usize>>,
     regularised: Vec<Range<usize>>,
     l2: f32,
     loss: LossWeights,
     cols: usize,
+    /// The outputs of every group of the last step.
+    outputs: Vec<f32>,
+}
+
+/// Groups of a step that run side by side, each on its own copy of the network. On two
+/// cores two beat one after the other (DER++'s step 2.87x the plain one against 3.00x,
+/// docs/BENCHMARKS.md); three were no faster (2.84x) for another copy's buffers.
+const SIDE_BY_SIDE: usize = 2;
+
+/// A network with the gradient buffers of its loss terms: what one group's pass needs.
+struct Lane {
+    net: CpuPencilNet,
     d_out: Vec<f32>,
     d_features: Vec<Vec<f32>>,
-    /// The outputs of every group of the last step.
+    /// A lane beside the main one keeps its group's outputs here.
     outputs: Vec<f32>,
 }
 
@@ -314,30 +332,67 @@ impl CpuStepper {
         net.set_frozen_norms(config.freeze_norms);
         Ok(Self {
             adam: FlatAdam::new(net.params().len(), config.adam),
-            net,
+            main: Lane::new(net),
+            beside: Vec::new(),
+            parallel_groups: true,
+            config: model.config,
             trainable,
             regularised,
             l2: config.l2 as f32,
             loss: config.loss,
             cols: g.cols,
-            d_out: Vec::new(),
-            d_features: Vec::new(),
             outputs: Vec::new(),
         })
     }
+
+    /// Whether a step of several groups runs its first two side by side (the default;
+    /// see [`Self::step`]). Off: one after the other, as the tests compare.
+    pub fn set_parallel_groups(&mut self, on: bool) {
+        self.parallel_groups = on;
+    }
+
+    fn max_side_by_side(&self) -> usize {
+        if self.parallel_groups && rayon::current_num_threads() >= 2 {
+            SIDE_BY_SIDE
+        } else {
+            1
+        }
+    }
+
+    /// The gradients the last step applied (its L2 term included), laid out as
+    /// [`CpuPencilNet::params`].
+    pub fn gradients(&self) -> &[f32] {
+        self.main.net.grads()
+    }
 }
 
-impl CpuStepper {
-    /// Forward and backward pass of one group, its gradients added to the step's
-    /// (`first`: the step's first group, which starts them from zero). Returns the
-    /// group's weighted loss.
-    fn group_pass(&mut self, g: &Group<'_>, first: bool) -> Result<f64> {
+impl Lane {
+    fn new(net: CpuPencilNet) -> Self {
+        Self {
+            net,
+            d_out: Vec::new(),
+            d_features: Vec::new(),
+            outputs: Vec::new(),
+        }
+    }
+
+    /// Forward and backward pass of one group, its gradients added to the net's
+    /// (`first`: starts them from zero) and its outputs to `outputs`. Returns the group's
+    /// weighted loss.
+    fn pass(
+        &mut self,
+        g: &Group<'_>,
+        first: bool,
+        loss: &LossWeights,
+        cols: usize,
+        outputs: &mut Vec<f32>,
+    ) -> Result<f64> {
         self.net.forward_train(&[g.images]).map_err(msg)?;
-        let outputs = self.net.outputs();
-        self.outputs.extend_from_slice(outputs);
+        let out = self.net.outputs();
+        outputs.extend_from_slice(out);
         self.d_out.clear();
-        self.d_out.resize(outputs.len(), 0.0);
-        let (out, d) = (outputs, &mut self.d_out[..]);
+        self.d_out.resize(out.len(), 0.0);
+        let d = &mut self.d_out[..];
         let mut used = vec![false; self.d_features.len()];
         let mut total = 0.0;
         for o in &g.objectives {
@@ -355,10 +410,7 @@ impl CpuStepper {
                     target,
                     indicator,
                     weight,
-                } => {
-                    weight
-                        * gate_loss_grad(out, target, indicator, self.cols, &self.loss, weight, d)
-                }
+                } => weight * gate_loss_grad(out, target, indicator, cols, loss, weight, d),
                 Objective::Match { target, weight } => weight * mse_grad(out, target, weight, d),
                 Objective::Features {
                     block,
@@ -404,16 +456,60 @@ impl CpuStepper {
 }
 
 impl Stepper for CpuStepper {
+    /// One group at a time, each with its own batch statistics: the function of one
+    /// pass over all of them, with the buffers (and the cache) of one group. With two
+    /// threads or more, the first [`SIDE_BY_SIDE`] groups (DER++'s batch and its first
+    /// replay) run side by side on copies of the network, which fills the parts of a
+    /// pass that one group cannot spread over the threads; the copies' gradients and
+    /// batch statistics are then added in the order one pass after the other would add
+    /// them.
     fn step(&mut self, groups: &[Group<'_>], lr: f64) -> Result<f64> {
-        // One group at a time: each has its own batch statistics, so this is the
-        // function of one pass over all of them, and the buffers (and the cache they
-        // occupy) are those of one group, not of the whole step.
         self.outputs.clear();
+        let (loss, cols) = (self.loss, self.cols);
         let mut total = 0.0;
-        for (i, g) in groups.iter().enumerate() {
-            total += self.group_pass(g, i == 0)?;
+        let mut done = 0;
+        let side_by_side = groups.len().min(self.max_side_by_side());
+        if side_by_side >= 2 {
+            let mut beside = std::mem::take(&mut self.beside);
+            while beside.len() < side_by_side - 1 {
+                beside.push(Lane::new(
+                    CpuPencilNet::from_tensors(&self.main.net.to_tensors()?, &self.config)
+                        .map_err(msg)?,
+                ));
+            }
+            for lane in &mut beside {
+                lane.net.copy_state_from(&self.main.net);
+                lane.outputs.clear();
+            }
+            let (main, outputs) = (&mut self.main, &mut self.outputs);
+            let (a, rest) = rayon::join(
+                || main.pass(&groups[0], true, &loss, cols, outputs),
+                || {
+                    beside
+                        .par_iter_mut()
+                        .zip(&groups[1..side_by_side])
+                        .map(|(lane, g)| {
+                            let mut out = std::mem::take(&mut lane.outputs);
+                            let r = lane.pass(g, true, &loss, cols, &mut out);
+                            lane.outputs = out;
+                            r
+                        })
+                        .collect::<Vec<Result<f64>>>()
+                },
+            );
+            total += a?;
+            for (lane, r) in beside.iter().zip(rest) {
+                total += r?;
+                self.main.net.absorb_pass(&lane.net);
+                self.outputs.extend_from_slice(&lane.outputs);
+            }
+            self.beside = beside;
+            done = side_by_side;
         }
-        let (params, grads) = self.net.params_and_grads_mut();
+        for (i, g) in groups.iter().enumerate().skip(done) {
+            total += self.main.pass(g, i == 0, &loss, cols, &mut self.outputs)?;
+        }
+        let (params, grads) = self.main.net.params_and_grads_mut();
         if self.l2 > 0.0 {
             // Keras's coupled L2: the gradient of l2 * sum(w^2).
             for r in &self.regularised {
@@ -431,11 +527,11 @@ impl Stepper for CpuStepper {
     }
 
     fn snapshot(&self) -> Result<Vec<(String, Tensor)>> {
-        self.net.to_tensors()
+        self.main.net.to_tensors()
     }
 
     fn restore(&mut self, snapshot: &[(String, Tensor)]) -> Result<()> {
-        self.net.load_tensors(snapshot).map_err(msg)
+        self.main.net.load_tensors(snapshot).map_err(msg)
     }
 
     fn optimiser_state(&self) -> Result<OptimiserState> {

@@ -291,6 +291,103 @@ fn cpu_and_candle_steppers_agree() {
     }
 }
 
+/// DER++'s step (the batch, a replay matched to stored outputs, a replay with labels) with
+/// its first two groups side by side on two copies of the network is the step of one
+/// group after the other: the same outputs and loss, the same gradients to rounding, the
+/// same running statistics, two steps running.
+#[test]
+fn groups_side_by_side_step_as_one_after_the_other() {
+    use gatelight_learning::train::{CpuStepper, Group, Objective, Stepper};
+    let (set, _dir) = tiny_set(30, 5);
+    let (x, y) = set.batch_values(&(0..10).collect::<Vec<_>>());
+    let (bx, _) = set.batch_values(&(10..17).collect::<Vec<_>>());
+    let (cx, cy) = set.batch_values(&(17..30).collect::<Vec<_>>());
+    let cells = y.len() / 10;
+    let stored: Vec<f32> = (0..7 * cells)
+        .map(|i| ((i * 7) % 11) as f32 * 0.1 - 0.3)
+        .collect();
+    let groups = [
+        Group {
+            images: &x,
+            objectives: vec![Objective::Gate {
+                target: &y,
+                indicator: None,
+                weight: 1.0,
+            }],
+        },
+        Group {
+            images: &bx,
+            objectives: vec![Objective::Match {
+                target: &stored,
+                weight: 0.3,
+            }],
+        },
+        Group {
+            images: &cx,
+            objectives: vec![Objective::Gate {
+                target: &cy,
+                indicator: None,
+                weight: 0.5,
+            }],
+        },
+    ];
+    let config = PencilNetConfig {
+        bn_momentum: 0.1,
+        ..PencilNetConfig::default()
+    };
+    let cfg = TrainConfig {
+        l2: 1e-4,
+        ..TrainConfig::default()
+    };
+    // Two threads whatever the machine: the side-by-side path needs them.
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    pool.install(|| {
+        let model = TrainableModel::new(config, 3, &Device::Cpu).unwrap();
+        let mut side = CpuStepper::new(&model, &cfg).unwrap();
+        let mut serial = CpuStepper::new(&model, &cfg).unwrap();
+        serial.set_parallel_groups(false);
+        for step in 0..2 {
+            // From the same state, outputs and running statistics are bit-identical and
+            // the gradients differ by the order of their sums.
+            let (a, b) = (
+                side.step(&groups, 1e-3).unwrap(),
+                serial.step(&groups, 1e-3).unwrap(),
+            );
+            assert!(
+                (a - b).abs() <= 1e-7 * b.abs(),
+                "step {step}: loss {a} vs {b}"
+            );
+            assert_eq!(side.outputs(), serial.outputs(), "step {step}: outputs");
+            let scale = serial.gradients().iter().fold(0f32, |m, g| m.max(g.abs()));
+            assert!(scale > 0.0);
+            for (i, (p, q)) in side.gradients().iter().zip(serial.gradients()).enumerate() {
+                assert!(
+                    (p - q).abs() <= 1e-4 * q.abs().max(1e-3 * scale),
+                    "step {step}: gradient {i}: {p} vs {q}"
+                );
+            }
+            let (s1, s2) = (side.snapshot().unwrap(), serial.snapshot().unwrap());
+            for ((name, t1), (_, t2)) in
+                s1.iter().zip(&s2).filter(|(n, _)| n.0.contains("running_"))
+            {
+                let (v1, v2) = (
+                    t1.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                    t2.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                );
+                assert_eq!(v1, v2, "step {step}: {name}");
+            }
+            // The next step from one state again: the copy beside must take the new one.
+            serial.restore(&s1).unwrap();
+            serial
+                .restore_optimiser(&side.optimiser_state().unwrap())
+                .unwrap();
+        }
+    });
+}
+
 #[test]
 fn mirroring_twice_is_the_identity_and_mirrors_the_labels() {
     use gatelight_learning::train::mirror_sample;

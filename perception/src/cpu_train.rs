@@ -105,6 +105,14 @@ struct Norm {
     inv_std: f32,
 }
 
+/// Batch statistics of one group and channel as the running ones take them: the mean
+/// with the conv bias, the unbiased variance.
+#[derive(Clone, Copy, Default)]
+struct BatchStat {
+    mean: f64,
+    var: f64,
+}
+
 /// Backward coefficients of one group and channel: `dz = k * dy + c + s * (z - mean)`
 /// (centred before scaling: `a * z + b` loses digits when the mean dwarfs the spread).
 #[derive(Clone, Copy, Default)]
@@ -138,6 +146,9 @@ pub struct CpuPencilNet {
     /// Gradients of `acts`.
     dacts: Vec<Vec<f32>>,
     norms: Vec<Vec<Norm>>,
+    /// Per block, the batch statistics the last forward pass folded into the running
+    /// ones (empty with frozen norms).
+    batch_stats: Vec<Vec<BatchStat>>,
     partial: Vec<f64>,
     coefs: Vec<Coef>,
     out: Vec<f32>,
@@ -234,6 +245,7 @@ impl CpuPencilNet {
             winner_z: Vec::new(),
             dacts: vec![Vec::new(); FILTERS.len() + 1],
             norms: vec![Vec::new(); FILTERS.len()],
+            batch_stats: vec![Vec::new(); FILTERS.len()],
             partial: Vec::new(),
             coefs: Vec::new(),
             out: Vec::new(),
@@ -546,9 +558,10 @@ impl CpuPencilNet {
     fn update_norms(&mut self, l: usize) {
         let b = &self.blocks[l];
         let (cout, hw) = (b.cout, b.h * b.w);
-        let momentum = self.config.bn_momentum;
         let mut norms = std::mem::take(&mut self.norms[l]);
         norms.clear();
+        let mut stats = std::mem::take(&mut self.batch_stats[l]);
+        stats.clear();
         if self.frozen_norms {
             for _ in &self.groups {
                 for c in 0..cout {
@@ -562,6 +575,7 @@ impl CpuPencilNet {
                 }
             }
             self.norms[l] = norms;
+            self.batch_stats[l] = stats;
             return;
         }
         for g in &self.groups {
@@ -579,14 +593,54 @@ impl CpuPencilNet {
                     inv_std: (1.0 / (var + BN_EPS).sqrt()) as f32,
                 });
                 let bias = self.params[b.bias.start + c] as f64;
-                let rm = &mut self.params[b.running_mean.start + c];
-                *rm = ((1.0 - momentum) * *rm as f64 + momentum * (mean + bias)) as f32;
                 let unbiased = if m > 1.0 { var * m / (m - 1.0) } else { var };
-                let rv = &mut self.params[b.running_var.start + c];
-                *rv = ((1.0 - momentum) * *rv as f64 + momentum * unbiased) as f32;
+                stats.push(BatchStat {
+                    mean: mean + bias,
+                    var: unbiased,
+                });
             }
         }
         self.norms[l] = norms;
+        self.fold_running(l, &stats);
+        self.batch_stats[l] = stats;
+    }
+
+    /// Moves block `l`'s running statistics towards each group's batch statistics in
+    /// turn (`stats`: per group, per channel).
+    fn fold_running(&mut self, l: usize, stats: &[BatchStat]) {
+        let b = &self.blocks[l];
+        let momentum = self.config.bn_momentum;
+        for group in stats.chunks(b.cout) {
+            for (c, s) in group.iter().enumerate() {
+                let rm = &mut self.params[b.running_mean.start + c];
+                *rm = ((1.0 - momentum) * *rm as f64 + momentum * s.mean) as f32;
+                let rv = &mut self.params[b.running_var.start + c];
+                *rv = ((1.0 - momentum) * *rv as f64 + momentum * s.var) as f32;
+            }
+        }
+    }
+
+    /// Takes `other`'s parameters (running statistics included) and batch-norm mode, so
+    /// that a pass on `other` is the pass this network would run.
+    pub fn copy_state_from(&mut self, other: &CpuPencilNet) {
+        self.params.copy_from_slice(&other.params);
+        self.frozen_norms = other.frozen_norms;
+    }
+
+    /// Adds the last pass of `other`, a copy of this network run beside it (see
+    /// [`Self::copy_state_from`]), as if it had run here next: its gradients to this
+    /// one's, its batch statistics to the running statistics, in the order one pass
+    /// after the other would have folded them.
+    pub fn absorb_pass(&mut self, other: &CpuPencilNet) {
+        for (g, o) in self.grads.iter_mut().zip(&other.grads) {
+            *g += o;
+        }
+        // Empty with frozen norms.
+        for l in 0..self.blocks.len() {
+            if let Some(stats) = other.batch_stats.get(l) {
+                self.fold_running(l, stats);
+            }
+        }
     }
 
     fn forward_block(&mut self, l: usize) {

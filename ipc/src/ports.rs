@@ -162,8 +162,32 @@ impl<H: Debug + ZeroCopySend + Copy + Default + 'static> SliceSender<H> {
         })
     }
 
-    /// Loans `len` bytes, lets `fill` write the payload in place (and finish the header,
-    /// e.g. its stamp), sends and notifies.
+    /// Copies `bytes` into a loan (straight into the uninitialised memory: a loan of
+    /// initialised bytes would first zero all of it, a second pass over a 4.7 MB frame),
+    /// lets `finish` complete the header (e.g. its stamp, once the frame is in place),
+    /// sends and notifies.
+    pub fn send_copy(
+        &self,
+        mut header: H,
+        bytes: &[u8],
+        finish: impl FnOnce(&mut H),
+    ) -> Result<(), PortError> {
+        let sample = self
+            .publisher
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| send_err(self.stream, e))?;
+        let mut sample = sample.write_from_slice(bytes);
+        finish(&mut header);
+        *sample.user_header_mut() = header;
+        sample.send().map_err(|e| send_err(self.stream, e))?;
+        self.notifier
+            .notify()
+            .map(|_| ())
+            .map_err(|e| send_err(self.stream, e))
+    }
+
+    /// Loans `len` bytes (zeroed), lets `fill` write the payload in place (and finish
+    /// the header, e.g. its stamp), sends and notifies.
     pub fn send_with(
         &self,
         mut header: H,

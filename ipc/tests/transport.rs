@@ -246,3 +246,31 @@ fn a_killed_process_is_found_as_a_dead_node_by_name_and_pid_then_cleaned() {
     d.tear_down().unwrap();
     assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
 }
+
+/// `send_copy` writes the bytes straight into the loan, every one of them (no stale byte
+/// of an earlier frame in a recycled chunk), and the header as `finish` leaves it.
+#[test]
+fn a_copied_frame_arrives_whole_with_its_finished_header() {
+    let d = domain("copy");
+    {
+        let node = d.node("camera").unwrap();
+        let tx = SliceSender::<FrameHeader>::open(&node, Stream::Frames, W * H).unwrap();
+        let rx = SliceReceiver::<FrameHeader>::open(&node, Stream::Frames).unwrap();
+        for seq in 0..6u64 {
+            let bytes: Vec<u8> = (0..W * H).map(|i| (i as u64 * 31 + seq) as u8).collect();
+            let header = FrameHeader {
+                version: LAYOUT_VERSION,
+                seq,
+                ..FrameHeader::default()
+            };
+            tx.send_copy(header, &bytes, |h| h.stamps.capture_ns = 1000 + seq)
+                .unwrap();
+            let s = rx.next().unwrap().expect("the frame just sent");
+            assert_eq!(s.user_header().seq, seq);
+            assert_eq!(s.user_header().stamps.capture_ns, 1000 + seq);
+            assert_eq!(s.payload(), &bytes[..], "frame {seq}");
+        }
+    }
+    d.tear_down().unwrap();
+    assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
+}

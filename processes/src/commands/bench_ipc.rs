@@ -188,13 +188,10 @@ fn case(
                     },
                     ..FrameHeader::default()
                 };
-                // The frame is produced in place (as the camera writes it into the loan);
-                // the clock starts when it is ready to go, as the socket's starts
+                // The frame is copied into the loan as the camera copies its decoded
+                // frame; the clock starts when it is ready to go, as the socket's starts
                 // before its copy.
-                tx.send_with(header, bytes, |buf, h| {
-                    buf.copy_from_slice(&payload);
-                    h.stamps.capture_ns = now_ns();
-                })?;
+                tx.send_copy(header, &payload, |h| h.stamps.capture_ns = now_ns())?;
             }
             let mut rest = String::new();
             out.read_to_string(&mut rest)?;

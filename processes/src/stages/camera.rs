@@ -165,7 +165,7 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
             }
             truth_tx.send(&truth)?;
         }
-        frames_tx.send_with(header, bytes.len(), |buf, _| buf.copy_from_slice(bytes))?;
+        frames_tx.send_copy(header, bytes, |_| {})?;
         stage.frame_out(capture, capture);
         seq_no += 1;
         if last_beat.elapsed() >= super::HEARTBEAT {

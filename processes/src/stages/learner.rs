@@ -583,7 +583,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
                     validation_loss,
                     ..WeightsHeader::default()
                 };
-                weights_tx.send_with(header, bytes.len(), |buf, _| buf.copy_from_slice(&bytes))?;
+                weights_tx.send_copy(header, &bytes, |_| {})?;
                 stage.stats.model_version = version;
                 stage.stats.weights_published += 1;
                 // At once, not at the next heartbeat: a learner killed in between would

@@ -239,6 +239,22 @@ fn weights_load_back_with_identical_outputs() {
     assert!(TrainableModel::from_safetensors(&broken, PencilNetConfig::default(), &dev).is_err());
 }
 
+/// A group of images with their label grids under the gate loss.
+fn labelled<'a>(
+    images: &'a [f32],
+    target: &'a [f32],
+    weight: f64,
+) -> gatelight_learning::train::Group<'a> {
+    gatelight_learning::train::Group {
+        images,
+        objectives: vec![gatelight_learning::train::Objective::Gate {
+            target,
+            indicator: None,
+            weight,
+        }],
+    }
+}
+
 #[test]
 fn cpu_and_candle_steppers_agree() {
     use gatelight_learning::train::{CandleStepper, CpuStepper, Group, Objective, Stepper};
@@ -251,14 +267,7 @@ fn cpu_and_candle_steppers_agree() {
     let (bx, by) = set.batch_values(&(8..16).collect::<Vec<_>>());
     let stored: Vec<f32> = (0..by.len()).map(|i| (i % 5) as f32 * 0.2).collect();
     let groups = [
-        Group {
-            images: &x,
-            objectives: vec![Objective::Gate {
-                target: &y,
-                indicator: None,
-                weight: 1.0,
-            }],
-        },
+        labelled(&x, &y, 1.0),
         Group {
             images: &bx,
             objectives: vec![
@@ -307,14 +316,7 @@ fn groups_side_by_side_step_as_one_after_the_other() {
         .map(|i| ((i * 7) % 11) as f32 * 0.1 - 0.3)
         .collect();
     let groups = [
-        Group {
-            images: &x,
-            objectives: vec![Objective::Gate {
-                target: &y,
-                indicator: None,
-                weight: 1.0,
-            }],
-        },
+        labelled(&x, &y, 1.0),
         Group {
             images: &bx,
             objectives: vec![Objective::Match {
@@ -322,14 +324,7 @@ fn groups_side_by_side_step_as_one_after_the_other() {
                 weight: 0.3,
             }],
         },
-        Group {
-            images: &cx,
-            objectives: vec![Objective::Gate {
-                target: &cy,
-                indicator: None,
-                weight: 0.5,
-            }],
-        },
+        labelled(&cx, &cy, 0.5),
     ];
     let config = PencilNetConfig {
         bn_momentum: 0.1,

@@ -148,8 +148,8 @@ pub struct LearnerArgs {
     #[arg(long)]
     pub loss_from: Option<PathBuf>,
     /// Checkpoint everything needed to resume (weights, optimiser, memory with its stored
-    /// outputs, counters, generator) to FILE every `--checkpoint-every` steps; a learner
-    /// that finds FILE at its start resumes from it.
+    /// outputs, counters, generator) to FILE every `--checkpoint-every` steps and before
+    /// each publication; a learner that finds FILE at its start resumes from it.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// Steps between checkpoints [default: --publish-every].
@@ -550,6 +550,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
             return Ok(());
         }
         let snapshot = steps_run.snapshot()?;
+        let mut publication = None;
         if publish_due {
             let bytes = to_safetensors(&snapshot)?;
             let (validation_loss, validation_ap) =
@@ -571,10 +572,9 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
                     progress.published_loss = Some(validation_loss);
                 }
                 progress.weights_version += 1;
-                let version = progress.weights_version;
                 let header = WeightsHeader {
                     version: LAYOUT_VERSION,
-                    weights_version: version,
+                    weights_version: progress.weights_version,
                     generation: progress.generation,
                     length: bytes.len() as u64,
                     checksum: fnv1a64(&bytes),
@@ -583,21 +583,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
                     validation_loss,
                     ..WeightsHeader::default()
                 };
-                weights_tx.send_copy(header, &bytes, |_| {})?;
-                stage.stats.model_version = version;
-                stage.stats.weights_published += 1;
-                // At once, not at the next heartbeat: a learner killed in between would
-                // leave the supervisor short of what it published.
-                stage.beat()?;
-                if let Some(dir) = &args.keep_published {
-                    let path = published_path(dir, version);
-                    write_atomic(&path, &bytes)
-                        .with_context(|| format!("keeping the weights in {}", path.display()))?;
-                }
-                tracing::info!(
-                    "learner: published weights version {version} after {steps} steps (held-out loss {validation_loss:.4}, AP {validation_ap:.3})"
-                );
-                deployed = bytes;
+                publication = Some((header, bytes));
             } else {
                 let (loss, ap) = running.unwrap_or((f64::NAN, f64::NAN));
                 tracing::debug!(
@@ -605,7 +591,12 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
                 );
             }
         }
-        if checkpoint_due && let Some(path) = &args.checkpoint {
+        // A publication is checkpointed before it is sent: a learner killed in between
+        // then resumes past its version, never below it (infer refuses a version of its
+        // generation that is not newer than the one it runs).
+        if (checkpoint_due || publication.is_some())
+            && let Some(path) = &args.checkpoint
+        {
             let mut memories = vec![(HOLDOUT, &held_out)];
             if let Some(m) = method.memory() {
                 memories.push((REPLAY, m));
@@ -620,6 +611,26 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
                 &steps_run.optimiser_state()?,
                 &memories,
             )?;
+        }
+        if let Some((header, bytes)) = publication {
+            let version = header.weights_version;
+            weights_tx.send_copy(header, &bytes, |_| {})?;
+            stage.stats.model_version = version;
+            stage.stats.weights_published += 1;
+            // At once, not at the next heartbeat: a learner killed in between would
+            // leave the supervisor short of what it published.
+            stage.beat()?;
+            if let Some(dir) = &args.keep_published {
+                let path = published_path(dir, version);
+                write_atomic(&path, &bytes)
+                    .with_context(|| format!("keeping the weights in {}", path.display()))?;
+            }
+            tracing::info!(
+                "learner: published weights version {version} after {steps} steps (held-out loss {:.4}, AP {:.3})",
+                header.validation_loss,
+                header.validation_ap
+            );
+            deployed = bytes;
         }
         Ok(())
     })

@@ -298,8 +298,6 @@ pub struct CpuStepper {
     l2: f32,
     loss: LossWeights,
     cols: usize,
-    /// The outputs of every group of the last step.
-    outputs: Vec<f32>,
 }
 
 /// Groups of a step that run side by side, each on its own copy of the network. On two
@@ -312,7 +310,7 @@ struct Lane {
     net: CpuPencilNet,
     d_out: Vec<f32>,
     d_features: Vec<Vec<f32>>,
-    /// A lane beside the main one keeps its group's outputs here.
+    /// The outputs of its groups this step (the main lane's: every group's, in order).
     outputs: Vec<f32>,
 }
 
@@ -341,7 +339,6 @@ impl CpuStepper {
             l2: config.l2 as f32,
             loss: config.loss,
             cols: g.cols,
-            outputs: Vec::new(),
         })
     }
 
@@ -377,19 +374,12 @@ impl Lane {
     }
 
     /// Forward and backward pass of one group, its gradients added to the net's
-    /// (`first`: starts them from zero) and its outputs to `outputs`. Returns the group's
-    /// weighted loss.
-    fn pass(
-        &mut self,
-        g: &Group<'_>,
-        first: bool,
-        loss: &LossWeights,
-        cols: usize,
-        outputs: &mut Vec<f32>,
-    ) -> Result<f64> {
+    /// (`first`: starts them from zero) and its outputs to the lane's. Returns the
+    /// group's weighted loss.
+    fn pass(&mut self, g: &Group<'_>, first: bool, loss: &LossWeights, cols: usize) -> Result<f64> {
         self.net.forward_train(&[g.images]).map_err(msg)?;
         let out = self.net.outputs();
-        outputs.extend_from_slice(out);
+        self.outputs.extend_from_slice(out);
         self.d_out.clear();
         self.d_out.resize(out.len(), 0.0);
         let d = &mut self.d_out[..];
@@ -464,7 +454,7 @@ impl Stepper for CpuStepper {
     /// batch statistics are then added in the order one pass after the other would add
     /// them.
     fn step(&mut self, groups: &[Group<'_>], lr: f64) -> Result<f64> {
-        self.outputs.clear();
+        self.main.outputs.clear();
         let (loss, cols) = (self.loss, self.cols);
         let mut total = 0.0;
         let mut done = 0;
@@ -481,19 +471,14 @@ impl Stepper for CpuStepper {
                 lane.net.copy_state_from(&self.main.net);
                 lane.outputs.clear();
             }
-            let (main, outputs) = (&mut self.main, &mut self.outputs);
+            let main = &mut self.main;
             let (a, rest) = rayon::join(
-                || main.pass(&groups[0], true, &loss, cols, outputs),
+                || main.pass(&groups[0], true, &loss, cols),
                 || {
                     beside
                         .par_iter_mut()
                         .zip(&groups[1..side_by_side])
-                        .map(|(lane, g)| {
-                            let mut out = std::mem::take(&mut lane.outputs);
-                            let r = lane.pass(g, true, &loss, cols, &mut out);
-                            lane.outputs = out;
-                            r
-                        })
+                        .map(|(lane, g)| lane.pass(g, true, &loss, cols))
                         .collect::<Vec<Result<f64>>>()
                 },
             );
@@ -501,13 +486,13 @@ impl Stepper for CpuStepper {
             for (lane, r) in beside.iter().zip(rest) {
                 total += r?;
                 self.main.net.absorb_pass(&lane.net);
-                self.outputs.extend_from_slice(&lane.outputs);
+                self.main.outputs.extend_from_slice(&lane.outputs);
             }
             self.beside = beside;
             done = side_by_side;
         }
         for (i, g) in groups.iter().enumerate().skip(done) {
-            total += self.main.pass(g, i == 0, &loss, cols, &mut self.outputs)?;
+            total += self.main.pass(g, i == 0, &loss, cols)?;
         }
         let (params, grads) = self.main.net.params_and_grads_mut();
         if self.l2 > 0.0 {
@@ -523,7 +508,7 @@ impl Stepper for CpuStepper {
     }
 
     fn outputs(&self) -> &[f32] {
-        &self.outputs
+        &self.main.outputs
     }
 
     fn snapshot(&self) -> Result<Vec<(String, Tensor)>> {

@@ -144,19 +144,30 @@ pub fn read_train_config(path: &Path) -> anyhow::Result<TrainConfig> {
     toml::from_str::<TrainConfig>(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
+/// A training configuration's `[loss]` table alone: what the learner's `--loss-from`
+/// reads (the rest of a file is not read) and what a scenario writes for it.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct LossTable {
+    loss: Option<LossWeights>,
+}
+
 /// The `[loss]` table of a training configuration (the rest of the file is not read, so
 /// a file of that table alone will do).
 pub fn read_loss_weights(path: &Path) -> anyhow::Result<LossWeights> {
-    #[derive(serde::Deserialize)]
-    struct LossOnly {
-        loss: Option<LossWeights>,
-    }
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let only: LossOnly =
+    let table: LossTable =
         toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    only.loss
+    table
+        .loss
         .ok_or_else(|| anyhow::anyhow!("{}: no `[loss]` table", path.display()))
+}
+
+/// Writes `loss` to `path` as a `[loss]` table, for [`read_loss_weights`].
+pub fn write_loss_weights(path: &Path, loss: &LossWeights) -> anyhow::Result<()> {
+    let text =
+        toml::to_string(&LossTable { loss: Some(*loss) }).context("writing the loss weights")?;
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
 /// The configuration file (or the defaults) with the flags applied over it.

@@ -31,7 +31,6 @@ use gatelight_perception::grid::GridSpec;
 use gatelight_perception::labels::{GatePose, label_frame};
 use gatelight_perception::pencilnet::{PencilNetConfig, to_safetensors};
 use nalgebra::Vector3;
-use rand::SeedableRng;
 
 use super::{PoseRing, Stage, StageCommon, event_loop, waitset};
 use crate::commands::train::read_loss_weights;
@@ -170,6 +169,7 @@ fn seed_memory(
     count: usize,
     seed: u64,
 ) -> anyhow::Result<usize> {
+    use rand::SeedableRng;
     use rand::seq::SliceRandom;
     let ds =
         Dataset::open(dir).with_context(|| format!("opening the memory set {}", dir.display()))?;
@@ -484,32 +484,28 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         drop(frame);
         progress.frames += 1;
         stage.frame_out(started, h.stamps.capture_ns);
+        let sample = Memory {
+            image,
+            labels: grid.clone(),
+            logits: Vec::new(),
+        };
         if progress.frames % args.holdout_every.max(2) == 0 {
-            let m = Memory {
-                image,
-                labels: grid.clone(),
-                logits: Vec::new(),
-            };
             if args.holdout_recent {
-                held_out.offer_newest(m);
+                held_out.offer_newest(sample);
             } else {
-                held_out.offer(m);
+                held_out.offer(sample);
             }
             return Ok(());
         }
         match window.as_mut() {
             Some(w) => {
-                w.offer_newest(Memory {
-                    image,
-                    labels: grid.clone(),
-                    logits: Vec::new(),
-                });
+                w.offer_newest(sample);
             }
             None => {
                 if recent.len() == RECENT_FRAMES {
                     recent.pop_front();
                 }
-                recent.push_back((image, grid.clone()));
+                recent.push_back((sample.image, sample.labels));
             }
         }
         let available = window

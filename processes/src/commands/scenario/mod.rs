@@ -13,12 +13,12 @@ use anyhow::Context;
 use gatelight_dataset::collection::Dataset;
 use gatelight_dataset::sequence::Sequence;
 use gatelight_learning::data::SampleSet;
-use gatelight_learning::loss::LossWeights;
 use serde::Serialize;
 
 pub use config::{Scenario, Variant};
 use score::{Remembered, Window};
 
+use crate::commands::train::write_loss_weights;
 use crate::stages::trace::read_trace;
 use crate::supervisor::{self, Pipeline, Restart, RunSpec, RunSummary, StageConfig};
 
@@ -58,19 +58,6 @@ fn recordings(s: &Scenario, cache: &Path) -> anyhow::Result<[PathBuf; 3]> {
         super::run::cached_render(cache, "held-out", &s.set_synth(&s.held_out))?,
         super::run::cached_render(cache, "memory", &s.set_synth(&s.memory))?,
     ])
-}
-
-/// The scenario's loss weights as a training configuration the learner reads
-/// (`--loss-from`), in `dir`.
-fn write_loss_file(dir: &Path, loss: &LossWeights) -> anyhow::Result<PathBuf> {
-    #[derive(serde::Serialize)]
-    struct LossOnly<'a> {
-        loss: &'a LossWeights,
-    }
-    let path = dir.join("learner-loss.toml");
-    let text = toml::to_string(&LossOnly { loss }).context("writing the learner's loss")?;
-    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
-    Ok(path)
 }
 
 /// The shipped pipeline, with infer tracing each frame and (unless frozen) the learner.
@@ -170,7 +157,11 @@ impl ScenarioRun<'_> {
             let trace = dir.join("trace.csv");
             let published = dir.join("published");
             let loss_file = match &s.learner.loss {
-                Some(loss) => Some(write_loss_file(&dir, loss)?),
+                Some(loss) => {
+                    let path = dir.join("learner-loss.toml");
+                    write_loss_weights(&path, loss)?;
+                    Some(path)
+                }
                 None => None,
             };
             let pipeline = pipeline_for(

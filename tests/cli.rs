@@ -172,5 +172,22 @@ fn bench_ipc_measures_both_transports_and_sizes() {
             assert!(c[t]["p50_us"].as_f64().unwrap() > 0.0, "{t}: {c}");
         }
         assert!(c["p50_ratio"].as_f64().unwrap() > 0.0);
+        assert_eq!(c["copied_at_send"], false, "{c}");
+    }
+    // The old way, each frame copied into its loan as it is sent: every frame still comes.
+    let text = ok(&[
+        "bench",
+        "ipc",
+        "--frames",
+        "20",
+        "--rate",
+        "200",
+        "--json",
+        "--copy-at-send",
+    ]);
+    let cases: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for c in cases.as_array().unwrap() {
+        assert_eq!(c["iceoryx2"]["received"], 20, "{c}");
+        assert_eq!(c["copied_at_send"], true, "{c}");
     }
 }

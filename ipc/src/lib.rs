@@ -20,4 +20,4 @@ pub mod ports;
 
 pub use catalogue::{Qos, Stream};
 pub use domain::{Domain, DomainError};
-pub use ports::{PortError, Receiver, Sender, SliceReceiver, SliceSender};
+pub use ports::{FilledLoan, PortError, Receiver, Sender, SliceReceiver, SliceSender};

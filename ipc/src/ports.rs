@@ -11,6 +11,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut::SampleMut;
 
 use crate::catalogue::Stream;
 
@@ -163,27 +164,24 @@ impl<H: Debug + ZeroCopySend + Copy + Default + 'static> SliceSender<H> {
     }
 
     /// Copies `bytes` into a loan (straight into the uninitialised memory: a loan of
-    /// initialised bytes would first zero all of it, a second pass over a 4.7 MB frame),
-    /// lets `finish` complete the header (e.g. its stamp, once the frame is in place),
-    /// sends and notifies.
-    pub fn send_copy(
-        &self,
-        mut header: H,
-        bytes: &[u8],
-        finish: impl FnOnce(&mut H),
-    ) -> Result<(), PortError> {
+    /// initialised bytes would first zero all of it, a second pass over a 4.7 MB frame)
+    /// and holds it until [`FilledLoan::send`]. Filled ahead of its moment, a large frame
+    /// keeps the copy's memory traffic out of the hop: sent right after its copy, a
+    /// 4.7 MB frame arrived 4–21 µs later (docs/BENCHMARKS.md, IPC).
+    pub fn loan_copy(&self, bytes: &[u8]) -> Result<FilledLoan<'_, H>, PortError> {
         let sample = self
             .publisher
             .loan_slice_uninit(bytes.len())
             .map_err(|e| send_err(self.stream, e))?;
-        let mut sample = sample.write_from_slice(bytes);
-        finish(&mut header);
-        *sample.user_header_mut() = header;
-        sample.send().map_err(|e| send_err(self.stream, e))?;
-        self.notifier
-            .notify()
-            .map(|_| ())
-            .map_err(|e| send_err(self.stream, e))
+        Ok(FilledLoan {
+            sender: self,
+            sample: sample.write_from_slice(bytes),
+        })
+    }
+
+    /// Copies `bytes` into a loan, sends and notifies.
+    pub fn send_copy(&self, header: H, bytes: &[u8]) -> Result<(), PortError> {
+        self.loan_copy(bytes)?.send(header)
     }
 
     /// Loans `len` bytes (zeroed), lets `fill` write the payload in place (and finish
@@ -211,6 +209,35 @@ impl<H: Debug + ZeroCopySend + Copy + Default + 'static> SliceSender<H> {
         self.publisher
             .update_connections()
             .map_err(|e| send_err(self.stream, e))
+    }
+}
+
+/// A payload already written into shared memory, waiting to be sent; dropped unsent,
+/// the memory goes back to the publisher.
+pub struct FilledLoan<'a, H: Debug + ZeroCopySend + Copy + Default + 'static> {
+    sender: &'a SliceSender<H>,
+    sample: SampleMut<ipc::Service, [u8], H>,
+}
+
+impl<H: Debug + ZeroCopySend + Copy + Default + 'static> FilledLoan<'_, H> {
+    pub fn len(&self) -> usize {
+        self.sample.payload().len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Sends with `header` (stamp it just before) and notifies.
+    pub fn send(mut self, header: H) -> Result<(), PortError> {
+        let stream = self.sender.stream;
+        *self.sample.user_header_mut() = header;
+        self.sample.send().map_err(|e| send_err(stream, e))?;
+        self.sender
+            .notifier
+            .notify()
+            .map(|_| ())
+            .map_err(|e| send_err(stream, e))
     }
 }
 

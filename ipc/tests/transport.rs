@@ -247,10 +247,11 @@ fn a_killed_process_is_found_as_a_dead_node_by_name_and_pid_then_cleaned() {
     assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
 }
 
-/// `send_copy` writes the bytes straight into the loan, every one of them (no stale byte
-/// of an earlier frame in a recycled chunk), and the header as `finish` leaves it.
+/// `loan_copy` writes the bytes straight into the loan, every one of them (no stale byte
+/// of an earlier frame in a recycled chunk); nothing arrives until the filled loan is sent,
+/// with the header stamped then; a loan dropped unsent goes back to the publisher.
 #[test]
-fn a_copied_frame_arrives_whole_with_its_finished_header() {
+fn a_filled_loan_arrives_whole_when_sent_with_its_header() {
     let d = domain("copy");
     {
         let node = d.node("camera").unwrap();
@@ -258,18 +259,38 @@ fn a_copied_frame_arrives_whole_with_its_finished_header() {
         let rx = SliceReceiver::<FrameHeader>::open(&node, Stream::Frames).unwrap();
         for seq in 0..6u64 {
             let bytes: Vec<u8> = (0..W * H).map(|i| (i as u64 * 31 + seq) as u8).collect();
+            let loan = tx.loan_copy(&bytes).unwrap();
+            assert_eq!(loan.len(), W * H);
+            assert!(
+                rx.next().unwrap().is_none(),
+                "frame {seq} arrived before its send"
+            );
             let header = FrameHeader {
                 version: LAYOUT_VERSION,
                 seq,
+                stamps: Stamps {
+                    capture_ns: 1000 + seq,
+                    ..Stamps::default()
+                },
                 ..FrameHeader::default()
             };
-            tx.send_copy(header, &bytes, |h| h.stamps.capture_ns = 1000 + seq)
-                .unwrap();
+            loan.send(header).unwrap();
             let s = rx.next().unwrap().expect("the frame just sent");
             assert_eq!(s.user_header().seq, seq);
             assert_eq!(s.user_header().stamps.capture_ns, 1000 + seq);
             assert_eq!(s.payload(), &bytes[..], "frame {seq}");
         }
+        // More unsent loans than the publisher can hold at once: each came back.
+        for _ in 0..16 {
+            drop(tx.loan_copy(&[9; 8]).unwrap());
+        }
+        tx.send_copy(FrameHeader::default(), &[5; 8]).unwrap();
+        let s = rx
+            .next()
+            .unwrap()
+            .expect("the frame after the dropped loans");
+        assert_eq!(s.payload(), &[5; 8]);
+        assert!(rx.next().unwrap().is_none(), "a dropped loan was sent");
     }
     d.tear_down().unwrap();
     assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());

@@ -5,8 +5,8 @@
 //!
 //! The receiver is this binary again (`bench ipc-part`); both read `CLOCK_MONOTONIC`, so
 //! the latency is the receiver's clock when it has the frame minus the sender's stamp:
-//! taken when the frame is ready to send (iceoryx2: written into the loaned sample;
-//! socket: before the write that copies it).
+//! taken when the frame is sent (iceoryx2: the frame was written into its loan ahead of
+//! that, as the camera does; socket: before the write that copies it).
 
 use std::io::{Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
@@ -18,6 +18,8 @@ use clap::{Args, ValueEnum};
 use gatelight_ipc::histogram::Histogram;
 use gatelight_ipc::messages::{FrameHeader, LAYOUT_VERSION, Stamps, now_ns};
 use gatelight_ipc::{Domain, SliceReceiver, SliceSender, Stream};
+
+use crate::stages::camera::{fill_lead, sleep_until};
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -32,6 +34,10 @@ pub struct IpcBenchArgs {
     /// Send rate, Hz.
     #[arg(long, default_value_t = 100.0)]
     pub rate: f64,
+    /// Copy each frame into its loan just before sending it, instead of ahead of its
+    /// moment as the camera does (to see what the copy's memory traffic costs the hop).
+    #[arg(long)]
+    pub copy_at_send: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
@@ -69,6 +75,8 @@ struct Case {
     unix_socket: PartReport,
     /// Unix-socket p50 over iceoryx2's: above 1, iceoryx2 is faster.
     p50_ratio: f64,
+    /// iceoryx2's frames were copied into their loans as they were sent, not ahead.
+    copied_at_send: bool,
 }
 
 fn report(h: &Histogram, received: usize) -> PartReport {
@@ -144,6 +152,7 @@ fn case(
     bytes: usize,
     frames: usize,
     rate: f64,
+    copy_at_send: bool,
 ) -> anyhow::Result<PartReport> {
     let tag = format!("bench{}", std::process::id());
     let endpoint = match transport {
@@ -177,9 +186,20 @@ fn case(
             let tx = SliceSender::<FrameHeader>::open(&node, Stream::Frames, bytes)?;
             std::thread::sleep(Duration::from_millis(200));
             let start = Instant::now();
+            let lead = if copy_at_send {
+                Duration::ZERO
+            } else {
+                fill_lead(period)
+            };
             for i in 0..frames {
-                pace(start, period, i);
-                let header = FrameHeader {
+                // As the camera does: the frame is copied into its loan ahead of its
+                // moment, and the clock starts when it goes (the socket's starts before
+                // the write that copies it).
+                let due = start + period * i as u32;
+                sleep_until(due.checked_sub(lead).unwrap_or(due));
+                let loan = tx.loan_copy(&payload)?;
+                sleep_until(due);
+                loan.send(FrameHeader {
                     version: LAYOUT_VERSION,
                     seq: i as u64,
                     stamps: Stamps {
@@ -187,11 +207,7 @@ fn case(
                         ..Stamps::default()
                     },
                     ..FrameHeader::default()
-                };
-                // The frame is copied into the loan as the camera copies its decoded
-                // frame; the clock starts when it is ready to go, as the socket's starts
-                // before its copy.
-                tx.send_copy(header, &payload, |h| h.stamps.capture_ns = now_ns())?;
+                })?;
             }
             let mut rest = String::new();
             out.read_to_string(&mut rest)?;
@@ -205,7 +221,7 @@ fn case(
             let mut sock = UnixStream::connect(&endpoint)?;
             let start = Instant::now();
             for i in 0..frames {
-                pace(start, period, i);
+                sleep_until(start + period * i as u32);
                 sock.write_all(&now_ns().to_le_bytes())?;
                 sock.write_all(&payload)?;
             }
@@ -215,14 +231,6 @@ fn case(
             let _ = std::fs::remove_file(&endpoint);
             parse(&rest)
         }
-    }
-}
-
-/// Sleeps until frame `i` is due.
-fn pace(start: Instant, period: Duration, i: usize) {
-    let due = start + period * i as u32;
-    if let Some(wait) = due.checked_duration_since(Instant::now()) {
-        std::thread::sleep(wait);
     }
 }
 
@@ -246,12 +254,19 @@ pub fn run(args: &IpcBenchArgs) -> anyhow::Result<ExitCode> {
         ("160x120 u8", 160 * 120),
         ("1440x1080 RGB", 1440 * 1080 * 3),
     ] {
-        let iceoryx2 = case(Transport::Iceoryx2, bytes, args.frames, args.rate)?;
-        let unix_socket = case(Transport::UnixSocket, bytes, args.frames, args.rate)?;
+        let iceoryx2 = case(
+            Transport::Iceoryx2,
+            bytes,
+            args.frames,
+            args.rate,
+            args.copy_at_send,
+        )?;
+        let unix_socket = case(Transport::UnixSocket, bytes, args.frames, args.rate, false)?;
         cases.push(Case {
             frame,
             bytes,
             p50_ratio: unix_socket.p50_us / iceoryx2.p50_us.max(1e-9),
+            copied_at_send: args.copy_at_send,
             iceoryx2,
             unix_socket,
         });
@@ -275,8 +290,14 @@ pub fn run(args: &IpcBenchArgs) -> anyhow::Result<ExitCode> {
             );
         }
         println!(
-            "{} frames per case at {} Hz; ratio = unix socket p50 / iceoryx2 p50",
-            args.frames, args.rate
+            "{} frames per case at {} Hz; ratio = unix socket p50 / iceoryx2 p50; iceoryx2 frames {}",
+            args.frames,
+            args.rate,
+            if args.copy_at_send {
+                "copied into their loans as they are sent"
+            } else {
+                "copied into their loans ahead of their moment, as the camera does"
+            }
         );
     }
     Ok(ExitCode::SUCCESS)

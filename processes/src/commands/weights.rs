@@ -54,7 +54,7 @@ pub fn run(cmd: &WeightsCommand) -> anyhow::Result<ExitCode> {
         checksum: fnv1a64(&bytes) ^ u64::from(args.bad_checksum),
         ..WeightsHeader::default()
     };
-    tx.send_copy(header, &bytes, |_| {})?;
+    tx.send_copy(header, &bytes)?;
     println!(
         "published {} ({} bytes) as version {} of generation {:#x} on domain {}",
         args.file.display(),

@@ -43,6 +43,18 @@ pub struct CameraArgs {
     pub decode_ahead: usize,
 }
 
+/// How long before its moment a frame is written into its loan: half a period, at most
+/// 5 ms.
+pub fn fill_lead(period: Duration) -> Duration {
+    (period / 2).min(Duration::from_millis(5))
+}
+
+pub fn sleep_until(when: Instant) {
+    if let Some(wait) = when.checked_duration_since(Instant::now()) {
+        std::thread::sleep(wait);
+    }
+}
+
 struct Decoded {
     frame: usize,
     rgb: image::RgbImage,
@@ -107,13 +119,19 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
             }
             continue;
         };
-        if args.rate == Rate::Realtime {
+        let bytes = d.rgb.as_raw();
+        // The frame goes into its loan ahead of its moment, as a camera's DMA fills a
+        // buffer before the frame event: at the moment only the stamp and the send are
+        // left, and the copy's memory traffic has settled (docs/BENCHMARKS.md, IPC).
+        let loan = if args.rate == Rate::Realtime {
             let due = start + period * seq_no as u32;
-            let now = Instant::now();
-            if due > now {
-                std::thread::sleep(due - now);
-            }
-        }
+            sleep_until(due.checked_sub(fill_lead(period)).unwrap_or(due));
+            let loan = frames_tx.loan_copy(bytes)?;
+            sleep_until(due);
+            loan
+        } else {
+            frames_tx.loan_copy(bytes)?
+        };
         let capture = now_ns();
         let stamps = Stamps {
             capture_ns: capture,
@@ -131,7 +149,6 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
             light_percent: seq.meta.light_at(d.frame as f64 / seq.meta.frame_rate_hz) as f32,
             frame: d.frame as u32,
         };
-        let bytes = d.rgb.as_raw();
         // The pose and the truth first: a consumer of the frame finds them waiting.
         let pose = seq.poses.as_ref().and_then(|p| p.get(d.frame));
         let t_ns = pose.map_or(0, |p| p.t_ns);
@@ -165,7 +182,7 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
             }
             truth_tx.send(&truth)?;
         }
-        frames_tx.send_copy(header, bytes, |_| {})?;
+        loan.send(header)?;
         stage.frame_out(capture, capture);
         seq_no += 1;
         if last_beat.elapsed() >= super::HEARTBEAT {

@@ -610,7 +610,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         }
         if let Some((header, bytes)) = publication {
             let version = header.weights_version;
-            weights_tx.send_copy(header, &bytes, |_| {})?;
+            weights_tx.send_copy(header, &bytes)?;
             stage.stats.model_version = version;
             stage.stats.weights_published += 1;
             // At once, not at the next heartbeat: a learner killed in between would

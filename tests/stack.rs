@@ -432,6 +432,85 @@ fn the_monitor_shows_every_running_stage() {
     assert!(text.contains("model=0"), "infer's model version:\n{text}");
 }
 
+/// docs/IPC.md's Python client (examples/python/print_map.py, the `iceoryx2` package from
+/// PyPI) reads the live map: its layout is the one the mapper publishes, and the last
+/// map it prints is the one the supervisor reports.
+#[test]
+fn the_python_example_prints_the_live_map() {
+    let Some(python) = peer_python() else {
+        return;
+    };
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("python");
+    let p = pipeline(tmp.path(), |t| t);
+    let sum = tmp.path().join("summary.json");
+    let child = start(&d, &p, &sum, &[]);
+    // After the mapper has made the service with its QoS: the client only opens it.
+    wait_for_pid(&d, "mapper");
+    std::thread::sleep(Duration::from_millis(500));
+    let client = std::process::Command::new(&python)
+        .arg(workspace().join("examples/python/print_map.py"))
+        .args(["--domain", &d])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = finish(child);
+    assert!(out.status.success(), "{}", stderr(&out));
+    kill(client.id() as i32, libc::SIGINT);
+    let printed = client.wait_with_output().unwrap();
+    let text = stdout(&printed);
+    assert!(printed.status.success(), "{text}\n{}", stderr(&printed));
+    let _ = gatelight_ipc::Domain::new(&d).unwrap().tear_down();
+
+    let maps: Vec<&str> = text.split("map after frame ").skip(1).collect();
+    assert!(
+        maps.len() >= 10,
+        "{} maps in a 5 s flight:\n{text}",
+        maps.len()
+    );
+    let seqs: Vec<u64> = maps
+        .iter()
+        .map(|m| m.split(':').next().unwrap().parse().unwrap())
+        .collect();
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
+    // The last map, gate by gate, against the summary's.
+    let last: Vec<Vec<f64>> = maps[maps.len() - 1]
+        .lines()
+        .skip(1)
+        .map(|l| {
+            l.split(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-'))
+                .filter(|w| !w.is_empty() && *w != "-")
+                .map(|w| w.parse().unwrap())
+                .collect()
+        })
+        .collect();
+    let mut last = last;
+    last.sort_by(|a, b| a[0].total_cmp(&b[0]));
+    let s = summary(&sum);
+    let mut map = s["map"].as_array().unwrap().clone();
+    map.sort_by_key(|g| g["id"].as_u64());
+    assert!(!map.is_empty(), "nothing mapped");
+    assert_eq!(last.len(), map.len(), "{text}\n{map:?}");
+    for (got, want) in last.iter().zip(&map) {
+        // id, x, y, z, yaw, observations
+        assert_eq!(got[0], want["id"].as_f64().unwrap(), "{got:?} {want}");
+        for (i, k) in ["x", "y", "z", "yaw"].iter().enumerate() {
+            let w = want[*k].as_f64().unwrap();
+            assert!(
+                (got[i + 1] - w).abs() <= 0.006,
+                "{k}: {got:?} against {want}"
+            );
+        }
+        assert_eq!(
+            got[5],
+            want["observations"].as_f64().unwrap(),
+            "{got:?} {want}"
+        );
+    }
+}
+
 /// A consumer slower than the camera (infer at 100 ms a frame against 30 Hz) only loses
 /// frames: the camera keeps its rate, the drops are counted, and nothing queues up.
 #[test]

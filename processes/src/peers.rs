@@ -8,13 +8,15 @@ use thiserror::Error;
 
 /// Packages of the OpenCV peer.
 pub const OPENCV_PACKAGES: &[&str] = &["opencv-python-headless", "numpy"];
-/// The OpenCV peer plus matplotlib, whose sample photos the cross-checks filter, and
-/// safetensors, which reads our weights files from Python.
+/// The OpenCV peer plus matplotlib, whose sample photos the cross-checks filter,
+/// safetensors, which reads our weights files from Python, and iceoryx2 of the stack's
+/// version, for docs/IPC.md's Python client.
 pub const CROSSCHECK_PACKAGES: &[&str] = &[
     "opencv-python-headless",
     "numpy",
     "matplotlib",
     "safetensors",
+    "iceoryx2==0.10.*",
 ];
 
 #[derive(Debug, Error)]
@@ -84,7 +86,7 @@ pub fn opencv_python() -> Result<PathBuf, PeerError> {
 pub fn crosscheck_python() -> Result<PathBuf, PeerError> {
     python_with(
         CROSSCHECK_PACKAGES,
-        &["cv2", "numpy", "matplotlib", "safetensors"],
+        &["cv2", "numpy", "matplotlib", "safetensors", "iceoryx2"],
     )
 }
 

@@ -25,12 +25,39 @@ pub struct FoldedPencilNet {
     dense_w: Vec<f32>,
     dense_b: Vec<f32>,
     grid: GridSpec,
-    cols: Vec<f32>,
-    conv_out: Vec<f32>,
-    act: Vec<f32>,
+    /// One per thread of a forward pass: the first layer's output channels and the
+    /// other layers' bands of rows are shared out among them.
+    lanes: Vec<Lane>,
+    /// A layer reads one and writes the other: with the work split over threads, one
+    /// thread's output must not overwrite input that another still reads.
+    act: [Vec<f32>; 2],
     pad: Vec<f32>,
-    rows: Vec<f32>,
+    sizes: LaneSizes,
 }
+
+/// The scratch of one thread of a forward pass.
+struct Lane {
+    /// A band's im2col matrix.
+    cols: Vec<f32>,
+    /// A band's convolution, `[cout, rows * w]`.
+    conv: Vec<f32>,
+    /// The first layer's two convolved rows.
+    rows: Vec<f32>,
+    /// A layer's output as the other lanes write it (not the first lane's, which writes
+    /// the layer's output itself): this lane's bands are copied out of it.
+    out: Vec<f32>,
+}
+
+#[derive(Clone, Copy)]
+struct LaneSizes {
+    cols: usize,
+    conv: usize,
+    rows: usize,
+    out: usize,
+}
+
+/// More threads than the narrowest layer has output channels would leave some idle.
+const MAX_THREADS: usize = 16;
 
 impl FoldedPencilNet {
     /// From named tensors as [`crate::pencilnet::named_tensors`] gives them (or the
@@ -78,27 +105,51 @@ impl FoldedPencilNet {
         let flat = config.flat_features();
         let dense_w = get("dense.weight", g.len() * flat)?;
         let dense_b = get("dense.bias", g.len())?;
-        // Buffer sizes: the largest im2col matrix and convolution output of any layer.
-        let (mut h, mut w, mut cols, mut conv) = (g.height, g.width, 0, g.height * g.width);
+        // Buffer sizes: the largest band's im2col matrix and convolution, the largest
+        // layer output, of any layer after the first.
+        let (mut h, mut w, mut act) = (g.height, g.width, g.height * g.width);
+        let mut sizes = LaneSizes {
+            cols: 0,
+            conv: 0,
+            rows: 2 * g.width,
+            out: 0,
+        };
         for l in &layers {
-            cols = cols.max(l.cin * 9 * h * w);
-            conv = conv.max(l.cout * h * w);
-            if l.pool {
-                h /= 2;
-                w /= 2;
+            let (ho, wo) = if l.pool { (h / 2, w / 2) } else { (h, w) };
+            act = act.max(l.cout * ho * wo);
+            if !(l.cin == 1 && l.pool) {
+                let n = band_rows(w).min(h) * w;
+                sizes.cols = sizes.cols.max(l.cin * 9 * n);
+                sizes.conv = sizes.conv.max(l.cout * n);
+                sizes.out = sizes.out.max(l.cout * ho * wo);
             }
+            (h, w) = (ho, wo);
         }
         Ok(Self {
             layers,
             dense_w,
             dense_b,
             grid: g,
-            cols: vec![0.0; cols],
-            conv_out: vec![0.0; conv],
-            act: vec![0.0; conv],
+            lanes: vec![Lane::new(sizes, false)],
+            act: [vec![0.0; act], vec![0.0; act]],
             pad: vec![0.0; (g.height + 2) * (g.width + 2)],
-            rows: vec![0.0; 2 * g.width],
+            sizes,
         })
+    }
+
+    /// How many threads a forward pass uses (of the current rayon pool; 1 by default,
+    /// the caller's own). The result is the same, bit for bit, for any number.
+    pub fn set_threads(&mut self, threads: usize) {
+        let n = threads.clamp(1, MAX_THREADS);
+        let sizes = self.sizes;
+        self.lanes.truncate(n);
+        while self.lanes.len() < n {
+            self.lanes.push(Lane::new(sizes, true));
+        }
+    }
+
+    pub fn threads(&self) -> usize {
+        self.lanes.len()
     }
 
     /// From safetensors bytes.
@@ -144,66 +195,85 @@ impl FoldedPencilNet {
                 expected: self.grid.len(),
             });
         }
-        self.act[..h * w].copy_from_slice(image);
+        self.act[0][..h * w].copy_from_slice(image);
+        let mut cur = 0;
         for (index, layer) in self.layers.iter().enumerate() {
-            let hw = h * w;
+            let (ho, wo) = if layer.pool { (h / 2, w / 2) } else { (h, w) };
+            let [a0, a1] = &mut self.act;
+            let (src, dst) = if cur == 0 { (&*a0, a1) } else { (&*a1, a0) };
             if layer.cin == 1 && layer.pool {
                 pad_plane(image, h, w, &mut self.pad);
-                let (ho, wo) = (h / 2, w / 2);
-                for (o, b) in layer.bias.iter().enumerate() {
-                    conv3x3_relu_pool(
-                        &self.pad,
-                        h,
-                        w,
-                        &layer.weight[o * 9..(o + 1) * 9],
-                        *b,
-                        &mut self.rows,
-                        &mut self.act[o * ho * wo..(o + 1) * ho * wo],
-                    );
+                let pad = &self.pad;
+                let per = layer.cout.div_ceil(self.lanes.len());
+                let planes = dst[..layer.cout * ho * wo].chunks_mut(per * ho * wo);
+                let work = planes.enumerate().map(|(i, out)| (i * per, out));
+                in_lanes(&mut self.lanes, work, |lane, (c0, out)| {
+                    for (o, plane) in (c0..).zip(out.chunks_exact_mut(ho * wo)) {
+                        conv3x3_relu_pool(
+                            pad,
+                            h,
+                            w,
+                            &layer.weight[o * 9..(o + 1) * 9],
+                            layer.bias[o],
+                            &mut lane.rows,
+                            plane,
+                        );
+                    }
+                });
+            } else {
+                let (k, band) = (layer.cin * 9, band_rows(w));
+                let src = &src[..layer.cin * h * w];
+                let out_len = layer.cout * ho * wo;
+                let bands = h.div_ceil(band);
+                let used = self.lanes.len().min(bands);
+                let band_rows_of = |j: usize| j * band..((j + 1) * band).min(h);
+                let dst = &mut dst[..out_len];
+                let work =
+                    std::iter::once((0, Some(&mut *dst))).chain((1..used).map(|i| (i, None)));
+                in_lanes(&mut self.lanes, work, |lane, (i, target)| {
+                    let Lane {
+                        cols, conv, out, ..
+                    } = lane;
+                    let target = match target {
+                        Some(dst) => dst,
+                        None => &mut out[..out_len],
+                    };
+                    for j in (i..bands).step_by(used) {
+                        let rows = band_rows_of(j);
+                        let n = rows.len() * w;
+                        im2col3x3_rows(src, layer.cin, h, w, rows.clone(), &mut cols[..k * n]);
+                        gemm_to_rows(
+                            layer.cout,
+                            n,
+                            k,
+                            &mut conv[..layer.cout * n],
+                            n,
+                            Mat::rows(&layer.weight, k),
+                            Mat::rows(&cols[..k * n], n),
+                            false,
+                        );
+                        bias_relu_pool_band(&conv[..layer.cout * n], layer, rows, h, w, target);
+                    }
+                });
+                // The other lanes' bands, out of their buffers.
+                for (i, lane) in self.lanes.iter().enumerate().take(used).skip(1) {
+                    for j in (i..bands).step_by(used) {
+                        let out_rows = output_rows(band_rows_of(j), h, layer.pool);
+                        let plane = ho * wo;
+                        for c in 0..layer.cout {
+                            let span =
+                                c * plane + out_rows.start * wo..c * plane + out_rows.end * wo;
+                            dst[span.clone()].copy_from_slice(&lane.out[span]);
+                        }
+                    }
                 }
-                h = ho;
-                w = wo;
-                block(index, &self.act[..layer.cout * h * w]);
-                continue;
             }
-            let k = layer.cin * 9;
-            let band = band_rows(w);
-            for y0 in (0..h).step_by(band) {
-                let rows = y0..(y0 + band).min(h);
-                let n = rows.len() * w;
-                im2col3x3_rows(
-                    &self.act[..layer.cin * hw],
-                    layer.cin,
-                    h,
-                    w,
-                    rows,
-                    &mut self.cols[..k * n],
-                );
-                gemm_to_rows(
-                    layer.cout,
-                    n,
-                    k,
-                    &mut self.conv_out[y0 * w..layer.cout * hw],
-                    hw,
-                    Mat::rows(&layer.weight, k),
-                    Mat::rows(&self.cols[..k * n], n),
-                    false,
-                );
-            }
-            let dst = &mut self.conv_out[..layer.cout * hw];
-            let (ho, wo) = if layer.pool { (h / 2, w / 2) } else { (h, w) };
-            bias_relu_pool(
-                dst,
-                &layer.bias,
-                h,
-                w,
-                layer.pool,
-                &mut self.act[..layer.cout * ho * wo],
-            );
+            cur = 1 - cur;
             h = ho;
             w = wo;
-            block(index, &self.act[..layer.cout * h * w]);
+            block(index, &self.act[cur][..layer.cout * h * w]);
         }
+        let act = &self.act[cur];
         // Dense over the H, W, C flattening.
         let c = FILTERS[5];
         for (o, (row, b)) in self
@@ -217,7 +287,7 @@ impl FoldedPencilNet {
                 for x in 0..w {
                     let base = (y * w + x) * c;
                     for ch in 0..c {
-                        acc += row[base + ch] * self.act[ch * h * w + y * w + x];
+                        acc += row[base + ch] * act[ch * h * w + y * w + x];
                     }
                 }
             }
@@ -227,28 +297,81 @@ impl FoldedPencilNet {
     }
 }
 
-/// `out = pool(relu(conv + bias))` per channel; pool is 2x2, stride 2, flooring.
-fn bias_relu_pool(conv: &[f32], bias: &[f32], h: usize, w: usize, pool: bool, out: &mut [f32]) {
-    let hw = h * w;
-    if !pool {
-        for (c, b) in bias.iter().enumerate() {
-            for (o, v) in out[c * hw..(c + 1) * hw]
-                .iter_mut()
-                .zip(&conv[c * hw..(c + 1) * hw])
-            {
+impl Lane {
+    fn new(sizes: LaneSizes, writes_aside: bool) -> Self {
+        Self {
+            cols: vec![0.0; sizes.cols],
+            conv: vec![0.0; sizes.conv],
+            rows: vec![0.0; sizes.rows],
+            out: vec![0.0; if writes_aside { sizes.out } else { 0 }],
+        }
+    }
+}
+
+/// Runs `f` on each piece of `work` with a lane of its own: the first on the calling
+/// thread (no wake-up for it), the others on the rayon pool.
+fn in_lanes<W: Send>(
+    lanes: &mut [Lane],
+    work: impl Iterator<Item = W>,
+    f: impl Fn(&mut Lane, W) + Sync,
+) {
+    let mut pieces = lanes.iter_mut().zip(work).peekable();
+    let Some((first, first_work)) = pieces.next() else {
+        return;
+    };
+    if pieces.peek().is_none() {
+        return f(first, first_work);
+    }
+    let f = &f;
+    rayon::in_place_scope(|s| {
+        for (lane, w) in pieces {
+            s.spawn(move |_| f(lane, w));
+        }
+        f(first, first_work);
+    });
+}
+
+/// The output rows that the input rows `rows` (starting at an even row) make.
+fn output_rows(rows: std::ops::Range<usize>, h: usize, pool: bool) -> std::ops::Range<usize> {
+    if pool {
+        rows.start / 2..(rows.end / 2).min(h / 2)
+    } else {
+        rows
+    }
+}
+
+/// `out = pool(relu(conv + bias))` per channel for the band of input rows `rows`, whose
+/// convolution is `conv` (`[cout, rows.len() * w]`), into the layer's output `out`
+/// (`[cout, ho, wo]`); pool is 2x2, stride 2, flooring.
+fn bias_relu_pool_band(
+    conv: &[f32],
+    layer: &Layer,
+    rows: std::ops::Range<usize>,
+    h: usize,
+    w: usize,
+    out: &mut [f32],
+) {
+    let n = rows.len() * w;
+    let out_rows = output_rows(rows.clone(), h, layer.pool);
+    if !layer.pool {
+        let hw = h * w;
+        for (c, b) in layer.bias.iter().enumerate() {
+            let dst = &mut out[c * hw + rows.start * w..c * hw + rows.end * w];
+            for (o, v) in dst.iter_mut().zip(&conv[c * n..(c + 1) * n]) {
                 *o = max2(v + b, 0.0);
             }
         }
         return;
     }
     let (ho, wo) = (h / 2, w / 2);
-    for (c, b) in bias.iter().enumerate() {
-        let plane = &conv[c * hw..(c + 1) * hw];
-        let dst = &mut out[c * ho * wo..(c + 1) * ho * wo];
-        for y in 0..ho {
-            let r0 = &plane[2 * y * w..2 * y * w + 2 * wo];
-            let r1 = &plane[(2 * y + 1) * w..(2 * y + 1) * w + 2 * wo];
-            for (x, o) in dst[y * wo..(y + 1) * wo].iter_mut().enumerate() {
+    for (c, b) in layer.bias.iter().enumerate() {
+        let band = &conv[c * n..(c + 1) * n];
+        let plane = &mut out[c * ho * wo..(c + 1) * ho * wo];
+        for y in out_rows.clone() {
+            let r = 2 * y - rows.start;
+            let r0 = &band[r * w..r * w + 2 * wo];
+            let r1 = &band[(r + 1) * w..(r + 1) * w + 2 * wo];
+            for (x, o) in plane[y * wo..(y + 1) * wo].iter_mut().enumerate() {
                 let m = max2(
                     max2(r0[2 * x], r0[2 * x + 1]),
                     max2(r1[2 * x], r1[2 * x + 1]),
@@ -301,6 +424,42 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Channels split over threads: the same outputs and block features, bit for bit, as
+    /// one thread, for even and uneven splits.
+    #[test]
+    fn any_number_of_threads_gives_the_same_outputs() {
+        let (vm, c) = trained_like(4);
+        let tensors = named_tensors(&vm, &c).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let x: Vec<f32> = (0..120 * 160).map(|_| rng.random::<f32>()).collect();
+        let run = |threads: usize| {
+            let mut net = FoldedPencilNet::from_tensors(&tensors, &c).unwrap();
+            net.set_threads(threads);
+            let mut features = Vec::new();
+            let mut out = vec![0f32; 60];
+            // Twice: the second pass starts from the first's buffers.
+            for _ in 0..2 {
+                features.clear();
+                net.forward_features(&x, &mut out, &mut |_, f| features.push(f.to_vec()))
+                    .unwrap();
+            }
+            (net.threads(), out, features)
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        let (_, one, one_features) = run(1);
+        assert_eq!(one_features.len(), 6);
+        for threads in [2, 3, 5] {
+            let (used, out, features) = pool.install(|| run(threads));
+            assert_eq!(used, threads);
+            assert_eq!(out, one, "{threads} threads");
+            assert_eq!(features, one_features, "{threads} threads");
+        }
+        assert_eq!(run(100).0, MAX_THREADS);
     }
 
     #[test]

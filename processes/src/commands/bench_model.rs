@@ -228,6 +228,9 @@ pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
     match args.part.as_str() {
         "infer" => {
             let mut fast = FoldedPencilNet::from_tensors(&model.snapshot()?, &config)?;
+            // As ONNX Runtime's intra-op threads: the pool's (RAYON_NUM_THREADS per case).
+            fast.set_threads(rayon::current_num_threads());
+            out["infer_threads"] = json!(fast.threads());
             let mut y = vec![0f32; config.grid.len()];
             fast.forward(&x1, &mut y)?;
             let (p50, p99) = time_ms(50, args.iterations, || Ok(fast.forward(&x1, &mut y)?))?;

@@ -329,6 +329,23 @@ fn a_bad_pipeline_stops_before_anything_starts() {
     );
     assert!(stage_pids(&d, "mapper").is_empty());
     assert!(!sum.exists());
+    // A stage argument its stage would refuse: refused before any stage starts.
+    let p = pipeline(tmp.path(), |t| {
+        t.replace(
+            "args = [\"--weights\", \"{weights}\"]",
+            "args = [\"--weights\", \"{weights}\", \"--threads\", \"0\"]",
+        )
+    });
+    let out = finish(start(&d, &p, &sum, &[]));
+    assert!(!out.status.success());
+    let err = stderr(&out);
+    assert!(
+        err.contains("stage `infer`") && err.contains("--threads"),
+        "{err}"
+    );
+    assert!(!err.contains(" ready (pid"), "a stage started: {err}");
+    assert!(stage_pids(&d, "mapper").is_empty());
+    assert!(!sum.exists());
 }
 
 /// `gatelight weights publish` into a running stack: bad weights (wrong checksum,
@@ -338,7 +355,13 @@ fn new_weights_are_checked_and_swapped_in_while_frames_flow() {
     let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain("swap");
-    let p = pipeline(tmp.path(), |t| t);
+    // On two threads: a swapped-in model is built for them too.
+    let p = pipeline(tmp.path(), |t| {
+        t.replace(
+            "args = [\"--weights\", \"{weights}\"]",
+            "args = [\"--weights\", \"{weights}\", \"--threads\", \"2\"]",
+        )
+    });
     let sum = tmp.path().join("summary.json");
     let child = start(&d, &p, &sum, &[]);
     wait_for_pid(&d, "camera");
@@ -385,6 +408,7 @@ fn new_weights_are_checked_and_swapped_in_while_frames_flow() {
     let out = finish(child);
     let err = stderr(&out);
     assert!(out.status.success(), "{err}");
+    assert!(err.contains("2 thread(s)"), "{err}");
     assert!(err.contains("weights version 1: checksum"), "{err}");
     assert!(err.contains("weights version 2:"), "{err}");
     assert!(err.contains("weights version 3:"), "{err}");

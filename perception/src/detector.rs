@@ -56,6 +56,22 @@ impl Detector {
         }))
     }
 
+    /// Threads per forward pass on the CPU fast path (the same outputs for any number);
+    /// candle's model keeps its own threading.
+    pub fn set_threads(&mut self, threads: usize) {
+        if let Self::Cpu(net) = self {
+            net.set_threads(threads);
+        }
+    }
+
+    /// The fast path's threads per forward pass; `None` for candle's model.
+    pub fn threads(&self) -> Option<usize> {
+        match self {
+            Self::Cpu(net) => Some(net.threads()),
+            Self::Candle(_) => None,
+        }
+    }
+
     /// Where it runs, for the logs.
     pub fn device_name(&self) -> String {
         match self {

@@ -45,6 +45,10 @@ pub struct InferArgs {
     /// CPU fast path, with a warning, where there is no GPU or no CUDA in the binary.
     #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
     pub device: DeviceArg,
+    /// Threads per frame on the CPU fast path (its layers' work shared out; the same
+    /// detections for any number). 1 leaves the other cores to the other stages.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=16))]
+    pub threads: u64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -71,7 +75,12 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
     let device = pick_device(args.device);
     let mut net = Detector::load(&bytes, &config, &device)
         .with_context(|| format!("loading the weights {}", args.weights.display()))?;
-    tracing::info!("infer: PencilNet on {}", net.device_name());
+    net.set_threads(args.threads as usize);
+    tracing::info!(
+        "infer: PencilNet on {}, {} thread(s)",
+        net.device_name(),
+        args.threads
+    );
     // A file's weights: version 0 of the generation named by its checksum.
     let mut model = ModelId {
         version: 0,
@@ -100,7 +109,7 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
     };
     let mut stage = Stage::open("infer", &args.common)?;
     stage.stats.model_version = model.version;
-    let builder = Builder::start(config, device);
+    let builder = Builder::start(config, device, args.threads as usize);
     let weights_rx = SliceReceiver::<WeightsHeader>::open(&stage.node, Stream::Weights)?;
     let spec: GridSpec = config.grid;
     let rx = SliceReceiver::<FrameHeader>::open(&stage.node, Stream::Pencil)?;

@@ -71,13 +71,17 @@ pub struct Builder {
 }
 
 impl Builder {
-    /// Models for `device` (the running model's).
-    pub fn start(config: PencilNetConfig, device: Device) -> Self {
+    /// Models for `device` (the running model's), on `threads` threads each.
+    pub fn start(config: PencilNetConfig, device: Device, threads: usize) -> Self {
         let (requests, inbox) = mpsc::channel::<(ModelId, Vec<u8>)>();
         let (outbox, results) = mpsc::channel();
         std::thread::spawn(move || {
             for (id, bytes) in inbox {
                 let built = Detector::load(&bytes, &config, &device)
+                    .map(|mut d| {
+                        d.set_threads(threads);
+                        d
+                    })
                     .map_err(|e| Rejection::Model(e.to_string()));
                 if outbox.send((id, built)).is_err() {
                     return;
@@ -149,7 +153,7 @@ mod tests {
 
     #[test]
     fn the_builder_rejects_bad_models_and_builds_good_ones() {
-        let b = Builder::start(PencilNetConfig::default(), Device::Cpu);
+        let b = Builder::start(PencilNetConfig::default(), Device::Cpu, 2);
         let id = ModelId {
             version: 1,
             generation: 1,
@@ -174,5 +178,7 @@ mod tests {
             (ModelId { version: 1, .. }, Err(Rejection::Model(_)))
         ));
         assert!(matches!(got[1], (ModelId { version: 2, .. }, Ok(_))));
+        // Built for the threads infer runs on.
+        assert_eq!(got[1].1.as_ref().ok().and_then(|d| d.threads()), Some(2));
     }
 }

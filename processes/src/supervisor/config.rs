@@ -101,6 +101,9 @@ impl Pipeline {
                 return Err(err(format!("stage `{}` is listed twice", s.name)));
             }
         }
+        for s in &p.stages {
+            check_args(s).map_err(|m| err(format!("stage `{}`: its `args`: {m}", s.name)))?;
+        }
         if !p.stages.iter().any(|s| s.name == "camera") {
             return Err(err("no `camera` stage: nothing would produce frames".into()));
         }
@@ -147,6 +150,32 @@ impl Pipeline {
     }
 }
 
+/// `gatelight stage NAME ARGS`, as the stage will parse it.
+#[derive(clap::Parser)]
+#[command(name = "gatelight stage")]
+struct StageLine {
+    #[command(subcommand)]
+    stage: crate::stages::StageCommand,
+}
+
+/// The stage's command line parses as the stage will parse it (placeholders such as
+/// `{recording}` stand for paths): a bad argument stops the run before anything starts,
+/// instead of failing one stage after the others started.
+fn check_args(stage: &StageConfig) -> Result<(), String> {
+    use clap::Parser;
+    let line = ["gatelight stage", &stage.name, "--domain", "check"]
+        .into_iter()
+        .chain(stage.args.iter().map(String::as_str));
+    StageLine::try_parse_from(line).map(|_| ()).map_err(|e| {
+        let text = e.render().to_string();
+        text.lines()
+            .next()
+            .unwrap_or("")
+            .trim_start_matches("error: ")
+            .to_string()
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -190,6 +219,14 @@ mod tests {
             (
                 shipped.replace("name = \"infer\"", "name = \"infer\"\ncpus = 3"),
                 "cpus",
+            ),
+            (
+                shipped.replace("\"{weights}\"]", "\"{weights}\", \"--treshold\", \"0.5\"]"),
+                "--treshold",
+            ),
+            (
+                shipped.replace("\"{weights}\"]", "\"{weights}\", \"--threads\", \"0\"]"),
+                "--threads",
             ),
         ] {
             let e = Pipeline::parse(&bad, Path::new("p.toml"))

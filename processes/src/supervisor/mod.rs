@@ -165,8 +165,9 @@ impl Running {
     }
 }
 
-fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
-    let args: Vec<String> = stage
+/// A stage's `args` with the placeholders filled in.
+fn stage_args(stage: &StageConfig, spec: &RunSpec) -> Vec<String> {
+    stage
         .args
         .iter()
         .map(|a| {
@@ -175,7 +176,11 @@ fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
                 .replace("{domain}", &spec.domain)
                 .replace("{state}", &spec.state.display().to_string())
         })
-        .collect();
+        .collect()
+}
+
+fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
+    let args = stage_args(stage, spec);
     let mut cmd =
         gatelight_ipc::exec::current_exe_command().context("finding the gatelight executable")?;
     // systemd's notification socket is the supervisor's to use.

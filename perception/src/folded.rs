@@ -117,7 +117,7 @@ impl FoldedPencilNet {
         for l in &layers {
             let (ho, wo) = if l.pool { (h / 2, w / 2) } else { (h, w) };
             act = act.max(l.cout * ho * wo);
-            if !(l.cin == 1 && l.pool) {
+            if !l.direct() {
                 let n = band_rows(w).min(h) * w;
                 sizes.cols = sizes.cols.max(l.cin * 9 * n);
                 sizes.conv = sizes.conv.max(l.cout * n);
@@ -195,13 +195,10 @@ impl FoldedPencilNet {
                 expected: self.grid.len(),
             });
         }
-        self.act[0][..h * w].copy_from_slice(image);
-        let mut cur = 0;
         for (index, layer) in self.layers.iter().enumerate() {
             let (ho, wo) = if layer.pool { (h / 2, w / 2) } else { (h, w) };
-            let [a0, a1] = &mut self.act;
-            let (src, dst) = if cur == 0 { (&*a0, a1) } else { (&*a1, a0) };
-            if layer.cin == 1 && layer.pool {
+            let [src, dst] = &mut self.act;
+            if layer.direct() {
                 pad_plane(image, h, w, &mut self.pad);
                 let pad = &self.pad;
                 let per = layer.cout.div_ceil(self.lanes.len());
@@ -268,12 +265,13 @@ impl FoldedPencilNet {
                     }
                 }
             }
-            cur = 1 - cur;
+            // The output is the next layer's input.
+            self.act.swap(0, 1);
             h = ho;
             w = wo;
-            block(index, &self.act[cur][..layer.cout * h * w]);
+            block(index, &self.act[0][..layer.cout * h * w]);
         }
-        let act = &self.act[cur];
+        let act = &self.act[0];
         // Dense over the H, W, C flattening.
         let c = FILTERS[5];
         for (o, (row, b)) in self
@@ -294,6 +292,14 @@ impl FoldedPencilNet {
             out[o] = acc;
         }
         Ok(())
+    }
+}
+
+impl Layer {
+    /// The first layer (one input channel, then a pool): a direct convolution from the
+    /// image, its full-size output never stored.
+    fn direct(&self) -> bool {
+        self.cin == 1 && self.pool
     }
 }
 

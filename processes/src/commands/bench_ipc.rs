@@ -18,10 +18,10 @@ use clap::{Args, ValueEnum};
 use gatelight_ipc::histogram::Histogram;
 use gatelight_ipc::messages::{FrameHeader, LAYOUT_VERSION, Stamps, now_ns};
 use gatelight_ipc::{Domain, SliceReceiver, SliceSender, Stream};
-
-use crate::stages::camera::{fill_lead, sleep_until};
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
+
+use crate::stages::camera::{fill_lead, sleep_until};
 
 #[derive(Debug, Args)]
 pub struct IpcBenchArgs {

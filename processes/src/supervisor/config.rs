@@ -150,30 +150,24 @@ impl Pipeline {
     }
 }
 
-/// `gatelight stage NAME ARGS`, as the stage will parse it.
-#[derive(clap::Parser)]
-#[command(name = "gatelight stage")]
-struct StageLine {
-    #[command(subcommand)]
-    stage: crate::stages::StageCommand,
-}
-
-/// The stage's command line parses as the stage will parse it (placeholders such as
-/// `{recording}` stand for paths): a bad argument stops the run before anything starts,
-/// instead of failing one stage after the others started.
+/// The stage's command line parses as `gatelight stage` will parse it (placeholders
+/// such as `{recording}` stand for paths): a bad argument stops the run before anything
+/// starts, instead of failing one stage after the others started.
 fn check_args(stage: &StageConfig) -> Result<(), String> {
     use clap::Parser;
-    let line = ["gatelight stage", &stage.name, "--domain", "check"]
+    let line = ["gatelight", "stage", &stage.name, "--domain", "check"]
         .into_iter()
         .chain(stage.args.iter().map(String::as_str));
-    StageLine::try_parse_from(line).map(|_| ()).map_err(|e| {
-        let text = e.render().to_string();
-        text.lines()
-            .next()
-            .unwrap_or("")
-            .trim_start_matches("error: ")
-            .to_string()
-    })
+    crate::cli::Cli::try_parse_from(line)
+        .map(|_| ())
+        .map_err(|e| {
+            let text = e.render().to_string();
+            text.lines()
+                .next()
+                .unwrap_or("")
+                .trim_start_matches("error: ")
+                .to_string()
+        })
 }
 
 #[cfg(test)]

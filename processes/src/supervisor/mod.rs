@@ -165,9 +165,8 @@ impl Running {
     }
 }
 
-/// A stage's `args` with the placeholders filled in.
-fn stage_args(stage: &StageConfig, spec: &RunSpec) -> Vec<String> {
-    stage
+fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
+    let args: Vec<String> = stage
         .args
         .iter()
         .map(|a| {
@@ -176,11 +175,7 @@ fn stage_args(stage: &StageConfig, spec: &RunSpec) -> Vec<String> {
                 .replace("{domain}", &spec.domain)
                 .replace("{state}", &spec.state.display().to_string())
         })
-        .collect()
-}
-
-fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
-    let args = stage_args(stage, spec);
+        .collect();
     let mut cmd =
         gatelight_ipc::exec::current_exe_command().context("finding the gatelight executable")?;
     // systemd's notification socket is the supervisor's to use.

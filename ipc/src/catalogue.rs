@@ -72,8 +72,14 @@ impl Stream {
             max_subscribers: 8,
         };
         match self {
-            // The pose of a frame is matched by sequence number, so a few are kept.
-            Self::DronePose | Self::Truth => Qos {
+            // Poses are looked up by time between two samples, and a flight controller
+            // streams them faster than frames come: none of them is dropped.
+            Self::DronePose => Qos {
+                buffer: 32,
+                ..sensor
+            },
+            // The truth of a frame is matched by sequence number, so a few are kept.
+            Self::Truth => Qos {
                 buffer: 8,
                 ..sensor
             },

@@ -9,7 +9,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// The layout version every message carries; a reader refuses another.
-pub const LAYOUT_VERSION: u32 = 3;
+pub const LAYOUT_VERSION: u32 = 4;
 /// Grid cells of PencilNet's output (3 x 4): at most one detection per cell.
 pub const MAX_DETECTIONS: usize = 12;
 /// Gates in a map or a recording's truth.
@@ -62,19 +62,35 @@ pub struct FrameHeader {
     pub frame: u32,
 }
 
-/// The drone's pose when a frame was captured: world from body (REFERENCE §11).
+/// Where a [`DronePose`] came from.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PoseSource {
+    /// The recording's poses.csv, replayed by the file camera.
+    Recording = 0,
+    /// A flight controller over MAVLink.
+    Mavlink = 1,
+}
+
+/// The drone's pose (world from body, docs/DATA.md) at `stamps.capture_ns`: a frame's
+/// capture when the file camera replays a recording, the autopilot's sample time on the
+/// local clock when it comes from a flight controller.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("gatelight::DronePose")]
 pub struct DronePose {
     pub version: u32,
-    pub _reserved: u32,
+    /// A [`PoseSource`].
+    pub source: u32,
+    /// The frame this pose belongs to (the file camera), or the sample's number.
     pub seq: u64,
     pub stamps: Stamps,
     /// Metres.
     pub position: [f64; 3],
     /// Unit quaternion `w, x, y, z`.
     pub orientation: [f64; 4],
+    /// Variances of x, y, z (m²) and roll, pitch, yaw (rad²); NaN where unknown.
+    pub variance: [f64; 6],
 }
 
 /// One detection: a grid cell whose confidence passed the threshold.
@@ -245,6 +261,14 @@ pub struct StageStats {
     pub swap_p50_ns: u64,
     pub swap_p99_ns: u64,
     pub swap_max_ns: u64,
+    /// Frames with no drone pose close enough in time (pose, learner): detected, not
+    /// mapped.
+    pub no_pose: u64,
+    /// Frame deadlines a live camera missed.
+    pub stalls: u64,
+    /// A flight controller's clock less the local one (odometry), and its jitter.
+    pub clock_offset_ns: i64,
+    pub clock_jitter_ns: u64,
 }
 
 impl StageStats {
@@ -303,7 +327,8 @@ mod tests {
         assert_eq!(offset_of!(FrameHeader, stamps), 24);
         assert_eq!(offset_of!(FrameHeader, light_percent), 72);
         assert_eq!(offset_of!(FrameHeader, frame), 76);
-        assert_eq!(size_of::<DronePose>(), 120);
+        assert_eq!(size_of::<DronePose>(), 168);
+        assert_eq!(offset_of!(DronePose, variance), 120);
         assert_eq!(size_of::<Detection>(), 32);
         assert_eq!(size_of::<Detections>(), 80 + 12 * 32);
         assert_eq!(offset_of!(Detections, items), 80);
@@ -317,7 +342,8 @@ mod tests {
         assert_eq!(size_of::<TruthGate>(), 40);
         assert_eq!(size_of::<Truth>(), 64 + 16 * 40);
         assert_eq!(size_of::<WeightsHeader>(), 64);
-        assert_eq!(size_of::<StageStats>(), 208);
+        assert_eq!(size_of::<StageStats>(), 240);
+        assert_eq!(offset_of!(StageStats, no_pose), 208);
     }
 
     #[test]

@@ -184,3 +184,50 @@ pub fn kill(pid: i32, sig: i32) {
         libc::kill(pid, sig);
     }
 }
+
+// The stack tests' helpers.
+
+pub fn weights() -> PathBuf {
+    workspace().join("models/pencilnet-synth.safetensors")
+}
+
+pub fn domain(test: &str) -> String {
+    format!("s{}-{test}", std::process::id())
+}
+
+/// The shipped pipeline with `edit` applied, written into `dir`.
+pub fn pipeline(dir: &Path, edit: impl Fn(String) -> String) -> PathBuf {
+    let text = std::fs::read_to_string(workspace().join("config/pipeline.toml")).unwrap();
+    let path = dir.join("pipeline.toml");
+    std::fs::write(&path, edit(text)).unwrap();
+    path
+}
+
+/// At most three stacks at once: each is six processes with a real-time camera, and on
+/// a 2-core machine more would starve their heartbeats into false hangs.
+pub struct Slot;
+
+static RUNNING: (std::sync::Mutex<usize>, std::sync::Condvar) =
+    (std::sync::Mutex::new(0), std::sync::Condvar::new());
+
+impl Slot {
+    pub fn take() -> Self {
+        let mut n = RUNNING.0.lock().unwrap_or_else(|e| e.into_inner());
+        while *n >= 3 {
+            n = RUNNING.1.wait(n).unwrap_or_else(|e| e.into_inner());
+        }
+        *n += 1;
+        Slot
+    }
+}
+
+impl Drop for Slot {
+    fn drop(&mut self) {
+        *RUNNING.0.lock().unwrap_or_else(|e| e.into_inner()) -= 1;
+        RUNNING.1.notify_one();
+    }
+}
+
+pub fn summary(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}

@@ -67,9 +67,9 @@ impl MonitorState {
         v.seen = Some(now);
     }
 
-    /// One row per stage: name, fps, p50, p99, max (µs), dropped, bad, restarts, model,
-    /// seconds since its last heartbeat.
-    pub fn rows(&self, now: Instant) -> Vec<[String; 10]> {
+    /// One row per stage: name, fps, p50, p99, max (µs), dropped, bad, frames with no
+    /// pose, stalls of a live source, restarts, model, seconds since its last heartbeat.
+    pub fn rows(&self, now: Instant) -> Vec<[String; 12]> {
         use crate::supervisor::config::STAGES as ORDER;
         let mut names: Vec<&String> = self.stages.keys().collect();
         names.sort_by_key(|n| {
@@ -91,6 +91,8 @@ impl MonitorState {
                     format!("{:.0}", l.latency_max_ns as f64 / 1e3),
                     l.dropped.to_string(),
                     l.bad.to_string(),
+                    l.no_pose.to_string(),
+                    l.stalls.to_string(),
                     v.restarts.to_string(),
                     if n == "infer" {
                         l.model_version.to_string()
@@ -106,21 +108,24 @@ impl MonitorState {
     }
 }
 
-pub const HEADER: [&str; 10] = [
-    "stage", "fps", "p50 µs", "p99 µs", "max µs", "dropped", "bad", "restarts", "model", "beat s",
+pub const HEADER: [&str; 12] = [
+    "stage", "fps", "p50 µs", "p99 µs", "max µs", "dropped", "bad", "no pose", "stalls",
+    "restarts", "model", "beat s",
 ];
 
 /// The terminal view of `state`, drawn into any ratatui frame.
 pub fn draw(frame: &mut ratatui::Frame, state: &MonitorState, domain: &str, now: Instant) {
     let rows = state.rows(now).into_iter().map(Row::new);
     let widths = [
-        Constraint::Length(8),
+        Constraint::Length(9),
         Constraint::Length(7),
         Constraint::Length(8),
         Constraint::Length(8),
         Constraint::Length(8),
         Constraint::Length(8),
         Constraint::Length(5),
+        Constraint::Length(8),
+        Constraint::Length(7),
         Constraint::Length(9),
         Constraint::Length(6),
         Constraint::Length(7),
@@ -154,8 +159,8 @@ pub fn run(args: &MonitorArgs) -> anyhow::Result<ExitCode> {
             if now >= next {
                 for r in state.rows(now) {
                     println!(
-                        "{} fps={} p50_us={} p99_us={} max_us={} dropped={} bad={} restarts={} model={}",
-                        r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]
+                        "{} fps={} p50_us={} p99_us={} max_us={} dropped={} bad={} no_pose={} stalls={} restarts={} model={}",
+                        r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10]
                     );
                 }
                 next = now + Duration::from_secs(1);
@@ -205,6 +210,7 @@ mod tests {
             frames_out: frames,
             latency_p50_ns: 1_500_000,
             model_version: 4,
+            no_pose: 3,
             ..StageStats::default()
         };
         s.set_stage_name(name);
@@ -224,9 +230,10 @@ mod tests {
         let rows = m.rows(t0 + Duration::from_secs(2));
         assert_eq!(rows[0][0], "camera", "stages in pipeline order");
         assert_eq!(rows[1][2], "1500");
-        assert_eq!(rows[1][8], "4");
+        assert_eq!(rows[1][7], "3");
+        assert_eq!(rows[1][10], "4");
 
-        let mut term = Terminal::new(TestBackend::new(90, 8)).unwrap();
+        let mut term = Terminal::new(TestBackend::new(120, 8)).unwrap();
         term.draw(|f| draw(f, &m, "demo", t0 + Duration::from_secs(2)))
             .unwrap();
         let text: String = term
@@ -243,6 +250,7 @@ mod tests {
             "infer",
             "1500",
             "restarts",
+            "no pose",
         ] {
             assert!(text.contains(needle), "the view lacks {needle}: {text}");
         }

@@ -42,6 +42,10 @@ pub struct RunArgs {
     /// Also write the summary as JSON.
     #[arg(long)]
     pub summary_json: Option<PathBuf>,
+    /// End the run after this many seconds, cleanly (a live camera has no end of
+    /// recording; without it a live run goes on until SIGINT or SIGTERM).
+    #[arg(long, value_parser = parse_seconds)]
+    pub duration: Option<std::time::Duration>,
     /// Where stages keep what outlives a run ({state} in the pipeline's arguments: the
     /// learner's checkpoint on the drone) [default: the cache folder's `state`].
     #[arg(long)]
@@ -55,6 +59,16 @@ pub struct RunArgs {
     /// [default: ./scenario-NAME].
     #[arg(long, requires = "scenario")]
     pub out: Option<PathBuf>,
+}
+
+fn parse_seconds(s: &str) -> Result<std::time::Duration, String> {
+    let v: f64 = s
+        .parse()
+        .map_err(|e| format!("`{s}` is not a number of seconds: {e}"))?;
+    if !(v.is_finite() && v > 0.0) {
+        return Err(format!("`{s}`: the duration must be above 0 s"));
+    }
+    Ok(std::time::Duration::from_secs_f64(v))
 }
 
 fn cache_dir(args: &RunArgs) -> PathBuf {
@@ -149,6 +163,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
             .unwrap_or_else(|| format!("run-{}", std::process::id())),
         recording,
         weights,
+        duration: args.duration,
     };
     let summary = supervisor::run(&pipeline, &spec)?;
     print_table(&summary);
@@ -214,6 +229,25 @@ fn print_table(s: &RunSummary) {
                 st.restarts
             );
         }
+    }
+    if let Some(p) = s.stages.get("pose")
+        && p.no_pose > 0
+    {
+        println!(
+            "pose: {} frames had no drone pose within the allowed gap (detected, not mapped)",
+            p.no_pose
+        );
+    }
+    if let Some(o) = s.stages.get("odometry") {
+        println!(
+            "odometry: {} poses from {} messages, {} bad, {} silences; clock offset {:.3} ms, jitter {:.3} ms",
+            o.frames_out,
+            o.frames_in,
+            o.bad,
+            o.stalls,
+            o.clock_offset_ns as f64 / 1e6,
+            o.clock_jitter_ns as f64 / 1e6
+        );
     }
     println!(
         "end to end (capture to map): p50 {:.0} µs, p99 {:.0} µs, max {:.0} µs; {} frames captured",

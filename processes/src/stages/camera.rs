@@ -12,7 +12,7 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 use gatelight_dataset::sequence::{Sequence, load_frame};
 use gatelight_ipc::messages::{
-    DronePose, FrameHeader, LAYOUT_VERSION, MAX_GATES, Stamps, Truth, TruthGate, now_ns,
+    DronePose, FrameHeader, LAYOUT_VERSION, MAX_GATES, PoseSource, Stamps, Truth, TruthGate, now_ns,
 };
 use gatelight_ipc::{Sender, SliceSender, Stream};
 
@@ -41,6 +41,22 @@ pub struct CameraArgs {
     /// Frames decoded ahead of publication.
     #[arg(long, default_value_t = 4)]
     pub decode_ahead: usize,
+    /// Publish the recording's drone poses (`recording`), or leave the pose stream to a
+    /// live source such as `gatelight stage odometry` (`none`).
+    #[arg(long, value_enum, default_value = "recording")]
+    pub poses: PoseFeed,
+    /// Start the replay at this CLOCK_MONOTONIC time (ns; `realtime` only): frame i is
+    /// due at T + i / rate, so that another replay of the same flight (a MAVLink pose
+    /// simulator) runs in step. Frames due before the camera was up are skipped and
+    /// counted as dropped.
+    #[arg(long, conflicts_with = "looped")]
+    pub start_at_ns: Option<u64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PoseFeed {
+    Recording,
+    None,
 }
 
 /// How long before its moment a frame is written into its loan: half a period, at most
@@ -53,6 +69,23 @@ pub fn sleep_until(when: Instant) {
     if let Some(wait) = when.checked_duration_since(Instant::now()) {
         std::thread::sleep(wait);
     }
+}
+
+/// Sleeps until `when`, beating the stage's heartbeat on the way (a replay that starts
+/// at a given time may wait for seconds); returns early on a termination request.
+fn wait_beating(when: Instant, stage: &mut Stage, last_beat: &mut Instant) -> anyhow::Result<()> {
+    while !signals::terminated() {
+        let now = Instant::now();
+        if now >= when {
+            break;
+        }
+        if last_beat.elapsed() >= super::HEARTBEAT {
+            stage.beat()?;
+            *last_beat = now;
+        }
+        std::thread::sleep((when - now).min(super::HEARTBEAT / 2));
+    }
+    Ok(())
 }
 
 struct Decoded {
@@ -109,7 +142,21 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
         std::process::id(),
         args.recording.display()
     );
-    let start = Instant::now();
+    // The start as an Instant: the monotonic clock's ns less the time from now.
+    let start = match args.start_at_ns {
+        Some(at) => {
+            let now = now_ns();
+            let now_i = Instant::now();
+            if at >= now {
+                now_i + Duration::from_nanos(at - now)
+            } else {
+                now_i
+                    .checked_sub(Duration::from_nanos(now - at))
+                    .unwrap_or(now_i)
+            }
+        }
+        None => Instant::now(),
+    };
     let mut last_beat = Instant::now();
     let mut seq_no: u64 = 0;
     while !signals::terminated() {
@@ -119,13 +166,30 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
             }
             continue;
         };
+        if args.start_at_ns.is_some() && args.rate == Rate::Realtime {
+            // In step with the clock: a frame whose moment has passed is lost, as a live
+            // camera's would be.
+            if Instant::now() > start + period * d.frame as u32 + period / 2 {
+                stage.stats.dropped += 1;
+                continue;
+            }
+        }
         let bytes = d.rgb.as_raw();
         // The frame goes into its loan ahead of its moment, as a camera's DMA fills a
         // buffer before the frame event: at the moment only the stamp and the send are
         // left, and the copy's memory traffic has settled (docs/BENCHMARKS.md, IPC).
         let loan = if args.rate == Rate::Realtime {
-            let due = start + period * seq_no as u32;
-            sleep_until(due.checked_sub(fill_lead(period)).unwrap_or(due));
+            let index = if args.start_at_ns.is_some() {
+                d.frame as u32
+            } else {
+                seq_no as u32
+            };
+            let due = start + period * index;
+            wait_beating(
+                due.checked_sub(fill_lead(period)).unwrap_or(due),
+                &mut stage,
+                &mut last_beat,
+            )?;
             let loan = frames_tx.loan_copy(bytes)?;
             sleep_until(due);
             loan
@@ -152,15 +216,19 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
         // The pose and the truth first: a consumer of the frame finds them waiting.
         let pose = seq.poses.as_ref().and_then(|p| p.get(d.frame));
         let t_ns = pose.map_or(0, |p| p.t_ns);
-        if let Some(p) = pose {
+        if let Some(p) = pose
+            && args.poses == PoseFeed::Recording
+        {
             let q = p.pose.orientation;
             pose_tx.send(&DronePose {
                 version: LAYOUT_VERSION,
-                _reserved: 0,
+                source: PoseSource::Recording as u32,
                 seq: seq_no,
                 stamps,
                 position: [p.pose.position.x, p.pose.position.y, p.pose.position.z],
                 orientation: [q.w, q.i, q.j, q.k],
+                // A recording's poses are its truth (motion capture).
+                variance: [0.0; 6],
             })?;
         }
         let gates = seq.gates.at(t_ns);

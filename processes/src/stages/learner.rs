@@ -32,7 +32,7 @@ use gatelight_perception::labels::{GatePose, label_frame};
 use gatelight_perception::pencilnet::{PencilNetConfig, to_safetensors};
 use nalgebra::Vector3;
 
-use super::{PoseRing, Stage, StageCommon, event_loop, waitset};
+use super::{DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset};
 use crate::commands::train::read_loss_weights;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -266,6 +266,9 @@ pub fn published_path(dir: &std::path::Path, version: u64) -> PathBuf {
     dir.join(format!("v{version:06}.safetensors"))
 }
 
+/// The widest gap between two poses a frame's pose is interpolated from.
+const POSE_GAP_NS: u64 = 100_000_000;
+
 pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     // Before any pool starts: the learner's share of the cores.
     let _ = rayon::ThreadPoolBuilder::new()
@@ -400,7 +403,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     let truth_rx = Receiver::<Truth>::open(&stage.node, Stream::Truth)?;
     let map_rx = Receiver::<GateMap>::open(&stage.node, Stream::Map)?;
     let weights_tx = SliceSender::<WeightsHeader>::open(&stage.node, Stream::Weights, max_len)?;
-    let mut poses = PoseRing::new();
+    let mut poses = DronePoses::new();
     let mut gates: Vec<GatePose> = Vec::new();
     let mut recent: VecDeque<(Vec<f32>, Vec<f32>)> = VecDeque::with_capacity(RECENT_FRAMES);
     let (mut images, mut grids) = (Vec::new(), Vec::new());
@@ -418,7 +421,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     event_loop(&mut stage, &ws, |stage, id| {
         // A restarted infer gets the current weights (history 1) at the next frame.
         weights_tx.update_connections()?;
-        poses.drain(&pose_rx)?;
+        poses.drain(&pose_rx, stage)?;
         let as_label = |id: u32, position: [f64; 3], yaw: f64| GatePose {
             id,
             position: Vector3::from(position),
@@ -455,9 +458,16 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         let started = now_ns();
         let h = *frame.user_header();
         stage.frame_in(h.seq);
-        let Some(drone) = poses.get(h.seq) else {
-            stage.bad_input(format_args!("no drone pose for frame {}", h.seq));
-            return Ok(());
+        // The pencil frame comes after its pose from the file camera; from a flight
+        // controller the pose after it may still be on its way, and the frame is not
+        // worth waiting for: one without a pose is counted and left out.
+        let drone = match poses.track().at_final(h.stamps.capture_ns, POSE_GAP_NS) {
+            Ok(p) => drone_pose(&p),
+            Err(e) => {
+                stage.stats.no_pose += 1;
+                tracing::debug!("learner: no drone pose for frame {}: {e}", h.seq);
+                return Ok(());
+            }
         };
         if frame.payload().len() != spec.width * spec.height {
             stage.bad_input(format_args!(
@@ -470,7 +480,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         let labels = label_frame(
             &seq.meta.camera,
             &seq.extrinsics,
-            drone,
+            &drone,
             &gates,
             &seq.meta.label,
         );

@@ -6,6 +6,7 @@ pub mod camera;
 pub mod infer;
 pub mod learner;
 pub mod mapper;
+pub mod odometry;
 pub mod pencil;
 pub mod pose;
 pub mod signals;
@@ -19,6 +20,7 @@ use clap::{Args, Subcommand};
 use gatelight_ipc::histogram::Histogram;
 use gatelight_ipc::messages::{DronePose, LAYOUT_VERSION, StageStats, now_ns};
 use gatelight_ipc::{Domain, Sender, Stream};
+use gatelight_sensors::track::{PoseSample, PoseTrack};
 use iceoryx2::prelude::*;
 
 /// How often a stage reports (its heartbeat).
@@ -39,8 +41,12 @@ pub enum StageCommand {
     Pencil(pencil::PencilArgs),
     /// PencilNet on every pencil frame; publish the detections.
     Infer(infer::InferArgs),
-    /// Back-project detections into the world with the drone pose of their frame.
+    /// Back-project detections into the world with the drone pose at their frame's
+    /// capture, interpolated between the two nearest poses.
     Pose(pose::PoseArgs),
+    /// The drone's pose from a PX4 or ArduPilot flight controller over MAVLink, on the
+    /// local clock (TIMESYNC), published for the pose stage.
+    Odometry(odometry::OdometryArgs),
     /// Associate and filter gate observations into the gate map.
     Mapper(mapper::MapperArgs),
     /// Learn from the stream (DER++, ER or naive) and publish new weights.
@@ -54,6 +60,7 @@ pub fn run(cmd: &StageCommand) -> anyhow::Result<std::process::ExitCode> {
         StageCommand::Pencil(a) => pencil::run(a),
         StageCommand::Infer(a) => infer::run(a),
         StageCommand::Pose(a) => pose::run(a),
+        StageCommand::Odometry(a) => odometry::run(a),
         StageCommand::Mapper(a) => mapper::run(a),
         StageCommand::Learner(a) => learner::run(a),
     }?;
@@ -214,54 +221,72 @@ pub fn event_loop(
     }
 }
 
-/// The drone poses of the last frames, by frame sequence number, for outputs that arrive
-/// after the pose of their frame.
-pub struct PoseRing {
-    poses: std::collections::VecDeque<(u64, gatelight_perception::labels::Pose)>,
+/// The drone's recent poses from the pose stream, by the time they hold (a frame's
+/// capture for the file camera, a flight controller's samples on the local clock).
+pub struct DronePoses {
+    track: PoseTrack,
 }
 
-impl PoseRing {
-    const KEPT: usize = 64;
+impl DronePoses {
+    /// Seconds of poses at a flight controller's fastest stream (250 Hz).
+    const KEPT: usize = 1024;
 
     pub fn new() -> Self {
         Self {
-            poses: std::collections::VecDeque::with_capacity(Self::KEPT),
+            track: PoseTrack::new(Self::KEPT),
         }
     }
 
-    /// Takes every pending pose of `rx`.
-    pub fn drain(&mut self, rx: &gatelight_ipc::Receiver<DronePose>) -> anyhow::Result<()> {
-        use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+    /// Takes every pending pose of `rx`; one that is not a pose is skipped and counted.
+    pub fn drain(
+        &mut self,
+        rx: &gatelight_ipc::Receiver<DronePose>,
+        stage: &mut Stage,
+    ) -> anyhow::Result<()> {
+        use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
         rx.clear_events()?;
         while let Some(p) = rx.next()? {
             let p = *p.payload();
-            let [w, x, y, z] = p.orientation;
-            if self.poses.len() == Self::KEPT {
-                self.poses.pop_front();
+            if p.version != LAYOUT_VERSION {
+                stage.bad_input(format_args!(
+                    "drone pose {} has layout version {}",
+                    p.seq, p.version
+                ));
+                continue;
             }
-            self.poses.push_back((
-                p.seq,
-                gatelight_perception::labels::Pose {
-                    position: Vector3::from(p.position),
-                    orientation: UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
-                },
-            ));
+            let [w, x, y, z] = p.orientation;
+            let q = Quaternion::new(w, x, y, z);
+            let sample = PoseSample {
+                t_ns: p.stamps.capture_ns,
+                pose: Isometry3::from_parts(
+                    Translation3::from(p.position),
+                    UnitQuaternion::new_unchecked(q),
+                ),
+                variance: p.variance,
+            };
+            if let Err(e) = self.track.push(sample) {
+                stage.bad_input(format_args!("drone pose {}: {e}", p.seq));
+            }
         }
         Ok(())
     }
 
-    pub fn get(&self, seq: u64) -> Option<&gatelight_perception::labels::Pose> {
-        self.poses
-            .iter()
-            .rev()
-            .find(|(s, _)| *s == seq)
-            .map(|(_, p)| p)
+    pub fn track(&self) -> &PoseTrack {
+        &self.track
     }
 }
 
-impl Default for PoseRing {
+impl Default for DronePoses {
     fn default() -> Self {
         Self::new()
+    }
+}
+
+/// A pose sample as the perception library's pose type.
+pub fn drone_pose(s: &PoseSample) -> gatelight_perception::labels::Pose {
+    gatelight_perception::labels::Pose {
+        position: s.pose.translation.vector,
+        orientation: s.pose.rotation,
     }
 }
 

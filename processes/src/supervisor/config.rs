@@ -78,7 +78,9 @@ pub struct Pipeline {
 /// The CPUs an affinity mask can name.
 pub const MAX_CPUS: usize = libc::CPU_SETSIZE as usize;
 
-pub const STAGES: [&str; 6] = ["camera", "pencil", "infer", "pose", "mapper", "learner"];
+pub const STAGES: [&str; 7] = [
+    "camera", "odometry", "pencil", "infer", "pose", "mapper", "learner",
+];
 
 impl Pipeline {
     pub fn parse(text: &str, path: &Path) -> Result<Self, PipelineError> {

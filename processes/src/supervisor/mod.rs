@@ -30,6 +30,8 @@ pub struct RunSpec {
     pub weights: std::path::PathBuf,
     /// What outlives a run ({state}).
     pub state: std::path::PathBuf,
+    /// End the run after this long (a live camera has no end of recording).
+    pub duration: Option<Duration>,
 }
 
 #[derive(Debug, Clone, Copy, Default, Serialize)]
@@ -57,6 +59,13 @@ pub struct StageSummary {
     pub steady_latency_us: Percentiles,
     pub swap_latency_us: Percentiles,
     pub swap_frames: u64,
+    /// Frames with no drone pose close enough in time (pose, learner).
+    pub no_pose: u64,
+    /// Deadlines a live source missed: a camera's frames, the odometry's pose stream.
+    pub stalls: u64,
+    /// The flight controller's clock less the local one, and its jitter (odometry).
+    pub clock_offset_ns: i64,
+    pub clock_jitter_ns: u64,
 }
 
 #[derive(Debug, Clone, Copy, Default, Serialize)]
@@ -153,6 +162,10 @@ impl Running {
             s.swap_frames += l.swap_frames;
             s.steady_latency_us = percentiles_us(l.steady_p50_ns, l.steady_p99_ns, l.steady_max_ns);
             s.swap_latency_us = percentiles_us(l.swap_p50_ns, l.swap_p99_ns, l.swap_max_ns);
+            s.no_pose += l.no_pose;
+            s.stalls += l.stalls;
+            s.clock_offset_ns = l.clock_offset_ns;
+            s.clock_jitter_ns = l.clock_jitter_ns;
         }
         s.restarts = self.total_restarts;
         s
@@ -364,7 +377,12 @@ fn supervise(
     let heartbeat = Duration::from_millis(sup.heartbeat_timeout_ms);
     let mut camera_done: Option<Instant> = None;
     let mut last_scan = Instant::now();
+    let running_since = Instant::now();
     while !signals::terminated() {
+        if spec.duration.is_some_and(|d| running_since.elapsed() >= d) {
+            tracing::info!("the run's duration is over");
+            break;
+        }
         std::thread::sleep(Duration::from_millis(20));
         systemd.tick();
         poll(running, &mut last_map, &mut last_truth)?;

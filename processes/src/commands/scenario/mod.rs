@@ -185,6 +185,7 @@ impl ScenarioRun<'_> {
                     recording: live.clone(),
                     weights: weights.clone(),
                     state: dir.clone(),
+                    duration: None,
                 },
             )?;
             if crate::stages::signals::terminated() {

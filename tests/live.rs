@@ -1,0 +1,325 @@
+//! The stack on live sensors, against the real software that stands in for them: the
+//! drone's pose from a flight controller over MAVLink on UDP loopback (a sender in the
+//! test that behaves as PX4 does: its own boot clock, TIMESYNC answers, ODOMETRY in NED
+//! and FRD), while the file camera replays the frames in step.
+
+mod common;
+
+use std::net::{SocketAddr, UdpSocket};
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::Duration;
+
+use common::*;
+use gatelight_ipc::messages::now_ns;
+use gatelight_sensors::conventions::WorldAlignment;
+use gatelight_sensors::mavlink::dialects::common::{
+    MavCmd, MavFrame, MavMessage, ODOMETRY_DATA, TIMESYNC_DATA,
+};
+use gatelight_sensors::mavlink::{MavHeader, MavlinkReader};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+
+/// 150 frames, 30 Hz, one continuous flight at full light.
+fn recording() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("gatelight-live-{}", std::process::id()));
+        synth_flight(&dir, 150)
+    })
+}
+
+/// The recording's drone poses (poses.csv), as its file camera would give them.
+fn recorded_poses(rec: &Path) -> Vec<(u64, Isometry3<f64>)> {
+    let text = std::fs::read_to_string(rec.join("poses.csv")).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+            let q = UnitQuaternion::from_quaternion(Quaternion::new(v[4], v[5], v[6], v[7]));
+            (
+                v[0] as u64,
+                Isometry3::from_parts(Translation3::new(v[1], v[2], v[3]), q),
+            )
+        })
+        .collect()
+}
+
+/// The recorded trajectory at `t_ns` of recording time, held at its ends.
+fn trajectory_at(poses: &[(u64, Isometry3<f64>)], t_ns: u64) -> Isometry3<f64> {
+    let i = poses.partition_point(|(t, _)| *t <= t_ns);
+    if i == 0 {
+        return poses[0].1;
+    }
+    if i == poses.len() {
+        return poses[i - 1].1;
+    }
+    let ((ta, a), (tb, b)) = (poses[i - 1], poses[i]);
+    let s = (t_ns - ta) as f64 / (tb - ta) as f64;
+    Isometry3::from_parts(
+        Translation3::from(a.translation.vector.lerp(&b.translation.vector, s)),
+        a.rotation.slerp(&b.rotation, s),
+    )
+}
+
+/// What the simulated autopilot saw and did.
+#[derive(Default)]
+struct AutopilotLog {
+    interval_requests: Vec<(u32, f32)>,
+    timesync_answers: u64,
+    odometry_sent: u64,
+}
+
+/// A flight controller on UDP loopback: its clock is the local one less `boot_ns` (time
+/// since its boot), it answers TIMESYNC, records the stream rates asked of it, and
+/// streams ODOMETRY (NED world, FRD body) at 100 Hz from the moment it hears the companion
+/// until it is stopped: the recorded flight with its first frame at local `start_ns`,
+/// held before and after, each pose stamped 2 ms before it is sent (its estimator's
+/// delay). While `quiet(t_s)` holds it sends no pose; once, after a second of flight, it
+/// sends a datagram of garbage.
+struct Autopilot {
+    socket: UdpSocket,
+    boot_ns: u64,
+    log: Arc<Mutex<AutopilotLog>>,
+    stop: Arc<AtomicBool>,
+}
+
+impl Autopilot {
+    fn bind(boot_ns: u64) -> Self {
+        let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
+        socket
+            .set_read_timeout(Some(Duration::from_millis(2)))
+            .unwrap();
+        Self {
+            socket,
+            boot_ns,
+            log: Arc::default(),
+            stop: Arc::default(),
+        }
+    }
+
+    fn port(&self) -> u16 {
+        self.socket.local_addr().unwrap().port()
+    }
+
+    fn fly(
+        &self,
+        poses: Vec<(u64, Isometry3<f64>)>,
+        start_ns: u64,
+        quiet: fn(f64) -> bool,
+    ) -> std::thread::JoinHandle<()> {
+        let socket = self.socket.try_clone().unwrap();
+        let (boot, log, stop) = (self.boot_ns, self.log.clone(), self.stop.clone());
+        std::thread::spawn(move || {
+            let header = MavHeader {
+                system_id: 1,
+                component_id: 1,
+                sequence: 0,
+            };
+            let send = |to: SocketAddr, m: &MavMessage| {
+                let mut b = Vec::new();
+                gatelight_sensors::mavlink::write_v2_msg(&mut b, header, m).unwrap();
+                socket.send_to(&b, to).unwrap();
+            };
+            let first = poses[0].0;
+            let (mut companion, mut garbage_sent) = (None::<SocketAddr>, false);
+            let mut next_pose = 0;
+            let mut buf = [0u8; 2048];
+            while !stop.load(Ordering::Relaxed) {
+                if let Ok((n, from)) = socket.recv_from(&mut buf) {
+                    if companion.is_none() {
+                        next_pose = now_ns();
+                    }
+                    companion = Some(from);
+                    let mut r = MavlinkReader::new(&buf[..n]);
+                    while let Ok((_, m)) = r.read_any_message::<MavMessage>() {
+                        match m {
+                            MavMessage::TIMESYNC(t) if t.tc1 == 0 => {
+                                let reply = MavMessage::TIMESYNC(TIMESYNC_DATA {
+                                    tc1: (now_ns() - boot) as i64,
+                                    ts1: t.ts1,
+                                });
+                                send(from, &reply);
+                                log.lock().unwrap().timesync_answers += 1;
+                            }
+                            MavMessage::COMMAND_LONG(c)
+                                if c.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL =>
+                            {
+                                log.lock()
+                                    .unwrap()
+                                    .interval_requests
+                                    .push((c.param1 as u32, c.param2));
+                            }
+                            _ => {}
+                        }
+                    }
+                }
+                let (Some(to), now) = (companion, now_ns()) else {
+                    continue;
+                };
+                if now >= next_pose {
+                    let held = now - 2_000_000;
+                    let t_s = (held as f64 - start_ns as f64) / 1e9;
+                    if !quiet(t_s) {
+                        let pose = trajectory_at(&poses, (first + held).saturating_sub(start_ns));
+                        let (p, q) = WorldAlignment::default().ned_from_pose(&pose);
+                        let mut cov = [0.0f32; 21];
+                        cov[0] = f32::NAN;
+                        let odo = MavMessage::ODOMETRY(ODOMETRY_DATA {
+                            time_usec: (held - boot) / 1000,
+                            frame_id: MavFrame::MAV_FRAME_LOCAL_NED,
+                            child_frame_id: MavFrame::MAV_FRAME_BODY_FRD,
+                            x: p.x as f32,
+                            y: p.y as f32,
+                            z: p.z as f32,
+                            q: [q.w as f32, q.i as f32, q.j as f32, q.k as f32],
+                            pose_covariance: cov,
+                            velocity_covariance: cov,
+                            ..ODOMETRY_DATA::default()
+                        });
+                        send(to, &odo);
+                        log.lock().unwrap().odometry_sent += 1;
+                    }
+                    next_pose += 10_000_000;
+                    if !garbage_sent && t_s > 1.0 {
+                        socket.send_to(b"\xfd\x09not mavlink", to).unwrap();
+                        garbage_sent = true;
+                    }
+                }
+            }
+        })
+    }
+}
+
+/// The shipped pipeline with the file camera's poses off, its replay starting at
+/// `start_ns`, and the odometry stage on `udpout:127.0.0.1:PORT` before it.
+fn live_pipeline(dir: &Path, port: u16, start_ns: u64) -> PathBuf {
+    pipeline(dir, |t| {
+        let camera = r#"args = ["--recording", "{recording}", "--rate", "realtime"]"#;
+        assert!(t.contains(camera), "the shipped camera stage changed");
+        t.replace(
+            camera,
+            &format!(
+                r#"args = ["--recording", "{{recording}}", "--rate", "realtime", "--poses", "none", "--start-at-ns", "{start_ns}"]"#
+            ),
+        )
+        .replace(
+            "[[stage]]\nname = \"camera\"",
+            &format!(
+                "[[stage]]\nname = \"odometry\"\nargs = [\"--mavlink\", \"udpout:127.0.0.1:{port}\", \"--silence-ms\", \"300\"]\nrestart = \"on-failure\"\n\n[[stage]]\nname = \"camera\""
+            ),
+        )
+    })
+}
+
+/// Runs the stack with the autopilot; returns the summary.
+fn fly(test: &str, quiet: fn(f64) -> bool) -> (serde_json::Value, AutopilotLog, u64, String) {
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain(test);
+    let boot_ns = now_ns() - 2_000_000_000;
+    let autopilot = Autopilot::bind(boot_ns);
+    // Late enough for every stage to be up on a loaded 2-core machine.
+    let start_ns = now_ns() + 6_000_000_000;
+    let flight = autopilot.fly(recorded_poses(recording()), start_ns, quiet);
+    let p = live_pipeline(tmp.path(), autopilot.port(), start_ns);
+    let sum = tmp.path().join("summary.json");
+    let out = bin()
+        .env("RUST_LOG", "info")
+        .args(["run", "--domain", &d, "--recording"])
+        .arg(recording())
+        .arg("--weights")
+        .arg(weights())
+        .arg("--pipeline")
+        .arg(&p)
+        .arg("--summary-json")
+        .arg(&sum)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .output()
+        .unwrap();
+    autopilot.stop.store(true, Ordering::Relaxed);
+    flight.join().unwrap();
+    let text = format!("{}\n{}", stdout(&out), stderr(&out));
+    assert!(out.status.success(), "{text}");
+    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+    let log = std::mem::take(&mut *autopilot.log.lock().unwrap());
+    (summary(&sum), log, boot_ns, text)
+}
+
+#[test]
+fn poses_from_a_flight_controller_map_the_gates_as_the_recording_does() {
+    let (s, log, boot_ns, text) = fly("mavlink", |_| false);
+    let odo = &s["stages"]["odometry"];
+    let pose = &s["stages"]["pose"];
+    // The stream rates were asked for: ODOMETRY and the pair, at 100 Hz.
+    for id in [331, 32, 31] {
+        assert!(
+            log.interval_requests.contains(&(id, 10_000.0)),
+            "no interval request for {id}: {:?}",
+            log.interval_requests
+        );
+    }
+    assert!(log.timesync_answers > 3, "{}", log.timesync_answers);
+    // The autopilot's clock is the local one less its boot time: TIMESYNC finds it.
+    let offset = odo["clock_offset_ns"].as_i64().unwrap();
+    let error_ns = (offset + boot_ns as i64).abs();
+    assert!(
+        error_ns < 2_000_000,
+        "clock offset off by {error_ns} ns: {odo}"
+    );
+    // The 5 s flight's poses at 100 Hz were published (the autopilot streams on after
+    // the stack ends); the one garbage datagram was skipped and counted.
+    let published = odo["frames_out"].as_u64().unwrap();
+    assert!(
+        (500..=log.odometry_sent).contains(&published),
+        "{odo} of {}",
+        log.odometry_sent
+    );
+    assert_eq!(odo["bad"], 1, "{odo}");
+    assert_eq!(odo["stalls"], 0, "{odo}");
+    // Every frame accounted for: mapped, or counted as having no pose.
+    assert!(
+        s["stages"]["camera"]["frames_out"].as_u64().unwrap() >= 140,
+        "{}",
+        s["stages"]["camera"]
+    );
+    let (pin, pout, nopose) = (
+        pose["frames_in"].as_u64().unwrap(),
+        pose["frames_out"].as_u64().unwrap(),
+        pose["no_pose"].as_u64().unwrap(),
+    );
+    assert_eq!(pin, pout + nopose, "{pose}");
+    assert!(nopose <= 2, "{pose}");
+    // As close as the file camera's run (<= 0.3 m with the shipped weights).
+    let mean = s["map_error_m"]["mean"].as_f64().unwrap();
+    println!(
+        "map error {mean:.3} m; pose: {pin} in, {pout} out, {nopose} without a pose; clock offset error {error_ns} ns, jitter {} ns",
+        odo["clock_jitter_ns"]
+    );
+    assert!(mean <= 0.3, "map error {mean} m: {}\n{text}", s["map"]);
+    assert!(
+        text.contains("odometry:"),
+        "the table lacks the odometry line:\n{text}"
+    );
+}
+
+#[test]
+fn a_silent_flight_controller_is_counted_and_its_frames_are_not_mapped() {
+    // Poses for the first 2 s of the 5 s flight, then silence.
+    let (s, _, _, text) = fly("silent", |t_s| t_s > 2.0);
+    let odo = &s["stages"]["odometry"];
+    let pose = &s["stages"]["pose"];
+    assert!(odo["stalls"].as_u64().unwrap() >= 1, "{odo}");
+    let (pin, pout, nopose) = (
+        pose["frames_in"].as_u64().unwrap(),
+        pose["frames_out"].as_u64().unwrap(),
+        pose["no_pose"].as_u64().unwrap(),
+    );
+    // About 3 s of 30 Hz frames had no pose; none of them was mapped.
+    assert!((75..=95).contains(&nopose), "{pose}");
+    assert_eq!(pin, pout + nopose, "{pose}");
+    assert!(pout <= 65, "{pose}");
+    assert!(text.contains("had no drone pose"), "{text}");
+}

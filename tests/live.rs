@@ -192,19 +192,13 @@ impl Autopilot {
     }
 }
 
-/// The shipped pipeline with the file camera's poses off, its replay starting at
-/// `start_ns`, and the odometry stage on `udpout:127.0.0.1:PORT` before it.
-fn live_pipeline(dir: &Path, port: u16, start_ns: u64) -> PathBuf {
+/// The shipped pipeline with the camera's arguments replaced by `camera` (a TOML array's
+/// items) and the odometry stage on `udpout:127.0.0.1:PORT` before it.
+fn live_pipeline(dir: &Path, port: u16, camera: &str) -> PathBuf {
     pipeline(dir, |t| {
-        let camera = r#"args = ["--recording", "{recording}", "--rate", "realtime"]"#;
-        assert!(t.contains(camera), "the shipped camera stage changed");
-        t.replace(
-            camera,
-            &format!(
-                r#"args = ["--recording", "{{recording}}", "--rate", "realtime", "--poses", "none", "--start-at-ns", "{start_ns}"]"#
-            ),
-        )
-        .replace(
+        let shipped = r#"args = ["--recording", "{recording}", "--rate", "realtime"]"#;
+        assert!(t.contains(shipped), "the shipped camera stage changed");
+        t.replace(shipped, &format!("args = [{camera}]")).replace(
             "[[stage]]\nname = \"camera\"",
             &format!(
                 "[[stage]]\nname = \"odometry\"\nargs = [\"--mavlink\", \"udpout:127.0.0.1:{port}\", \"--silence-ms\", \"300\"]\nrestart = \"on-failure\"\n\n[[stage]]\nname = \"camera\""
@@ -213,8 +207,19 @@ fn live_pipeline(dir: &Path, port: u16, start_ns: u64) -> PathBuf {
     })
 }
 
+/// The file camera with its poses off, its replay starting at `start_ns`.
+fn file_camera(start_ns: u64) -> String {
+    format!(
+        r#""--recording", "{{recording}}", "--rate", "realtime", "--poses", "none", "--start-at-ns", "{start_ns}""#
+    )
+}
+
 /// Runs the stack with the autopilot; returns the summary.
-fn fly(test: &str, quiet: fn(f64) -> bool) -> (serde_json::Value, AutopilotLog, u64, String) {
+fn fly(
+    test: &str,
+    quiet: fn(f64) -> bool,
+    camera: fn(u64) -> String,
+) -> (serde_json::Value, AutopilotLog, u64, String) {
     let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain(test);
@@ -223,7 +228,7 @@ fn fly(test: &str, quiet: fn(f64) -> bool) -> (serde_json::Value, AutopilotLog, 
     // Late enough for every stage to be up on a loaded 2-core machine.
     let start_ns = now_ns() + 6_000_000_000;
     let flight = autopilot.fly(recorded_poses(recording()), start_ns, quiet);
-    let p = live_pipeline(tmp.path(), autopilot.port(), start_ns);
+    let p = live_pipeline(tmp.path(), autopilot.port(), &camera(start_ns));
     let sum = tmp.path().join("summary.json");
     let out = bin()
         .env("RUST_LOG", "info")
@@ -250,7 +255,7 @@ fn fly(test: &str, quiet: fn(f64) -> bool) -> (serde_json::Value, AutopilotLog, 
 
 #[test]
 fn poses_from_a_flight_controller_map_the_gates_as_the_recording_does() {
-    let (s, log, boot_ns, text) = fly("mavlink", |_| false);
+    let (s, log, boot_ns, text) = fly("mavlink", |_| false, file_camera);
     let odo = &s["stages"]["odometry"];
     let pose = &s["stages"]["pose"];
     // The stream rates were asked for: ODOMETRY and the pair, at 100 Hz.
@@ -308,7 +313,7 @@ fn poses_from_a_flight_controller_map_the_gates_as_the_recording_does() {
 #[test]
 fn a_silent_flight_controller_is_counted_and_its_frames_are_not_mapped() {
     // Poses for the first 2 s of the 5 s flight, then silence.
-    let (s, _, _, text) = fly("silent", |t_s| t_s > 2.0);
+    let (s, _, _, text) = fly("silent", |t_s| t_s > 2.0, file_camera);
     let odo = &s["stages"]["odometry"];
     let pose = &s["stages"]["pose"];
     assert!(odo["stalls"].as_u64().unwrap() >= 1, "{odo}");
@@ -322,4 +327,162 @@ fn a_silent_flight_controller_is_counted_and_its_frames_are_not_mapped() {
     assert_eq!(pin, pout + nopose, "{pose}");
     assert!(pout <= 65, "{pose}");
     assert!(text.contains("had no drone pose"), "{text}");
+}
+
+/// The recording's frames through GStreamer (the `files` preset, GRAY8, paced at 30 Hz
+/// from `start_ns`) with the poses from the flight controller.
+#[cfg(feature = "gstreamer")]
+fn gstreamer_files_camera(start_ns: u64) -> String {
+    let location = recording().join("frames/%06d.png");
+    format!(
+        r#""--source", "files", "--location", "{}", "--width", "320", "--height", "240", "--fps", "30", "--format", "gray8", "--start-at-ns", "{start_ns}""#,
+        location.display()
+    )
+}
+
+#[cfg(feature = "gstreamer")]
+#[test]
+fn frames_through_gstreamer_and_poses_over_mavlink_map_the_gates() {
+    let (s, _, _, text) = fly("gstfiles", |_| false, gstreamer_files_camera);
+    let camera = &s["stages"]["camera"];
+    let pose = &s["stages"]["pose"];
+    assert!(camera["frames_out"].as_u64().unwrap() >= 140, "{camera}");
+    assert_eq!(camera["bad"], 0, "{camera}");
+    let (pin, pout, nopose) = (
+        pose["frames_in"].as_u64().unwrap(),
+        pose["frames_out"].as_u64().unwrap(),
+        pose["no_pose"].as_u64().unwrap(),
+    );
+    assert_eq!(pin, pout + nopose, "{pose}");
+    assert!(nopose <= 2, "{pose}");
+    // A live camera publishes no truth: the map is held against the recording's gates.
+    let truth: Vec<[f64; 3]> = std::fs::read_to_string(recording().join("gates.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+            [v[1], v[2], v[3]]
+        })
+        .collect();
+    let map = s["map"].as_array().unwrap();
+    assert!(!map.is_empty(), "nothing mapped: {s}\n{text}");
+    let errors: Vec<f64> = map
+        .iter()
+        .map(|g| {
+            let p = [&g["x"], &g["y"], &g["z"]].map(|v| v.as_f64().unwrap());
+            truth
+                .iter()
+                .map(|t| {
+                    ((p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + (p[2] - t[2]).powi(2)).sqrt()
+                })
+                .fold(f64::INFINITY, f64::min)
+        })
+        .collect();
+    let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+    println!(
+        "gstreamer files: map error {mean:.3} m; pose {pin} in, {pout} out, {nopose} without a pose"
+    );
+    assert!(mean <= 0.3, "map error {mean} m: {}\n{text}", s["map"]);
+}
+
+/// The shipped pipeline with a live camera (`camera`: the args' items) and the pose
+/// stage on the lab calibration, run for `seconds`.
+#[cfg(feature = "gstreamer")]
+fn run_live_camera(test: &str, camera: &str, seconds: f64) -> (serde_json::Value, String) {
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain(test);
+    let cal = workspace().join("config/cameras/lab-1440x1080.toml");
+    let p = pipeline(tmp.path(), |t| {
+        t.replace(
+            r#"args = ["--recording", "{recording}", "--rate", "realtime"]"#,
+            &format!("args = [{camera}]"),
+        )
+        .replace(
+            r#"args = ["--recording", "{recording}"]"#,
+            &format!(r#"args = ["--calibration", "{}"]"#, cal.display()),
+        )
+        .replace(
+            "name = \"camera\"\n",
+            "name = \"camera\"\nmax_restarts = 10\n",
+        )
+    });
+    let sum = tmp.path().join("summary.json");
+    let out = bin()
+        .env("RUST_LOG", "info")
+        .args(["run", "--domain", &d, "--weights"])
+        .arg(weights())
+        .arg("--pipeline")
+        .arg(&p)
+        .arg("--summary-json")
+        .arg(&sum)
+        .args(["--duration", &seconds.to_string()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .output()
+        .unwrap();
+    let text = format!("{}\n{}", stdout(&out), stderr(&out));
+    assert!(out.status.success(), "{text}");
+    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+    (summary(&sum), text)
+}
+
+#[cfg(feature = "gstreamer")]
+#[test]
+fn a_test_source_gives_its_rate_in_every_format_and_pencil_takes_each() {
+    for (format, width, height) in [("gray8", 1280, 960), ("nv12", 640, 480), ("rgb", 640, 480)] {
+        let camera = format!(
+            r#""--source", "test", "--pattern", "ball", "--width", "{width}", "--height", "{height}", "--fps", "60", "--format", "{format}""#
+        );
+        let (s, text) = run_live_camera(&format!("test-{format}"), &camera, 3.0);
+        let cam = &s["stages"]["camera"];
+        let pencil = &s["stages"]["pencil"];
+        let frames = cam["frames_out"].as_u64().unwrap();
+        // 3 s at 60 Hz, less the pipeline's start.
+        assert!((120..=190).contains(&frames), "{format}: {cam}\n{text}");
+        assert_eq!(cam["restarts"], 0, "{format}: {cam}");
+        assert_eq!(
+            pencil["bad"], 0,
+            "{format}: pencil refused frames: {pencil}"
+        );
+        assert!(
+            pencil["frames_out"].as_u64().unwrap() >= frames * 8 / 10,
+            "{format}: {pencil} of {frames}"
+        );
+        // No flight controller: every detected frame is counted as having no pose.
+        let pose = &s["stages"]["pose"];
+        assert_eq!(pose["frames_out"], 0, "{format}: {pose}");
+    }
+}
+
+#[cfg(feature = "gstreamer")]
+#[test]
+fn a_camera_that_errors_is_restarted_with_gstreamers_message() {
+    // identity's error-after stands for a camera unplugged after 30 frames (1 s).
+    let camera = r#""--source", "gst", "--launch", "videotestsrc is-live=true ! video/x-raw,format=GRAY8,width=320,height=240,framerate=30/1 ! identity error-after=30 ! appsink name=sink max-buffers=1 drop=true sync=false", "--width", "320", "--height", "240""#;
+    let (s, text) = run_live_camera("unplugged", camera, 5.0);
+    let cam = &s["stages"]["camera"];
+    assert!(cam["restarts"].as_u64().unwrap() >= 1, "{cam}\n{text}");
+    // Frames flowed again after the restart.
+    assert!(cam["frames_out"].as_u64().unwrap() > 30, "{cam}");
+    assert!(text.contains("GStreamer error"), "{text}");
+    assert!(
+        s["given_up"].as_array().unwrap().is_empty(),
+        "{}",
+        s["given_up"]
+    );
+}
+
+#[cfg(feature = "gstreamer")]
+#[test]
+fn a_stalled_camera_is_counted() {
+    // A source that hangs 0.7 s on every frame: each gap is a stall of a 300 ms deadline.
+    let camera = r#""--source", "gst", "--launch", "videotestsrc is-live=true ! video/x-raw,format=GRAY8,width=320,height=240,framerate=30/1 ! identity sleep-time=700000 ! appsink name=sink max-buffers=1 drop=true sync=false", "--width", "320", "--height", "240", "--stall-ms", "300""#;
+    let (s, text) = run_live_camera("stalled", camera, 3.0);
+    let cam = &s["stages"]["camera"];
+    let frames = cam["frames_out"].as_u64().unwrap();
+    assert!((2..=6).contains(&frames), "{cam}\n{text}");
+    assert!(cam["stalls"].as_u64().unwrap() >= 2, "{cam}\n{text}");
+    assert_eq!(cam["restarts"], 0, "{cam}");
 }

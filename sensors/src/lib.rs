@@ -1,8 +1,10 @@
-//! Live sources of the onboard stack: the drone's pose from a flight controller over
-//! MAVLink, the alignment of its clock with the companion computer's, the pose at any
-//! moment between two samples, and the conversion of MAVLink's frames to gatelight's.
+//! Live sources of the onboard stack: cameras through GStreamer (the `gstreamer`
+//! feature), the drone's pose from a flight controller over MAVLink, the alignment of
+//! its clock with the companion computer's, the pose at any moment between two samples,
+//! and the conversion of MAVLink's frames to gatelight's.
 //! Nothing here knows of processes or iceoryx2; the stages wrap it.
 
+pub mod camera;
 pub mod clock;
 pub mod conventions;
 pub mod mavlink_pose;

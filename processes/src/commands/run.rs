@@ -133,9 +133,15 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         None => Pipeline::shipped(),
     };
     let cache = cache_dir(args);
+    // A live pipeline names no recording: none is rendered for it.
+    let names_recording = pipeline
+        .stages
+        .iter()
+        .any(|s| s.args.iter().any(|a| a.contains("{recording}")));
     let recording = match &args.recording {
         Some(r) => r.clone(),
-        None => default_recording(&cache, args.frames)?,
+        None if names_recording => default_recording(&cache, args.frames)?,
+        None => PathBuf::new(),
     };
     let weights = match &args.weights {
         Some(w) => w.clone(),

@@ -1,6 +1,9 @@
-//! The file camera: replays a recorded sequence (at its frame rate, as fast as possible,
-//! or looped), decoding ahead on a thread so that decoding is not latency, and publishes
-//! each frame straight into loaned memory with its drone pose and the truth.
+//! The camera stage. The file camera replays a recorded sequence (at its frame rate, as
+//! fast as possible, or looped), decoding ahead on a thread so that decoding is not
+//! latency, and publishes each frame straight into loaned memory with its drone pose and
+//! the truth. A live camera (`--source v4l2|csi|test|files|gst`, the `gstreamer`
+//! feature) publishes each GStreamer buffer, copied once into its loan, with the
+//! buffer's own capture time (docs/SENSORS.md).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -18,6 +21,8 @@ use gatelight_ipc::{Sender, SliceSender, Stream};
 
 use super::{Stage, StageCommon, signals};
 
+mod live;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Rate {
     /// At the recording's frame rate.
@@ -30,9 +35,16 @@ pub enum Rate {
 pub struct CameraArgs {
     #[command(flatten)]
     pub common: StageCommon,
+    /// Where the frames come from: a recording (the file camera) or a live camera through
+    /// GStreamer, each preset expanding to a pipeline (`--print-pipeline` shows it;
+    /// docs/SENSORS.md): `v4l2` (USB/UVC, --device), `csi` (a Jetson CSI sensor through
+    /// nvarguscamerasrc and nvvidconv, --sensor-id), `test` (videotestsrc, --pattern),
+    /// `files` (PNG images through GStreamer, --location), `gst` (--launch PIPELINE).
+    #[arg(long, value_enum, default_value = "recording")]
+    pub source: Source,
     /// The recorded sequence (a folder with sequence.toml, frames/, poses.csv, gates.csv).
-    #[arg(long)]
-    pub recording: PathBuf,
+    #[arg(long, required_if_eq("source", "recording"))]
+    pub recording: Option<PathBuf>,
     #[arg(long, value_enum, default_value = "realtime")]
     pub rate: Rate,
     /// Start again at the first frame after the last.
@@ -51,6 +63,114 @@ pub struct CameraArgs {
     /// counted as dropped.
     #[arg(long, conflicts_with = "looped")]
     pub start_at_ns: Option<u64>,
+    #[command(flatten)]
+    pub live: LiveArgs,
+}
+
+/// A live camera's settings.
+#[derive(Debug, Args, Clone)]
+pub struct LiveArgs {
+    /// `v4l2`: the video device.
+    #[arg(long, default_value = "/dev/video0")]
+    pub device: String,
+    /// `csi`: the sensor's index.
+    #[arg(long, default_value_t = 0)]
+    pub sensor_id: u32,
+    /// `test`: videotestsrc's pattern (smpte, ball, snow, ...).
+    #[arg(long, default_value = "smpte")]
+    pub pattern: String,
+    /// `files`: the images, as a printf pattern such as `REC/frames/%06d.png`.
+    #[arg(long, required_if_eq("source", "files"))]
+    pub location: Option<String>,
+    /// `gst`: the whole pipeline in gst-launch syntax; it ends in `appsink name=sink`,
+    /// or one is added.
+    #[arg(long, required_if_eq("source", "gst"))]
+    pub launch: Option<String>,
+    /// Frame width, height and rate asked of the camera.
+    #[arg(long, default_value_t = 1280, value_parser = clap::value_parser!(u32).range(16..=8192))]
+    pub width: u32,
+    #[arg(long, default_value_t = 800, value_parser = clap::value_parser!(u32).range(16..=8192))]
+    pub height: u32,
+    #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    pub fps: u32,
+    /// The pixel format asked of the camera: GRAY8 (what the pencil filter needs, a third
+    /// of RGB's bytes), RGB, or NV12 (published by its luma plane, as GRAY8).
+    #[arg(long, value_enum, default_value = "gray8")]
+    pub format: Format,
+    /// No frame for this long counts as a stall (ms) [default: three frame periods, at
+    /// least 100 ms].
+    #[arg(long)]
+    pub stall_ms: Option<u64>,
+    /// Print the pipeline the source expands to, and exit.
+    #[arg(long)]
+    pub print_pipeline: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Source {
+    Recording,
+    V4l2,
+    Csi,
+    Test,
+    Files,
+    Gst,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Format {
+    Gray8,
+    Rgb,
+    Nv12,
+}
+
+impl CameraArgs {
+    /// The live camera's pipeline, for a live source.
+    pub fn live_pipeline(&self) -> Option<String> {
+        use gatelight_sensors::camera::{Mode, PixelFormat, Preset, pipeline_description};
+        let l = &self.live;
+        let preset = match self.source {
+            Source::Recording => return None,
+            Source::V4l2 => Preset::V4l2 {
+                device: l.device.clone(),
+            },
+            Source::Csi => Preset::Csi {
+                sensor_id: l.sensor_id,
+            },
+            Source::Test => Preset::Test {
+                pattern: l.pattern.clone(),
+            },
+            Source::Files => Preset::Files {
+                location: l.location.clone().unwrap_or_default(),
+            },
+            Source::Gst => Preset::Launch(l.launch.clone().unwrap_or_default()),
+        };
+        let mode = Mode {
+            width: l.width,
+            height: l.height,
+            fps: l.fps,
+            format: match l.format {
+                Format::Gray8 => PixelFormat::Gray8,
+                Format::Rgb => PixelFormat::Rgb,
+                Format::Nv12 => PixelFormat::Nv12,
+            },
+        };
+        Some(pipeline_description(&preset, &mode))
+    }
+
+    /// What clap cannot check: a live source needs a build with GStreamer.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.source != Source::Recording && !cfg!(feature = "gstreamer") {
+            return Err(format!(
+                "`--source {}` needs a gatelight built with the `gstreamer` feature \
+                 (cargo build --release --features gstreamer; docs/SENSORS.md)",
+                self.source
+                    .to_possible_value()
+                    .map(|v| v.get_name().to_string())
+                    .unwrap_or_default()
+            ));
+        }
+        Ok(())
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -94,8 +214,19 @@ struct Decoded {
 }
 
 pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
-    let seq = Sequence::open(&args.recording)
-        .with_context(|| format!("opening the recording {}", args.recording.display()))?;
+    args.validate().map_err(anyhow::Error::msg)?;
+    if let Some(pipeline) = args.live_pipeline() {
+        if args.live.print_pipeline {
+            println!("{pipeline}");
+            return Ok(());
+        }
+        return live::run(args, &pipeline);
+    }
+    let Some(recording) = &args.recording else {
+        anyhow::bail!("the file camera needs --recording");
+    };
+    let seq = Sequence::open(recording)
+        .with_context(|| format!("opening the recording {}", recording.display()))?;
     let mut stage = Stage::open("camera", &args.common)?;
     let (w, h) = (
         seq.meta.camera.width as usize,
@@ -140,7 +271,7 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
     tracing::info!(
         "camera ready (pid {}): {}",
         std::process::id(),
-        args.recording.display()
+        recording.display()
     );
     // The start as an Instant: the monotonic clock's ns less the time from now.
     let start = match args.start_at_ns {

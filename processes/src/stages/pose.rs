@@ -13,7 +13,7 @@ use clap::Args;
 use gatelight_dataset::sequence::Sequence;
 use gatelight_ipc::messages::{Detections, DronePose, GatePose, GatePoses, LAYOUT_VERSION, now_ns};
 use gatelight_ipc::{Receiver, Sender, Stream};
-use gatelight_perception::camera::{Extrinsics, KannalaBrandt};
+use gatelight_perception::camera::{Calibration, Extrinsics, KannalaBrandt};
 use gatelight_perception::grid::{Detection, GridSpec};
 use gatelight_perception::labels::camera_pose;
 use gatelight_perception::mapping::back_project;
@@ -26,8 +26,21 @@ pub struct PoseArgs {
     #[command(flatten)]
     pub common: StageCommon,
     /// The recording whose camera model and extrinsics apply (its sequence.toml).
+    #[arg(
+        long,
+        required_unless_present = "calibration",
+        conflicts_with = "calibration"
+    )]
+    pub recording: Option<PathBuf>,
+    /// A live camera's calibration instead: gatelight TOML, a Kalibr camchain
+    /// (pinhole-equi) or OpenCV K/D YAML, as `gatelight calib` reads them; at any
+    /// resolution of the frames' aspect ratio (it is scaled to the model input).
     #[arg(long)]
-    pub recording: PathBuf,
+    pub calibration: Option<PathBuf>,
+    /// The camera-to-body extrinsics: a calibration file's `[extrinsics]` (gatelight
+    /// TOML) [default: the calibration file's own, if it has them].
+    #[arg(long, requires = "calibration")]
+    pub extrinsics: Option<PathBuf>,
     /// The widest gap between the two poses a frame's pose is interpolated from, and how
     /// long a frame newer than every pose waits for the next one (ms).
     #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
@@ -97,16 +110,39 @@ impl Projector {
     }
 }
 
+impl PoseArgs {
+    /// The camera model and the extrinsics: the recording's, or the calibration files'.
+    pub fn camera(&self) -> anyhow::Result<(KannalaBrandt, Extrinsics)> {
+        if let Some(rec) = &self.recording {
+            let seq = Sequence::open(rec)
+                .with_context(|| format!("opening the recording {}", rec.display()))?;
+            return Ok((seq.meta.camera, seq.extrinsics));
+        }
+        let Some(path) = &self.calibration else {
+            anyhow::bail!("the pose stage needs --recording or --calibration");
+        };
+        let cal = Calibration::load(path)?;
+        let extrinsics = match &self.extrinsics {
+            Some(e) => Calibration::load(e)?.extrinsics.with_context(|| {
+                format!("{}: no [extrinsics] (camera-to-body) in it", e.display())
+            })?,
+            None => cal.extrinsics.with_context(|| {
+                format!(
+                    "{}: no extrinsics in the calibration; name a file with --extrinsics",
+                    path.display()
+                )
+            })?,
+        };
+        Ok((cal.camera, extrinsics))
+    }
+}
+
 pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
-    let seq = Sequence::open(&args.recording)
-        .with_context(|| format!("opening the recording {}", args.recording.display()))?;
+    let (camera, extrinsics) = args.camera()?;
     let spec = GridSpec::default();
     let projector = Projector {
-        camera: seq
-            .meta
-            .camera
-            .scaled(spec.width as u32, spec.height as u32),
-        extrinsics: seq.extrinsics,
+        camera: camera.scaled(spec.width as u32, spec.height as u32),
+        extrinsics,
         max_gap_ns: args.max_pose_gap_ms * 1_000_000,
     };
     let mut stage = Stage::open("pose", &args.common)?;

@@ -103,9 +103,13 @@ impl Pipeline {
                 return Err(err(format!("stage `{}` is listed twice", s.name)));
             }
         }
+        let mut parsed = Vec::new();
         for s in &p.stages {
-            check_args(s).map_err(|m| err(format!("stage `{}`: its `args`: {m}", s.name)))?;
+            parsed.push(
+                check_args(s).map_err(|m| err(format!("stage `{}`: its `args`: {m}", s.name)))?,
+            );
         }
+        check_calibration(&parsed).map_err(err)?;
         if !p.stages.iter().any(|s| s.name == "camera") {
             return Err(err("no `camera` stage: nothing would produce frames".into()));
         }
@@ -155,21 +159,64 @@ impl Pipeline {
 /// The stage's command line parses as `gatelight stage` will parse it (placeholders
 /// such as `{recording}` stand for paths): a bad argument stops the run before anything
 /// starts, instead of failing one stage after the others started.
-fn check_args(stage: &StageConfig) -> Result<(), String> {
+fn check_args(stage: &StageConfig) -> Result<crate::stages::StageCommand, String> {
     use clap::Parser;
     let line = ["gatelight", "stage", &stage.name, "--domain", "check"]
         .into_iter()
         .chain(stage.args.iter().map(String::as_str));
-    crate::cli::Cli::try_parse_from(line)
-        .map(|_| ())
-        .map_err(|e| {
-            let text = e.render().to_string();
-            text.lines()
-                .next()
-                .unwrap_or("")
-                .trim_start_matches("error: ")
-                .to_string()
-        })
+    let cli = crate::cli::Cli::try_parse_from(line).map_err(|e| {
+        let text = e.render().to_string();
+        text.lines()
+            .next()
+            .unwrap_or("")
+            .trim_start_matches("error: ")
+            .to_string()
+    })?;
+    let crate::cli::Command::Stage(stage) = cli.command else {
+        return Err("not a stage's command line".into());
+    };
+    if let crate::stages::StageCommand::Camera(a) = &stage {
+        a.validate()?;
+    }
+    Ok(stage)
+}
+
+/// A live camera's frames and the pose stage's calibration file: the file must load, and
+/// describe frames of the camera's aspect ratio (a calibration made at another
+/// resolution of the same sensor is scaled; one of another shape cannot be).
+fn check_calibration(stages: &[crate::stages::StageCommand]) -> Result<(), String> {
+    use crate::stages::StageCommand;
+    use crate::stages::camera::Source;
+    let camera = stages.iter().find_map(|s| match s {
+        StageCommand::Camera(a) if a.source != Source::Recording => Some(a),
+        _ => None,
+    });
+    let calibration = stages.iter().find_map(|s| match s {
+        StageCommand::Pose(p) => p.calibration.as_ref(),
+        _ => None,
+    });
+    let (Some(camera), Some(path)) = (camera, calibration) else {
+        return Ok(());
+    };
+    if path.to_string_lossy().contains('{') {
+        return Ok(());
+    }
+    let cal = gatelight_perception::camera::Calibration::load(path).map_err(|e| e.to_string())?;
+    let (cw, ch) = (cal.camera.width as f64, cal.camera.height as f64);
+    let (fw, fh) = (camera.live.width as f64, camera.live.height as f64);
+    if ((cw / ch) / (fw / fh) - 1.0).abs() > 0.01 {
+        return Err(format!(
+            "{}: a {}x{} calibration cannot describe the camera's {}x{} frames (another \
+             aspect ratio); calibrate at the camera's size, or scale with `gatelight calib \
+             --scale`",
+            path.display(),
+            cal.camera.width,
+            cal.camera.height,
+            camera.live.width,
+            camera.live.height
+        ));
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -230,5 +277,49 @@ mod tests {
                 .to_string();
             assert!(e.contains("p.toml") && e.contains(needle), "{e}");
         }
+    }
+
+    /// config/pipeline-live.toml with its calibration named by an absolute path (unit
+    /// tests run in the package's folder).
+    fn live_pipeline() -> String {
+        let cal = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/cameras/");
+        include_str!("../../../config/pipeline-live.toml").replace("config/cameras/", cal)
+    }
+
+    #[test]
+    fn the_live_pipeline_parses_where_gstreamer_is_built_in() {
+        let r = Pipeline::parse(&live_pipeline(), Path::new("live.toml"));
+        if cfg!(feature = "gstreamer") {
+            let p = r.unwrap();
+            let names: Vec<_> = p.stages.iter().map(|s| s.name.as_str()).collect();
+            assert_eq!(
+                names,
+                ["mapper", "pose", "infer", "pencil", "odometry", "camera"]
+            );
+        } else {
+            let e = r.unwrap_err().to_string();
+            assert!(
+                e.contains("live.toml") && e.contains("`gstreamer` feature"),
+                "{e}"
+            );
+        }
+    }
+
+    #[cfg(feature = "gstreamer")]
+    #[test]
+    fn a_calibration_of_another_shape_is_refused_naming_the_file() {
+        let bad = live_pipeline().replace("\"1080\"", "\"800\"");
+        let e = Pipeline::parse(&bad, Path::new("live.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("lab-1440x1080.toml") && e.contains("1440x800"),
+            "{e}"
+        );
+        let missing = live_pipeline().replace("lab-1440x1080.toml", "nowhere.toml");
+        let e = Pipeline::parse(&missing, Path::new("live.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("nowhere.toml"), "{e}");
     }
 }

@@ -1,0 +1,391 @@
+//! Live cameras through GStreamer (docs/SENSORS.md, "Cameras"): the presets a user
+//! picks from and the pipeline each expands to (always built, so that `--help`, the docs
+//! and the tests can show them), and, with the `gstreamer` feature, the camera itself: a
+//! pipeline ending in an `appsink` that keeps only the newest frame, each frame handed
+//! out mapped, with its capture time on CLOCK_MONOTONIC.
+
+use std::fmt;
+
+/// The pixel formats the stack carries. NV12 and I420 are taken by their luma plane,
+/// published as GRAY8: what the pencil filter needs, a third of RGB's bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PixelFormat {
+    Gray8,
+    Rgb,
+    Nv12,
+}
+
+impl PixelFormat {
+    /// GStreamer's name of the format.
+    pub fn caps_name(self) -> &'static str {
+        match self {
+            Self::Gray8 => "GRAY8",
+            Self::Rgb => "RGB",
+            Self::Nv12 => "NV12",
+        }
+    }
+
+    /// Bytes per pixel of what is published (the luma plane for NV12).
+    pub fn published_channels(self) -> usize {
+        match self {
+            Self::Rgb => 3,
+            Self::Gray8 | Self::Nv12 => 1,
+        }
+    }
+}
+
+/// Where the frames come from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Preset {
+    /// A USB/UVC camera: `v4l2src device=...`.
+    V4l2 { device: String },
+    /// A Jetson CSI sensor through the ISP: `nvarguscamerasrc sensor-id=N`, then
+    /// `nvvidconv` into system memory.
+    Csi { sensor_id: u32 },
+    /// GStreamer's test source, live at the given rate: `videotestsrc pattern=...`.
+    Test { pattern: String },
+    /// A folder of PNG images (`printf` pattern such as `frames/%06d.png`), paced at the
+    /// frame rate: a recording replayed through GStreamer.
+    Files { location: String },
+    /// Any pipeline; it must end in `appsink name=sink` or be one to which
+    /// ` ! appsink name=sink ...` can be added.
+    Launch(String),
+}
+
+/// Size, rate and pixel format asked of a preset.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Mode {
+    pub width: u32,
+    pub height: u32,
+    pub fps: u32,
+    pub format: PixelFormat,
+}
+
+/// The appsink every preset ends in: the newest frame wins, nothing waits on the clock
+/// there (a live source is paced by itself; `files` by an `identity sync=true`).
+pub const APPSINK: &str = "appsink name=sink max-buffers=1 drop=true sync=false";
+
+fn raw_caps(m: &Mode) -> String {
+    format!(
+        "video/x-raw,format={},width={},height={},framerate={}/1",
+        m.format.caps_name(),
+        m.width,
+        m.height,
+        m.fps
+    )
+}
+
+/// The pipeline a preset expands to (`gst-launch-1.0` syntax).
+pub fn pipeline_description(preset: &Preset, mode: &Mode) -> String {
+    let caps = raw_caps(mode);
+    match preset {
+        Preset::V4l2 { device } => {
+            format!("v4l2src device={device} ! videoconvert ! videoscale ! {caps} ! {APPSINK}")
+        }
+        Preset::Csi { sensor_id } => format!(
+            "nvarguscamerasrc sensor-id={sensor_id} ! \
+             video/x-raw(memory:NVMM),width={},height={},framerate={}/1 ! \
+             nvvidconv ! {caps} ! {APPSINK}",
+            mode.width, mode.height, mode.fps
+        ),
+        Preset::Test { pattern } => {
+            format!("videotestsrc is-live=true pattern={pattern} ! {caps} ! {APPSINK}")
+        }
+        Preset::Files { location } => format!(
+            "multifilesrc location=\"{location}\" index=0 caps=\"image/png,framerate={}/1\" ! \
+             pngdec ! videoconvert ! videoscale ! {caps} ! identity sync=true ! {APPSINK}",
+            mode.fps
+        ),
+        Preset::Launch(p) if p.contains("appsink") => p.clone(),
+        Preset::Launch(p) => format!("{p} ! {APPSINK}"),
+    }
+}
+
+/// What went wrong with a live camera.
+#[derive(Debug, thiserror::Error)]
+pub enum CameraError {
+    #[error("GStreamer cannot start: {0}")]
+    Init(String),
+    #[error("the pipeline `{pipeline}` does not parse: {message}")]
+    Parse { pipeline: String, message: String },
+    #[error("the pipeline has no appsink named `sink`")]
+    NoSink,
+    #[error("the pipeline would not start playing: {0}")]
+    Start(String),
+    /// GStreamer's own message: an unplugged camera, a missing element, a bad file.
+    #[error("GStreamer error from {source_element}: {message}{}", debug.as_deref().map(|d| format!(" ({d})")).unwrap_or_default())]
+    Stream {
+        source_element: String,
+        message: String,
+        debug: Option<String>,
+    },
+    #[error(
+        "the camera gives {format} frames, which the stack does not carry (GRAY8, RGB, NV12, I420)"
+    )]
+    Format { format: String },
+    #[error("a frame's buffer could not be read: {0}")]
+    Buffer(String),
+}
+
+impl fmt::Display for PixelFormat {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.caps_name())
+    }
+}
+
+#[cfg(feature = "gstreamer")]
+pub use live::{Frame, GstCamera, Next};
+
+#[cfg(feature = "gstreamer")]
+mod live {
+    use gstreamer as gst;
+    use gstreamer::prelude::*;
+    use gstreamer_app as gst_app;
+    use gstreamer_video as gst_video;
+    use gstreamer_video::prelude::*;
+
+    use super::CameraError;
+
+    /// One frame, mapped from its GStreamer buffer: rows of `row_bytes` every `stride`
+    /// bytes of `data` (the luma plane of NV12 and I420).
+    pub struct Frame {
+        frame: gst_video::VideoFrame<gst_video::video_frame::Readable>,
+        pub width: u32,
+        pub height: u32,
+        /// 1 (GRAY8, or a YUV format's luma) or 3 (RGB).
+        pub channels: u32,
+        /// The buffer's capture time on CLOCK_MONOTONIC, ns (0 when it had none).
+        pub capture_ns: u64,
+    }
+
+    impl Frame {
+        pub fn stride(&self) -> usize {
+            self.frame.plane_stride()[0] as usize
+        }
+
+        pub fn row_bytes(&self) -> usize {
+            self.width as usize * self.channels as usize
+        }
+
+        /// The first plane's bytes.
+        pub fn data(&self) -> &[u8] {
+            self.frame.plane_data(0).unwrap_or(&[])
+        }
+
+        /// Copies the rows, packed, into `out` (`height * row_bytes` long).
+        pub fn copy_packed(&self, out: &mut [u8]) {
+            let (stride, row) = (self.stride(), self.row_bytes());
+            let data = self.data();
+            if stride == row {
+                let n = out.len().min(data.len());
+                out[..n].copy_from_slice(&data[..n]);
+                return;
+            }
+            for (dst, src) in out.chunks_exact_mut(row).zip(data.chunks(stride)) {
+                let n = row.min(src.len());
+                dst[..n].copy_from_slice(&src[..n]);
+            }
+        }
+    }
+
+    /// What waiting for a frame gave.
+    // Returned by value once per frame and matched at once: a box would allocate for
+    // every frame.
+    #[allow(clippy::large_enum_variant)]
+    pub enum Next {
+        Frame(Frame),
+        /// Nothing within the wait.
+        Nothing,
+        /// The source ended (a folder of files played through).
+        End,
+    }
+
+    /// A GStreamer pipeline ending in an appsink named `sink`.
+    pub struct GstCamera {
+        pipeline: gst::Pipeline,
+        sink: gst_app::AppSink,
+    }
+
+    impl GstCamera {
+        /// Parses and starts `description`; with `start_at_ns`, its running time starts
+        /// at that CLOCK_MONOTONIC time (so that a replay runs in step with another).
+        pub fn start(description: &str, start_at_ns: Option<u64>) -> Result<Self, CameraError> {
+            gst::init().map_err(|e| CameraError::Init(e.to_string()))?;
+            let element = gst::parse::launch(description).map_err(|e| CameraError::Parse {
+                pipeline: description.to_string(),
+                message: e.to_string(),
+            })?;
+            let pipeline = element
+                .downcast::<gst::Pipeline>()
+                .map_err(|_| CameraError::NoSink)?;
+            let sink = pipeline
+                .by_name("sink")
+                .and_then(|e| e.downcast::<gst_app::AppSink>().ok())
+                .ok_or(CameraError::NoSink)?;
+            // The system clock on CLOCK_MONOTONIC: buffer times are then that clock's.
+            let clock = gst::SystemClock::obtain();
+            clock.set_property("clock-type", gst::ClockType::Monotonic);
+            pipeline.use_clock(Some(&clock));
+            if let Some(at) = start_at_ns {
+                pipeline.set_start_time(gst::ClockTime::NONE);
+                pipeline.set_base_time(gst::ClockTime::from_nseconds(at));
+            }
+            let camera = Self { pipeline, sink };
+            camera
+                .pipeline
+                .set_state(gst::State::Playing)
+                .map_err(|e| CameraError::Start(format!("{e}{}", camera.bus_error_text())))?;
+            Ok(camera)
+        }
+
+        fn bus_error_text(&self) -> String {
+            match self.bus_error() {
+                Some(e) => format!(": {e}"),
+                None => String::new(),
+            }
+        }
+
+        fn bus_error(&self) -> Option<CameraError> {
+            let bus = self.pipeline.bus()?;
+            while let Some(msg) = bus.pop_filtered(&[gst::MessageType::Error]) {
+                if let gst::MessageView::Error(e) = msg.view() {
+                    return Some(CameraError::Stream {
+                        source_element: e
+                            .src()
+                            .map(|s| s.path_string().to_string())
+                            .unwrap_or_else(|| "the pipeline".into()),
+                        message: e.error().to_string(),
+                        debug: e.debug().map(|d| d.to_string()),
+                    });
+                }
+            }
+            None
+        }
+
+        /// The newest frame, waiting at most `timeout_ms`; an error of the pipeline
+        /// (an unplugged camera) is returned with GStreamer's message.
+        pub fn next(&mut self, timeout_ms: u64) -> Result<Next, CameraError> {
+            if let Some(e) = self.bus_error() {
+                return Err(e);
+            }
+            let Some(sample) = self
+                .sink
+                .try_pull_sample(gst::ClockTime::from_mseconds(timeout_ms))
+            else {
+                if let Some(e) = self.bus_error() {
+                    return Err(e);
+                }
+                return Ok(if self.sink.is_eos() {
+                    Next::End
+                } else {
+                    Next::Nothing
+                });
+            };
+            let caps = sample
+                .caps()
+                .ok_or_else(|| CameraError::Buffer("a sample without caps".into()))?;
+            let info = gst_video::VideoInfo::from_caps(caps)
+                .map_err(|e| CameraError::Buffer(format!("caps {caps}: {e}")))?;
+            let channels = match info.format() {
+                gst_video::VideoFormat::Gray8
+                | gst_video::VideoFormat::Nv12
+                | gst_video::VideoFormat::I420 => 1,
+                gst_video::VideoFormat::Rgb => 3,
+                other => {
+                    return Err(CameraError::Format {
+                        format: other.to_str().to_string(),
+                    });
+                }
+            };
+            let buffer = sample
+                .buffer_owned()
+                .ok_or_else(|| CameraError::Buffer("a sample without a buffer".into()))?;
+            let capture_ns = match (buffer.pts(), self.pipeline.base_time()) {
+                (Some(pts), Some(base)) => (base + pts).nseconds(),
+                _ => 0,
+            };
+            let frame = gst_video::VideoFrame::from_buffer_readable(buffer, &info)
+                .map_err(|_| CameraError::Buffer("the buffer cannot be mapped".into()))?;
+            Ok(Next::Frame(Frame {
+                width: info.width(),
+                height: info.height(),
+                channels,
+                capture_ns,
+                frame,
+            }))
+        }
+    }
+
+    impl Drop for GstCamera {
+        fn drop(&mut self) {
+            let _ = self.pipeline.set_state(gst::State::Null);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MODE: Mode = Mode {
+        width: 1280,
+        height: 800,
+        fps: 60,
+        format: PixelFormat::Gray8,
+    };
+
+    #[test]
+    fn presets_expand_to_the_pipelines_the_docs_show() {
+        let v4l2 = pipeline_description(
+            &Preset::V4l2 {
+                device: "/dev/video0".into(),
+            },
+            &MODE,
+        );
+        assert_eq!(
+            v4l2,
+            "v4l2src device=/dev/video0 ! videoconvert ! videoscale ! \
+             video/x-raw,format=GRAY8,width=1280,height=800,framerate=60/1 ! \
+             appsink name=sink max-buffers=1 drop=true sync=false"
+        );
+        let csi = pipeline_description(&Preset::Csi { sensor_id: 1 }, &MODE);
+        assert!(csi.starts_with("nvarguscamerasrc sensor-id=1 ! video/x-raw(memory:NVMM),width=1280,height=800,framerate=60/1 ! nvvidconv ! video/x-raw,format=GRAY8"), "{csi}");
+        let files = pipeline_description(
+            &Preset::Files {
+                location: "rec/frames/%06d.png".into(),
+            },
+            &MODE,
+        );
+        assert!(files.contains("multifilesrc location=\"rec/frames/%06d.png\" index=0"));
+        assert!(files.contains("identity sync=true ! appsink"), "{files}");
+        assert!(
+            pipeline_description(
+                &Preset::Test {
+                    pattern: "ball".into()
+                },
+                &MODE
+            )
+            .starts_with("videotestsrc is-live=true pattern=ball ! video/x-raw,format=GRAY8")
+        );
+    }
+
+    #[test]
+    fn a_launch_line_gets_an_appsink_unless_it_has_one() {
+        assert_eq!(
+            pipeline_description(&Preset::Launch("videotestsrc".into()), &MODE),
+            format!("videotestsrc ! {APPSINK}")
+        );
+        let own = "videotestsrc ! appsink name=sink";
+        assert_eq!(
+            pipeline_description(&Preset::Launch(own.into()), &MODE),
+            own
+        );
+    }
+
+    #[test]
+    fn nv12_is_published_by_its_luma_plane() {
+        assert_eq!(PixelFormat::Nv12.published_channels(), 1);
+        assert_eq!(PixelFormat::Rgb.published_channels(), 3);
+        assert_eq!(PixelFormat::Nv12.caps_name(), "NV12");
+    }
+}

@@ -717,17 +717,25 @@ pub fn write_labels(dir: &Path, labels: &[FrameLabels]) -> std::io::Result<()> {
     write_atomic(&dir.join(LABELS_FILE), &text)
 }
 
+/// The header line of `poses.csv`.
+pub const POSES_HEADER: &str = "t_ns,x,y,z,qw,qx,qy,qz\n";
+
+/// One row of `poses.csv`, with its line end.
+pub fn pose_row(p: &TimedPose) -> String {
+    let t = p.pose.position;
+    let q = p.pose.orientation.quaternion();
+    // Display prints the shortest decimal that reads back as the same f64.
+    format!(
+        "{},{},{},{},{},{},{},{}\n",
+        p.t_ns, t.x, t.y, t.z, q.w, q.i, q.j, q.k
+    )
+}
+
 /// Writes `poses.csv`.
 pub fn write_poses(dir: &Path, poses: &[TimedPose]) -> std::io::Result<()> {
-    let mut text = String::from("t_ns,x,y,z,qw,qx,qy,qz\n");
+    let mut text = String::from(POSES_HEADER);
     for p in poses {
-        let t = p.pose.position;
-        let q = p.pose.orientation.quaternion();
-        // Display prints the shortest decimal that reads back as the same f64.
-        text.push_str(&format!(
-            "{},{},{},{},{},{},{},{}\n",
-            p.t_ns, t.x, t.y, t.z, q.w, q.i, q.j, q.k
-        ));
+        text.push_str(&pose_row(p));
     }
     write_atomic(&dir.join(POSES_FILE), text.as_bytes())
 }

@@ -70,6 +70,15 @@ pub enum Command {
     /// debugging).
     #[command(subcommand)]
     Stage(crate::stages::StageCommand),
+    /// Record a running stack's frames, with the drone pose at each frame's capture, as
+    /// a recorded sequence that check, label, train, eval and run --recording take.
+    ///
+    /// Runs until SIGINT or SIGTERM (or the bound of --max-mb); the same as a `record`
+    /// stage in the pipeline. Example:
+    ///   gatelight record --domain gatelight --out flights/2026-12-18a --size 320x240 \
+    ///       --calibration config/cameras/lab-1440x1080.toml --gates hall-gates.csv
+    #[command(verbatim_doc_comment)]
+    Record(crate::stages::record::RecordArgs),
     /// Benchmarks against their peers.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -153,6 +162,7 @@ pub fn main() -> ExitCode {
         Command::Map(a) => commands::map::run(&a),
         Command::Experiment(a) => commands::experiment::run(&a),
         Command::Stage(s) => crate::stages::run(&s),
+        Command::Record(a) => crate::stages::run(&crate::stages::StageCommand::Record(a)),
         Command::Weights(w) => commands::weights::run(&w),
         Command::Monitor(a) => commands::monitor::run(&a),
         Command::Import(ImportCommand::Pencilnet(a)) => commands::import::run(&a),

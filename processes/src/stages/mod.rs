@@ -9,6 +9,7 @@ pub mod mapper;
 pub mod odometry;
 pub mod pencil;
 pub mod pose;
+pub mod record;
 pub mod signals;
 pub mod trace;
 pub mod weights;
@@ -51,6 +52,9 @@ pub enum StageCommand {
     Mapper(mapper::MapperArgs),
     /// Learn from the stream (DER++, ER or naive) and publish new weights.
     Learner(learner::LearnerArgs),
+    /// Record what the stack sees (frames with the drone pose at their capture) as a
+    /// recorded sequence.
+    Record(record::RecordArgs),
 }
 
 pub fn run(cmd: &StageCommand) -> anyhow::Result<std::process::ExitCode> {
@@ -63,6 +67,7 @@ pub fn run(cmd: &StageCommand) -> anyhow::Result<std::process::ExitCode> {
         StageCommand::Odometry(a) => odometry::run(a),
         StageCommand::Mapper(a) => mapper::run(a),
         StageCommand::Learner(a) => learner::run(a),
+        StageCommand::Record(a) => record::run(a),
     }?;
     Ok(std::process::ExitCode::SUCCESS)
 }

@@ -78,8 +78,8 @@ pub struct Pipeline {
 /// The CPUs an affinity mask can name.
 pub const MAX_CPUS: usize = libc::CPU_SETSIZE as usize;
 
-pub const STAGES: [&str; 7] = [
-    "camera", "odometry", "pencil", "infer", "pose", "mapper", "learner",
+pub const STAGES: [&str; 8] = [
+    "camera", "odometry", "pencil", "infer", "pose", "mapper", "learner", "record",
 ];
 
 impl Pipeline {

@@ -191,3 +191,17 @@ fn bench_ipc_measures_both_transports_and_sizes() {
         assert_eq!(c["copied_at_send"], true, "{c}");
     }
 }
+
+#[cfg(not(feature = "gstreamer"))]
+#[test]
+fn live_cameras_without_gstreamer_say_how_to_get_it() {
+    for args in [
+        &["bench", "camera"][..],
+        &["stage", "camera", "--domain", "nogst", "--source", "test"][..],
+    ] {
+        let o = run(args);
+        assert!(!o.status.success(), "{args:?}");
+        let err = stderr(&o);
+        assert!(err.contains("`gstreamer` feature"), "{args:?}: {err}");
+    }
+}

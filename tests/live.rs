@@ -486,3 +486,47 @@ fn a_stalled_camera_is_counted() {
     assert!(cam["stalls"].as_u64().unwrap() >= 2, "{cam}\n{text}");
     assert_eq!(cam["restarts"], 0, "{cam}");
 }
+
+/// config/pipeline-live.toml as shipped passes `gatelight run --check`; with the camera
+/// at another aspect ratio than its calibration it stops, naming the calibration file.
+#[cfg(feature = "gstreamer")]
+#[test]
+fn the_live_pipeline_is_checked_before_anything_starts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let shipped = std::fs::read_to_string(workspace().join("config/pipeline-live.toml"))
+        .unwrap()
+        .replace(
+            "config/cameras/",
+            &format!("{}/", workspace().join("config/cameras").display()),
+        );
+    let good = tmp.path().join("live.toml");
+    std::fs::write(&good, &shipped).unwrap();
+    let out = ok(&["run", "--pipeline", path_str(&good), "--check"]);
+    assert!(out.contains("pipeline ok: 6 stages"), "{out}");
+    let bad = tmp.path().join("bad.toml");
+    std::fs::write(&bad, shipped.replace("\"1080\"", "\"800\"")).unwrap();
+    let o = run(&["run", "--pipeline", path_str(&bad), "--check"]);
+    let err = stderr(&o);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("bad.toml") && err.contains("lab-1440x1080.toml") && err.contains("1440x800"),
+        "{err}"
+    );
+}
+
+#[cfg(feature = "gstreamer")]
+#[test]
+fn bench_camera_times_the_hot_path_against_a_memcpy() {
+    let text = ok(&["bench", "camera", "--frames", "20", "--json"]);
+    let cases: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let cases = cases.as_array().unwrap();
+    assert_eq!(cases.len(), 2, "{text}");
+    assert_eq!(cases[0]["bytes"], 1280 * 800);
+    assert_eq!(cases[1]["bytes"], 1440 * 1080 * 3);
+    for c in cases {
+        for k in ["publish", "memcpy", "delivery"] {
+            assert!(c[k]["p50_us"].as_f64().unwrap() > 0.0, "{k}: {c}");
+        }
+        assert!(c["p50_ratio"].as_f64().unwrap() > 0.0, "{c}");
+    }
+}

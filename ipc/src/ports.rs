@@ -34,6 +34,12 @@ pub enum PortError {
         stream: &'static str,
         message: String,
     },
+    #[error("sending on `{stream}`: the source has {got} bytes, its rows need {needed}")]
+    Short {
+        stream: &'static str,
+        needed: usize,
+        got: usize,
+    },
 }
 
 fn open_err(stream: Stream, e: impl Debug) -> PortError {
@@ -176,6 +182,54 @@ impl<H: Debug + ZeroCopySend + Copy + Default + 'static> SliceSender<H> {
         Ok(FilledLoan {
             sender: self,
             sample: sample.write_from_slice(bytes),
+        })
+    }
+
+    /// Copies `rows` rows of `row` bytes, each `stride` bytes after the one before in
+    /// `src` (a camera buffer's padded rows), packed into an uninitialised loan: one copy,
+    /// as [`SliceSender::loan_copy`] for packed rows. `src` too short gives
+    /// [`PortError::Short`].
+    pub fn loan_rows(
+        &self,
+        src: &[u8],
+        row: usize,
+        stride: usize,
+        rows: usize,
+    ) -> Result<FilledLoan<'_, H>, PortError> {
+        let needed = if rows == 0 {
+            0
+        } else {
+            (rows - 1) * stride + row
+        };
+        if stride < row || src.len() < needed {
+            return Err(PortError::Short {
+                stream: self.stream.name(),
+                needed,
+                got: src.len(),
+            });
+        }
+        if stride == row {
+            return self.loan_copy(&src[..row * rows]);
+        }
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(row * rows)
+            .map_err(|e| send_err(self.stream, e))?;
+        for (dst, line) in sample
+            .payload_mut()
+            .chunks_exact_mut(row)
+            .zip(src.chunks(stride))
+        {
+            for (d, s) in dst.iter_mut().zip(&line[..row]) {
+                d.write(*s);
+            }
+        }
+        // SAFETY: every byte of the payload was written above: `rows` chunks of `row`,
+        // each from a source line of at least `row` bytes (checked against `needed`).
+        let sample = unsafe { sample.assume_init() };
+        Ok(FilledLoan {
+            sender: self,
+            sample,
         })
     }
 

@@ -295,3 +295,38 @@ fn a_filled_loan_arrives_whole_when_sent_with_its_header() {
     d.tear_down().unwrap();
     assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
 }
+
+#[test]
+fn padded_rows_arrive_packed_in_one_copy() {
+    let d = domain("rows");
+    {
+        let node = d.node("camera").unwrap();
+        let tx = SliceSender::<FrameHeader>::open(&node, Stream::Frames, 64).unwrap();
+        let rx = SliceReceiver::<FrameHeader>::open(&node, Stream::Frames).unwrap();
+        // 3 rows of 5 bytes, 8 bytes apart (GStreamer pads rows to 4-byte multiples);
+        // the last row needs no padding after it.
+        let src: Vec<u8> = (0..21u8).collect();
+        tx.loan_rows(&src, 5, 8, 3)
+            .unwrap()
+            .send(FrameHeader::default())
+            .unwrap();
+        let s = rx.next().unwrap().expect("the frame just sent");
+        assert_eq!(
+            s.payload(),
+            &[0, 1, 2, 3, 4, 8, 9, 10, 11, 12, 16, 17, 18, 19, 20]
+        );
+        drop(s);
+        // Packed rows are one slice.
+        tx.loan_rows(&src[..10], 5, 5, 2)
+            .unwrap()
+            .send(FrameHeader::default())
+            .unwrap();
+        assert_eq!(rx.next().unwrap().unwrap().payload(), &src[..10]);
+        // A source shorter than its rows, or rows longer than their stride: refused.
+        let e = tx.loan_rows(&src[..20], 5, 8, 3).err().unwrap().to_string();
+        assert!(e.contains("has 20 bytes") && e.contains("need 21"), "{e}");
+        assert!(tx.loan_rows(&src, 9, 8, 2).is_err());
+    }
+    d.tear_down().unwrap();
+    assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
+}

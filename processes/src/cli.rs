@@ -106,6 +106,10 @@ pub enum BenchCommand {
     /// The receiving side of `bench ipc`.
     #[command(hide = true)]
     IpcPart(commands::bench_ipc::IpcPartArgs),
+    /// A live camera's hot path (appsink buffer to published frame) for a 1280x800 GRAY8
+    /// and a 1440x1080 RGB frame, against one memcpy of the buffer in the same run
+    /// (the `gstreamer` feature).
+    Camera(commands::bench_camera::CameraBenchArgs),
     /// Set up the peers' Python venv ($GATELIGHT_PEERS_VENV or .venv-peers) and print
     /// its python.
     Peers(commands::bench::PeersArgs),
@@ -170,6 +174,7 @@ pub fn main() -> ExitCode {
         Command::Bench(BenchCommand::Filter(a)) => commands::bench::run_filter(&a),
         Command::Bench(BenchCommand::Peers(a)) => commands::bench::run_setup(&a),
         Command::Bench(BenchCommand::Ipc(a)) => commands::bench_ipc::run(&a),
+        Command::Bench(BenchCommand::Camera(a)) => commands::bench_camera::run(&a),
         Command::Bench(BenchCommand::IpcPart(a)) => commands::bench_ipc::run_part(&a),
         Command::Bench(BenchCommand::Model(a)) => commands::bench_model::run(&a),
         Command::Bench(BenchCommand::ModelPart(a)) => commands::bench_model::run_part(&a),

@@ -171,21 +171,6 @@ mod live {
         pub fn data(&self) -> &[u8] {
             self.frame.plane_data(0).unwrap_or(&[])
         }
-
-        /// Copies the rows, packed, into `out` (`height * row_bytes` long).
-        pub fn copy_packed(&self, out: &mut [u8]) {
-            let (stride, row) = (self.stride(), self.row_bytes());
-            let data = self.data();
-            if stride == row {
-                let n = out.len().min(data.len());
-                out[..n].copy_from_slice(&data[..n]);
-                return;
-            }
-            for (dst, src) in out.chunks_exact_mut(row).zip(data.chunks(stride)) {
-                let n = row.min(src.len());
-                dst[..n].copy_from_slice(&src[..n]);
-            }
-        }
     }
 
     /// What waiting for a frame gave.

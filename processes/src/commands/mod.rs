@@ -1,6 +1,7 @@
 //! One module per command; each exposes `run(&Args) -> anyhow::Result<ExitCode>`.
 
 pub mod bench;
+pub mod bench_camera;
 pub mod bench_ipc;
 pub mod bench_model;
 pub mod calib;

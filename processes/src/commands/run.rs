@@ -42,6 +42,10 @@ pub struct RunArgs {
     /// Also write the summary as JSON.
     #[arg(long)]
     pub summary_json: Option<PathBuf>,
+    /// Check the pipeline (every stage's arguments, a live camera's calibration) and
+    /// exit without starting anything.
+    #[arg(long, conflicts_with = "scenario")]
+    pub check: bool,
     /// End the run after this many seconds, cleanly (a live camera has no end of
     /// recording; without it a live run goes on until SIGINT or SIGTERM).
     #[arg(long, value_parser = parse_seconds)]
@@ -132,6 +136,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         Some(p) => Pipeline::load(p)?,
         None => Pipeline::shipped(),
     };
+    if args.check {
+        let names: Vec<&str> = pipeline.stages.iter().map(|s| s.name.as_str()).collect();
+        println!("pipeline ok: {} stages ({})", names.len(), names.join(", "));
+        return Ok(ExitCode::SUCCESS);
+    }
     let cache = cache_dir(args);
     // A live pipeline names no recording: none is rendered for it.
     let names_recording = pipeline

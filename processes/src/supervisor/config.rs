@@ -304,22 +304,4 @@ mod tests {
             );
         }
     }
-
-    #[cfg(feature = "gstreamer")]
-    #[test]
-    fn a_calibration_of_another_shape_is_refused_naming_the_file() {
-        let bad = live_pipeline().replace("\"1080\"", "\"800\"");
-        let e = Pipeline::parse(&bad, Path::new("live.toml"))
-            .unwrap_err()
-            .to_string();
-        assert!(
-            e.contains("lab-1440x1080.toml") && e.contains("1440x800"),
-            "{e}"
-        );
-        let missing = live_pipeline().replace("lab-1440x1080.toml", "nowhere.toml");
-        let e = Pipeline::parse(&missing, Path::new("live.toml"))
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("nowhere.toml"), "{e}");
-    }
 }

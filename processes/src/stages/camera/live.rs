@@ -94,18 +94,16 @@ pub fn run(args: &CameraArgs, pipeline: &str) -> anyhow::Result<()> {
             light_percent: 0.0,
             frame: seq_no as u32,
         };
-        // One copy, straight into the loan: the whole buffer when its rows are packed,
-        // row by row when GStreamer padded them.
-        if frame.stride() == frame.row_bytes() && frame.data().len() >= len {
-            let mut header = header;
-            header.stamps.camera_ns = now_ns();
-            frames_tx.send_copy(header, &frame.data()[..len])?;
-        } else {
-            frames_tx.send_with(header, len, |buf, h| {
-                frame.copy_packed(buf);
-                h.stamps.camera_ns = now_ns();
-            })?;
-        }
+        // One copy, straight into the loan (row by row when GStreamer padded the rows).
+        let loan = frames_tx.loan_rows(
+            frame.data(),
+            frame.row_bytes(),
+            frame.stride(),
+            frame.height as usize,
+        )?;
+        let mut header = header;
+        header.stamps.camera_ns = now_ns();
+        loan.send(header)?;
         // Latency: the buffer's arrival to its publication.
         stage.frame_out(arrived, capture);
         seq_no += 1;

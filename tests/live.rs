@@ -300,8 +300,12 @@ fn poses_from_a_flight_controller_map_the_gates_as_the_recording_does() {
     // As close as the file camera's run (<= 0.3 m with the shipped weights).
     let mean = s["map_error_m"]["mean"].as_f64().unwrap();
     println!(
-        "map error {mean:.3} m; pose: {pin} in, {pout} out, {nopose} without a pose; clock offset error {error_ns} ns, jitter {} ns",
-        odo["clock_jitter_ns"]
+        "map error {mean:.3} m; pose: {pin} in, {pout} out, {nopose} without a pose; clock offset error {error_ns} ns, jitter {} ns; end to end p50 {} µs, p99 {} µs; pose stage p50 {} µs, p99 {} µs",
+        odo["clock_jitter_ns"],
+        s["end_to_end_us"]["p50"],
+        s["end_to_end_us"]["p99"],
+        pose["latency_us"]["p50"],
+        pose["latency_us"]["p99"]
     );
     assert!(mean <= 0.3, "map error {mean} m: {}\n{text}", s["map"]);
     assert!(

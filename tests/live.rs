@@ -7,7 +7,6 @@ mod common;
 
 use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Duration;
@@ -214,6 +213,19 @@ fn file_camera(start_ns: u64) -> String {
     )
 }
 
+/// The pose stage's frames in, out and without a pose; asserts that every frame that
+/// came in is one or the other.
+fn pose_frames(s: &serde_json::Value) -> (u64, u64, u64) {
+    let pose = &s["stages"]["pose"];
+    let (pin, pout, nopose) = (
+        pose["frames_in"].as_u64().unwrap(),
+        pose["frames_out"].as_u64().unwrap(),
+        pose["no_pose"].as_u64().unwrap(),
+    );
+    assert_eq!(pin, pout + nopose, "{pose}");
+    (pin, pout, nopose)
+}
+
 /// Runs the stack with the autopilot; returns the summary.
 fn fly(
     test: &str,
@@ -229,28 +241,16 @@ fn fly(
     let start_ns = now_ns() + 6_000_000_000;
     let flight = autopilot.fly(recorded_poses(recording()), start_ns, quiet);
     let p = live_pipeline(tmp.path(), autopilot.port(), &camera(start_ns));
-    let sum = tmp.path().join("summary.json");
-    let out = bin()
-        .env("RUST_LOG", "info")
-        .args(["run", "--domain", &d, "--recording"])
-        .arg(recording())
-        .arg("--weights")
-        .arg(weights())
-        .arg("--pipeline")
-        .arg(&p)
-        .arg("--summary-json")
-        .arg(&sum)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .output()
-        .unwrap();
+    let (s, text) = run_stack(
+        &d,
+        &p,
+        tmp.path(),
+        &["--recording".as_ref(), recording().as_os_str()],
+    );
     autopilot.stop.store(true, Ordering::Relaxed);
     flight.join().unwrap();
-    let text = format!("{}\n{}", stdout(&out), stderr(&out));
-    assert!(out.status.success(), "{text}");
-    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
     let log = std::mem::take(&mut *autopilot.log.lock().unwrap());
-    (summary(&sum), log, boot_ns, text)
+    (s, log, boot_ns, text)
 }
 
 #[test]
@@ -290,12 +290,7 @@ fn poses_from_a_flight_controller_map_the_gates_as_the_recording_does() {
         "{}",
         s["stages"]["camera"]
     );
-    let (pin, pout, nopose) = (
-        pose["frames_in"].as_u64().unwrap(),
-        pose["frames_out"].as_u64().unwrap(),
-        pose["no_pose"].as_u64().unwrap(),
-    );
-    assert_eq!(pin, pout + nopose, "{pose}");
+    let (pin, pout, nopose) = pose_frames(&s);
     assert!(nopose <= 2, "{pose}");
     // As close as the file camera's run (<= 0.3 m with the shipped weights).
     let mean = s["map_error_m"]["mean"].as_f64().unwrap();
@@ -352,12 +347,7 @@ fn frames_through_gstreamer_and_poses_over_mavlink_map_the_gates() {
     let pose = &s["stages"]["pose"];
     assert!(camera["frames_out"].as_u64().unwrap() >= 140, "{camera}");
     assert_eq!(camera["bad"], 0, "{camera}");
-    let (pin, pout, nopose) = (
-        pose["frames_in"].as_u64().unwrap(),
-        pose["frames_out"].as_u64().unwrap(),
-        pose["no_pose"].as_u64().unwrap(),
-    );
-    assert_eq!(pin, pout + nopose, "{pose}");
+    let (pin, pout, nopose) = pose_frames(&s);
     assert!(nopose <= 2, "{pose}");
     // A live camera publishes no truth: the map is held against the recording's gates.
     let truth: Vec<[f64; 3]> = std::fs::read_to_string(recording().join("gates.csv"))
@@ -412,24 +402,13 @@ fn run_live_camera(test: &str, camera: &str, seconds: f64) -> (serde_json::Value
             "name = \"camera\"\nmax_restarts = 10\n",
         )
     });
-    let sum = tmp.path().join("summary.json");
-    let out = bin()
-        .env("RUST_LOG", "info")
-        .args(["run", "--domain", &d, "--weights"])
-        .arg(weights())
-        .arg("--pipeline")
-        .arg(&p)
-        .arg("--summary-json")
-        .arg(&sum)
-        .args(["--duration", &seconds.to_string()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .output()
-        .unwrap();
-    let text = format!("{}\n{}", stdout(&out), stderr(&out));
-    assert!(out.status.success(), "{text}");
-    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
-    (summary(&sum), text)
+    let seconds = seconds.to_string();
+    run_stack(
+        &d,
+        &p,
+        tmp.path(),
+        &["--duration".as_ref(), seconds.as_ref()],
+    )
 }
 
 #[cfg(feature = "gstreamer")]

@@ -5,7 +5,6 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
 use std::sync::OnceLock;
 
 use common::*;
@@ -33,25 +32,12 @@ fn run_recording(test: &str, out: &Path, extra: &str) -> (serde_json::Value, Str
             ),
         )
     });
-    let sum = tmp.path().join("summary.json");
-    let output = bin()
-        .env("RUST_LOG", "info")
-        .args(["run", "--domain", &d, "--recording"])
-        .arg(recording())
-        .arg("--weights")
-        .arg(weights())
-        .arg("--pipeline")
-        .arg(&p)
-        .arg("--summary-json")
-        .arg(&sum)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .output()
-        .unwrap();
-    let text = format!("{}\n{}", stdout(&output), stderr(&output));
-    assert!(output.status.success(), "{text}");
-    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
-    (summary(&sum), text)
+    run_stack(
+        &d,
+        &p,
+        tmp.path(),
+        &["--recording".as_ref(), recording().as_os_str()],
+    )
 }
 
 /// The frames `gatelight check` finds in a sequence, every one of them good.

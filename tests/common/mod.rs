@@ -231,3 +231,32 @@ impl Drop for Slot {
 pub fn summary(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
+
+/// `gatelight run --domain D --weights (shipped) --pipeline P --summary-json DIR/summary.json`
+/// and `extra` arguments, to its end; asserts a clean exit that leaves no file of the
+/// domain behind, and returns the summary with what the run printed.
+pub fn run_stack(
+    domain: &str,
+    pipeline: &Path,
+    dir: &Path,
+    extra: &[&std::ffi::OsStr],
+) -> (serde_json::Value, String) {
+    let sum = dir.join("summary.json");
+    let out = bin()
+        .env("RUST_LOG", "info")
+        .args(["run", "--domain", domain, "--weights"])
+        .arg(weights())
+        .arg("--pipeline")
+        .arg(pipeline)
+        .arg("--summary-json")
+        .arg(&sum)
+        .args(extra)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    let text = format!("{}\n{}", stdout(&out), stderr(&out));
+    assert!(out.status.success(), "{text}");
+    assert!(leftovers(domain).is_empty(), "{:?}", leftovers(domain));
+    (summary(&sum), text)
+}

@@ -21,7 +21,7 @@ use clap::{Args, Subcommand};
 use gatelight_ipc::histogram::Histogram;
 use gatelight_ipc::messages::{DronePose, LAYOUT_VERSION, StageStats, now_ns};
 use gatelight_ipc::{Domain, Sender, Stream};
-use gatelight_sensors::track::{PoseSample, PoseTrack};
+use gatelight_sensors::track::{Lookup, NoPose, PoseSample, PoseTrack};
 use iceoryx2::prelude::*;
 
 /// How often a stage reports (its heartbeat).
@@ -278,6 +278,22 @@ impl DronePoses {
 
     pub fn track(&self) -> &PoseTrack {
         &self.track
+    }
+
+    /// The pose at `t_ns` once it can be told: `None` while a later pose may still come
+    /// to bracket it (until `t_ns + max_gap_ns` on the clock, `now_ns`), then the pose or
+    /// why there is none.
+    pub fn resolve(
+        &self,
+        t_ns: u64,
+        max_gap_ns: u64,
+        now_ns: u64,
+    ) -> Option<Result<PoseSample, NoPose>> {
+        match self.track.at(t_ns, max_gap_ns) {
+            Lookup::Pose(p) => Some(Ok(p)),
+            Lookup::Later if now_ns < t_ns.saturating_add(max_gap_ns) => None,
+            _ => Some(self.track.at_final(t_ns, max_gap_ns)),
+        }
     }
 }
 

@@ -17,7 +17,6 @@ use gatelight_perception::camera::{Calibration, Extrinsics, KannalaBrandt};
 use gatelight_perception::grid::{Detection, GridSpec};
 use gatelight_perception::labels::camera_pose;
 use gatelight_perception::mapping::back_project;
-use gatelight_sensors::track::Lookup;
 
 use super::{DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset};
 
@@ -66,14 +65,9 @@ impl Projector {
         poses: &DronePoses,
         now: u64,
     ) -> Option<Result<GatePoses, String>> {
-        let t = d.stamps.capture_ns;
-        let sample = match poses.track().at(t, self.max_gap_ns) {
-            Lookup::Pose(p) => p,
-            Lookup::Later if now < t.saturating_add(self.max_gap_ns) => return None,
-            _ => match poses.track().at_final(t, self.max_gap_ns) {
-                Ok(p) => p,
-                Err(e) => return Some(Err(format!("no drone pose for frame {}: {e}", d.seq))),
-            },
+        let sample = match poses.resolve(d.stamps.capture_ns, self.max_gap_ns, now)? {
+            Ok(p) => p,
+            Err(e) => return Some(Err(format!("no drone pose for frame {}: {e}", d.seq))),
         };
         let drone = drone_pose(&sample);
         let mut out = GatePoses {

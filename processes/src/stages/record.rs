@@ -18,7 +18,6 @@ use gatelight_dataset::sequence::{FORMAT, Provenance, Sequence, SequenceMeta, Ti
 use gatelight_ipc::messages::{DronePose, FrameHeader, LAYOUT_VERSION, now_ns};
 use gatelight_ipc::{Receiver, SliceReceiver, Stream};
 use gatelight_perception::camera::{Calibration, Extrinsics, KannalaBrandt};
-use gatelight_sensors::track::Lookup;
 
 use super::{DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset};
 use crate::cli::Size;
@@ -315,13 +314,11 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
         };
         while let Some(p) = waiting.front() {
             let t = p.capture_ns;
-            let sample = match poses.track().at(t, max_gap) {
-                Lookup::Pose(s) => Some(s),
-                Lookup::Later if now_ns() < t.saturating_add(max_gap) => break,
-                _ => poses.track().at_final(t, max_gap).ok(),
+            let Some(sample) = poses.resolve(t, max_gap, now_ns()) else {
+                break;
             };
             let p = waiting.pop_front().expect("front");
-            let Some(sample) = sample else {
+            let Ok(sample) = sample else {
                 stage.stats.no_pose += 1;
                 continue;
             };

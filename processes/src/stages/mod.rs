@@ -36,7 +36,8 @@ pub struct StageCommon {
 
 #[derive(Debug, Subcommand)]
 pub enum StageCommand {
-    /// Replay a recorded sequence: frames, drone poses and the truth.
+    /// Frames from a recorded sequence (with its drone poses and truth) or from a live
+    /// camera through GStreamer (`--source`, the `gstreamer` feature).
     Camera(camera::CameraArgs),
     /// Resize to the model input and pencil-filter every frame.
     Pencil(pencil::PencilArgs),

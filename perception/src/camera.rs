@@ -65,6 +65,13 @@ impl KannalaBrandt {
         Self::LAB_1440X1080.scaled(160, 120)
     }
 
+    /// Whether frames of `width`x`height` are this calibration's image at another scale:
+    /// the same aspect ratio within 1 % (what [`KannalaBrandt::scaled`] can describe).
+    pub fn fits(&self, width: u32, height: u32) -> bool {
+        let aspect = |w: u32, h: u32| w as f64 / h.max(1) as f64;
+        (aspect(self.width, self.height) / aspect(width, height) - 1.0).abs() <= 0.01
+    }
+
     /// The same lens at another resolution: focal lengths and principal point scale with
     /// the image, the distortion does not (the authors divide by 9 for 160x120).
     pub fn scaled(&self, width: u32, height: u32) -> Self {
@@ -296,6 +303,8 @@ pub enum CalibrationError {
         key: String,
         reason: String,
     },
+    #[error("{}: no [extrinsics] (camera-to-body) in it; name a file that has them", .0.display())]
+    NoExtrinsics(PathBuf),
 }
 
 /// A calibration file: `[camera]` and optionally `[extrinsics]`.
@@ -315,6 +324,24 @@ pub struct Calibration {
 }
 
 impl Calibration {
+    /// The camera model of `path` and the camera-to-body extrinsics of `extrinsics` (a
+    /// calibration file's `[extrinsics]`) or, without it, of `path` itself.
+    pub fn load_with_extrinsics(
+        path: &Path,
+        extrinsics: Option<&Path>,
+    ) -> Result<(KannalaBrandt, Extrinsics), CalibrationError> {
+        let cal = Self::load(path)?;
+        let from = extrinsics.unwrap_or(path);
+        let e = match extrinsics {
+            Some(e) => Self::load(e)?.extrinsics,
+            None => cal.extrinsics,
+        };
+        Ok((
+            cal.camera,
+            e.ok_or_else(|| CalibrationError::NoExtrinsics(from.to_path_buf()))?,
+        ))
+    }
+
     /// Loads gatelight TOML, a Kalibr camchain (`pinhole-equi`) or OpenCV `K`/`D` YAML,
     /// told apart by extension and content.
     pub fn load(path: &Path) -> Result<Self, CalibrationError> {
@@ -590,6 +617,40 @@ mod tests {
         let right = c.unproject(&Point2::new(c.width as f64, c.cy)).unwrap();
         let fov = left.angle(&right).to_degrees();
         assert!((125.0..150.0).contains(&fov), "horizontal fov {fov}");
+    }
+
+    #[test]
+    fn a_calibration_fits_frames_of_its_shape_only() {
+        let c = KannalaBrandt::LAB_1440X1080;
+        assert!(c.fits(1440, 1080) && c.fits(160, 120) && c.fits(1280, 960));
+        assert!(!c.fits(1280, 800) && !c.fits(1440, 800));
+    }
+
+    #[test]
+    fn extrinsics_missing_from_both_files_name_the_file() {
+        let dir = std::env::temp_dir().join(format!("gl-cal-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let bare = dir.join("bare.toml");
+        let cal = Calibration {
+            camera: KannalaBrandt::LAB_1440X1080,
+            extrinsics: None,
+        };
+        std::fs::write(&bare, cal.to_toml()).unwrap();
+        let e = Calibration::load_with_extrinsics(&bare, None).unwrap_err();
+        assert!(
+            matches!(&e, CalibrationError::NoExtrinsics(p) if p == &bare),
+            "{e}"
+        );
+        let full = dir.join("full.toml");
+        let with = Calibration {
+            extrinsics: Some(Extrinsics::lab_default()),
+            ..cal
+        };
+        std::fs::write(&full, with.to_toml()).unwrap();
+        let (camera, e) = Calibration::load_with_extrinsics(&bare, Some(&full)).unwrap();
+        assert_eq!(camera, KannalaBrandt::LAB_1440X1080);
+        assert!(e.rotation.angle_to(&Extrinsics::lab_default().rotation) < 1e-9);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -19,7 +19,7 @@ use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag, MavState, MavType, ODOMETRY_DATA,
     TIMESYNC_DATA,
 };
-use mavlink::{MavConnection, MavHeader, MavlinkReader, Message};
+use mavlink::{MavConnection, MavHeader, MavlinkReader};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use crate::clock::{ClockReport, ClockSync};
@@ -555,11 +555,6 @@ impl MavlinkLink {
         }
         Ok(())
     }
-}
-
-/// The message id of a message (for logs and counts).
-pub fn message_id(msg: &MavMessage) -> u32 {
-    msg.message_id()
 }
 
 #[cfg(test)]

@@ -115,19 +115,10 @@ impl PoseArgs {
         let Some(path) = &self.calibration else {
             anyhow::bail!("the pose stage needs --recording or --calibration");
         };
-        let cal = Calibration::load(path)?;
-        let extrinsics = match &self.extrinsics {
-            Some(e) => Calibration::load(e)?.extrinsics.with_context(|| {
-                format!("{}: no [extrinsics] (camera-to-body) in it", e.display())
-            })?,
-            None => cal.extrinsics.with_context(|| {
-                format!(
-                    "{}: no extrinsics in the calibration; name a file with --extrinsics",
-                    path.display()
-                )
-            })?,
-        };
-        Ok((cal.camera, extrinsics))
+        Ok(Calibration::load_with_extrinsics(
+            path,
+            self.extrinsics.as_deref(),
+        )?)
     }
 }
 

@@ -117,24 +117,9 @@ fn setup(args: &RecordArgs) -> anyhow::Result<Setup> {
                 .calibration
                 .as_ref()
                 .context("record needs --calibration or --like")?;
-            let cal = Calibration::load(path)?;
-            let extrinsics = match &args.extrinsics {
-                Some(e) => Calibration::load(e)?
-                    .extrinsics
-                    .with_context(|| format!("{}: no [extrinsics] in it", e.display()))?,
-                None => cal.extrinsics.with_context(|| {
-                    format!(
-                        "{}: no extrinsics; name a file with --extrinsics",
-                        path.display()
-                    )
-                })?,
-            };
-            (
-                cal.camera,
-                extrinsics,
-                Default::default(),
-                Default::default(),
-            )
+            let (camera, extrinsics) =
+                Calibration::load_with_extrinsics(path, args.extrinsics.as_deref())?;
+            (camera, extrinsics, Default::default(), Default::default())
         };
     Ok(Setup {
         light_percent: args.light_percent.unwrap_or(light),
@@ -153,9 +138,8 @@ fn recording_meta(
 ) -> anyhow::Result<SequenceMeta> {
     let camera = setup.camera;
     let (w, h) = args.size.map_or(frame, |s| (s.width, s.height));
-    let aspect = |a: u32, b: u32| a as f64 / b as f64;
     anyhow::ensure!(
-        (aspect(camera.width, camera.height) / aspect(frame.0, frame.1) - 1.0).abs() < 0.01,
+        camera.fits(frame.0, frame.1),
         "the {}x{} calibration cannot describe the camera's {}x{} frames (another aspect ratio)",
         camera.width,
         camera.height,

@@ -202,9 +202,7 @@ fn check_calibration(stages: &[crate::stages::StageCommand]) -> Result<(), Strin
         return Ok(());
     }
     let cal = gatelight_perception::camera::Calibration::load(path).map_err(|e| e.to_string())?;
-    let (cw, ch) = (cal.camera.width as f64, cal.camera.height as f64);
-    let (fw, fh) = (camera.live.width as f64, camera.live.height as f64);
-    if ((cw / ch) / (fw / fh) - 1.0).abs() > 0.01 {
+    if !cal.camera.fits(camera.live.width, camera.live.height) {
         return Err(format!(
             "{}: a {}x{} calibration cannot describe the camera's {}x{} frames (another \
              aspect ratio); calibrate at the camera's size, or scale with `gatelight calib \

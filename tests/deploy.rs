@@ -16,10 +16,11 @@ use common::*;
 
 const UNIT: &str = "deploy/jetson/gatelight.service";
 
-/// install.sh into `root` with the binary under test.
-fn install(root: &Path) {
+/// install.sh into `root` with the binary under test (`extra`: more of its options).
+fn install(root: &Path, extra: &[&str]) {
     let out = Command::new(workspace().join("deploy/jetson/install.sh"))
         .args(["--root", path_str(root), "--no-recording"])
+        .args(extra)
         .env("GATELIGHT_BIN", env!("CARGO_BIN_EXE_gatelight"))
         .output()
         .unwrap();
@@ -44,6 +45,26 @@ fn exec_start(unit: &str) -> Vec<String> {
     line.split_whitespace().map(String::from).collect()
 }
 
+/// The board's pipelines name cores 0 to 5; this machine may have fewer, so each is
+/// taken modulo the cores here (everything else as shipped).
+fn on_these_cores(pipeline: &str) -> String {
+    let cores = std::thread::available_parallelism().unwrap().get();
+    pipeline
+        .lines()
+        .map(|l| match l.strip_prefix("cpus = [") {
+            Some(list) => {
+                let cpus: Vec<String> = list
+                    .trim_end_matches(']')
+                    .split(',')
+                    .map(|c| (c.trim().parse::<usize>().unwrap() % cores).to_string())
+                    .collect();
+                format!("cpus = [{}]\n", cpus.join(", "))
+            }
+            None => format!("{l}\n"),
+        })
+        .collect()
+}
+
 /// Whether `systemd-analyze` is here to run.
 fn systemd_analyze_found() -> bool {
     let found = Command::new("systemd-analyze")
@@ -65,12 +86,13 @@ fn systemd_analyze_found() -> bool {
 fn the_installed_unit_verifies() {
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("root");
-    install(&root);
+    install(&root, &[]);
     for f in [
         "opt/gatelight/bin/gatelight",
         "opt/gatelight/bin/gatelight-check-shm",
         "opt/gatelight/models/pencilnet-synth.safetensors",
         "etc/gatelight/pipeline.toml",
+        "etc/gatelight/camera.toml",
         "etc/systemd/system/gatelight.service",
     ] {
         assert!(root.join(f).is_file(), "install.sh left out {f}");
@@ -128,31 +150,15 @@ fn realtime_allowed() -> bool {
 fn the_units_command_runs_as_systemd_runs_it() {
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("root");
-    install(&root);
+    install(&root, &["--replay"]);
     // A short looped recording where the unit expects one.
     let flight = synth_flight(&tmp.path().join("synth"), 90);
     let state = root.join("var/lib/gatelight");
     std::fs::rename(flight, state.join("recording")).unwrap();
-    // The board's pipeline names cores 0 to 5; this machine may have fewer, so each is
-    // taken modulo the cores here (everything else as shipped).
-    let cores = std::thread::available_parallelism().unwrap().get();
     let pipeline = root.join("etc/gatelight/pipeline.toml");
     let text = std::fs::read_to_string(&pipeline).unwrap();
-    let text: String = text
-        .lines()
-        .map(|l| match l.strip_prefix("cpus = [") {
-            Some(list) => {
-                let cpus: Vec<String> = list
-                    .trim_end_matches(']')
-                    .split(',')
-                    .map(|c| (c.trim().parse::<usize>().unwrap() % cores).to_string())
-                    .collect();
-                format!("cpus = [{}]\n", cpus.join(", "))
-            }
-            None => format!("{l}\n"),
-        })
-        .collect();
-    std::fs::write(&pipeline, text).unwrap();
+    std::fs::write(&pipeline, on_these_cores(&text)).unwrap();
+    let cores = std::thread::available_parallelism().unwrap().get();
 
     let unit = std::fs::read_to_string(workspace().join(UNIT)).unwrap();
     let domain = format!("deploy{}", std::process::id());
@@ -286,4 +292,99 @@ fn a_stage_on_a_cpu_that_does_not_exist_stops_the_run_at_once() {
         assert!(stage_pids(&domain, stage).is_empty(), "{stage} survived");
     }
     assert!(leftovers(&domain).is_empty(), "{:?}", leftovers(&domain));
+}
+
+/// The board's live pipeline as install.sh puts it: a gatelight without the `gstreamer`
+/// feature refuses it before anything starts, and says what to build.
+#[cfg(not(feature = "gstreamer"))]
+#[test]
+fn the_boards_live_pipeline_needs_the_gstreamer_feature() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("root");
+    install(&root, &[]);
+    let pipeline = root.join("etc/gatelight/pipeline.toml");
+    let out = run(&["run", "--pipeline", path_str(&pipeline), "--check"]);
+    assert!(!out.status.success());
+    let e = stderr(&out);
+    assert!(
+        e.contains("`--source csi` needs") && e.contains("gstreamer"),
+        "{e}"
+    );
+}
+
+/// The board's live pipeline as install.sh puts it, run here for 4 s as the unit runs it
+/// (real-time priorities, pinned cores, the learner on the installed calibration with its
+/// memory from the recording) with what only the board has swapped for what stands in for
+/// it: the CSI camera for GStreamer's test source at the same size, rate and format, the
+/// UART for a UDP port no flight controller sends to. Every stage runs and stays up; the
+/// frames are detected, counted as having no pose, and not mapped.
+#[cfg(feature = "gstreamer")]
+#[test]
+fn the_boards_live_pipeline_runs_on_stand_in_sensors() {
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("root");
+    install(&root, &[]);
+    let flight = synth_flight(&tmp.path().join("synth"), 30);
+    let pipeline = root.join("etc/gatelight/pipeline.toml");
+    let shipped = std::fs::read_to_string(&pipeline).unwrap();
+    let out = run(&["run", "--pipeline", path_str(&pipeline), "--check"]);
+    assert!(
+        !out.status.success(),
+        "the board's calibration path is its own"
+    );
+    let staged_text = staged(&shipped, &root);
+    std::fs::write(&pipeline, &staged_text).unwrap();
+    let out = ok(&["run", "--pipeline", path_str(&pipeline), "--check"]);
+    assert!(out.contains("pipeline ok: 7 stages"), "{out}");
+    let mut text = staged_text.clone();
+    for (board, stand_in) in [
+        (
+            r#""--source", "csi", "--sensor-id", "0""#,
+            r#""--source", "test""#,
+        ),
+        ("serial:/dev/ttyTHS0:921600", "udpin:127.0.0.1:0"),
+    ] {
+        assert!(
+            text.contains(board),
+            "the board's pipeline changed: {board}"
+        );
+        text = text.replace(board, stand_in);
+    }
+    if !realtime_allowed() {
+        text = text.replace("realtime_priority", "# realtime_priority");
+    }
+    std::fs::write(&pipeline, on_these_cores(&text)).unwrap();
+    let d = domain("jetsonlive");
+    let (s, log) = run_stack(
+        &d,
+        &pipeline,
+        tmp.path(),
+        &[
+            "--recording".as_ref(),
+            flight.as_os_str(),
+            "--state-dir".as_ref(),
+            tmp.path().join("state").as_os_str(),
+            "--duration".as_ref(),
+            "4".as_ref(),
+        ],
+    );
+    for stage in [
+        "camera", "pencil", "infer", "pose", "mapper", "learner", "odometry",
+    ] {
+        assert_eq!(s["stages"][stage]["restarts"], 0, "{stage}: {s}\n{log}");
+    }
+    // 1440x1080 GRAY8 at 60 Hz for 4 s, less the start.
+    let frames = s["stages"]["camera"]["frames_out"].as_u64().unwrap();
+    assert!(frames >= 120, "{}", s["stages"]["camera"]);
+    assert!(s["stages"]["infer"]["frames_out"].as_u64().unwrap() > 0);
+    let pose = &s["stages"]["pose"];
+    assert!(pose["no_pose"].as_u64().unwrap() > 0, "{pose}");
+    assert_eq!(pose["frames_out"], 0, "{pose}");
+    assert!(s["map"].as_array().unwrap().is_empty(), "{}", s["map"]);
+    assert!(log.contains("learner:"), "{log}");
+    println!(
+        "{frames} frames captured, {} detected, {} without a pose; learner: {}",
+        s["stages"]["infer"]["frames_out"], pose["no_pose"], s["stages"]["learner"]
+    );
 }

@@ -1,23 +1,17 @@
 //! The stack on live sensors, against the real software that stands in for them: the
-//! drone's pose from a flight controller over MAVLink on UDP loopback (a sender in the
-//! test that behaves as PX4 does: its own boot clock, TIMESYNC answers, ODOMETRY in NED
-//! and FRD), while the file camera replays the frames in step.
+//! drone's pose from a flight controller over MAVLink on UDP loopback (the stand-in of
+//! `gatelight_sensors::autopilot`, which behaves as PX4 does: its own boot clock,
+//! TIMESYNC answers, ODOMETRY in NED and FRD, here with one garbage datagram after a
+//! second), while the file camera or GStreamer replays the frames in step.
 
 mod common;
 
-use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, OnceLock};
-use std::time::Duration;
+use std::sync::OnceLock;
 
 use common::*;
 use gatelight_ipc::messages::now_ns;
-use gatelight_sensors::conventions::WorldAlignment;
-use gatelight_sensors::mavlink::dialects::common::{
-    MavCmd, MavFrame, MavMessage, ODOMETRY_DATA, TIMESYNC_DATA,
-};
-use gatelight_sensors::mavlink::{MavHeader, MavlinkReader};
+use gatelight_sensors::autopilot::{Autopilot, AutopilotLog, Flight};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
 /// 150 frames, 30 Hz, one continuous flight at full light.
@@ -45,162 +39,16 @@ fn recorded_poses(rec: &Path) -> Vec<(u64, Isometry3<f64>)> {
         .collect()
 }
 
-/// The recorded trajectory at `t_ns` of recording time, held at its ends.
-fn trajectory_at(poses: &[(u64, Isometry3<f64>)], t_ns: u64) -> Isometry3<f64> {
-    let i = poses.partition_point(|(t, _)| *t <= t_ns);
-    if i == 0 {
-        return poses[0].1;
-    }
-    if i == poses.len() {
-        return poses[i - 1].1;
-    }
-    let ((ta, a), (tb, b)) = (poses[i - 1], poses[i]);
-    let s = (t_ns - ta) as f64 / (tb - ta) as f64;
-    Isometry3::from_parts(
-        Translation3::from(a.translation.vector.lerp(&b.translation.vector, s)),
-        a.rotation.slerp(&b.rotation, s),
-    )
-}
-
-/// What the simulated autopilot saw and did.
-#[derive(Default)]
-struct AutopilotLog {
-    interval_requests: Vec<(u32, f32)>,
-    timesync_answers: u64,
-    odometry_sent: u64,
-}
-
-/// A flight controller on UDP loopback: its clock is the local one less `boot_ns` (time
-/// since its boot), it answers TIMESYNC, records the stream rates asked of it, and
-/// streams ODOMETRY (NED world, FRD body) at 100 Hz from the moment it hears the companion
-/// until it is stopped: the recorded flight with its first frame at local `start_ns`,
-/// held before and after, each pose stamped 2 ms before it is sent (its estimator's
-/// delay). While `quiet(t_s)` holds it sends no pose; once, after a second of flight, it
-/// sends a datagram of garbage.
-struct Autopilot {
-    socket: UdpSocket,
-    boot_ns: u64,
-    log: Arc<Mutex<AutopilotLog>>,
-    stop: Arc<AtomicBool>,
-}
-
-impl Autopilot {
-    fn bind(boot_ns: u64) -> Self {
-        let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
-        socket
-            .set_read_timeout(Some(Duration::from_millis(2)))
-            .unwrap();
-        Self {
-            socket,
-            boot_ns,
-            log: Arc::default(),
-            stop: Arc::default(),
-        }
-    }
-
-    fn port(&self) -> u16 {
-        self.socket.local_addr().unwrap().port()
-    }
-
-    fn fly(
-        &self,
-        poses: Vec<(u64, Isometry3<f64>)>,
-        start_ns: u64,
-        quiet: fn(f64) -> bool,
-    ) -> std::thread::JoinHandle<()> {
-        let socket = self.socket.try_clone().unwrap();
-        let (boot, log, stop) = (self.boot_ns, self.log.clone(), self.stop.clone());
-        std::thread::spawn(move || {
-            let header = MavHeader {
-                system_id: 1,
-                component_id: 1,
-                sequence: 0,
-            };
-            let send = |to: SocketAddr, m: &MavMessage| {
-                let mut b = Vec::new();
-                gatelight_sensors::mavlink::write_v2_msg(&mut b, header, m).unwrap();
-                socket.send_to(&b, to).unwrap();
-            };
-            let first = poses[0].0;
-            let (mut companion, mut garbage_sent) = (None::<SocketAddr>, false);
-            let mut next_pose = 0;
-            let mut buf = [0u8; 2048];
-            while !stop.load(Ordering::Relaxed) {
-                if let Ok((n, from)) = socket.recv_from(&mut buf) {
-                    if companion.is_none() {
-                        next_pose = now_ns();
-                    }
-                    companion = Some(from);
-                    let mut r = MavlinkReader::new(&buf[..n]);
-                    while let Ok((_, m)) = r.read_any_message::<MavMessage>() {
-                        match m {
-                            MavMessage::TIMESYNC(t) if t.tc1 == 0 => {
-                                let reply = MavMessage::TIMESYNC(TIMESYNC_DATA {
-                                    tc1: (now_ns() - boot) as i64,
-                                    ts1: t.ts1,
-                                });
-                                send(from, &reply);
-                                log.lock().unwrap().timesync_answers += 1;
-                            }
-                            MavMessage::COMMAND_LONG(c)
-                                if c.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL =>
-                            {
-                                log.lock()
-                                    .unwrap()
-                                    .interval_requests
-                                    .push((c.param1 as u32, c.param2));
-                            }
-                            _ => {}
-                        }
-                    }
-                }
-                let (Some(to), now) = (companion, now_ns()) else {
-                    continue;
-                };
-                if now >= next_pose {
-                    let held = now - 2_000_000;
-                    let t_s = (held as f64 - start_ns as f64) / 1e9;
-                    if !quiet(t_s) {
-                        let pose = trajectory_at(&poses, (first + held).saturating_sub(start_ns));
-                        let (p, q) = WorldAlignment::default().ned_from_pose(&pose);
-                        let mut cov = [0.0f32; 21];
-                        cov[0] = f32::NAN;
-                        let odo = MavMessage::ODOMETRY(ODOMETRY_DATA {
-                            time_usec: (held - boot) / 1000,
-                            frame_id: MavFrame::MAV_FRAME_LOCAL_NED,
-                            child_frame_id: MavFrame::MAV_FRAME_BODY_FRD,
-                            x: p.x as f32,
-                            y: p.y as f32,
-                            z: p.z as f32,
-                            q: [q.w as f32, q.i as f32, q.j as f32, q.k as f32],
-                            pose_covariance: cov,
-                            velocity_covariance: cov,
-                            ..ODOMETRY_DATA::default()
-                        });
-                        send(to, &odo);
-                        log.lock().unwrap().odometry_sent += 1;
-                    }
-                    next_pose += 10_000_000;
-                    if !garbage_sent && t_s > 1.0 {
-                        socket.send_to(b"\xfd\x09not mavlink", to).unwrap();
-                        garbage_sent = true;
-                    }
-                }
-            }
-        })
-    }
-}
-
 /// The shipped pipeline with the camera's arguments replaced by `camera` (a TOML array's
-/// items) and the odometry stage on `udpout:127.0.0.1:PORT` before it.
-fn live_pipeline(dir: &Path, port: u16, camera: &str) -> PathBuf {
+/// items) and the odometry stage on the MAVLink `connection` before it.
+fn live_pipeline(dir: &Path, connection: &str, camera: &str) -> PathBuf {
     pipeline(dir, |t| {
         let shipped = r#"args = ["--recording", "{recording}", "--rate", "realtime"]"#;
         assert!(t.contains(shipped), "the shipped camera stage changed");
         t.replace(shipped, &format!("args = [{camera}]")).replace(
             "[[stage]]\nname = \"camera\"",
             &format!(
-                "[[stage]]\nname = \"odometry\"\nargs = [\"--mavlink\", \"udpout:127.0.0.1:{port}\", \"--silence-ms\", \"300\"]\nrestart = \"on-failure\"\n\n[[stage]]\nname = \"camera\""
+                "[[stage]]\nname = \"odometry\"\nargs = [\"--mavlink\", \"{connection}\", \"--silence-ms\", \"300\"]\nrestart = \"on-failure\"\n\n[[stage]]\nname = \"camera\""
             ),
         )
     })
@@ -226,8 +74,63 @@ fn pose_frames(s: &serde_json::Value) -> (u64, u64, u64) {
     (pin, pout, nopose)
 }
 
-/// Runs the stack with the autopilot; returns the summary.
+/// How the flight controller is reached.
+#[derive(Clone, Copy, PartialEq)]
+enum Link {
+    /// UDP loopback, with one garbage datagram after a second.
+    Udp,
+    /// A serial line: a pseudo-terminal that socat bridges to the autopilot's UDP port,
+    /// standing for the board's UART.
+    Serial,
+}
+
+/// Whether socat is here to bridge a pseudo-terminal.
+fn socat_found() -> bool {
+    let found = std::process::Command::new("socat")
+        .arg("-V")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !found {
+        // CI installs socat (.ci/run); elsewhere the serial test needs it too.
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "socat is needed (Debian: apt-get install socat)"
+        );
+        eprintln!("socat not found: the serial line is not tested here");
+    }
+    found
+}
+
+/// A socat bridging a pseudo-terminal at `tty` to UDP `port` on loopback, once the
+/// terminal is there.
+fn serial_bridge(tty: &Path, port: u16) -> std::process::Child {
+    let child = std::process::Command::new("socat")
+        .arg(format!("pty,rawer,link={}", tty.display()))
+        .arg(format!("udp:127.0.0.1:{port}"))
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while !tty.exists() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "socat made no terminal"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child
+}
+
+/// Runs the stack with the autopilot over UDP; returns the summary.
 fn fly(
+    test: &str,
+    quiet: fn(f64) -> bool,
+    camera: fn(u64) -> String,
+) -> (serde_json::Value, AutopilotLog, u64, String) {
+    fly_over(Link::Udp, test, quiet, camera)
+}
+
+fn fly_over(
+    link: Link,
     test: &str,
     quiet: fn(f64) -> bool,
     camera: fn(u64) -> String,
@@ -236,20 +139,38 @@ fn fly(
     let tmp = tempfile::tempdir().unwrap();
     let d = domain(test);
     let boot_ns = now_ns() - 2_000_000_000;
-    let autopilot = Autopilot::bind(boot_ns);
+    let autopilot = Autopilot::bind(boot_ns).unwrap();
     // Late enough for every stage to be up on a loaded 2-core machine.
     let start_ns = now_ns() + 6_000_000_000;
-    let flight = autopilot.fly(recorded_poses(recording()), start_ns, quiet);
-    let p = live_pipeline(tmp.path(), autopilot.port(), &camera(start_ns));
+    let flight = Flight {
+        quiet,
+        garbage_after_s: (link == Link::Udp).then_some(1.0),
+        ..Flight::px4(recorded_poses(recording()), start_ns)
+    };
+    let flying = autopilot.fly(flight, now_ns).unwrap();
+    let port = autopilot.port().unwrap();
+    let tty = tmp.path().join("ttyFC");
+    let (connection, mut bridge) = match link {
+        Link::Udp => (format!("udpout:127.0.0.1:{port}"), None),
+        Link::Serial => (
+            format!("serial:{}:921600", tty.display()),
+            Some(serial_bridge(&tty, port)),
+        ),
+    };
+    let p = live_pipeline(tmp.path(), &connection, &camera(start_ns));
     let (s, text) = run_stack(
         &d,
         &p,
         tmp.path(),
         &["--recording".as_ref(), recording().as_os_str()],
     );
-    autopilot.stop.store(true, Ordering::Relaxed);
-    flight.join().unwrap();
-    let log = std::mem::take(&mut *autopilot.log.lock().unwrap());
+    autopilot.stop();
+    flying.join().unwrap();
+    if let Some(b) = bridge.as_mut() {
+        let _ = b.kill();
+        let _ = b.wait();
+    }
+    let log = autopilot.log();
     (s, log, boot_ns, text)
 }
 
@@ -307,6 +228,39 @@ fn poses_from_a_flight_controller_map_the_gates_as_the_recording_does() {
         text.contains("odometry:"),
         "the table lacks the odometry line:\n{text}"
     );
+}
+
+/// The board's UART, as a pseudo-terminal: the crate's serial transport (`serial:PATH:BAUD`)
+/// carries the same stream, TIMESYNC included.
+#[test]
+fn poses_over_a_serial_line_map_the_gates() {
+    if !socat_found() {
+        return;
+    }
+    let (s, log, boot_ns, text) = fly_over(Link::Serial, "serial", |_| false, file_camera);
+    let odo = &s["stages"]["odometry"];
+    assert!(log.timesync_answers > 3, "{}\n{text}", log.timesync_answers);
+    assert!(
+        log.interval_requests.contains(&(331, 10_000.0)),
+        "{:?}",
+        log.interval_requests
+    );
+    let offset = odo["clock_offset_ns"].as_i64().unwrap();
+    let error_ns = (offset + boot_ns as i64).abs();
+    assert!(
+        error_ns < 2_000_000,
+        "clock offset off by {error_ns} ns: {odo}"
+    );
+    assert!(odo["frames_out"].as_u64().unwrap() >= 500, "{odo}");
+    assert_eq!(odo["bad"], 0, "{odo}");
+    let (pin, pout, nopose) = pose_frames(&s);
+    assert!(nopose <= 2, "{}", s["stages"]["pose"]);
+    let mean = s["map_error_m"]["mean"].as_f64().unwrap();
+    println!(
+        "serial: map error {mean:.3} m; pose {pin} in, {pout} out, {nopose} without a pose; clock offset error {error_ns} ns; end to end p50 {} µs",
+        s["end_to_end_us"]["p50"]
+    );
+    assert!(mean <= 0.3, "map error {mean} m: {}\n{text}", s["map"]);
 }
 
 #[test]
@@ -512,4 +466,39 @@ fn bench_camera_times_the_hot_path_against_a_memcpy() {
         }
         assert!(c["p50_ratio"].as_f64().unwrap() > 0.0, "{c}");
     }
+}
+
+#[cfg(feature = "gstreamer")]
+#[test]
+fn bench_live_runs_both_pipelines_on_one_flight() {
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let text = ok(&[
+        "bench",
+        "live",
+        "--frames",
+        "120",
+        "--runs",
+        "1",
+        "--json",
+        "--cache",
+        path_str(tmp.path()),
+    ]);
+    let r: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let runs = r["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2, "{text}");
+    assert_eq!(runs[0]["pipeline"], "file camera");
+    assert_eq!(runs[1]["pipeline"], "live");
+    for run in runs {
+        let captured = run["frames_captured"].as_u64().unwrap();
+        assert!(captured >= 110, "{run}");
+        // Every frame the live pose stage saw was mapped but those at the flight's edges.
+        assert!(
+            run["frames_mapped"].as_u64().unwrap() >= captured * 8 / 10,
+            "{run}"
+        );
+        assert!(run["end_to_end_us"]["p50"].as_f64().unwrap() > 0.0, "{run}");
+        assert!(run["map_error_mean_m"].as_f64().is_some(), "{run}");
+    }
+    assert!(r["p50_ratio"].as_f64().unwrap() > 0.0, "{text}");
 }

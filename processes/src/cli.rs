@@ -110,6 +110,10 @@ pub enum BenchCommand {
     /// and a 1440x1080 RGB frame, against one memcpy of the buffer in the same run
     /// (the `gstreamer` feature).
     Camera(commands::bench_camera::CameraBenchArgs),
+    /// End to end (capture to map) on live sensors against the file camera in the same
+    /// run: GStreamer frames at 60 Hz and the pose over MAVLink from a stand-in flight
+    /// controller on UDP loopback (the `gstreamer` feature).
+    Live(commands::bench_live::LiveBenchArgs),
     /// Set up the peers' Python venv ($GATELIGHT_PEERS_VENV or .venv-peers) and print
     /// its python.
     Peers(commands::bench::PeersArgs),
@@ -175,6 +179,7 @@ pub fn main() -> ExitCode {
         Command::Bench(BenchCommand::Peers(a)) => commands::bench::run_setup(&a),
         Command::Bench(BenchCommand::Ipc(a)) => commands::bench_ipc::run(&a),
         Command::Bench(BenchCommand::Camera(a)) => commands::bench_camera::run(&a),
+        Command::Bench(BenchCommand::Live(a)) => commands::bench_live::run(&a),
         Command::Bench(BenchCommand::IpcPart(a)) => commands::bench_ipc::run_part(&a),
         Command::Bench(BenchCommand::Model(a)) => commands::bench_model::run(&a),
         Command::Bench(BenchCommand::ModelPart(a)) => commands::bench_model::run_part(&a),

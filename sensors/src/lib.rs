@@ -4,6 +4,7 @@
 //! and the conversion of MAVLink's frames to gatelight's.
 //! Nothing here knows of processes or iceoryx2; the stages wrap it.
 
+pub mod autopilot;
 pub mod camera;
 pub mod clock;
 pub mod conventions;

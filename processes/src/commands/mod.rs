@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod bench_camera;
 pub mod bench_ipc;
+pub mod bench_live;
 pub mod bench_model;
 pub mod calib;
 pub mod check;

@@ -76,8 +76,13 @@ fn parse_seconds(s: &str) -> Result<std::time::Duration, String> {
 }
 
 fn cache_dir(args: &RunArgs) -> PathBuf {
-    if let Some(c) = &args.cache {
-        return c.clone();
+    cache_dir_or(args.cache.as_deref())
+}
+
+/// `cache`, or the user's cache folder for gatelight.
+pub fn cache_dir_or(cache: Option<&Path>) -> PathBuf {
+    if let Some(c) = cache {
+        return c.to_path_buf();
     }
     std::env::var_os("XDG_CACHE_HOME")
         .map(PathBuf::from)

@@ -12,7 +12,7 @@ use anyhow::{Context, anyhow};
 use candle_core::Device;
 use clap::{Args, ValueEnum};
 use gatelight_dataset::collection::Dataset;
-use gatelight_dataset::sequence::{Sequence, write_atomic};
+use gatelight_dataset::sequence::write_atomic;
 use gatelight_ipc::messages::{
     DronePose, FrameHeader, GateMap, LAYOUT_VERSION, Truth, WeightsHeader, fnv1a64, now_ns,
 };
@@ -32,7 +32,7 @@ use gatelight_perception::labels::{GatePose, label_frame};
 use gatelight_perception::pencilnet::{PencilNetConfig, to_safetensors};
 use nalgebra::Vector3;
 
-use super::{DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset};
+use super::{CameraModelArgs, DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset};
 use crate::commands::train::read_loss_weights;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -82,9 +82,9 @@ const RECENT_FRAMES: usize = 64;
 pub struct LearnerArgs {
     #[command(flatten)]
     pub common: StageCommon,
-    /// The recording whose camera model and extrinsics label the frames.
-    #[arg(long)]
-    pub recording: PathBuf,
+    /// The camera model and extrinsics that label the frames.
+    #[command(flatten)]
+    pub model: CameraModelArgs,
     /// The weights to start from (infer's).
     #[arg(long)]
     pub weights: PathBuf,
@@ -277,8 +277,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     if let Some(dir) = &args.keep_published {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let seq = Sequence::open(&args.recording)
-        .with_context(|| format!("opening the recording {}", args.recording.display()))?;
+    let camera_model = args.model.load()?;
     let bytes = std::fs::read(&args.weights)
         .with_context(|| format!("reading the weights {}", args.weights.display()))?;
     let config = PencilNetConfig {
@@ -478,16 +477,16 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
             return Ok(());
         }
         let labels = label_frame(
-            &seq.meta.camera,
-            &seq.extrinsics,
+            &camera_model.camera,
+            &camera_model.extrinsics,
             &drone,
             &gates,
-            &seq.meta.label,
+            &camera_model.label,
         );
         spec.encode(
             &labels,
-            seq.meta.camera.width as usize,
-            seq.meta.camera.height as usize,
+            camera_model.camera.width as usize,
+            camera_model.camera.height as usize,
             &mut grid,
         )?;
         let image: Vec<f32> = frame.payload().iter().map(|&v| v as f32 / 255.0).collect();

@@ -14,13 +14,17 @@ pub mod signals;
 pub mod trace;
 pub mod weights;
 
+use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
+use gatelight_dataset::sequence::Sequence;
 use gatelight_ipc::histogram::Histogram;
 use gatelight_ipc::messages::{DronePose, LAYOUT_VERSION, StageStats, now_ns};
 use gatelight_ipc::{Domain, Sender, Stream};
+use gatelight_perception::camera::{Calibration, Extrinsics, KannalaBrandt};
+use gatelight_perception::labels::LabelConfig;
 use gatelight_sensors::track::{Lookup, NoPose, PoseSample, PoseTrack};
 use iceoryx2::prelude::*;
 
@@ -32,6 +36,60 @@ pub struct StageCommon {
     /// The deployment's iceoryx2 domain (a-z, 0-9, `_`, `-`).
     #[arg(long, default_value = "gatelight")]
     pub domain: String,
+}
+
+/// Where a stage's camera model and camera-to-body extrinsics come from: the recording
+/// the file camera replays, or a live camera's calibration files.
+#[derive(Debug, Args, Clone)]
+pub struct CameraModelArgs {
+    /// The recording whose camera model and extrinsics apply (its sequence.toml).
+    #[arg(
+        long,
+        required_unless_present = "calibration",
+        conflicts_with = "calibration"
+    )]
+    pub recording: Option<PathBuf>,
+    /// A live camera's calibration instead: gatelight TOML, a Kalibr camchain
+    /// (pinhole-equi) or OpenCV K/D YAML, as `gatelight calib` reads them; at any
+    /// resolution of the frames' aspect ratio (it is scaled to the model input).
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+    /// The camera-to-body extrinsics: a calibration file's `[extrinsics]` (gatelight
+    /// TOML) [default: the calibration file's own, if it has them].
+    #[arg(long, requires = "calibration")]
+    pub extrinsics: Option<PathBuf>,
+}
+
+/// A camera model, its extrinsics and which gates count as visible to it.
+pub struct CameraModel {
+    pub camera: KannalaBrandt,
+    pub extrinsics: Extrinsics,
+    /// The recording's own; a live camera's is the default.
+    pub label: LabelConfig,
+}
+
+impl CameraModelArgs {
+    pub fn load(&self) -> anyhow::Result<CameraModel> {
+        if let Some(rec) = &self.recording {
+            let seq = Sequence::open(rec)
+                .with_context(|| format!("opening the recording {}", rec.display()))?;
+            return Ok(CameraModel {
+                camera: seq.meta.camera,
+                extrinsics: seq.extrinsics,
+                label: seq.meta.label,
+            });
+        }
+        let Some(path) = &self.calibration else {
+            anyhow::bail!("the camera model needs --recording or --calibration");
+        };
+        let (camera, extrinsics) =
+            Calibration::load_with_extrinsics(path, self.extrinsics.as_deref())?;
+        Ok(CameraModel {
+            camera,
+            extrinsics,
+            label: LabelConfig::default(),
+        })
+    }
 }
 
 #[derive(Debug, Subcommand)]

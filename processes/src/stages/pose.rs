@@ -5,41 +5,27 @@
 //! close enough is counted (`no_pose`) and not mapped.
 
 use std::collections::VecDeque;
-use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::{Context, anyhow};
+use anyhow::anyhow;
 use clap::Args;
-use gatelight_dataset::sequence::Sequence;
 use gatelight_ipc::messages::{Detections, DronePose, GatePose, GatePoses, LAYOUT_VERSION, now_ns};
 use gatelight_ipc::{Receiver, Sender, Stream};
-use gatelight_perception::camera::{Calibration, Extrinsics, KannalaBrandt};
+use gatelight_perception::camera::{Extrinsics, KannalaBrandt};
 use gatelight_perception::grid::{Detection, GridSpec};
 use gatelight_perception::labels::camera_pose;
 use gatelight_perception::mapping::back_project;
 
-use super::{DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset};
+use super::{
+    CameraModel, CameraModelArgs, DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset,
+};
 
 #[derive(Debug, Args, Clone)]
 pub struct PoseArgs {
     #[command(flatten)]
     pub common: StageCommon,
-    /// The recording whose camera model and extrinsics apply (its sequence.toml).
-    #[arg(
-        long,
-        required_unless_present = "calibration",
-        conflicts_with = "calibration"
-    )]
-    pub recording: Option<PathBuf>,
-    /// A live camera's calibration instead: gatelight TOML, a Kalibr camchain
-    /// (pinhole-equi) or OpenCV K/D YAML, as `gatelight calib` reads them; at any
-    /// resolution of the frames' aspect ratio (it is scaled to the model input).
-    #[arg(long)]
-    pub calibration: Option<PathBuf>,
-    /// The camera-to-body extrinsics: a calibration file's `[extrinsics]` (gatelight
-    /// TOML) [default: the calibration file's own, if it has them].
-    #[arg(long, requires = "calibration")]
-    pub extrinsics: Option<PathBuf>,
+    #[command(flatten)]
+    pub model: CameraModelArgs,
     /// The widest gap between the two poses a frame's pose is interpolated from, and how
     /// long a frame newer than every pose waits for the next one (ms).
     #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
@@ -104,26 +90,10 @@ impl Projector {
     }
 }
 
-impl PoseArgs {
-    /// The camera model and the extrinsics: the recording's, or the calibration files'.
-    pub fn camera(&self) -> anyhow::Result<(KannalaBrandt, Extrinsics)> {
-        if let Some(rec) = &self.recording {
-            let seq = Sequence::open(rec)
-                .with_context(|| format!("opening the recording {}", rec.display()))?;
-            return Ok((seq.meta.camera, seq.extrinsics));
-        }
-        let Some(path) = &self.calibration else {
-            anyhow::bail!("the pose stage needs --recording or --calibration");
-        };
-        Ok(Calibration::load_with_extrinsics(
-            path,
-            self.extrinsics.as_deref(),
-        )?)
-    }
-}
-
 pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
-    let (camera, extrinsics) = args.camera()?;
+    let CameraModel {
+        camera, extrinsics, ..
+    } = args.model.load()?;
     let spec = GridSpec::default();
     let projector = Projector {
         camera: camera.scaled(spec.width as u32, spec.height as u32),

@@ -181,9 +181,10 @@ fn check_args(stage: &StageConfig) -> Result<crate::stages::StageCommand, String
     Ok(stage)
 }
 
-/// A live camera's frames and the pose stage's calibration file: the file must load, and
-/// describe frames of the camera's aspect ratio (a calibration made at another
-/// resolution of the same sensor is scaled; one of another shape cannot be).
+/// A live camera's frames and the calibration files of the stages that project or label
+/// them (pose, learner): each file must load and describe frames of the camera's aspect
+/// ratio (a calibration made at another resolution of the same sensor is scaled; one of
+/// another shape cannot be).
 fn check_calibration(stages: &[crate::stages::StageCommand]) -> Result<(), String> {
     use crate::stages::StageCommand;
     use crate::stages::camera::Source;
@@ -191,28 +192,32 @@ fn check_calibration(stages: &[crate::stages::StageCommand]) -> Result<(), Strin
         StageCommand::Camera(a) if a.source != Source::Recording => Some(a),
         _ => None,
     });
-    let calibration = stages.iter().find_map(|s| match s {
-        StageCommand::Pose(p) => p.calibration.as_ref(),
-        _ => None,
-    });
-    let (Some(camera), Some(path)) = (camera, calibration) else {
+    let Some(camera) = camera else {
         return Ok(());
     };
-    if path.to_string_lossy().contains('{') {
-        return Ok(());
-    }
-    let cal = gatelight_perception::camera::Calibration::load(path).map_err(|e| e.to_string())?;
-    if !cal.camera.fits(camera.live.width, camera.live.height) {
-        return Err(format!(
-            "{}: a {}x{} calibration cannot describe the camera's {}x{} frames (another \
-             aspect ratio); calibrate at the camera's size, or scale with `gatelight calib \
-             --scale`",
-            path.display(),
-            cal.camera.width,
-            cal.camera.height,
-            camera.live.width,
-            camera.live.height
-        ));
+    let calibrations = stages.iter().filter_map(|s| match s {
+        StageCommand::Pose(p) => p.model.calibration.as_ref(),
+        StageCommand::Learner(l) => l.model.calibration.as_ref(),
+        _ => None,
+    });
+    for path in calibrations {
+        if path.to_string_lossy().contains('{') {
+            continue;
+        }
+        let cal =
+            gatelight_perception::camera::Calibration::load(path).map_err(|e| e.to_string())?;
+        if !cal.camera.fits(camera.live.width, camera.live.height) {
+            return Err(format!(
+                "{}: a {}x{} calibration cannot describe the camera's {}x{} frames (another \
+                 aspect ratio); calibrate at the camera's size, or scale with `gatelight \
+                 calib --scale`",
+                path.display(),
+                cal.camera.width,
+                cal.camera.height,
+                camera.live.width,
+                camera.live.height
+            ));
+        }
     }
     Ok(())
 }

@@ -119,3 +119,80 @@ fn a_recording_without_poses_is_refused_by_name() {
     assert!(err.contains("poses.csv"), "{err}");
     assert!(err.contains(path_str(&rec)), "{err}");
 }
+
+/// Confirmed gates of a `gatelight map` report, and the report.
+fn map_report(rec: &std::path::Path, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec!["map", "--recording", path_str(rec), "--json"];
+    args.extend_from_slice(extra);
+    serde_json::from_str(&ok(&args)).unwrap()
+}
+
+/// A perfect detector (the recording's labels) maps the gates where they stand; with
+/// stated detector errors laid over it the map degrades, the same way for the same seed;
+/// false detections scattered at random are never confirmed as gates.
+#[test]
+fn the_oracle_maps_the_gates_exactly_and_stated_errors_degrade_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = synth_flight(dir.path(), 150);
+    let perfect = map_report(&rec, &["--detector", "oracle"]);
+    let (mean, max) = (
+        perfect["map_error_m"][0].as_f64().unwrap(),
+        perfect["map_error_m"][1].as_f64().unwrap(),
+    );
+    assert!(
+        max < 0.005,
+        "the oracle's map is off by {mean} / {max} m: {perfect}"
+    );
+    assert!(
+        perfect["true_gates_found"].as_u64().unwrap() >= 1,
+        "{perfect}"
+    );
+
+    let noisy_args = [
+        "--detector",
+        "oracle",
+        "--noise-centre-px",
+        "2",
+        "--noise-distance-m",
+        "0.5",
+        "--false-per-frame",
+        "0.5",
+        "--noise-seed",
+        "3",
+    ];
+    let noisy = map_report(&rec, &noisy_args);
+    assert_eq!(
+        noisy,
+        map_report(&rec, &noisy_args),
+        "the seed repeats the run"
+    );
+    let other_seed = map_report(&rec, &[&noisy_args[..8], &["--noise-seed", "4"]].concat());
+    assert_ne!(noisy["gates"], other_seed["gates"]);
+    // About 75 false detections over 150 frames, on top of the true ones.
+    let extra = noisy["detections"].as_u64().unwrap() - perfect["detections"].as_u64().unwrap();
+    assert!((40..=110).contains(&extra), "{extra} false detections");
+    let noisy_mean = noisy["map_error_m"][0].as_f64().unwrap();
+    assert!(noisy_mean > max, "noise did not move the map: {noisy}");
+    for g in noisy["gates"].as_array().unwrap() {
+        if g["confirmed"] == true {
+            assert!(
+                g["error_m"].as_f64().unwrap() <= 0.5,
+                "a false gate confirmed: {g}"
+            );
+        }
+    }
+}
+
+#[test]
+fn bad_detector_noise_stops_it_naming_the_setting() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = synth_flight(dir.path(), 30);
+    let o = run(&[
+        "map",
+        "--recording",
+        path_str(&rec),
+        "--noise-distance-m=-1",
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("distance_m"), "{}", stderr(&o));
+}

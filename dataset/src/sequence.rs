@@ -18,6 +18,7 @@ use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 
 use gatelight_perception::camera::{CalibrationError, Extrinsics, ExtrinsicsFile, KannalaBrandt};
+use gatelight_perception::grid::{Detection, GridSpec};
 use gatelight_perception::labels::{GateLabel, GatePose, LabelConfig, Pose};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
@@ -278,6 +279,34 @@ impl Sequence {
     pub fn frame_labels(&self, frame: usize) -> Option<&[GateLabel]> {
         let labels = self.labels.as_ref()?;
         Some(labels.get(&frame).map(Vec::as_slice).unwrap_or(&[]))
+    }
+
+    /// The labels of `frame` as a perfect detector's detections in model-input pixels
+    /// (at most `max`, nearest first), into `out`.
+    pub fn label_detections(
+        &self,
+        frame: usize,
+        spec: &GridSpec,
+        max: usize,
+        out: &mut Vec<Detection>,
+    ) {
+        out.clear();
+        let (sx, sy) = (
+            spec.width as f64 / self.meta.camera.width as f64,
+            spec.height as f64 / self.meta.camera.height as f64,
+        );
+        for l in self.frame_labels(frame).unwrap_or(&[]).iter().take(max) {
+            let (u, v) = (l.u * sx, l.v * sy);
+            out.push(Detection {
+                row: ((v / spec.cell_height()) as usize).min(spec.rows - 1),
+                col: ((u / spec.cell_width()) as usize).min(spec.cols - 1),
+                confidence: 1.0,
+                u: u as f32,
+                v: v as f32,
+                distance: l.distance as f32,
+                orientation: l.orientation as f32,
+            });
+        }
     }
 
     /// Checks every frame image (exists, decodes, has the calibrated size), adding an

@@ -52,6 +52,7 @@ macro_rules! simd_kernel {
 
 pub mod camera;
 pub mod cpu_train;
+pub mod detection_noise;
 pub mod detector;
 pub mod folded;
 pub mod grid;

@@ -78,12 +78,26 @@ pub struct MappedGate {
     pub observations: u32,
     /// The map update (frame) that last observed it.
     pub last_seen: u64,
+    /// Bit i: observed i frames ago (the last 64 frames).
+    pub recent: u64,
+    /// Confirmed once, confirmed for good.
+    pub confirmed: bool,
 }
 
 impl MappedGate {
     /// Seen often enough to be believed.
-    pub fn is_confirmed(&self, config: &MapConfig) -> bool {
-        self.observations >= config.confirm_observations
+    pub fn is_confirmed(&self) -> bool {
+        self.confirmed
+    }
+
+    /// Observations in the last `frames` frames (at most 64).
+    fn observed_within(&self, frames: u32) -> u32 {
+        let window = if frames >= 64 {
+            u64::MAX
+        } else {
+            (1u64 << frames) - 1
+        };
+        (self.recent & window).count_ones()
     }
 
     /// Variances of x, y, z (m²) and yaw (rad²), as the map message carries them.
@@ -118,6 +132,9 @@ pub struct MapConfig {
     pub max_range_m: f64,
     /// A gate is confirmed, and published, once it has this many observations ...
     pub confirm_observations: u32,
+    /// ... within this many frames (at most 64): a gate in view is detected in most
+    /// frames, scattered false detections fall near one spot in few of them ...
+    pub confirm_window_frames: u32,
     /// ... and a gate not yet confirmed is forgotten after this many frames without one
     /// (a false detection rarely repeats in the same place).
     pub tentative_frames: u64,
@@ -145,6 +162,7 @@ impl Default for MapConfig {
             max_range_m: 4.0,
             // A third of a second at 30 Hz: a false detection seldom lasts that long.
             confirm_observations: 10,
+            confirm_window_frames: 15,
             tentative_frames: 10,
             // About a gate's outer size (2.1 m): two real gates stand farther apart.
             merge_m: 2.0,
@@ -196,6 +214,12 @@ impl MapConfig {
         if self.confirm_observations == 0 {
             return bad("confirm_observations", "must be at least 1");
         }
+        if !(self.confirm_observations..=64).contains(&self.confirm_window_frames) {
+            return bad(
+                "confirm_window_frames",
+                "must be at least confirm_observations and at most 64",
+            );
+        }
         if self.tentative_frames == 0 {
             return bad("tentative_frames", "must be at least 1");
         }
@@ -210,7 +234,8 @@ impl MapConfig {
 /// (a full 3x3 covariance, so views from different directions pin the distance down)
 /// and of its yaw (a gate does not move, so there is no prediction step). Yaw lives
 /// modulo a half turn: each observation is brought next to the estimate before the
-/// update. Gates start tentative and are confirmed by repeated observations.
+/// update. Gates start tentative and are confirmed by observations in most frames of a
+/// short window (`confirm_observations` within `confirm_window_frames`).
 #[derive(Debug, Clone, Default)]
 pub struct GateMap {
     pub config: MapConfig,
@@ -235,7 +260,7 @@ impl GateMap {
     }
 
     pub fn is_confirmed(&self, gate: &MappedGate) -> bool {
-        gate.is_confirmed(&self.config)
+        gate.is_confirmed()
     }
 
     /// The gates seen often enough to be believed.
@@ -265,6 +290,9 @@ impl GateMap {
             .collect();
         obs.sort_by(|a, b| a.range.total_cmp(&b.range));
         let sigma_yaw = config.sigma_yaw_rad.powi(2);
+        for g in &mut self.gates {
+            g.recent <<= 1;
+        }
         let mut used = 0;
         for o in obs {
             let r = o.covariance(&config);
@@ -304,6 +332,12 @@ impl GateMap {
                     g.yaw_variance *= 1.0 - gain;
                     g.observations += 1;
                     g.last_seen = self.frame;
+                    g.recent |= 1;
+                    if g.observed_within(config.confirm_window_frames)
+                        >= config.confirm_observations
+                    {
+                        g.confirmed = true;
+                    }
                     used += 1;
                 }
                 None if !near_any && self.gates.len() < config.max_gates => {
@@ -315,6 +349,8 @@ impl GateMap {
                         yaw_variance: sigma_yaw,
                         observations: 1,
                         last_seen: self.frame,
+                        recent: 1,
+                        confirmed: config.confirm_observations <= 1,
                     });
                     taken.push(true);
                     self.next_id += 1;
@@ -325,7 +361,7 @@ impl GateMap {
         }
         let frame = self.frame;
         self.gates
-            .retain(|g| g.is_confirmed(&config) || frame - g.last_seen < config.tentative_frames);
+            .retain(|g| g.is_confirmed() || frame - g.last_seen < config.tentative_frames);
         self.merge_confirmed();
         used
     }
@@ -339,7 +375,7 @@ impl GateMap {
             let mut j = i + 1;
             while j < self.gates.len() {
                 let (a, b) = (&self.gates[i], &self.gates[j]);
-                let both = a.is_confirmed(&c) && b.is_confirmed(&c);
+                let both = a.is_confirmed() && b.is_confirmed();
                 if both && (a.position - b.position).norm() < c.merge_m {
                     let b = self.gates.remove(j);
                     let a = &mut self.gates[i];
@@ -358,6 +394,7 @@ impl GateMap {
                     a.yaw_variance = 1.0 / (wa + wb);
                     a.observations += b.observations;
                     a.last_seen = a.last_seen.max(b.last_seen);
+                    a.recent |= b.recent;
                     a.id = a.id.min(b.id);
                 } else {
                     j += 1;
@@ -582,6 +619,48 @@ mod tests {
         assert_eq!(g.observations, 40);
     }
 
+    /// Ten observations a frame apart confirm a gate; the same ten two frames apart
+    /// (one frame in two, as scattered false detections fall near one spot) do not
+    /// within the 15-frame window, however long they go on.
+    #[test]
+    fn a_gate_is_confirmed_by_observations_in_most_frames_not_by_a_count() {
+        let config = MapConfig::default();
+        assert_eq!(
+            (config.confirm_observations, config.confirm_window_frames),
+            (10, 15)
+        );
+        let mut steady = GateMap::new(config);
+        for _ in 0..10 {
+            steady.update(&[obs(3.0, 1.0, 0.2)]);
+        }
+        assert_eq!(steady.confirmed().count(), 1);
+        let mut sparse = GateMap::new(config);
+        for k in 0..60 {
+            let frame = if k % 2 == 0 {
+                vec![obs(3.0, 1.0, 0.2)]
+            } else {
+                vec![]
+            };
+            sparse.update(&frame);
+        }
+        assert_eq!(sparse.gates().len(), 1);
+        assert_eq!(sparse.gates()[0].observations, 30);
+        assert_eq!(sparse.confirmed().count(), 0, "{:?}", sparse.gates());
+        // A window as long as the count's gap allows gives the count-only rule back.
+        let mut counted = GateMap::new(MapConfig {
+            confirm_window_frames: 64,
+            ..config
+        });
+        for k in 0..20 {
+            counted.update(&if k % 2 == 0 {
+                vec![obs(3.0, 1.0, 0.2)]
+            } else {
+                vec![]
+            });
+        }
+        assert_eq!(counted.confirmed().count(), 1);
+    }
+
     #[test]
     fn observations_outside_the_range_window_are_ignored() {
         let config = MapConfig::default();
@@ -604,9 +683,10 @@ mod tests {
             ..MapConfig::default()
         };
         let mut map = GateMap::new(config);
+        // Both seen in every frame (1.2 m apart: farther than gating_m, so the second is
+        // no second detection of the first).
         for _ in 0..config.confirm_observations {
-            map.update(&[obs(3.0, 1.0, 0.0)]);
-            map.update(&[obs(3.0, 2.2, 0.0)]);
+            map.update(&[obs(3.0, 1.0, 0.0), obs(3.0, 2.2, 0.0)]);
         }
         assert_eq!(map.gates().len(), 1, "{:?}", map.gates());
         let g = &map.gates()[0];
@@ -618,7 +698,7 @@ mod tests {
     fn settings_that_cannot_work_are_named() {
         assert_eq!(MapConfig::default().validate(), Ok(()));
         type Spoil = fn(&mut MapConfig);
-        let cases: [(&str, Spoil); 5] = [
+        let cases: [(&str, Spoil); 7] = [
             ("min_range_m", |c| c.min_range_m = c.max_range_m + 1.0),
             ("gating_m", |c| c.gating_m = 0.0),
             ("sigma_range_m", |c| {
@@ -626,6 +706,8 @@ mod tests {
                 c.sigma_range_per_m = 0.0
             }),
             ("confirm_observations", |c| c.confirm_observations = 0),
+            ("confirm_window_frames", |c| c.confirm_window_frames = 9),
+            ("confirm_window_frames", |c| c.confirm_window_frames = 65),
             ("merge_m", |c| c.merge_m = f64::NAN),
         ];
         for (key, spoil) in cases {

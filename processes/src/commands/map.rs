@@ -11,7 +11,9 @@ use anyhow::Context;
 use clap::Args;
 use gatelight_dataset::collection::SplitFractions;
 use gatelight_dataset::sequence::Sequence;
+use gatelight_ipc::messages::MAX_DETECTIONS;
 use gatelight_learning::data::{SampleSet, SplitPart, open_split};
+use gatelight_perception::detection_noise::{DetectionNoise, NoiseRates};
 use gatelight_perception::detector::Detector;
 use gatelight_perception::mapping::{GateMap, Observation, back_project, map_error};
 use gatelight_perception::pencilnet::PencilNetConfig;
@@ -34,9 +36,32 @@ pub struct MapArgs {
     pub threshold: f32,
     #[command(flatten)]
     pub map: MapOptions,
+    /// Where the detections come from: PencilNet, or the recording's labels (a perfect
+    /// detector, to see the mapper alone; needs labels.jsonl).
+    #[arg(long, value_enum, default_value = "net")]
+    pub detector: DetectorKind,
+    /// Detector errors laid over the detections (most useful with `--detector oracle`):
+    /// the centre off by this standard deviation, model-input pixels ...
+    #[arg(long, default_value_t = 0.0)]
+    pub noise_centre_px: f64,
+    /// ... the distance off by this standard deviation, metres ...
+    #[arg(long, default_value_t = 0.0)]
+    pub noise_distance_m: f64,
+    /// ... and this many false detections a frame on average, anywhere in the image.
+    #[arg(long, default_value_t = 0.0)]
+    pub false_per_frame: f64,
+    /// Seed of the detector errors.
+    #[arg(long, default_value_t = 0)]
+    pub noise_seed: u64,
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DetectorKind {
+    Net,
+    Oracle,
 }
 
 #[derive(Debug, Serialize)]
@@ -101,6 +126,12 @@ pub fn run(args: &MapArgs) -> anyhow::Result<ExitCode> {
 
 pub fn replay(args: &MapArgs) -> anyhow::Result<MapReport> {
     let map_config = args.map.config()?;
+    let rates = NoiseRates {
+        centre_px: args.noise_centre_px,
+        distance_m: args.noise_distance_m,
+        false_per_frame: args.false_per_frame,
+    };
+    let mut noise = DetectionNoise::new(rates, args.noise_seed)?;
     let rec = &args.recording;
     let seq = Sequence::open(rec).with_context(|| format!("opening {}", rec.display()))?;
     let poses = seq
@@ -110,6 +141,11 @@ pub fn replay(args: &MapArgs) -> anyhow::Result<MapReport> {
     anyhow::ensure!(
         seq.gates.is_static(),
         "{}: the gates move; the map is of static gates",
+        rec.display()
+    );
+    anyhow::ensure!(
+        args.detector == DetectorKind::Net || seq.labels.is_some(),
+        "{}: the oracle detector needs the recording's labels (labels.jsonl; gatelight label)",
         rec.display()
     );
     let truth: Vec<Vector3<f64>> = seq.gates.at(0).iter().map(|g| g.position).collect();
@@ -159,11 +195,17 @@ pub fn replay(args: &MapArgs) -> anyhow::Result<MapReport> {
             tracing::warn!("{}: no drone pose for frame {frame}", rec.display());
             continue;
         };
-        for (d, s) in image.iter_mut().zip(pencil) {
-            *d = *s as f32 / 255.0;
+        match args.detector {
+            DetectorKind::Net => {
+                for (d, s) in image.iter_mut().zip(pencil) {
+                    *d = *s as f32 / 255.0;
+                }
+                net.forward(&image, &mut out)?;
+                spec.decode_into(&out, args.threshold, &mut cells)?;
+            }
+            DetectorKind::Oracle => seq.label_detections(frame, &spec, MAX_DETECTIONS, &mut cells),
         }
-        net.forward(&image, &mut out)?;
-        spec.decode_into(&out, args.threshold, &mut cells)?;
+        noise.apply(&mut cells, &spec);
         detections += cells.len();
         obs.clear();
         obs.extend(

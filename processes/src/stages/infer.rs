@@ -14,7 +14,7 @@ use gatelight_ipc::messages::{
 };
 use gatelight_ipc::{Sender, SliceReceiver, Stream};
 use gatelight_perception::detector::Detector;
-use gatelight_perception::grid::{Detection as Cell, GridSpec};
+use gatelight_perception::grid::GridSpec;
 use gatelight_perception::pencilnet::PencilNetConfig;
 
 use super::trace::{TraceRow, TraceWriter};
@@ -202,7 +202,7 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         }
         drop(frame);
         match &oracle {
-            Some(seq) => oracle_cells(seq, h.frame as usize, &spec, &mut cells),
+            Some(seq) => seq.label_detections(h.frame as usize, &spec, MAX_DETECTIONS, &mut cells),
             None => {
                 net.forward(&x, &mut y)?;
                 spec.decode_into(&y, args.threshold, &mut cells)?;
@@ -248,30 +248,4 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         t.flush()?;
     }
     result
-}
-
-/// The recording's labels of `frame` as detections in model-input pixels.
-fn oracle_cells(seq: &Sequence, frame: usize, spec: &GridSpec, cells: &mut Vec<Cell>) {
-    cells.clear();
-    let (sx, sy) = (
-        spec.width as f64 / seq.meta.camera.width as f64,
-        spec.height as f64 / seq.meta.camera.height as f64,
-    );
-    for l in seq
-        .frame_labels(frame)
-        .unwrap_or(&[])
-        .iter()
-        .take(MAX_DETECTIONS)
-    {
-        let (u, v) = (l.u * sx, l.v * sy);
-        cells.push(Cell {
-            row: ((v / spec.cell_height()) as usize).min(spec.rows - 1),
-            col: ((u / spec.cell_width()) as usize).min(spec.cols - 1),
-            confidence: 1.0,
-            u: u as f32,
-            v: v as f32,
-            distance: l.distance as f32,
-            orientation: l.orientation as f32,
-        });
-    }
 }

@@ -40,6 +40,9 @@ pub struct MapOptions {
     /// error).
     #[arg(long, default_value_t = MapConfig::default().confirm_observations)]
     pub confirm_observations: u32,
+    /// ... within this many frames (at most 64).
+    #[arg(long, default_value_t = MapConfig::default().confirm_window_frames)]
+    pub confirm_window_frames: u32,
     /// Frames a gate not yet confirmed waits for its next observation.
     #[arg(long, default_value_t = MapConfig::default().tentative_frames)]
     pub tentative_frames: u64,
@@ -69,6 +72,7 @@ impl MapOptions {
             min_range_m: self.min_range_m,
             max_range_m: self.max_range_m,
             confirm_observations: self.confirm_observations,
+            confirm_window_frames: self.confirm_window_frames,
             tentative_frames: self.tentative_frames,
             gating_chi2: self.gating_chi2,
             sigma_range_m: self.sigma_range_m,

@@ -67,19 +67,7 @@ fn on_these_cores(pipeline: &str) -> String {
 
 /// Whether `systemd-analyze` is here to run.
 fn systemd_analyze_found() -> bool {
-    let found = Command::new("systemd-analyze")
-        .arg("--version")
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !found {
-        // CI installs systemd (.ci/run); elsewhere this check needs it too.
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "systemd-analyze is needed (Debian: apt-get install systemd)"
-        );
-        eprintln!("systemd-analyze not found: the unit is not verified here");
-    }
-    found
+    tool_found("systemd-analyze", "--version", "systemd", "the unit")
 }
 
 #[test]

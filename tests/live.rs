@@ -86,19 +86,7 @@ enum Link {
 
 /// Whether socat is here to bridge a pseudo-terminal.
 fn socat_found() -> bool {
-    let found = std::process::Command::new("socat")
-        .arg("-V")
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !found {
-        // CI installs socat (.ci/run); elsewhere the serial test needs it too.
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "socat is needed (Debian: apt-get install socat)"
-        );
-        eprintln!("socat not found: the serial line is not tested here");
-    }
-    found
+    tool_found("socat", "-V", "socat", "the serial line")
 }
 
 /// A socat bridging a pseudo-terminal at `tty` to UDP `port` on loopback, once the

@@ -90,6 +90,16 @@ impl MappedGate {
         self.confirmed
     }
 
+    /// Records an observation in `frame`, and confirms the gate once it has
+    /// `confirm_observations` within `confirm_window_frames`.
+    fn seen(&mut self, frame: u64, config: &MapConfig) {
+        self.last_seen = frame;
+        self.recent |= 1;
+        if self.observed_within(config.confirm_window_frames) >= config.confirm_observations {
+            self.confirmed = true;
+        }
+    }
+
     /// Observations in the last `frames` frames (at most 64).
     fn observed_within(&self, frames: u32) -> u32 {
         let window = if frames >= 64 {
@@ -331,27 +341,23 @@ impl GateMap {
                     g.yaw = wrap_half_turn(g.yaw + gain * innovation);
                     g.yaw_variance *= 1.0 - gain;
                     g.observations += 1;
-                    g.last_seen = self.frame;
-                    g.recent |= 1;
-                    if g.observed_within(config.confirm_window_frames)
-                        >= config.confirm_observations
-                    {
-                        g.confirmed = true;
-                    }
+                    g.seen(self.frame, &config);
                     used += 1;
                 }
                 None if !near_any && self.gates.len() < config.max_gates => {
-                    self.gates.push(MappedGate {
+                    let mut gate = MappedGate {
                         id: self.next_id,
                         position: o.position,
                         yaw: o.yaw,
                         covariance: r,
                         yaw_variance: sigma_yaw,
                         observations: 1,
-                        last_seen: self.frame,
-                        recent: 1,
-                        confirmed: config.confirm_observations <= 1,
-                    });
+                        last_seen: 0,
+                        recent: 0,
+                        confirmed: false,
+                    };
+                    gate.seen(self.frame, &config);
+                    self.gates.push(gate);
                     taken.push(true);
                     self.next_id += 1;
                     used += 1;

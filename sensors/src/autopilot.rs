@@ -14,9 +14,10 @@ use std::time::Duration;
 
 use mavlink::MavHeader;
 use mavlink::dialects::common::{MavCmd, MavFrame, MavMessage, ODOMETRY_DATA, TIMESYNC_DATA};
-use nalgebra::{Isometry3, Translation3};
+use nalgebra::Isometry3;
 
 use crate::conventions::WorldAlignment;
+use crate::track::{PoseSample, interpolate};
 
 /// What the stand-in saw and did.
 #[derive(Debug, Clone, Default)]
@@ -191,8 +192,8 @@ impl Autopilot {
     }
 }
 
-/// The trajectory at `t_ns` of recording time (positions linearly, attitude by slerp),
-/// held at its ends.
+/// The trajectory at `t_ns` of recording time (as the pose stage interpolates it), held
+/// at its ends.
 fn held_at(poses: &[(u64, Isometry3<f64>)], t_ns: u64) -> Isometry3<f64> {
     let i = poses.partition_point(|(t, _)| *t <= t_ns);
     if i == 0 {
@@ -201,18 +202,18 @@ fn held_at(poses: &[(u64, Isometry3<f64>)], t_ns: u64) -> Isometry3<f64> {
     if i == poses.len() {
         return poses[i - 1].1;
     }
-    let ((ta, a), (tb, b)) = (poses[i - 1], poses[i]);
-    let s = (t_ns - ta) as f64 / (tb - ta).max(1) as f64;
-    Isometry3::from_parts(
-        Translation3::from(a.translation.vector.lerp(&b.translation.vector, s)),
-        a.rotation.slerp(&b.rotation, s),
-    )
+    let sample = |(t_ns, pose): (u64, Isometry3<f64>)| PoseSample {
+        t_ns,
+        pose,
+        variance: [f64::NAN; 6],
+    };
+    interpolate(&sample(poses[i - 1]), &sample(poses[i]), t_ns).pose
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{UnitQuaternion, Vector3};
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
     #[test]
     fn the_trajectory_is_held_at_its_ends_and_interpolated_between() {

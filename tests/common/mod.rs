@@ -260,3 +260,20 @@ pub fn run_stack(
     assert!(leftovers(domain).is_empty(), "{:?}", leftovers(domain));
     (summary(&sum), text)
 }
+
+/// Whether `program` runs here (`program arg` succeeds). In CI it must: .ci/run installs
+/// its Debian `package`; elsewhere the caller skips `what` and says so.
+pub fn tool_found(program: &str, arg: &str, package: &str, what: &str) -> bool {
+    let found = Command::new(program)
+        .arg(arg)
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !found {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "{program} is needed (Debian: apt-get install {package})"
+        );
+        eprintln!("{program} not found: {what} is not tested here");
+    }
+    found
+}

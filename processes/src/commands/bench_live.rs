@@ -57,7 +57,7 @@ mod live {
     use serde::Serialize;
 
     use super::LiveBenchArgs;
-    use crate::commands::run::{SHIPPED_WEIGHTS, cache_dir_or, cached_render};
+    use crate::commands::run::{cache_dir_or, cached_render, shipped_weights_in};
     use crate::supervisor::{self, Percentiles, Pipeline, RunSpec, RunSummary};
 
     const SHIPPED: &str = include_str!("../../../config/pipeline.toml");
@@ -124,9 +124,7 @@ mod live {
             })
             .collect();
         let truth: Vec<Vector3<f64>> = seq.gates.at(0).iter().map(|g| g.position).collect();
-        let weights = cache.join("pencilnet-synth.safetensors");
-        std::fs::write(&weights, SHIPPED_WEIGHTS)
-            .with_context(|| format!("writing {}", weights.display()))?;
+        let weights = shipped_weights_in(&cache)?;
         let state = tempfile::tempdir().context("creating a state folder")?;
 
         let mut runs = Vec::new();

@@ -79,6 +79,17 @@ fn cache_dir(args: &RunArgs) -> PathBuf {
     cache_dir_or(args.cache.as_deref())
 }
 
+/// The shipped weights as a file in `cache` (written when absent or different), for the
+/// stages to load.
+pub fn shipped_weights_in(cache: &Path) -> anyhow::Result<PathBuf> {
+    std::fs::create_dir_all(cache).with_context(|| format!("creating {}", cache.display()))?;
+    let w = cache.join("pencilnet-synth.safetensors");
+    if std::fs::read(&w).ok().as_deref() != Some(SHIPPED_WEIGHTS) {
+        std::fs::write(&w, SHIPPED_WEIGHTS).with_context(|| format!("writing {}", w.display()))?;
+    }
+    Ok(w)
+}
+
 /// `cache`, or the user's cache folder for gatelight.
 pub fn cache_dir_or(cache: Option<&Path>) -> PathBuf {
     if let Some(c) = cache {
@@ -159,16 +170,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     };
     let weights = match &args.weights {
         Some(w) => w.clone(),
-        None => {
-            std::fs::create_dir_all(&cache)
-                .with_context(|| format!("creating {}", cache.display()))?;
-            let w = cache.join("pencilnet-synth.safetensors");
-            if std::fs::read(&w).ok().as_deref() != Some(SHIPPED_WEIGHTS) {
-                std::fs::write(&w, SHIPPED_WEIGHTS)
-                    .with_context(|| format!("writing {}", w.display()))?;
-            }
-            w
-        }
+        None => shipped_weights_in(&cache)?,
     };
     let state = args
         .state_dir

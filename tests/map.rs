@@ -47,6 +47,10 @@ fn the_shipped_weights_map_the_default_flight() {
         "0",
         "--gating-m",
         "1.5",
+        "--confirm-baseline-m",
+        "0",
+        "--lost-after-frames",
+        "0",
     ]))
     .unwrap();
     let n = |v: &serde_json::Value| {
@@ -63,10 +67,46 @@ fn the_shipped_weights_map_the_default_flight() {
         "{loose}"
     );
 
-    // The table names every gate and the error.
-    let text = ok(&["map", "--recording", path_str(&rec)]);
+    // The table names every gate and the error; the plot and the history show each
+    // confirmed gate converge, and the history ends where the report does.
+    let (png, csv) = (dir.path().join("map.png"), dir.path().join("history.csv"));
+    let text = ok(&[
+        "map",
+        "--recording",
+        path_str(&rec),
+        "--plot",
+        path_str(&png),
+        "--history",
+        path_str(&csv),
+    ]);
     assert!(text.contains("map against the truth: mean"), "{text}");
     assert!(text.contains("confirmed"), "{text}");
+    let plot = image::open(&png).unwrap();
+    assert_eq!((plot.width(), plot.height()), (1440, 480));
+    let history = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = history.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    for g in &confirmed {
+        let id = g["id"].to_string();
+        let mine: Vec<&Vec<&str>> = rows.iter().filter(|r| r[col("id")] == id).collect();
+        let last = mine.last().unwrap();
+        assert_eq!(last[col("frame")], "149", "{last:?}");
+        assert_eq!(last[col("confirmed")], "true");
+        let error: f64 = last[col("error_m")].parse().unwrap();
+        assert!(
+            (error - g["error_m"].as_f64().unwrap()).abs() < 1e-9,
+            "{last:?} vs {g}"
+        );
+        // Each gate's uncertainty goes out with it, and it shrinks as views come in.
+        let sigma = |r: &Vec<&str>| r[col("sigma_max_m")].parse::<f64>().unwrap();
+        assert!(sigma(last) < sigma(mine[0]), "{:?} .. {last:?}", mine[0]);
+        let sd = g["sigma_m"].as_array().unwrap();
+        assert_eq!(sd.len(), 3);
+        assert!(sd.iter().all(|v| v.as_f64().unwrap() > 0.0), "{g}");
+        assert!(g["views"].as_u64().unwrap() >= 2, "{g}");
+    }
 
     // A reader that goes away (`gatelight map ... | head`) ends the report quietly.
     let mut child = bin()
@@ -96,6 +136,14 @@ fn map_settings_that_cannot_work_stop_it_naming_the_flag() {
         (
             ["--confirm-observations", "0", "--merge-m", "1"],
             "--confirm-observations",
+        ),
+        (
+            ["--view-correlation", "2", "--merge-m", "1"],
+            "--view-correlation",
+        ),
+        (
+            ["--gate-height-min-m", "5", "--gate-height-max-m", "1"],
+            "--gate-height-min-m",
         ),
     ] {
         let mut all = vec!["map", "--recording", path_str(&rec)];

@@ -9,7 +9,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// The layout version every message carries; a reader refuses another.
-pub const LAYOUT_VERSION: u32 = 4;
+pub const LAYOUT_VERSION: u32 = 5;
 /// Grid cells of PencilNet's output (3 x 4): at most one detection per cell.
 pub const MAX_DETECTIONS: usize = 12;
 /// Gates in a map or a recording's truth.
@@ -150,6 +150,9 @@ pub struct GatePoses {
     /// Where the camera was (world, metres): the ray of each gate, along which its
     /// distance is the least certain.
     pub camera_position: [f64; 3],
+    /// World from camera (unit quaternion `w, x, y, z`; the optical axis is the camera's
+    /// +z): where the camera looked, so the map can tell which gates it should have seen.
+    pub camera_orientation: [f64; 4],
     pub items: [GatePose; MAX_DETECTIONS],
 }
 
@@ -333,9 +336,10 @@ mod tests {
         assert_eq!(size_of::<Detections>(), 80 + 12 * 32);
         assert_eq!(offset_of!(Detections, items), 80);
         assert_eq!(size_of::<GatePose>(), 40);
-        assert_eq!(size_of::<GatePoses>(), 96 + 12 * 40);
+        assert_eq!(size_of::<GatePoses>(), 128 + 12 * 40);
         assert_eq!(offset_of!(GatePoses, camera_position), 72);
-        assert_eq!(offset_of!(GatePoses, items), 96);
+        assert_eq!(offset_of!(GatePoses, camera_orientation), 96);
+        assert_eq!(offset_of!(GatePoses, items), 128);
         assert_eq!(size_of::<MapGate>(), 72);
         assert_eq!(size_of::<GateMap>(), 72 + 16 * 72);
         assert_eq!(offset_of!(GateMap, items), 72);

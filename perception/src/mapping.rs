@@ -6,7 +6,7 @@ use nalgebra::{Matrix3, Point2, Vector3};
 
 use crate::camera::{Extrinsics, KannalaBrandt};
 use crate::grid::Detection;
-use crate::labels::{Pose, camera_pose, wrap_half_turn};
+use crate::labels::{Pose, camera_pose, world_to_camera, wrap_half_turn};
 
 /// A detection in the world frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -65,14 +65,95 @@ pub fn back_project(
     })
 }
 
-/// A gate of the map.
+/// One viewpoint's evidence about a gate: the observations of consecutive frames whose
+/// camera stayed within `view_spacing_m` of where the view began, averaged. Detections
+/// of one gate from nearly one place share most of their error (the network sees nearly
+/// the same picture), so a view, not a frame, is the unit of independent evidence.
 #[derive(Debug, Clone, Copy, PartialEq)]
+pub struct View {
+    /// Where the view began (a new view starts once the camera is `view_spacing_m` away).
+    pub anchor: Vector3<f64>,
+    /// Mean camera position and mean observed gate position.
+    pub camera: Vector3<f64>,
+    pub position: Vector3<f64>,
+    /// Sum of (cos 2 yaw, sin 2 yaw): yaw modulo a half turn, averaged on the circle.
+    pub yaw_sum: [f64; 2],
+    pub count: u32,
+    /// Robust weight of the view in the gate's last estimate (1: consistent with it).
+    pub weight: f64,
+    /// Of detections beyond `max_range_m`: a bearing only (their distance is too poor to
+    /// use), so no distance bias either.
+    pub far: bool,
+}
+
+impl View {
+    fn new(o: &Observation, far: bool) -> Self {
+        let (s, c) = (2.0 * o.yaw).sin_cos();
+        Self {
+            anchor: o.camera,
+            camera: o.camera,
+            position: o.position,
+            yaw_sum: if far { [0.0, 0.0] } else { [c, s] },
+            count: 1,
+            weight: 1.0,
+            far,
+        }
+    }
+
+    fn add(&mut self, o: &Observation) {
+        let n = self.count as f64;
+        self.camera = (self.camera * n + o.camera) / (n + 1.0);
+        self.position = (self.position * n + o.position) / (n + 1.0);
+        if !self.far {
+            let (s, c) = (2.0 * o.yaw).sin_cos();
+            self.yaw_sum[0] += c;
+            self.yaw_sum[1] += s;
+        }
+        self.count += 1;
+    }
+
+    /// The unit ray from the view's camera to its observed position.
+    fn ray(&self) -> Vector3<f64> {
+        let ray = self.position - self.camera;
+        if ray.norm() > 1e-9 {
+            ray.normalize()
+        } else {
+            Vector3::z()
+        }
+    }
+
+    /// The view's information about the gate (inverse covariance, per m²) if the gate is
+    /// at `at`: the bearing's error grows with the range, which is taken from `at` (the
+    /// estimate) rather than from the network's distance; along the ray the distance
+    /// noise. `count` frames count as `count / (1 + (count - 1) rho)` independent ones
+    /// (`view_correlation` = rho), so a long view weighs at most `1 / rho` frames.
+    fn information(&self, at: &Vector3<f64>, config: &MapConfig) -> Matrix3<f64> {
+        let along = self.ray();
+        let outer = along * along.transpose();
+        let range = along.dot(&(at - self.camera)).max(0.5);
+        let s_along = if self.far {
+            FAR_SIGMA_RANGE_M
+        } else {
+            config.sigma_range_m + config.sigma_range_per_m * (self.position - self.camera).norm()
+        };
+        let s_across = config.sigma_bearing_rad * range;
+        let n = self.count as f64;
+        let frames = n / (1.0 + (n - 1.0) * config.view_correlation);
+        (outer / s_along.powi(2) + (Matrix3::identity() - outer) / s_across.powi(2)) * frames
+    }
+}
+
+/// A gate of the map.
+#[derive(Debug, Clone, PartialEq)]
 pub struct MappedGate {
     pub id: u32,
     pub position: Vector3<f64>,
     pub yaw: f64,
-    /// Covariance of the position, m².
+    /// Covariance of the position, m²: the inverse of its views' information, with the
+    /// distance bias the views share considered (what the map publishes).
     pub covariance: Matrix3<f64>,
+    /// ... and without it: how well the views agree, what association gates with.
+    pub fit_covariance: Matrix3<f64>,
     /// Variance of the yaw, rad².
     pub yaw_variance: f64,
     pub observations: u32,
@@ -80,24 +161,19 @@ pub struct MappedGate {
     pub last_seen: u64,
     /// Bit i: observed i frames ago (the last 64 frames).
     pub recent: u64,
-    /// Confirmed once, confirmed for good.
+    /// Confirmed once, confirmed until it loses its support.
     pub confirmed: bool,
+    /// Frames in a row in which the camera looked at it from within the range window
+    /// and nothing was observed of it.
+    pub unseen_in_view: u32,
+    /// Its views, oldest first (at most `max_views`).
+    pub views: Vec<View>,
 }
 
 impl MappedGate {
-    /// Seen often enough to be believed.
+    /// Seen often enough, and from far enough apart, to be believed.
     pub fn is_confirmed(&self) -> bool {
         self.confirmed
-    }
-
-    /// Records an observation in `frame`, and confirms the gate once it has
-    /// `confirm_observations` within `confirm_window_frames`.
-    fn seen(&mut self, frame: u64, config: &MapConfig) {
-        self.last_seen = frame;
-        self.recent |= 1;
-        if self.observed_within(config.confirm_window_frames) >= config.confirm_observations {
-            self.confirmed = true;
-        }
     }
 
     /// Observations in the last `frames` frames (at most 64).
@@ -110,10 +186,194 @@ impl MappedGate {
         (self.recent & window).count_ones()
     }
 
+    /// The largest distance between the cameras of two views consistent with the
+    /// estimate: how far apart the gate was seen from.
+    pub fn baseline_m(&self) -> f64 {
+        let inliers: Vec<&View> = self
+            .views
+            .iter()
+            .filter(|v| !v.far && v.weight >= 1.0)
+            .collect();
+        let mut best: f64 = 0.0;
+        for (i, a) in inliers.iter().enumerate() {
+            for b in &inliers[i + 1..] {
+                best = best.max((a.camera - b.camera).norm());
+            }
+        }
+        best
+    }
+
     /// Variances of x, y, z (m²) and yaw (rad²), as the map message carries them.
     pub fn variances(&self) -> [f64; 4] {
         let c = &self.covariance;
         [c[(0, 0)], c[(1, 1)], c[(2, 2)], self.yaw_variance]
+    }
+
+    /// Adds an observation to the newest view, or starts a view once the camera has
+    /// moved `view_spacing_m` from where the newest began (or the observation is of the
+    /// other kind, near or far). A far one either only counts (towards confirmation, and
+    /// keeping a tentative gate) or only adds its bearing (to a confirmed gate).
+    fn add_observation(&mut self, o: &Observation, frame: u64, far: Far, config: &MapConfig) {
+        let kind = far != Far::Near;
+        if far != Far::Counted {
+            match self.views.last_mut() {
+                Some(v)
+                    if v.far == kind && (o.camera - v.anchor).norm() < config.view_spacing_m =>
+                {
+                    v.add(o)
+                }
+                _ => {
+                    if self.views.len() >= config.max_views {
+                        self.views.remove(0);
+                    }
+                    self.views.push(View::new(o, kind));
+                }
+            }
+        }
+        if far != Far::Bearing {
+            self.observations += 1;
+            self.last_seen = frame;
+            self.recent |= 1;
+        }
+        if far == Far::Near {
+            self.unseen_in_view = 0;
+        }
+        if far != Far::Counted {
+            self.estimate(config);
+            self.relearn_if_moved(config);
+        }
+        if self.observed_within(config.confirm_window_frames) >= config.confirm_observations
+            && self.baseline_m() >= config.confirm_baseline_m
+            && config.gate_height_m.contains(self.position.z)
+        {
+            self.confirmed = true;
+        }
+    }
+
+    /// A gate moved: its newest `moved_views` near views all disagree with the estimate
+    /// (each an outlier) and agree with one another (none an outlier of their own
+    /// estimate). The other views are dropped, so the gate is re-learnt where it now
+    /// stands.
+    fn relearn_if_moved(&mut self, config: &MapConfig) {
+        let moved = config.moved_views;
+        let near: Vec<usize> = (0..self.views.len())
+            .filter(|&i| !self.views[i].far)
+            .collect();
+        if moved == 0 || near.len() <= moved {
+            return;
+        }
+        let newest = &near[near.len() - moved..];
+        if newest.iter().any(|&i| self.views[i].weight >= 1.0) {
+            return;
+        }
+        let mut relearnt = self.clone();
+        relearnt.views = newest.iter().map(|&i| self.views[i]).collect();
+        relearnt.estimate(config);
+        if relearnt.views.iter().all(|v| v.weight >= 1.0) {
+            self.views = relearnt.views;
+            self.position = relearnt.position;
+            self.covariance = relearnt.covariance;
+            self.fit_covariance = relearnt.fit_covariance;
+            self.yaw = relearnt.yaw;
+            self.yaw_variance = relearnt.yaw_variance;
+        }
+    }
+
+    /// The position that best fits every view (iteratively reweighted least squares with
+    /// Huber weights, so that a view far from the others, such as a false detection
+    /// that fell near the gate, pulls little), its covariance, and the yaw.
+    fn estimate(&mut self, config: &MapConfig) {
+        // Least squares first (every weight 1), the ranges from the views' own positions,
+        // then Huber's weights from each estimate in turn.
+        let mut x = self.views.iter().map(|v| v.position).sum::<Vector3<f64>>()
+            / self.views.len().max(1) as f64;
+        let mut fit = None;
+        for iteration in 0..ROBUST_ITERATIONS {
+            let before = x;
+            let (mut n, mut rhs, mut towards_bias) =
+                (Matrix3::zeros(), Vector3::zeros(), Vector3::zeros());
+            for v in &mut self.views {
+                let a = v.information(&x, config);
+                let e = x - v.position;
+                let r = (e.transpose() * a * e)[(0, 0)].max(0.0).sqrt();
+                v.weight = if iteration == 0 || r <= HUBER_K {
+                    1.0
+                } else {
+                    HUBER_K / r
+                };
+                n += a * v.weight;
+                rhs += a * v.weight * v.position;
+                if !v.far {
+                    towards_bias += a * v.weight * v.ray();
+                }
+            }
+            let Some(p) = n.try_inverse() else {
+                break;
+            };
+            x = p * rhs;
+            fit = Some((p, towards_bias));
+            if iteration > 0 && (x - before).norm() < 1e-4 {
+                break;
+            }
+        }
+        let Some((p, towards_bias)) = fit.filter(|_| x.iter().all(|v| v.is_finite())) else {
+            return;
+        };
+        self.position = x;
+        self.fit_covariance = (p + p.transpose()) * 0.5;
+        // The network's distance to one gate is off by much the same in every frame (it
+        // sees the same gate), which no number of views from one direction averages out:
+        // the bias is not estimated (from one direction of approach an estimate is the
+        // bearings' noise magnified) but considered (Schmidt): P + S sigma_b^2 S^T, with
+        // S = P sum(A d) the position's sensitivity to a bias along every near ray.
+        let sensitivity = p * towards_bias;
+        let c = p + sensitivity * sensitivity.transpose() * config.sigma_range_bias_m.powi(2);
+        self.covariance = (c + c.transpose()) * 0.5;
+        let (mut c, mut s, mut w) = (0.0, 0.0, 0.0);
+        for v in &self.views {
+            let n = v.yaw_sum[0].hypot(v.yaw_sum[1]);
+            if n > 1e-12 {
+                c += v.weight * v.yaw_sum[0] / n;
+                s += v.weight * v.yaw_sum[1] / n;
+                w += v.weight;
+            }
+        }
+        if w > 0.0 {
+            self.yaw = wrap_half_turn(s.atan2(c) / 2.0);
+            self.yaw_variance = config.sigma_yaw_rad.powi(2) / w;
+        }
+    }
+}
+
+/// Views farther than this (in standard deviations of their own noise) from the estimate
+/// weigh less the farther they are (Huber).
+const HUBER_K: f64 = 2.0;
+const ROBUST_ITERATIONS: usize = 10;
+/// Along the ray of a far detection, metres: its bearing is as good as a near one's, its
+/// distance is not (docs/MAP.md).
+const FAR_SIGMA_RANGE_M: f64 = 3.0;
+
+/// How an observation serves a gate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Far {
+    /// Within the range window: a view, and a count.
+    Near,
+    /// Beyond it, of a tentative gate: a count only (its position too poor to use).
+    Counted,
+    /// Beyond it, of a confirmed gate, with `far_bearings`: its bearing only.
+    Bearing,
+}
+
+/// The range of heights, metres, that a gate's centre may have.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct HeightRange {
+    pub min: f64,
+    pub max: f64,
+}
+
+impl HeightRange {
+    pub fn contains(&self, z: f64) -> bool {
+        (self.min..=self.max).contains(&z)
     }
 }
 
@@ -121,10 +381,14 @@ impl MappedGate {
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MapConfig {
-    /// An observation farther than this from every gate starts a new gate, metres; one
-    /// as near to a gate already observed in the same frame is a second detection of it
-    /// and is dropped.
+    /// An observation is associated only with a gate within this distance, metres, and
+    /// one that no gate takes starts a new gate only if it is farther than this from
+    /// every gate not seen in the same frame ...
     pub gating_m: f64,
+    /// ... and farther than this from every gate seen in it (nearer, it is a second
+    /// detection of that gate: neighbouring cells fire on one gate; two gates stand at
+    /// least their outer size apart).
+    pub same_gate_m: f64,
     /// ... and one whose Mahalanobis distance to the gate (its covariance plus the
     /// observation's) is above this is not associated with it (chi-square, 3 degrees of
     /// freedom: 11.3 is the 99 % quantile).
@@ -132,25 +396,61 @@ pub struct MapConfig {
     /// Standard deviation of the distance along the ray: a constant and a part per metre.
     pub sigma_range_m: f64,
     pub sigma_range_per_m: f64,
+    /// Standard deviation of the bias of the network's distance to one gate, metres: the
+    /// part of a detection's distance error that every frame of that gate shares.
+    pub sigma_range_bias_m: f64,
     /// Standard deviation of the bearing, radians.
     pub sigma_bearing_rad: f64,
     pub sigma_yaw_rad: f64,
     /// Observations below this confidence are ignored.
     pub min_confidence: f32,
-    /// Observations nearer or farther than these are ignored, metres.
+    /// Observations nearer or farther than these are ignored, metres ...
     pub min_range_m: f64,
     pub max_range_m: f64,
+    /// ... except that up to this far they count towards the confirmation of a gate whose
+    /// estimate their ray passes (0: none) ...
+    pub far_range_m: f64,
+    /// ... and add their bearing to a confirmed gate's estimate.
+    pub far_bearings: bool,
+    /// A new view of a gate starts once the camera is this far from where the gate's
+    /// newest view began, metres.
+    pub view_spacing_m: f64,
+    /// Correlation of the errors of one view's frames: a view of n frames weighs
+    /// n / (1 + (n - 1) rho) frames.
+    pub view_correlation: f64,
+    /// The newest views a gate keeps (older evidence makes way, so a moved gate is
+    /// re-learnt).
+    pub max_views: usize,
     /// A gate is confirmed, and published, once it has this many observations ...
     pub confirm_observations: u32,
     /// ... within this many frames (at most 64): a gate in view is detected in most
     /// frames, scattered false detections fall near one spot in few of them ...
     pub confirm_window_frames: u32,
-    /// ... and a gate not yet confirmed is forgotten after this many frames without one
-    /// (a false detection rarely repeats in the same place).
+    /// ... from views whose cameras lie at least this far apart, metres (a false
+    /// detection consistent over the frames of one viewpoint is rarely consistent across
+    /// viewpoints) ...
+    pub confirm_baseline_m: f64,
+    /// ... and with its centre at a height within this range (gates stand on the floor).
+    pub gate_height_m: HeightRange,
+    /// A gate not yet confirmed is forgotten after this many frames without an
+    /// observation (a false detection rarely repeats in the same place).
     pub tentative_frames: u64,
+    /// A gate, confirmed or not, loses its support and is dropped after this many frames
+    /// in a row in which the camera looked at it from within `visible_range_m` and
+    /// within `visible_half_angle_rad` of its axis and nothing was observed of it (the
+    /// gate was moved, or was never there); 0 never drops one.
+    pub lost_after_frames: u32,
+    pub visible_range_m: f64,
+    pub visible_half_angle_rad: f64,
+    /// A gate whose newest this many views all disagree with its estimate, and agree with
+    /// one another, has moved and is re-learnt from them (0: never).
+    pub moved_views: usize,
     /// Two confirmed gates nearer than this are one gate seen twice, metres (real gates
     /// stand at least their outer size apart).
     pub merge_m: f64,
+    /// The track's number of gates where the team knows it (0: unknown): the map never
+    /// publishes more.
+    pub gate_count: usize,
     pub max_gates: usize,
 }
 
@@ -158,24 +458,43 @@ pub struct MapConfig {
 /// the truth on six 30 s flights (docs/RESULTS.md, "The stack's gate map"): along the
 /// ray 0.5 to 0.7 m at every range, across it about 0.12 rad; beyond 4 m fewer than two
 /// detections in three lie within 1.5 m of a gate, below 1 m the distance is biased.
+/// docs/MAP.md gives the reasons for the others.
 impl Default for MapConfig {
     fn default() -> Self {
         Self {
             gating_m: 2.5,
+            same_gate_m: 1.5,
             gating_chi2: 11.3,
-            sigma_range_m: 0.6,
+            sigma_range_m: 0.5,
             sigma_range_per_m: 0.0,
+            sigma_range_bias_m: 0.5,
             sigma_bearing_rad: 0.12,
             sigma_yaw_rad: 0.3,
             min_confidence: 0.5,
             min_range_m: 1.0,
             max_range_m: 4.0,
+            // Off: counted, detections beyond 4 m find gates sooner with the shipped
+            // weights and confirm false gates with the full-light-only ones; as bearings
+            // they help some flights and pull gates where other gates' rays cross on
+            // others (docs/MAP.md).
+            far_range_m: 0.0,
+            far_bearings: false,
+            view_spacing_m: 0.5,
+            view_correlation: 0.5,
+            max_views: 32,
             // A third of a second at 30 Hz: a false detection seldom lasts that long.
             confirm_observations: 10,
             confirm_window_frames: 15,
+            confirm_baseline_m: 1.0,
+            gate_height_m: HeightRange { min: 0.5, max: 4.0 },
             tentative_frames: 10,
+            lost_after_frames: 60,
+            visible_range_m: 3.0,
+            visible_half_angle_rad: 0.6,
+            moved_views: 4,
             // About a gate's outer size (2.1 m): two real gates stand farther apart.
             merge_m: 2.0,
+            gate_count: 0,
             max_gates: 16,
         }
     }
@@ -200,6 +519,9 @@ impl MapConfig {
         if !positive(self.gating_m) {
             return bad("gating_m", "must be a positive distance");
         }
+        if !positive(self.same_gate_m) {
+            return bad("same_gate_m", "must be a positive distance");
+        }
         if !positive(self.gating_chi2) {
             return bad("gating_chi2", "must be positive");
         }
@@ -221,6 +543,24 @@ impl MapConfig {
         if !non_negative(self.min_range_m) || !non_negative(self.max_range_m - self.min_range_m) {
             return bad("min_range_m", "must be at least 0 and at most max_range_m");
         }
+        if !non_negative(self.sigma_range_bias_m) || !self.sigma_range_bias_m.is_finite() {
+            return bad("sigma_range_bias_m", "must be 0 or a distance");
+        }
+        if !non_negative(self.far_range_m) {
+            return bad("far_range_m", "must be 0 (none) or a distance");
+        }
+        if !positive(self.view_spacing_m) {
+            return bad("view_spacing_m", "must be a positive distance");
+        }
+        if !(0.0..=1.0).contains(&self.view_correlation) {
+            return bad("view_correlation", "must be within 0 and 1");
+        }
+        if self.max_views < 2 {
+            return bad("max_views", "must be at least 2");
+        }
+        if self.moved_views >= self.max_views {
+            return bad("moved_views", "must be below max_views");
+        }
         if self.confirm_observations == 0 {
             return bad("confirm_observations", "must be at least 1");
         }
@@ -230,8 +570,29 @@ impl MapConfig {
                 "must be at least confirm_observations and at most 64",
             );
         }
+        if !non_negative(self.confirm_baseline_m) || !self.confirm_baseline_m.is_finite() {
+            return bad("confirm_baseline_m", "must be 0 or a distance");
+        }
+        let heights = self.gate_height_m;
+        if heights.min.partial_cmp(&heights.max) == Some(std::cmp::Ordering::Greater)
+            || heights.min.is_nan()
+            || heights.max.is_nan()
+        {
+            return bad(
+                "gate_height_m",
+                "the lowest height must be at most the highest",
+            );
+        }
         if self.tentative_frames == 0 {
             return bad("tentative_frames", "must be at least 1");
+        }
+        if !positive(self.visible_range_m) {
+            return bad("visible_range_m", "must be a positive distance");
+        }
+        if !(self.visible_half_angle_rad > 0.0
+            && self.visible_half_angle_rad < std::f64::consts::FRAC_PI_2)
+        {
+            return bad("visible_half_angle_rad", "must be within 0 and pi/2");
         }
         if !non_negative(self.merge_m) {
             return bad("merge_m", "must be 0 (no merging) or a distance");
@@ -240,12 +601,13 @@ impl MapConfig {
     }
 }
 
-/// Gates as independent static states, each filtered by a Kalman update of its position
-/// (a full 3x3 covariance, so views from different directions pin the distance down)
-/// and of its yaw (a gate does not move, so there is no prediction step). Yaw lives
-/// modulo a half turn: each observation is brought next to the estimate before the
-/// update. Gates start tentative and are confirmed by observations in most frames of a
-/// short window (`confirm_observations` within `confirm_window_frames`).
+/// Gates as static points, each estimated from its views by robust least squares: every
+/// view is a ray from a camera with the network's distance along it, the bearing far
+/// more certain than the distance, so views from cameras apart triangulate the gate (the
+/// distance a weak prior) and their information gives its covariance. Yaw lives modulo
+/// a half turn, averaged on the circle. Gates start tentative and are confirmed by
+/// observations in most frames of a short window, from views far enough apart; a gate
+/// the camera keeps looking at without seeing it loses its support.
 #[derive(Debug, Clone, Default)]
 pub struct GateMap {
     pub config: MapConfig,
@@ -273,17 +635,27 @@ impl GateMap {
         gate.is_confirmed()
     }
 
-    /// The gates seen often enough to be believed.
+    /// The gates seen often enough to be believed; where the track's number of gates is
+    /// known (`gate_count`), at most that many, those with the most observations.
     pub fn confirmed(&self) -> impl Iterator<Item = &MappedGate> {
-        self.gates.iter().filter(|g| self.is_confirmed(g))
+        let mut gates: Vec<&MappedGate> = self.gates.iter().filter(|g| g.is_confirmed()).collect();
+        let n = self.config.gate_count;
+        if n > 0 && gates.len() > n {
+            gates.sort_by_key(|g| std::cmp::Reverse(g.observations));
+            gates.truncate(n);
+            gates.sort_by_key(|g| g.id);
+        }
+        gates.into_iter()
     }
 
     /// Adds one frame's observations (call it for every frame, with none as well: that
-    /// is how tentative gates age). Each observation goes to the nearest gate that
+    /// is how tentative gates age), with the pose of the camera that took the frame
+    /// (world from camera, optical axis +z) where it is known: it is how a gate that is
+    /// no longer there loses its support. Each observation goes to the nearest gate that
     /// passes both gates (one per gate per frame, nearest to the camera first), is
     /// dropped as a second detection of a gate, or starts a tentative gate. Returns how
     /// many it used.
-    pub fn update(&mut self, observations: &[Observation]) -> usize {
+    pub fn update(&mut self, camera: Option<&Pose>, observations: &[Observation]) -> usize {
         self.frame += 1;
         let config = self.config;
         let mut taken = vec![false; self.gates.len()];
@@ -299,81 +671,152 @@ impl GateMap {
             })
             .collect();
         obs.sort_by(|a, b| a.range.total_cmp(&b.range));
-        let sigma_yaw = config.sigma_yaw_rad.powi(2);
         for g in &mut self.gates {
             g.recent <<= 1;
         }
-        let mut used = 0;
-        for o in obs {
+        // Every pairing that passes both gates, the closest (Mahalanobis) first: each gate
+        // takes its best observation, whatever the order of the detections.
+        let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
+        for (k, o) in obs.iter().enumerate() {
             let r = o.covariance(&config);
-            let mut near_any = false;
-            let mut best: Option<(usize, f64)> = None;
             for (i, g) in self.gates.iter().enumerate() {
                 let e = o.position - g.position;
                 if e.norm() > config.gating_m {
                     continue;
                 }
-                near_any = true;
-                if taken[i] {
-                    continue;
-                }
-                let Some(s_inv) = (g.covariance + r).try_inverse() else {
+                let Some(s_inv) = (g.fit_covariance + r).try_inverse() else {
                     continue;
                 };
                 let d2 = (e.transpose() * s_inv * e)[(0, 0)];
-                if d2 <= config.gating_chi2 && best.is_none_or(|(_, b)| d2 < b) {
-                    best = Some((i, d2));
+                if d2 <= config.gating_chi2 {
+                    pairs.push((d2, k, i));
                 }
             }
-            match best {
-                Some((i, _)) => {
-                    taken[i] = true;
-                    let g = &mut self.gates[i];
-                    if let Some(s_inv) = (g.covariance + r).try_inverse() {
-                        let gain = g.covariance * s_inv;
-                        g.position += gain * (o.position - g.position);
-                        g.covariance = (Matrix3::identity() - gain) * g.covariance;
-                        // Kept symmetric against rounding.
-                        g.covariance = (g.covariance + g.covariance.transpose()) * 0.5;
-                    }
-                    let innovation = wrap_half_turn(o.yaw - g.yaw);
-                    let gain = g.yaw_variance / (g.yaw_variance + sigma_yaw);
-                    g.yaw = wrap_half_turn(g.yaw + gain * innovation);
-                    g.yaw_variance *= 1.0 - gain;
-                    g.observations += 1;
-                    g.seen(self.frame, &config);
-                    used += 1;
+        }
+        let mut assigned = vec![false; obs.len()];
+        let mut used = 0;
+        for (k, i) in closest_first(pairs, &mut assigned, &mut taken) {
+            self.gates[i].add_observation(obs[k], self.frame, Far::Near, &config);
+            used += 1;
+        }
+        // The rest, nearest the camera first: a second detection of a gate seen in this
+        // frame (within `same_gate_m` of it) or a poor one of a gate near it (within
+        // `gating_m` of a gate not seen in this frame) is dropped; one clear of both
+        // starts a tentative gate.
+        for (k, o) in obs.iter().enumerate() {
+            if assigned[k] || self.gates.len() >= config.max_gates {
+                continue;
+            }
+            let crowded = self.gates.iter().zip(&taken).any(|(g, &seen)| {
+                let d = (o.position - g.position).norm();
+                d <= if seen {
+                    config.same_gate_m
+                } else {
+                    config.gating_m
                 }
-                None if !near_any && self.gates.len() < config.max_gates => {
-                    let mut gate = MappedGate {
-                        id: self.next_id,
-                        position: o.position,
-                        yaw: o.yaw,
-                        covariance: r,
-                        yaw_variance: sigma_yaw,
-                        observations: 1,
-                        last_seen: 0,
-                        recent: 0,
-                        confirmed: false,
-                    };
-                    gate.seen(self.frame, &config);
-                    self.gates.push(gate);
-                    taken.push(true);
-                    self.next_id += 1;
-                    used += 1;
+            });
+            if crowded {
+                continue;
+            }
+            let mut gate = MappedGate {
+                id: self.next_id,
+                position: o.position,
+                yaw: o.yaw,
+                covariance: o.covariance(&config),
+                fit_covariance: o.covariance(&config),
+                yaw_variance: config.sigma_yaw_rad.powi(2),
+                observations: 0,
+                last_seen: 0,
+                recent: 0,
+                confirmed: false,
+                unseen_in_view: 0,
+                views: Vec::new(),
+            };
+            gate.add_observation(o, self.frame, Far::Near, &config);
+            self.gates.push(gate);
+            taken.push(true);
+            self.next_id += 1;
+            used += 1;
+        }
+        used += self.add_bearings(observations, &mut taken);
+        if let Some(camera) = camera {
+            for (g, seen) in self.gates.iter_mut().zip(&taken) {
+                if !seen && in_view(camera, &g.position, &config) {
+                    g.unseen_in_view += 1;
                 }
-                None => {}
             }
         }
         let frame = self.frame;
-        self.gates
-            .retain(|g| g.is_confirmed() || frame - g.last_seen < config.tentative_frames);
+        self.gates.retain(|g| {
+            let lost = config.lost_after_frames > 0 && g.unseen_in_view >= config.lost_after_frames;
+            !lost && (g.is_confirmed() || frame - g.last_seen < config.tentative_frames)
+        });
         self.merge_confirmed();
         used
     }
 
+    /// Detections beyond `max_range_m` (up to `far_range_m`): each goes to the gate its
+    /// ray passes nearest (chi-square with two degrees of
+    /// freedom across the ray, 9.21 the 99 % quantile; its distance within `gating_m` of
+    /// the gate's), one per gate not yet observed in this frame, and counts towards a
+    /// tentative gate's confirmation, or (`far_bearings`) adds its bearing to a confirmed
+    /// gate. They never start a gate, nor move a tentative one.
+    fn add_bearings(&mut self, observations: &[Observation], taken: &mut [bool]) -> usize {
+        let config = self.config;
+        if config.far_range_m <= config.max_range_m {
+            return 0;
+        }
+        let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
+        for (k, o) in observations.iter().enumerate() {
+            let far = o.range > config.max_range_m && o.range <= config.far_range_m;
+            let finite = o
+                .position
+                .iter()
+                .chain(o.camera.iter())
+                .all(|v| v.is_finite());
+            if !far || !finite || o.confidence < config.min_confidence {
+                continue;
+            }
+            let ray = o.position - o.camera;
+            if ray.norm() < 1e-9 {
+                continue;
+            }
+            let d = ray.normalize();
+            for (i, g) in self.gates.iter().enumerate() {
+                let v = g.position - o.camera;
+                let range = v.dot(&d);
+                if taken[i]
+                    || (g.is_confirmed() && !config.far_bearings)
+                    || range < config.min_range_m
+                    || (o.range - v.norm()).abs() > config.gating_m
+                {
+                    continue;
+                }
+                let across = v - d * range;
+                let spread = (config.sigma_bearing_rad * range).powi(2)
+                    + g.fit_covariance.symmetric_eigenvalues().max().max(0.0);
+                let chi2 = across.norm_squared() / spread;
+                if chi2 <= 9.21 {
+                    pairs.push((chi2, k, i));
+                }
+            }
+        }
+        let mut assigned = vec![false; observations.len()];
+        let mut used = 0;
+        for (k, i) in closest_first(pairs, &mut assigned, taken) {
+            let far = if self.gates[i].is_confirmed() {
+                Far::Bearing
+            } else {
+                Far::Counted
+            };
+            self.gates[i].add_observation(&observations[k], self.frame, far, &config);
+            used += 1;
+        }
+        used
+    }
+
     /// Fuses confirmed gates nearer than `merge_m` (one gate mapped twice, from two
-    /// sides or before its estimate settled), keeping the older id.
+    /// sides or before its estimate settled): the views of both, the older id.
     fn merge_confirmed(&mut self) {
         let c = self.config;
         let mut i = 0;
@@ -385,23 +828,15 @@ impl GateMap {
                 if both && (a.position - b.position).norm() < c.merge_m {
                     let b = self.gates.remove(j);
                     let a = &mut self.gates[i];
-                    if let (Some(ia), Some(ib)) =
-                        (a.covariance.try_inverse(), b.covariance.try_inverse())
-                    {
-                        if let Some(p) = (ia + ib).try_inverse() {
-                            a.position = p * (ia * a.position + ib * b.position);
-                            a.covariance = p;
-                        }
-                    }
-                    let wa = 1.0 / a.yaw_variance;
-                    let wb = 1.0 / b.yaw_variance;
-                    let yb = a.yaw + wrap_half_turn(b.yaw - a.yaw);
-                    a.yaw = wrap_half_turn((wa * a.yaw + wb * yb) / (wa + wb));
-                    a.yaw_variance = 1.0 / (wa + wb);
+                    a.views.extend(b.views);
+                    let excess = a.views.len().saturating_sub(c.max_views);
+                    a.views.drain(..excess);
                     a.observations += b.observations;
                     a.last_seen = a.last_seen.max(b.last_seen);
                     a.recent |= b.recent;
+                    a.unseen_in_view = a.unseen_in_view.min(b.unseen_in_view);
                     a.id = a.id.min(b.id);
+                    a.estimate(&c);
                 } else {
                     j += 1;
                 }
@@ -409,6 +844,34 @@ impl GateMap {
             i += 1;
         }
     }
+}
+
+/// Pairings (distance, observation, gate) taken closest first, each observation and each
+/// gate at most once: the (observation, gate) pairs chosen, `assigned` and `taken` marked.
+fn closest_first(
+    mut pairs: Vec<(f64, usize, usize)>,
+    assigned: &mut [bool],
+    taken: &mut [bool],
+) -> Vec<(usize, usize)> {
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut chosen = Vec::new();
+    for (_, k, i) in pairs {
+        if !assigned[k] && !taken[i] {
+            assigned[k] = true;
+            taken[i] = true;
+            chosen.push((k, i));
+        }
+    }
+    chosen
+}
+
+/// Whether the camera looked at `point` from within the range and the cone where the
+/// detector finds gates.
+fn in_view(camera: &Pose, point: &Vector3<f64>, config: &MapConfig) -> bool {
+    let p = world_to_camera(camera, point);
+    let range = p.norm();
+    (config.min_range_m..=config.visible_range_m).contains(&range)
+        && p.z >= range * config.visible_half_angle_rad.cos()
 }
 
 /// Mean and largest distance from each mapped gate to the nearest true gate; `None`
@@ -489,6 +952,15 @@ mod tests {
         }
     }
 
+    /// The map's settings without the viewpoint-spread rule, for tests of the other rules
+    /// with a camera that stays put.
+    fn hovering() -> MapConfig {
+        MapConfig {
+            confirm_baseline_m: 0.0,
+            ..MapConfig::default()
+        }
+    }
+
     fn obs(x: f64, y: f64, yaw: f64) -> Observation {
         Observation {
             position: Vector3::new(x, y, 1.5),
@@ -501,7 +973,7 @@ mod tests {
 
     #[test]
     fn the_map_averages_noise_and_keeps_gates_apart() {
-        let mut map = GateMap::new(MapConfig::default());
+        let mut map = GateMap::new(hovering());
         let noise = [
             0.2, -0.15, 0.1, -0.2, 0.05, 0.15, -0.1, -0.05, 0.12, -0.12, 0.03, -0.03,
         ];
@@ -514,7 +986,10 @@ mod tests {
                         0.0
                     },
             );
-            map.update(&[obs(2.0 + n, 1.0 - n, yaw_a), obs(6.0 - n, 1.0 + n, 0.3 + n)]);
+            map.update(
+                None,
+                &[obs(2.0 + n, 1.0 - n, yaw_a), obs(6.0 - n, 1.0 + n, 0.3 + n)],
+            );
         }
         assert_eq!(map.gates().len(), 2);
         let a = map.gates().iter().find(|g| g.position.x < 4.0).unwrap();
@@ -532,9 +1007,12 @@ mod tests {
         );
         // Yaw near pi/2 observed from both sides stays one estimate.
         assert!(wrap_half_turn(a.yaw - 1.5).abs() < 0.1, "{}", a.yaw);
-        // Along the ray (x here): twelve observations of sigma 0.6 m.
+        // Along the ray (x here): twelve frames of sigma 0.6 m from about one viewpoint
+        // (two views) share most of their error, and weigh far less than twelve
+        // independent ones, more than one.
+        let independent = 0.6f64.powi(2) / 12.0;
         assert!(
-            a.covariance[(0, 0)] < 0.6f64.powi(2) / 6.0,
+            a.covariance[(0, 0)] > 2.0 * independent && a.covariance[(0, 0)] < 0.6f64.powi(2),
             "{}",
             a.covariance
         );
@@ -555,7 +1033,7 @@ mod tests {
         weak.confidence = 0.1;
         let mut bad = obs(1.0, 1.0, 0.0);
         bad.position.x = f64::NAN;
-        map.update(&[weak, bad]);
+        map.update(None, &[weak, bad]);
         assert!(map.gates().is_empty());
     }
 
@@ -577,14 +1055,14 @@ mod tests {
         // direction the error stays; seen from two directions at right angles the
         // bearings, which are right, pin the gate down.
         let gate = Vector3::new(3.0, 0.0, 1.5);
-        let mut one_way = GateMap::new(MapConfig::default());
+        let mut one_way = GateMap::new(hovering());
         let mut two_ways = GateMap::new(MapConfig::default());
         for k in 0..12 {
             let along_x = Vector3::new(0.5 + 0.02 * k as f64, 0.0, 1.5);
             let along_y = Vector3::new(3.0, -2.5 + 0.02 * k as f64, 1.5);
-            one_way.update(&[seen_from(along_x, gate, 0.5)]);
+            one_way.update(None, &[seen_from(along_x, gate, 0.5)]);
             let camera = if k % 2 == 0 { along_x } else { along_y };
-            two_ways.update(&[seen_from(camera, gate, 0.5)]);
+            two_ways.update(None, &[seen_from(camera, gate, 0.5)]);
         }
         let e1 = (one_way.confirmed().next().unwrap().position - gate).norm();
         let e2 = (two_ways.confirmed().next().unwrap().position - gate).norm();
@@ -597,7 +1075,7 @@ mod tests {
         let mut map = GateMap::new(MapConfig::default());
         for _ in 0..12 {
             // Two neighbouring cells fire on one gate, 0.8 m apart once back-projected.
-            map.update(&[obs(3.0, 1.0, 0.2), obs(3.0, 1.8, 0.2)]);
+            map.update(None, &[obs(3.0, 1.0, 0.2), obs(3.0, 1.8, 0.2)]);
         }
         assert_eq!(map.gates().len(), 1, "{:?}", map.gates());
         assert_eq!(map.gates()[0].observations, 12);
@@ -605,7 +1083,7 @@ mod tests {
 
     #[test]
     fn a_passing_false_detection_is_never_confirmed_and_is_forgotten() {
-        let config = MapConfig::default();
+        let config = hovering();
         let mut map = GateMap::new(config);
         for k in 0..40 {
             let mut frame = vec![obs(3.0, 1.0, 0.2)];
@@ -613,7 +1091,7 @@ mod tests {
             if (5..9).contains(&k) {
                 frame.push(obs(3.0, -4.0, 1.0));
             }
-            map.update(&frame);
+            map.update(None, &frame);
             if k == 9 {
                 assert_eq!(map.gates().len(), 2, "the false one is tentative");
                 assert!(map.confirmed().all(|g| g.position.y > 0.0));
@@ -630,14 +1108,14 @@ mod tests {
     /// within the 15-frame window, however long they go on.
     #[test]
     fn a_gate_is_confirmed_by_observations_in_most_frames_not_by_a_count() {
-        let config = MapConfig::default();
+        let config = hovering();
         assert_eq!(
             (config.confirm_observations, config.confirm_window_frames),
             (10, 15)
         );
         let mut steady = GateMap::new(config);
         for _ in 0..10 {
-            steady.update(&[obs(3.0, 1.0, 0.2)]);
+            steady.update(None, &[obs(3.0, 1.0, 0.2)]);
         }
         assert_eq!(steady.confirmed().count(), 1);
         let mut sparse = GateMap::new(config);
@@ -647,7 +1125,7 @@ mod tests {
             } else {
                 vec![]
             };
-            sparse.update(&frame);
+            sparse.update(None, &frame);
         }
         assert_eq!(sparse.gates().len(), 1);
         assert_eq!(sparse.gates()[0].observations, 30);
@@ -658,11 +1136,14 @@ mod tests {
             ..config
         });
         for k in 0..20 {
-            counted.update(&if k % 2 == 0 {
-                vec![obs(3.0, 1.0, 0.2)]
-            } else {
-                vec![]
-            });
+            counted.update(
+                None,
+                &if k % 2 == 0 {
+                    vec![obs(3.0, 1.0, 0.2)]
+                } else {
+                    vec![]
+                },
+            );
         }
         assert_eq!(counted.confirmed().count(), 1);
     }
@@ -675,7 +1156,7 @@ mod tests {
         near.range = config.min_range_m * 0.9;
         let mut far = obs(3.0, 1.0, 0.0);
         far.range = config.max_range_m * 1.1;
-        assert_eq!(map.update(&[near, far]), 0);
+        assert_eq!(map.update(None, &[near, far]), 0);
         assert!(map.gates().is_empty());
     }
 
@@ -686,13 +1167,14 @@ mod tests {
         // older id kept, the position between them.
         let config = MapConfig {
             gating_m: 1.0,
-            ..MapConfig::default()
+            same_gate_m: 1.0,
+            ..hovering()
         };
         let mut map = GateMap::new(config);
-        // Both seen in every frame (1.2 m apart: farther than gating_m, so the second is
-        // no second detection of the first).
+        // Both seen in every frame (1.2 m apart: farther than gating_m and same_gate_m, so
+        // the second is no second detection of the first).
         for _ in 0..config.confirm_observations {
-            map.update(&[obs(3.0, 1.0, 0.0), obs(3.0, 2.2, 0.0)]);
+            map.update(None, &[obs(3.0, 1.0, 0.0), obs(3.0, 2.2, 0.0)]);
         }
         assert_eq!(map.gates().len(), 1, "{:?}", map.gates());
         let g = &map.gates()[0];
@@ -700,11 +1182,196 @@ mod tests {
         assert!((g.position.y - 1.6).abs() < 0.05, "{:?}", g.position);
     }
 
+    /// A camera flying a circle of radius 3.5 m around `centre` at 1.6 m, looking at it,
+    /// at frame `k` (0.1 m a frame).
+    fn circling(centre: Vector3<f64>, k: usize) -> Pose {
+        let a = k as f64 * 0.1 / 3.5;
+        let position = centre + Vector3::new(3.5 * a.cos(), 3.5 * a.sin(), 0.1);
+        look_at(position, centre)
+    }
+
+    /// A camera at `position` whose optical axis (+z) points at `target`.
+    fn look_at(position: Vector3<f64>, target: Vector3<f64>) -> Pose {
+        let z = (target - position).normalize();
+        let x = z.cross(&Vector3::z()).normalize();
+        let y = z.cross(&x);
+        let r =
+            nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_columns(&[x, y, z]));
+        Pose {
+            position,
+            orientation: UnitQuaternion::from_rotation_matrix(&r),
+        }
+    }
+
+    /// An observation of `gate` from `camera` with the distance off by `range_error` and
+    /// the bearing off by `bearing_error` radians (sideways).
+    fn observe(
+        camera: &Pose,
+        gate: Vector3<f64>,
+        range_error: f64,
+        bearing_error: f64,
+    ) -> Observation {
+        let ray = (gate - camera.position).normalize();
+        let side = ray.cross(&Vector3::z()).normalize();
+        let range = (gate - camera.position).norm() + range_error;
+        let dir = (ray + side * bearing_error).normalize();
+        Observation {
+            position: camera.position + dir * range,
+            yaw: 0.3,
+            confidence: 0.9,
+            range,
+            camera: camera.position,
+        }
+    }
+
+    /// A repeatable error in -1..1 for frame `k` (no generator needed).
+    fn wobble(k: usize, phase: f64) -> f64 {
+        (k as f64 * 1.7 + phase).sin() * (k as f64 * 0.37 + 2.0 * phase).cos()
+    }
+
+    #[test]
+    fn a_false_gate_seen_from_one_viewpoint_is_never_confirmed() {
+        // A detection that lands on one spot in every frame while the drone hovers
+        // (0.6 m of drift over 60 frames): consistent over time, but from one viewpoint.
+        let spot = Vector3::new(3.5, 0.0, 1.5);
+        let mut map = GateMap::new(MapConfig::default());
+        for k in 0..60 {
+            let camera = look_at(Vector3::new(0.01 * k as f64, 0.0, 1.5), spot);
+            map.update(Some(&camera), &[observe(&camera, spot, 0.0, 0.0)]);
+        }
+        assert_eq!(map.gates().len(), 1);
+        assert_eq!(map.confirmed().count(), 0, "{:?}", map.gates()[0]);
+        // The same spot seen while the drone flies past it is a gate.
+        let mut flown = GateMap::new(MapConfig::default());
+        for k in 0..20 {
+            let camera = look_at(Vector3::new(0.0, -1.0 + 0.1 * k as f64, 1.5), spot);
+            flown.update(Some(&camera), &[observe(&camera, spot, 0.0, 0.0)]);
+        }
+        assert_eq!(flown.confirmed().count(), 1);
+    }
+
+    #[test]
+    fn views_from_half_a_lap_cut_a_biased_distance() {
+        // The network's distance 0.6 m short in every frame, the bearing right to within a
+        // few hundredths of a radian: half a lap of views cuts the error by more than half.
+        let gate = Vector3::new(1.0, 2.0, 1.5);
+        let mut map = GateMap::new(MapConfig::default());
+        for k in 0..120 {
+            let camera = circling(gate, k);
+            let o = observe(
+                &camera,
+                gate,
+                -0.6 + 0.2 * wobble(k, 0.0),
+                0.03 * wobble(k, 1.0),
+            );
+            map.update(Some(&camera), &[o]);
+        }
+        let g = map.confirmed().next().expect("confirmed");
+        let e = (g.position - gate).norm();
+        assert!(e < 0.3, "error {e}: {:?}", g.position);
+        // Its uncertainty says it is surveyed, not guessed: well under a view's own.
+        assert!(
+            g.covariance.symmetric_eigenvalues().max().sqrt() < 0.3,
+            "{}",
+            g.covariance
+        );
+    }
+
+    #[test]
+    fn two_true_gates_close_together_are_kept_apart() {
+        // 2.4 m apart (gates stand at least their outer size, 2.1 m, apart), both in view
+        // in every frame, noisy distances; neither may swallow the other.
+        let a = Vector3::new(5.0, -1.2, 1.6);
+        let b = Vector3::new(5.0, 1.2, 1.6);
+        let mut map = GateMap::new(MapConfig::default());
+        for k in 0..60 {
+            let camera = look_at(
+                Vector3::new(0.5 + 0.05 * k as f64, 0.1 * wobble(k, 3.0), 1.5),
+                (a + b) / 2.0,
+            );
+            let frame = [
+                observe(&camera, a, 0.4 * wobble(k, 0.5), 0.02 * wobble(k, 0.7)),
+                observe(&camera, b, 0.4 * wobble(k, 1.5), 0.02 * wobble(k, 1.7)),
+            ];
+            map.update(Some(&camera), &frame);
+        }
+        let gates: Vec<&MappedGate> = map.confirmed().collect();
+        assert_eq!(gates.len(), 2, "{:?}", map.gates());
+        for truth in [a, b] {
+            let e = gates
+                .iter()
+                .map(|g| (g.position - truth).norm())
+                .fold(f64::INFINITY, f64::min);
+            assert!(e < 0.3, "error {e}");
+        }
+    }
+
+    #[test]
+    fn a_gate_moved_between_laps_is_relearnt() {
+        for shift in [Vector3::new(1.0, 0.0, 0.0), Vector3::new(0.0, 3.5, 0.0)] {
+            let before = Vector3::new(0.0, 0.0, 1.5);
+            let after = before + shift;
+            let mut map = GateMap::new(MapConfig::default());
+            // A lap around the gate, then laps around where it now stands, the camera
+            // passing where it stood as well.
+            for k in 0..220 {
+                let camera = circling(before, k);
+                map.update(
+                    Some(&camera),
+                    &[observe(&camera, before, 0.1 * wobble(k, 0.0), 0.0)],
+                );
+            }
+            let first = map.confirmed().next().expect("confirmed").id;
+            for k in 0..440 {
+                let camera = circling((before + after) / 2.0, k);
+                let frame: Vec<Observation> = (world_to_camera(&camera, &after).z > 0.5)
+                    .then(|| observe(&camera, after, 0.1 * wobble(k, 0.0), 0.0))
+                    .into_iter()
+                    .collect();
+                map.update(Some(&camera), &frame);
+            }
+            let gates: Vec<&MappedGate> = map.confirmed().collect();
+            assert_eq!(gates.len(), 1, "moved by {shift:?}: {:?}", map.gates());
+            let e = (gates[0].position - after).norm();
+            assert!(e < 0.2, "moved by {shift:?}: error {e}, first id {first}");
+        }
+    }
+
+    #[test]
+    fn a_known_gate_count_keeps_the_best_supported_gates() {
+        let gates = [
+            Vector3::new(3.5, -2.6, 1.5),
+            Vector3::new(3.5, 0.0, 1.5),
+            Vector3::new(3.5, 2.6, 1.5),
+        ];
+        let run = |gate_count| {
+            let mut map = GateMap::new(MapConfig {
+                gate_count,
+                ..MapConfig::default()
+            });
+            for k in 0..40 {
+                let camera = look_at(Vector3::new(0.5 + 0.05 * k as f64, 0.0, 1.5), gates[1]);
+                // The third gate is seen in the first 30 frames only.
+                let n = if k < 30 { 3 } else { 2 };
+                let frame: Vec<Observation> = gates[..n]
+                    .iter()
+                    .map(|g| observe(&camera, *g, 0.0, 0.0))
+                    .collect();
+                map.update(Some(&camera), &frame);
+            }
+            map.confirmed().map(|g| g.position).collect::<Vec<_>>()
+        };
+        assert_eq!(run(0).len(), 3);
+        let two = run(2);
+        assert_eq!(two.len(), 2);
+        assert!(two.iter().all(|p| (p - gates[2]).norm() > 1.0), "{two:?}");
+    }
+
     #[test]
     fn settings_that_cannot_work_are_named() {
         assert_eq!(MapConfig::default().validate(), Ok(()));
         type Spoil = fn(&mut MapConfig);
-        let cases: [(&str, Spoil); 7] = [
+        let cases: [(&str, Spoil); 11] = [
             ("min_range_m", |c| c.min_range_m = c.max_range_m + 1.0),
             ("gating_m", |c| c.gating_m = 0.0),
             ("sigma_range_m", |c| {
@@ -715,6 +1382,10 @@ mod tests {
             ("confirm_window_frames", |c| c.confirm_window_frames = 9),
             ("confirm_window_frames", |c| c.confirm_window_frames = 65),
             ("merge_m", |c| c.merge_m = f64::NAN),
+            ("view_correlation", |c| c.view_correlation = 1.5),
+            ("confirm_baseline_m", |c| c.confirm_baseline_m = -1.0),
+            ("gate_height_m", |c| c.gate_height_m.min = 5.0),
+            ("visible_half_angle_rad", |c| c.visible_half_angle_rad = 2.0),
         ];
         for (key, spoil) in cases {
             let mut c = MapConfig::default();

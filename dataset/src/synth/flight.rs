@@ -100,8 +100,34 @@ pub struct Layout {
 const SAMPLES: usize = 720;
 const MARGIN: f64 = 1.6;
 
+/// The least distance between two gates' centres, metres: a gate's outer size (2.1 m)
+/// and room between the frames. A drawn layout with two gates nearer is drawn again
+/// (about one layout in fifteen): in a hall gates stand apart, and the map relies on it.
+pub const MIN_GATE_SPACING_M: f64 = 2.5;
+
 impl Layout {
+    /// A random layout whose gates stand at least [`MIN_GATE_SPACING_M`] apart.
     pub fn random(rng: &mut impl Rng) -> Self {
+        loop {
+            let layout = Self::draw(rng);
+            if layout.min_gate_spacing() >= MIN_GATE_SPACING_M {
+                return layout;
+            }
+        }
+    }
+
+    /// The least distance between two of its gates, metres.
+    pub fn min_gate_spacing(&self) -> f64 {
+        let mut least = f64::INFINITY;
+        for (i, a) in self.gates.iter().enumerate() {
+            for b in &self.gates[i + 1..] {
+                least = least.min((a.position - b.position).norm());
+            }
+        }
+        least
+    }
+
+    fn draw(rng: &mut impl Rng) -> Self {
         let shape = SHAPES[rng.random_range(0..SHAPES.len())];
         let heights: Vec<f64> = (0..4).map(|_| rng.random_range(1.25..2.8)).collect();
         let flat: Vec<Vector2<f64>> = match shape {
@@ -370,22 +396,20 @@ mod tests {
     #[test]
     fn layouts_fit_the_cage_and_face_along_the_path() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
-        for _ in 0..50 {
+        // About one draw in fifteen has two gates nearer than the spacing.
+        for _ in 0..200 {
             let l = Layout::random(&mut rng);
             assert_eq!(l.gates.len(), 4);
             for g in &l.gates {
                 assert!(g.position.x.abs() < CAGE_X as f64 && g.position.y.abs() < CAGE_Y as f64);
                 assert!((1.2..2.85).contains(&g.position.z), "{}", g.position.z);
             }
-            for (i, a) in l.gates.iter().enumerate() {
-                for b in &l.gates[i + 1..] {
-                    assert!(
-                        (a.position - b.position).norm() > 1.0,
-                        "gates overlap in {:?}",
-                        l.shape
-                    );
-                }
-            }
+            assert!(
+                l.min_gate_spacing() >= MIN_GATE_SPACING_M,
+                "gates {} m apart in {:?}",
+                l.min_gate_spacing(),
+                l.shape
+            );
         }
     }
 

@@ -28,6 +28,11 @@ use flight::{Clip, Layout};
 use sensor::SensorModel;
 
 /// The paper's five light levels, brightest first.
+/// Bumped whenever the same settings render different frames, so that caches of renders
+/// (`gatelight run`'s) know theirs are stale. 2: gates at least
+/// [`flight::MIN_GATE_SPACING_M`] apart.
+pub const RENDERER_VERSION: u32 = 2;
+
 pub const PAPER_LEVELS: [f64; 5] = [100.0, 50.0, 40.0, 20.0, 10.0];
 /// The paper's dataset size.
 pub const PAPER_SAMPLES: usize = 6760;
@@ -384,7 +389,10 @@ pub fn render_dataset(
             label: config.label,
             provenance: Provenance {
                 source: "synthetic".into(),
-                tool: format!("gatelight synth {}", env!("CARGO_PKG_VERSION")),
+                tool: format!(
+                    "gatelight synth {} (renderer {RENDERER_VERSION})",
+                    env!("CARGO_PKG_VERSION")
+                ),
                 seed: Some(config.seed),
                 notes: Some(format!(
                     "{} layouts, {} frames per clip, {:.0}% racing clips, {} blur samples",

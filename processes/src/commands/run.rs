@@ -122,8 +122,9 @@ pub fn cached_render(cache: &Path, kind: &str, config: &SynthConfig) -> anyhow::
     anyhow::ensure!(config.levels.len() == 1, "a cached recording has one level");
     let settings = serde_json::to_vec(config)?;
     let key = format!(
-        "{kind}-{}-{:016x}",
+        "{kind}-{}-r{}-{:016x}",
         config.samples,
+        synth::RENDERER_VERSION,
         gatelight_ipc::messages::fnv1a64(&settings)
     );
     let root = cache.join(key);
@@ -294,8 +295,17 @@ fn print_table(s: &RunSummary) {
     println!("map: {} gates", s.map.len());
     for g in &s.map {
         println!(
-            "  gate {:>2}: ({:6.2}, {:6.2}, {:5.2}) m, yaw {:5.2} rad, {} observations",
-            g.id, g.x, g.y, g.z, g.yaw, g.observations
+            "  gate {:>2}: ({:6.2}, {:6.2}, {:5.2}) m ± ({:.2}, {:.2}, {:.2}), yaw {:5.2} ± {:.2} rad, {} observations",
+            g.id,
+            g.x,
+            g.y,
+            g.z,
+            g.sigma_m[0],
+            g.sigma_m[1],
+            g.sigma_m[2],
+            g.yaw,
+            g.sigma_yaw_rad,
+            g.observations
         );
     }
     match &s.map_error_m {

@@ -100,7 +100,8 @@ pub struct LearnerArgs {
     #[arg(long)]
     pub window: Option<usize>,
     /// Where the labels come from: the recording's truth, or (in flight) the gate map
-    /// projected into each frame with the drone pose.
+    /// projected into each frame with the drone pose (frames before the map's first gate
+    /// are left out).
     #[arg(long, value_enum, default_value = "truth")]
     pub labels: LabelSource,
     /// Reservoir size.
@@ -404,6 +405,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     let weights_tx = SliceSender::<WeightsHeader>::open(&stage.node, Stream::Weights, max_len)?;
     let mut poses = DronePoses::new();
     let mut gates: Vec<GatePose> = Vec::new();
+    let mut waiting_for_map = 0u64;
     let mut recent: VecDeque<(Vec<f32>, Vec<f32>)> = VecDeque::with_capacity(RECENT_FRAMES);
     let (mut images, mut grids) = (Vec::new(), Vec::new());
     let mut joined = Joined::default();
@@ -457,6 +459,18 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         let started = now_ns();
         let h = *frame.user_header();
         stage.frame_in(h.seq);
+        // In flight, frames before the map's first gate have no labels worth the name
+        // (every cell would say "no gate"): they are left out until it has one.
+        if args.labels == LabelSource::Map && gates.is_empty() {
+            waiting_for_map += 1;
+            return Ok(());
+        }
+        if waiting_for_map > 0 {
+            tracing::info!(
+                "learner: the map has its first gate; {waiting_for_map} frames before it left out"
+            );
+            waiting_for_map = 0;
+        }
         // The pencil frame comes after its pose from the file camera; from a flight
         // controller the pose after it may still be on its way, and the frame is not
         // worth waiting for: one without a pose is counted and left out.

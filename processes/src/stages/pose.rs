@@ -56,12 +56,15 @@ impl Projector {
             Err(e) => return Some(Err(format!("no drone pose for frame {}: {e}", d.seq))),
         };
         let drone = drone_pose(&sample);
+        let camera = camera_pose(&drone, &self.extrinsics);
+        let q = camera.orientation.quaternion();
         let mut out = GatePoses {
             version: LAYOUT_VERSION,
             seq: d.seq,
             stamps: d.stamps,
             model_version: d.model_version,
-            camera_position: camera_pose(&drone, &self.extrinsics).position.into(),
+            camera_position: camera.position.into(),
+            camera_orientation: [q.w, q.i, q.j, q.k],
             ..GatePoses::default()
         };
         let mut n = 0;

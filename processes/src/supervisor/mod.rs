@@ -91,6 +91,33 @@ pub struct MapGateSummary {
     pub z: f64,
     pub yaw: f64,
     pub observations: u32,
+    /// Standard deviations of x, y, z (m) and of the yaw (rad): a surveyed gate from a
+    /// guess.
+    pub sigma_m: [f64; 3],
+    pub sigma_yaw_rad: f64,
+}
+
+impl MapGateSummary {
+    /// From a gate's position, yaw and variances (x, y, z in m², yaw in rad²).
+    pub fn new(
+        id: u32,
+        position: [f64; 3],
+        yaw: f64,
+        variance: [f64; 4],
+        observations: u32,
+    ) -> Self {
+        let sd = |v: f64| v.max(0.0).sqrt();
+        Self {
+            id,
+            x: position[0],
+            y: position[1],
+            z: position[2],
+            yaw,
+            observations,
+            sigma_m: [sd(variance[0]), sd(variance[1]), sd(variance[2])],
+            sigma_yaw_rad: sd(variance[3]),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Default, Serialize)]
@@ -594,14 +621,7 @@ fn summarise(
         let gates = m.filled();
         s.map = gates
             .iter()
-            .map(|g| MapGateSummary {
-                id: g.id,
-                x: g.position[0],
-                y: g.position[1],
-                z: g.position[2],
-                yaw: g.yaw,
-                observations: g.observations,
-            })
+            .map(|g| MapGateSummary::new(g.id, g.position, g.yaw, g.variance, g.observations))
             .collect();
         if let Some(t) = truth {
             let truth = t.filled();

@@ -4,6 +4,7 @@ use std::path::Path;
 
 use anyhow::{Context, anyhow};
 use gatelight_learning::study::OrderResults;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 /// A subset of DejaVu Sans (printable ASCII and a few symbols; licence in
@@ -23,6 +24,20 @@ pub(crate) fn register_font() -> anyhow::Result<()> {
     } else {
         Err(anyhow!("the plot font in processes/assets does not load"))
     }
+}
+
+/// The series' legend, boxed, at `position`.
+pub(crate) fn legend<'a, 'b: 'a>(
+    chart: &mut ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    position: SeriesLabelPosition,
+) -> anyhow::Result<()> {
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .position(position)
+        .draw()
+        .map_err(|e| anyhow!("{e}"))
 }
 
 /// Colours after the paper's figures.
@@ -116,13 +131,7 @@ pub fn average_error(
                 }))
                 .map_err(|e| anyhow!("{e}"))?;
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::UpperLeft)
-            .draw()
-            .map_err(|e| anyhow!("{e}"))?;
+        legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
         root.present().map_err(|e| anyhow!("{e}"))?;
     }
     if let Some(dir) = path.parent() {

@@ -7,7 +7,7 @@ use anyhow::{Context, anyhow};
 use plotters::prelude::*;
 
 use super::VariantResult;
-use crate::commands::experiment::plots::{HEIGHT, WIDTH, colour, register_font};
+use crate::commands::experiment::plots::{HEIGHT, WIDTH, colour, legend, register_font};
 
 fn run_colour(key: &str) -> RGBColor {
     match key {
@@ -84,13 +84,7 @@ pub fn write(
                     .draw_series(points.iter().map(|p| Circle::new(*p, 3, c.filled())))
                     .map_err(|e| anyhow!("{e}"))?;
             }
-            chart
-                .configure_series_labels()
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .position(SeriesLabelPosition::UpperRight)
-                .draw()
-                .map_err(|e| anyhow!("{e}"))?;
+            legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         }
         root.present().map_err(|e| anyhow!("{e}"))?;
     }

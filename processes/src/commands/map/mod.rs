@@ -15,6 +15,7 @@ use gatelight_ipc::messages::MAX_DETECTIONS;
 use gatelight_learning::data::{SampleSet, SplitPart, open_split};
 use gatelight_perception::detection_noise::{DetectionNoise, NoiseRates};
 use gatelight_perception::detector::Detector;
+use gatelight_perception::labels::camera_pose;
 use gatelight_perception::mapping::{GateMap, Observation, back_project, map_error};
 use gatelight_perception::pencilnet::PencilNetConfig;
 use nalgebra::Vector3;
@@ -22,6 +23,8 @@ use serde::Serialize;
 
 use crate::stages::mapper::MapOptions;
 use crate::supervisor::MapGateSummary;
+
+mod plot;
 
 #[derive(Debug, Args)]
 pub struct MapArgs {
@@ -53,6 +56,17 @@ pub struct MapArgs {
     /// Seed of the detector errors.
     #[arg(long, default_value_t = 0)]
     pub noise_seed: u64,
+    /// Write every observation the map was given, with its error against the nearest
+    /// true gate along and across its ray, as CSV.
+    #[arg(long)]
+    pub observations: Option<PathBuf>,
+    /// Write each gate's estimate after every frame (position, standard deviations,
+    /// error against the nearest true gate) as CSV.
+    #[arg(long)]
+    pub history: Option<PathBuf>,
+    /// Draw each confirmed gate's error and uncertainty over time (PNG).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -69,6 +83,8 @@ pub struct MapGateReport {
     #[serde(flatten)]
     pub gate: MapGateSummary,
     pub confirmed: bool,
+    /// Views the gate's estimate rests on (docs/MAP.md).
+    pub views: usize,
     /// Distance to the nearest true gate, metres.
     pub error_m: Option<f64>,
 }
@@ -85,10 +101,79 @@ pub struct MapReport {
     /// gate within 1 m.
     pub true_gates_found: usize,
     pub true_gates: usize,
+    /// Each true gate the flight had in view: when it first was (labelled within the
+    /// map's range window), and when a confirmed map gate first stood within 1 m of it.
+    pub true_gate_times: Vec<TrueGateTimes>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct TrueGateTimes {
+    pub id: u32,
+    pub in_view_s: Option<f64>,
+    pub confirmed_s: Option<f64>,
+}
+
+/// One observation against the truth (`--observations`).
+#[derive(Debug, Serialize)]
+pub struct ObservationRow {
+    pub frame: usize,
+    pub confidence: f32,
+    pub range_m: f64,
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub camera_x: f64,
+    pub camera_y: f64,
+    pub camera_z: f64,
+    /// The nearest true gate, its true range from the camera and the observation's error
+    /// along the ray (positive: beyond the gate) and across it.
+    pub gate: u32,
+    pub true_range_m: f64,
+    pub error_along_m: f64,
+    pub error_across_m: f64,
+}
+
+/// One gate after one frame (`--history`).
+#[derive(Debug, Clone, Serialize)]
+pub struct HistoryRow {
+    pub frame: usize,
+    pub time_s: f64,
+    pub id: u32,
+    pub confirmed: bool,
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub sigma_x_m: f64,
+    pub sigma_y_m: f64,
+    pub sigma_z_m: f64,
+    /// Square root of the covariance's largest eigenvalue: the gate's worst direction.
+    pub sigma_max_m: f64,
+    pub error_m: Option<f64>,
+}
+
+fn write_csv<T: Serialize>(path: &std::path::Path, rows: &[T]) -> anyhow::Result<()> {
+    let mut w =
+        csv::Writer::from_path(path).with_context(|| format!("writing {}", path.display()))?;
+    for r in rows {
+        w.serialize(r)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    w.flush()
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
 }
 
 pub fn run(args: &MapArgs) -> anyhow::Result<ExitCode> {
-    let report = replay(args)?;
+    let (report, observations, history) = replay_traced(args)?;
+    if let Some(p) = &args.observations {
+        write_csv(p, &observations)?;
+    }
+    if let Some(p) = &args.history {
+        write_csv(p, &history)?;
+    }
+    if let Some(p) = &args.plot {
+        plot::write(&history, &args.recording.display().to_string(), p)?;
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(ExitCode::SUCCESS);
@@ -98,18 +183,21 @@ pub fn run(args: &MapArgs) -> anyhow::Result<ExitCode> {
         report.frames, report.detections, report.observations_used
     );
     println!(
-        "{:>4} {:>8} {:>8} {:>7} {:>7} {:>6} {:>9} {:>8}",
-        "gate", "x m", "y m", "z m", "yaw", "obs", "confirmed", "error m"
+        "{:>4} {:>8} {:>8} {:>7} {:>7} {:>6} {:>7} {:>6} {:>9} {:>8}",
+        "gate", "x m", "y m", "z m", "yaw", "obs", "views", "sd m", "confirmed", "error m"
     );
     for g in &report.gates {
+        let sd = g.gate.sigma_m.iter().fold(0f64, |a, b| a.max(*b));
         println!(
-            "{:>4} {:>8.2} {:>8.2} {:>7.2} {:>7.2} {:>6} {:>9} {:>8}",
+            "{:>4} {:>8.2} {:>8.2} {:>7.2} {:>7.2} {:>6} {:>7} {:>6.2} {:>9} {:>8}",
             g.gate.id,
             g.gate.x,
             g.gate.y,
             g.gate.z,
             g.gate.yaw,
             g.gate.observations,
+            g.views,
+            sd,
             if g.confirmed { "yes" } else { "no" },
             g.error_m.map(|e| format!("{e:.2}")).unwrap_or_default()
         );
@@ -121,10 +209,26 @@ pub fn run(args: &MapArgs) -> anyhow::Result<ExitCode> {
         ),
         None => println!("map against the truth: no confirmed gate"),
     }
+    for t in &report.true_gate_times {
+        let at = |v: Option<f64>| v.map_or("never".to_string(), |s| format!("at {s:.1} s"));
+        println!(
+            "true gate {}: in view {}, mapped {}",
+            t.id,
+            at(t.in_view_s),
+            at(t.confirmed_s)
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }
 
 pub fn replay(args: &MapArgs) -> anyhow::Result<MapReport> {
+    replay_traced(args).map(|(r, _, _)| r)
+}
+
+/// The map's report, every observation against the truth, and each gate's history.
+pub fn replay_traced(
+    args: &MapArgs,
+) -> anyhow::Result<(MapReport, Vec<ObservationRow>, Vec<HistoryRow>)> {
     let map_config = args.map.config()?;
     let rates = NoiseRates {
         centre_px: args.noise_centre_px,
@@ -189,6 +293,27 @@ pub fn replay(args: &MapArgs) -> anyhow::Result<MapReport> {
     let mut cells = Vec::new();
     let mut obs: Vec<Observation> = Vec::new();
     let (mut detections, mut used) = (0, 0);
+    let nearest_gate = |p: &Vector3<f64>| {
+        seq.gates
+            .at(0)
+            .iter()
+            .map(|g| (g.id, g.position, (p - g.position).norm()))
+            .min_by(|a, b| a.2.total_cmp(&b.2))
+    };
+    let nearest = |p: &Vector3<f64>| nearest_gate(p).map(|(_, _, d)| d);
+    let (mut observation_rows, mut history) = (Vec::new(), Vec::new());
+    let frame_rate = seq.meta.frame_rate_hz.max(f64::MIN_POSITIVE);
+    let mut times: Vec<TrueGateTimes> = seq
+        .gates
+        .at(0)
+        .iter()
+        .filter(|g| seen.contains(&g.id))
+        .map(|g| TrueGateTimes {
+            id: g.id,
+            in_view_s: None,
+            confirmed_s: None,
+        })
+        .collect();
     for (i, pencil) in set.pencil.iter().enumerate() {
         let frame = set.ids[i].1;
         let Some(pose) = poses.get(frame) else {
@@ -213,22 +338,89 @@ pub fn replay(args: &MapArgs) -> anyhow::Result<MapReport> {
                 .iter()
                 .filter_map(|c| back_project(c, &camera, &seq.extrinsics, &pose.pose)),
         );
-        used += map.update(&obs);
+        let camera = camera_pose(&pose.pose, &seq.extrinsics);
+        used += map.update(Some(&camera), &obs);
+        let t = frame as f64 / frame_rate;
+        let labels = seq.frame_labels(frame).unwrap_or(&[]);
+        for (tt, g) in times
+            .iter_mut()
+            .zip(seq.gates.at(0).iter().filter(|g| seen.contains(&g.id)))
+        {
+            let window = map_config.min_range_m..=map_config.max_range_m;
+            if tt.in_view_s.is_none()
+                && labels
+                    .iter()
+                    .any(|l| l.id == g.id && window.contains(&l.distance))
+            {
+                tt.in_view_s = Some(t);
+            }
+            if tt.confirmed_s.is_none()
+                && map
+                    .confirmed()
+                    .any(|m| (m.position - g.position).norm() <= 1.0)
+            {
+                tt.confirmed_s = Some(t);
+            }
+        }
+        if args.observations.is_some() {
+            for o in &obs {
+                let Some((gate, t, _)) = nearest_gate(&o.position) else {
+                    continue;
+                };
+                let ray = (o.position - o.camera).normalize();
+                let e = o.position - t;
+                let along = ray.dot(&e);
+                observation_rows.push(ObservationRow {
+                    frame,
+                    confidence: o.confidence,
+                    range_m: o.range,
+                    x: o.position.x,
+                    y: o.position.y,
+                    z: o.position.z,
+                    camera_x: o.camera.x,
+                    camera_y: o.camera.y,
+                    camera_z: o.camera.z,
+                    gate,
+                    true_range_m: (t - o.camera).norm(),
+                    error_along_m: along,
+                    error_across_m: (e - ray * along).norm(),
+                });
+            }
+        }
+        if args.history.is_some() || args.plot.is_some() {
+            for g in map.gates() {
+                let c = &g.covariance;
+                let largest = c.symmetric_eigenvalues().max().max(0.0);
+                history.push(HistoryRow {
+                    frame,
+                    time_s: frame as f64 / frame_rate,
+                    id: g.id,
+                    confirmed: g.is_confirmed(),
+                    x: g.position.x,
+                    y: g.position.y,
+                    z: g.position.z,
+                    sigma_x_m: c[(0, 0)].max(0.0).sqrt(),
+                    sigma_y_m: c[(1, 1)].max(0.0).sqrt(),
+                    sigma_z_m: c[(2, 2)].max(0.0).sqrt(),
+                    sigma_max_m: largest.sqrt(),
+                    error_m: nearest(&g.position),
+                });
+            }
+        }
     }
-    let nearest = |p: &Vector3<f64>| truth.iter().map(|t| (p - t).norm()).min_by(f64::total_cmp);
     let gates = map
         .gates()
         .iter()
         .map(|g| MapGateReport {
-            gate: MapGateSummary {
-                id: g.id,
-                x: g.position.x,
-                y: g.position.y,
-                z: g.position.z,
-                yaw: g.yaw,
-                observations: g.observations,
-            },
+            gate: MapGateSummary::new(
+                g.id,
+                g.position.into(),
+                g.yaw,
+                g.variances(),
+                g.observations,
+            ),
             confirmed: map.is_confirmed(g),
+            views: g.views.len(),
             error_m: nearest(&g.position),
         })
         .collect();
@@ -237,7 +429,7 @@ pub fn replay(args: &MapArgs) -> anyhow::Result<MapReport> {
         .iter()
         .filter(|t| confirmed.iter().any(|c| (*c - **t).norm() <= 1.0))
         .count();
-    Ok(MapReport {
+    let report = MapReport {
         frames: set.len(),
         detections,
         observations_used: used,
@@ -245,5 +437,7 @@ pub fn replay(args: &MapArgs) -> anyhow::Result<MapReport> {
         map_error_m: map_error(&confirmed, &truth),
         true_gates_found,
         true_gates: truth_seen.len(),
-    })
+        true_gate_times: times,
+    };
+    Ok((report, observation_rows, history))
 }

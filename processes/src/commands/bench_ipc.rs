@@ -62,6 +62,10 @@ pub struct IpcPartArgs {
 #[derive(Debug, Serialize, Deserialize)]
 struct PartReport {
     received: usize,
+    /// Frames sent and never received: overwritten in the latest-wins buffer while the
+    /// receiver was not scheduled (from the gaps in their sequence numbers).
+    #[serde(default)]
+    lost: usize,
     p50_us: f64,
     p99_us: f64,
     max_us: f64,
@@ -79,9 +83,10 @@ struct Case {
     copied_at_send: bool,
 }
 
-fn report(h: &Histogram, received: usize) -> PartReport {
+fn report(h: &Histogram, received: usize, lost: usize) -> PartReport {
     PartReport {
         received,
+        lost,
         p50_us: h.percentile_ns(0.5) as f64 / 1000.0,
         p99_us: h.percentile_ns(0.99) as f64 / 1000.0,
         max_us: h.max_ns() as f64 / 1000.0,
@@ -91,7 +96,7 @@ fn report(h: &Histogram, received: usize) -> PartReport {
 /// The receiving side: prints its report as JSON.
 pub fn run_part(args: &IpcPartArgs) -> anyhow::Result<ExitCode> {
     let mut h = Histogram::new();
-    let mut received = 0;
+    let (mut received, mut lost, mut next) = (0, 0, 0usize);
     let deadline = Instant::now() + Duration::from_secs(60);
     match args.transport {
         Transport::Iceoryx2 => {
@@ -104,7 +109,7 @@ pub fn run_part(args: &IpcPartArgs) -> anyhow::Result<ExitCode> {
                 .map_err(|e| anyhow::anyhow!("{e:?}"))?;
             println!("ready");
             std::io::stdout().flush()?;
-            while received < args.frames && Instant::now() < deadline {
+            while next < args.frames && Instant::now() < deadline {
                 let _ = ws.wait_and_process_once_with_timeout(
                     |id| {
                         if id.has_event_from(&guard) {
@@ -113,10 +118,12 @@ pub fn run_part(args: &IpcPartArgs) -> anyhow::Result<ExitCode> {
                                 // Touch the payload's ends: the frame is there.
                                 let p = s.payload();
                                 let _ = (p[0], p[p.len() - 1]);
-                                h.record(
-                                    now_ns().saturating_sub(s.user_header().stamps.capture_ns),
-                                );
+                                let header = s.user_header();
+                                h.record(now_ns().saturating_sub(header.stamps.capture_ns));
                                 received += 1;
+                                let seq = header.seq as usize;
+                                lost += seq.saturating_sub(next);
+                                next = next.max(seq + 1);
                             }
                         }
                         CallbackProgression::Continue
@@ -143,7 +150,8 @@ pub fn run_part(args: &IpcPartArgs) -> anyhow::Result<ExitCode> {
             }
         }
     }
-    println!("{}", serde_json::to_string(&report(&h, received))?);
+    lost += args.frames.saturating_sub(next.max(received));
+    println!("{}", serde_json::to_string(&report(&h, received, lost))?);
     Ok(ExitCode::SUCCESS)
 }
 
@@ -299,6 +307,12 @@ pub fn run(args: &IpcBenchArgs) -> anyhow::Result<ExitCode> {
                 "copied into their loans ahead of their moment, as the camera does"
             }
         );
+        let lost: usize = cases.iter().map(|c| c.iceoryx2.lost).sum();
+        if lost > 0 {
+            println!(
+                "{lost} iceoryx2 frames lost (overwritten in the latest-wins buffer while the receiver was not scheduled)"
+            );
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

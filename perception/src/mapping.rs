@@ -456,9 +456,11 @@ pub struct MapConfig {
 
 /// The noise figures and the range window are the Offline detector's, measured against
 /// the truth on six 30 s flights (docs/RESULTS.md, "The stack's gate map"): along the
-/// ray 0.5 to 0.7 m at every range, across it about 0.12 rad; beyond 4 m fewer than two
-/// detections in three lie within 1.5 m of a gate, below 1 m the distance is biased.
-/// docs/MAP.md gives the reasons for the others.
+/// ray 0.5 to 0.7 m at every range (here split into 0.5 m that changes from frame to
+/// frame and 0.5 m that one gate's frames share, as the shipped weights show on the
+/// lights-down flight), across it about 0.12 rad; beyond 4 m fewer than two detections
+/// in three lie within 1.5 m of a gate, below 1 m the distance is biased. docs/MAP.md
+/// gives the reasons for the others.
 impl Default for MapConfig {
     fn default() -> Self {
         Self {

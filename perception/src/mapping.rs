@@ -720,12 +720,13 @@ impl GateMap {
             if crowded {
                 continue;
             }
+            let covariance = o.covariance(&config);
             let mut gate = MappedGate {
                 id: self.next_id,
                 position: o.position,
                 yaw: o.yaw,
-                covariance: o.covariance(&config),
-                fit_covariance: o.covariance(&config),
+                covariance,
+                fit_covariance: covariance,
                 yaw_variance: config.sigma_yaw_rad.powi(2),
                 observations: 0,
                 last_seen: 0,

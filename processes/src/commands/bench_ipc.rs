@@ -64,7 +64,6 @@ struct PartReport {
     received: usize,
     /// Frames sent and never received: overwritten in the latest-wins buffer while the
     /// receiver was not scheduled (from the gaps in their sequence numbers).
-    #[serde(default)]
     lost: usize,
     p50_us: f64,
     p99_us: f64,

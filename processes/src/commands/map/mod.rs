@@ -15,7 +15,7 @@ use gatelight_ipc::messages::MAX_DETECTIONS;
 use gatelight_learning::data::{SampleSet, SplitPart, open_split};
 use gatelight_perception::detection_noise::{DetectionNoise, NoiseRates};
 use gatelight_perception::detector::Detector;
-use gatelight_perception::labels::camera_pose;
+use gatelight_perception::labels::{GatePose, camera_pose};
 use gatelight_perception::mapping::{GateMap, Observation, back_project, map_error};
 use gatelight_perception::pencilnet::PencilNetConfig;
 use nalgebra::Vector3;
@@ -259,12 +259,11 @@ pub fn replay_traced(
         .iter()
         .flat_map(|l| l.values().flatten().map(|g| g.id))
         .collect();
-    let truth_seen: Vec<Vector3<f64>> = seq
+    let truth_seen: Vec<&GatePose> = seq
         .gates
         .at(0)
         .iter()
         .filter(|g| seen.contains(&g.id))
-        .map(|g| g.position)
         .collect();
     let config = PencilNetConfig::default();
     let bytes = match &args.weights {
@@ -303,17 +302,15 @@ pub fn replay_traced(
     let nearest = |p: &Vector3<f64>| nearest_gate(p).map(|(_, _, d)| d);
     let (mut observation_rows, mut history) = (Vec::new(), Vec::new());
     let frame_rate = seq.meta.frame_rate_hz.max(f64::MIN_POSITIVE);
-    let mut times: Vec<TrueGateTimes> = seq
-        .gates
-        .at(0)
+    let mut times: Vec<TrueGateTimes> = truth_seen
         .iter()
-        .filter(|g| seen.contains(&g.id))
         .map(|g| TrueGateTimes {
             id: g.id,
             in_view_s: None,
             confirmed_s: None,
         })
         .collect();
+    let window = map_config.min_range_m..=map_config.max_range_m;
     for (i, pencil) in set.pencil.iter().enumerate() {
         let frame = set.ids[i].1;
         let Some(pose) = poses.get(frame) else {
@@ -342,11 +339,8 @@ pub fn replay_traced(
         used += map.update(Some(&camera), &obs);
         let t = frame as f64 / frame_rate;
         let labels = seq.frame_labels(frame).unwrap_or(&[]);
-        for (tt, g) in times
-            .iter_mut()
-            .zip(seq.gates.at(0).iter().filter(|g| seen.contains(&g.id)))
-        {
-            let window = map_config.min_range_m..=map_config.max_range_m;
+        let confirmed: Vec<Vector3<f64>> = map.confirmed().map(|g| g.position).collect();
+        for (tt, g) in times.iter_mut().zip(&truth_seen) {
             if tt.in_view_s.is_none()
                 && labels
                     .iter()
@@ -354,10 +348,7 @@ pub fn replay_traced(
             {
                 tt.in_view_s = Some(t);
             }
-            if tt.confirmed_s.is_none()
-                && map
-                    .confirmed()
-                    .any(|m| (m.position - g.position).norm() <= 1.0)
+            if tt.confirmed_s.is_none() && confirmed.iter().any(|c| (c - g.position).norm() <= 1.0)
             {
                 tt.confirmed_s = Some(t);
             }
@@ -427,7 +418,7 @@ pub fn replay_traced(
     let confirmed: Vec<Vector3<f64>> = map.confirmed().map(|g| g.position).collect();
     let true_gates_found = truth_seen
         .iter()
-        .filter(|t| confirmed.iter().any(|c| (*c - **t).norm() <= 1.0))
+        .filter(|t| confirmed.iter().any(|c| (c - t.position).norm() <= 1.0))
         .count();
     let report = MapReport {
         frames: set.len(),

@@ -5,7 +5,7 @@ mod common;
 
 use common::*;
 
-use gatelight_perception::pencil::golden::{GRAY as GOLDEN_G, PENCIL as GOLDEN_P};
+use gatelight_vision::pencil::golden::{GRAY as GOLDEN_G, PENCIL as GOLDEN_P};
 
 #[test]
 fn filter_reproduces_the_golden_vector() {

@@ -165,10 +165,10 @@ fn shipped_weights_run_and_their_provenance_matches_the_docs() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let weights = root.join("models").join("pencilnet-synth.safetensors");
     let bytes = std::fs::read(&weights).unwrap();
-    let config = gatelight_perception::pencilnet::PencilNetConfig::default();
+    let config = gatelight_network::spec::PencilNetConfig::default();
     // The inference fast path accepts the file (names, sizes, finite values).
     let mut folded =
-        gatelight_perception::folded::FoldedPencilNet::from_safetensors(&bytes, &config).unwrap();
+        gatelight_network::inference::InferenceNet::from_safetensors(&bytes, &config).unwrap();
     let mut out = vec![0f32; 60];
     folded.forward(&vec![0.2; 120 * 160], &mut out).unwrap();
     assert!(out.iter().all(|v| v.is_finite()));

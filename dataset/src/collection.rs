@@ -3,8 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
-use gatelight_perception::grid::GridSpec;
-use gatelight_perception::pencil::{FrameView, PencilPipeline, PixelFormat};
+use gatelight_vision::grid::GridSpec;
+use gatelight_vision::pencil::{FrameView, PencilPipeline, PixelFormat};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;

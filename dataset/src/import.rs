@@ -10,8 +10,8 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use gatelight_perception::camera::{Extrinsics, KannalaBrandt};
-use gatelight_perception::labels::{GateLabel, LabelConfig, wrap_half_turn};
+use gatelight_vision::camera::{Extrinsics, KannalaBrandt};
+use gatelight_vision::labels::{GateLabel, LabelConfig, wrap_half_turn};
 use serde::Deserialize;
 use thiserror::Error;
 

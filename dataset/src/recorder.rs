@@ -197,8 +197,8 @@ pub fn free_bytes(path: &Path) -> Option<u64> {
 mod tests {
     use super::*;
     use crate::sequence::{Provenance, Sequence};
-    use gatelight_perception::camera::{Extrinsics, KannalaBrandt};
-    use gatelight_perception::labels::Pose;
+    use gatelight_vision::camera::{Extrinsics, KannalaBrandt};
+    use gatelight_vision::labels::Pose;
 
     fn meta() -> SequenceMeta {
         SequenceMeta {

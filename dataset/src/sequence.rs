@@ -17,9 +17,9 @@ use std::fmt;
 use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 
-use gatelight_perception::camera::{CalibrationError, Extrinsics, ExtrinsicsFile, KannalaBrandt};
-use gatelight_perception::grid::{Detection, GridSpec};
-use gatelight_perception::labels::{GateLabel, GatePose, LabelConfig, Pose};
+use gatelight_vision::camera::{CalibrationError, Extrinsics, ExtrinsicsFile, KannalaBrandt};
+use gatelight_vision::grid::{Detection, GridSpec};
+use gatelight_vision::labels::{GateLabel, GatePose, LabelConfig, Pose};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -339,7 +339,7 @@ impl Sequence {
             .enumerate()
             .map(|(frame, p)| FrameLabels {
                 frame,
-                gates: gatelight_perception::labels::label_frame(
+                gates: gatelight_vision::labels::label_frame(
                     &self.meta.camera,
                     &self.extrinsics,
                     &p.pose,
@@ -464,15 +464,30 @@ pub fn write_meta(dir: &Path, meta: &SequenceMeta) -> std::io::Result<()> {
     write_atomic(&dir.join(META_FILE), text.as_bytes())
 }
 
-/// Writes a file whole or not at all: a crash never leaves half a file behind.
+/// Writes a file whole or not at all: a crash or a power cut never leaves half a file
+/// behind. The bytes go to a temporary file of a name unique to this write in the same
+/// directory, which is synced, renamed over `path`, and the directory synced so that the
+/// rename itself survives.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = path.with_extension("tmp");
-    {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, path)
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let name = path.file_name().map_or_else(
+        || std::ffi::OsString::from("file"),
+        std::ffi::OsStr::to_os_string,
+    );
+    let mut prefix = std::ffi::OsString::from(".");
+    prefix.push(&name);
+    prefix.push(".");
+    let mut tmp = tempfile::Builder::new()
+        .prefix(&prefix)
+        .suffix(".tmp")
+        .tempfile_in(dir)?;
+    tmp.write_all(bytes)?;
+    tmp.as_file().sync_all()?;
+    tmp.persist(path).map_err(|e| e.error)?;
+    std::fs::File::open(dir)?.sync_all()
 }
 
 /// The rows of a CSV file: which of the accepted headers it has, each record with its
@@ -788,4 +803,348 @@ pub fn write_gates(dir: &Path, track: &GateTrack) -> std::io::Result<()> {
         }
     }
     write_atomic(&dir.join(GATES_FILE), text.as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn meta() -> SequenceMeta {
+        SequenceMeta {
+            format: FORMAT.into(),
+            name: "flight".into(),
+            light_percent: 100.0,
+            light_steps: Vec::new(),
+            frame_rate_hz: 30.0,
+            camera: KannalaBrandt::LAB_1440X1080.scaled(32, 24),
+            extrinsics: Extrinsics::lab_default().to_file(),
+            gate: GateGeometry::default(),
+            label: LabelConfig::default(),
+            provenance: Provenance {
+                source: "recorded".into(),
+                tool: "test".into(),
+                seed: None,
+                notes: None,
+            },
+        }
+    }
+
+    const POSES: &str = "t_ns,x,y,z,qw,qx,qy,qz\n0,0,0,1,1,0,0,0\n33000000,0.1,0,1,1,0,0,0\n";
+
+    /// A sequence folder with `sequence.toml` and the given files.
+    fn fixture(files: &[(&str, &str)]) -> tempfile::TempDir {
+        let tmp = tempfile::tempdir().unwrap();
+        write_meta(tmp.path(), &meta()).unwrap();
+        for (name, text) in files {
+            std::fs::write(tmp.path().join(name), text).unwrap();
+        }
+        tmp
+    }
+
+    fn open_error(files: &[(&str, &str)]) -> OpenError {
+        Sequence::open(fixture(files).path()).unwrap_err()
+    }
+
+    /// The issues of a sequence that opens, as their displayed text.
+    fn issues(files: &[(&str, &str)]) -> Vec<String> {
+        let tmp = fixture(files);
+        let seq = Sequence::open(tmp.path()).unwrap();
+        seq.issues.iter().map(ToString::to_string).collect()
+    }
+
+    fn has(issues: &[String], file: &str, line: usize, text: &str) -> bool {
+        issues
+            .iter()
+            .any(|i| i.contains(&format!("{file}:{line}")) && i.contains(text))
+    }
+
+    #[test]
+    fn a_good_sequence_opens_with_every_file() {
+        let gates = "id,x,y,z,yaw\n0,3,0,1.5,0\n1,6,1,1.5,0.5\n";
+        let labels = "{\"frame\":1,\"gates\":[]}\n";
+        let tmp = fixture(&[
+            (POSES_FILE, POSES),
+            (GATES_FILE, gates),
+            (LABELS_FILE, labels),
+        ]);
+        let seq = Sequence::open(tmp.path()).unwrap();
+        assert!(seq.issues.is_empty(), "{:?}", seq.issues);
+        assert_eq!(seq.frame_count, 2);
+        assert_eq!(seq.poses.as_ref().unwrap()[1].t_ns, 33_000_000);
+        assert_eq!(seq.gates.at(0).len(), 2);
+        assert_eq!(seq.frame_labels(0), Some(&[][..]));
+        assert_eq!(seq.meta, meta());
+    }
+
+    #[test]
+    fn a_folder_without_sequence_toml_is_not_a_sequence() {
+        let tmp = tempfile::tempdir().unwrap();
+        let e = Sequence::open(tmp.path()).unwrap_err();
+        assert!(matches!(e, OpenError::NotASequence(_)), "{e}");
+        assert!(e.to_string().contains(META_FILE), "{e}");
+    }
+
+    #[test]
+    fn sequence_toml_errors_name_the_file_and_key() {
+        type Spoil = fn(&mut SequenceMeta);
+        let cases: [(&str, Spoil); 4] = [
+            ("key `format`", |m| m.format = "other/2".into()),
+            ("key `light_percent`", |m| m.light_percent = 0.0),
+            ("key `light_steps`, entry 1", |m| {
+                m.light_steps = vec![
+                    LightStep {
+                        from_s: 5.0,
+                        percent: 50.0,
+                    },
+                    LightStep {
+                        from_s: 2.0,
+                        percent: 20.0,
+                    },
+                ]
+            }),
+            ("key `frame_rate_hz`", |m| m.frame_rate_hz = -1.0),
+        ];
+        for (key, spoil) in cases {
+            let tmp = tempfile::tempdir().unwrap();
+            let mut m = meta();
+            spoil(&mut m);
+            write_meta(tmp.path(), &m).unwrap();
+            std::fs::write(tmp.path().join(POSES_FILE), POSES).unwrap();
+            let e = Sequence::open(tmp.path()).unwrap_err();
+            assert!(matches!(e, OpenError::Meta { .. }), "{key}: {e}");
+            let text = e.to_string();
+            assert!(text.contains(META_FILE) && text.contains(key), "{text}");
+        }
+        // An unknown key and text that is not TOML.
+        for (text, says) in [("colour = 3\n", "colour"), ("format = \n", META_FILE)] {
+            let tmp = tempfile::tempdir().unwrap();
+            std::fs::write(tmp.path().join(META_FILE), text).unwrap();
+            let e = Sequence::open(tmp.path()).unwrap_err();
+            assert!(matches!(e, OpenError::Meta { .. }), "{e}");
+            assert!(e.to_string().contains(says), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_bad_calibration_names_its_key() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut m = meta();
+        m.camera.fx = -1.0;
+        write_meta(tmp.path(), &m).unwrap();
+        let e = Sequence::open(tmp.path()).unwrap_err();
+        assert!(matches!(e, OpenError::Calibration { .. }), "{e}");
+        assert!(e.to_string().contains("fx"), "{e}");
+    }
+
+    #[test]
+    fn without_poses_or_labels_nothing_says_which_frames_exist() {
+        let e = open_error(&[(GATES_FILE, "id,x,y,z,yaw\n")]);
+        assert!(matches!(e, OpenError::NoFrames(_)), "{e}");
+    }
+
+    #[test]
+    fn a_wrong_csv_header_stops_the_open_at_line_1() {
+        let e = open_error(&[(POSES_FILE, "t,x,y,z,qw,qx,qy,qz\n0,0,0,0,1,0,0,0\n")]);
+        assert!(matches!(&e, OpenError::Header { line: 1, .. }), "{e}");
+        assert!(e.to_string().contains("poses.csv:1"), "{e}");
+        let e = open_error(&[(POSES_FILE, POSES), (GATES_FILE, "id,x,y\n")]);
+        assert!(e.to_string().contains("gates.csv:1"), "{e}");
+    }
+
+    #[test]
+    fn bad_pose_rows_are_issues_of_their_frame_and_keep_later_frames_numbered() {
+        let poses = "t_ns,x,y,z,qw,qx,qy,qz\n\
+                     0,0,0,1,1,0,0,0\n\
+                     10,0,0,1,1,0,0\n\
+                     20,zero,0,1,1,0,0,0\n\
+                     30,0,0,inf,1,0,0,0\n\
+                     -40,0,0,1,1,0,0,0\n\
+                     50,0,0,1,2,0,0,0\n\
+                     60,0,0,1,1,0,0,0\n\
+                     55,0,0,1,1,0,0,0\n\
+                     70,0,0,1,1,0,0,0\n";
+        let tmp = fixture(&[(POSES_FILE, poses)]);
+        let seq = Sequence::open(tmp.path()).unwrap();
+        let text: Vec<String> = seq.issues.iter().map(ToString::to_string).collect();
+        assert!(
+            has(&text, "poses.csv", 3, "expected 8 fields, found 7"),
+            "{text:?}"
+        );
+        assert!(
+            has(&text, "poses.csv", 4, "`x` = `zero` is not a number"),
+            "{text:?}"
+        );
+        assert!(
+            has(&text, "poses.csv", 5, "`z` = `inf` is not finite"),
+            "{text:?}"
+        );
+        assert!(
+            has(&text, "poses.csv", 6, "not a non-negative integer"),
+            "{text:?}"
+        );
+        assert!(
+            has(&text, "poses.csv", 7, "norm 2.000000, not 1"),
+            "{text:?}"
+        );
+        assert!(
+            has(
+                &text,
+                "poses.csv",
+                9,
+                "t_ns 55 does not increase (previous 60)"
+            ),
+            "{text:?}"
+        );
+        assert_eq!(seq.frame_count, 9);
+        assert_eq!(
+            seq.bad_frames.iter().copied().collect::<Vec<_>>(),
+            [1, 2, 3, 4, 5, 7]
+        );
+        // The last frame keeps its own time.
+        assert_eq!(seq.poses.as_ref().unwrap()[8].t_ns, 70);
+    }
+
+    #[test]
+    fn bad_gate_rows_are_issues_and_timed_gates_form_sets() {
+        let gates = "t_ns,id,x,y,z,yaw\n\
+                     0,0,3,0,1.5,0\n\
+                     0,-1,3,0,1.5,0\n\
+                     0,1.5,3,0,1.5,0\n\
+                     0,2,3,0,nan,0\n\
+                     40000000,0,4,0,1.5,0\n";
+        let text = issues(&[(POSES_FILE, POSES), (GATES_FILE, gates)]);
+        assert!(
+            has(&text, "gates.csv", 3, "non-negative integers"),
+            "{text:?}"
+        );
+        assert!(
+            has(&text, "gates.csv", 4, "non-negative integers"),
+            "{text:?}"
+        );
+        assert!(has(&text, "gates.csv", 5, "is not finite"), "{text:?}");
+        let tmp = fixture(&[(POSES_FILE, POSES), (GATES_FILE, gates)]);
+        let seq = Sequence::open(tmp.path()).unwrap();
+        assert_eq!(seq.gates.sets.len(), 2);
+        assert!(!seq.gates.is_static());
+        assert!((seq.gates.at(50_000_000)[0].position.x - 4.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bad_label_lines_are_issues_of_their_frame() {
+        let labels = "{\"frame\":0,\"gates\":[]}\n\
+                      not json\n\
+                      {\"frame\":0,\"gates\":[]}\n\
+                      {\"frame\":1,\"gates\":[{\"id\":0,\"u\":99,\"v\":3,\"distance\":2,\"orientation\":0}]}\n\
+                      {\"frame\":1,\"gates\":[{\"id\":0,\"u\":9,\"v\":3,\"distance\":0,\"orientation\":0}]}\n\
+                      \n\
+                      {\"frame\":5,\"gates\":[]}\n";
+        let tmp = fixture(&[(POSES_FILE, POSES), (LABELS_FILE, labels)]);
+        let seq = Sequence::open(tmp.path()).unwrap();
+        let text: Vec<String> = seq.issues.iter().map(ToString::to_string).collect();
+        assert!(has(&text, "labels.jsonl", 2, "expected"), "{text:?}");
+        assert!(
+            has(&text, "labels.jsonl", 3, "frame 0 is labelled twice"),
+            "{text:?}"
+        );
+        assert!(
+            has(&text, "labels.jsonl", 4, "outside the 32x24 image"),
+            "{text:?}"
+        );
+        assert!(
+            has(&text, "labels.jsonl", 5, "distance 0 is not positive"),
+            "{text:?}"
+        );
+        assert!(
+            text.iter()
+                .any(|i| i.contains("frame 5 has labels but no pose (2 poses)")),
+            "{text:?}"
+        );
+        assert!(seq.bad_frames.contains(&1) && seq.bad_frames.contains(&5));
+    }
+
+    #[test]
+    fn frames_are_checked_for_presence_decoding_and_size() {
+        let tmp = fixture(&[(POSES_FILE, POSES)]);
+        std::fs::create_dir_all(tmp.path().join(FRAMES_DIR)).unwrap();
+        std::fs::write(frame_path(tmp.path(), 0), b"not a png").unwrap();
+        let mut seq = Sequence::open(tmp.path()).unwrap();
+        seq.check_frames();
+        let text: Vec<String> = seq.issues.iter().map(ToString::to_string).collect();
+        assert!(
+            text[0].contains("000000.png (frame 0): cannot decode"),
+            "{text:?}"
+        );
+        assert!(
+            text[1].contains("000001.png (frame 1): missing frame image"),
+            "{text:?}"
+        );
+        image::RgbImage::new(10, 10)
+            .save(frame_path(tmp.path(), 1))
+            .unwrap();
+        let e = load_frame(&frame_path(tmp.path(), 1), &seq.meta.camera).unwrap_err();
+        assert_eq!(e.to_string(), "is 10x10, the calibration says 32x24");
+    }
+
+    #[test]
+    fn labels_are_derived_only_from_poses_and_gates() {
+        let tmp = fixture(&[(POSES_FILE, POSES)]);
+        let seq = Sequence::open(tmp.path()).unwrap();
+        assert!(matches!(seq.derive_labels(), Err(DeriveError::NoGates(_))));
+        let tmp = fixture(&[(LABELS_FILE, "{\"frame\":0,\"gates\":[]}\n")]);
+        let seq = Sequence::open(tmp.path()).unwrap();
+        assert!(matches!(seq.derive_labels(), Err(DeriveError::NoPoses(_))));
+    }
+
+    #[test]
+    fn written_files_read_back() {
+        let tmp = fixture(&[]);
+        let poses: Vec<TimedPose> = (0..3)
+            .map(|i| TimedPose {
+                t_ns: i * 1000,
+                pose: Pose::identity(),
+            })
+            .collect();
+        write_poses(tmp.path(), &poses).unwrap();
+        let track = GateTrack {
+            sets: vec![(
+                0,
+                vec![GatePose {
+                    id: 3,
+                    position: Vector3::new(1.0, 2.0, 1.5),
+                    yaw: 0.25,
+                }],
+            )],
+        };
+        write_gates(tmp.path(), &track).unwrap();
+        let seq = Sequence::open(tmp.path()).unwrap();
+        assert!(seq.issues.is_empty(), "{:?}", seq.issues);
+        assert_eq!(seq.poses.unwrap(), poses);
+        assert_eq!(seq.gates, track);
+    }
+
+    /// Two targets of one stem (`W.safetensors` and `W.json`) written at once, over and
+    /// over: each ends whole with its own bytes, and no temporary file is left.
+    #[test]
+    fn atomic_writes_of_one_stem_never_mix() {
+        let tmp = tempfile::tempdir().unwrap();
+        let targets = ["W.safetensors", "W.json"].map(|n| tmp.path().join(n));
+        std::thread::scope(|s| {
+            for (i, path) in targets.iter().enumerate() {
+                s.spawn(move || {
+                    for round in 0..200u32 {
+                        let bytes = vec![i as u8; 1000 + round as usize];
+                        write_atomic(path, &bytes).unwrap();
+                    }
+                });
+            }
+        });
+        for (i, path) in targets.iter().enumerate() {
+            assert_eq!(std::fs::read(path).unwrap(), vec![i as u8; 1199]);
+        }
+        let names: Vec<_> = std::fs::read_dir(tmp.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names.len(), 2, "{names:?}");
+    }
 }

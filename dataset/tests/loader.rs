@@ -3,7 +3,7 @@
 
 use gatelight_dataset::collection::{Dataset, SampleLoader, SplitFractions};
 use gatelight_dataset::synth::{SynthConfig, render_dataset};
-use gatelight_perception::grid::GridSpec;
+use gatelight_vision::grid::GridSpec;
 
 fn render(dir: &std::path::Path) {
     let config = SynthConfig {

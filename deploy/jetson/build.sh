@@ -9,7 +9,7 @@
 #
 #   --install-deps  apt-get the cross toolchain, qemu-user-static and (multiarch) the
 #                   arm64 GStreamer libraries; rustup the target
-#   --test          under qemu-user: the perception, dataset, ipc and sensors tests, a
+#   --test          under qemu-user: the vision, network, dataset, ipc and sensors tests, a
 #                   short `gatelight run` of every stage, the board's live pipeline on
 #                   GStreamer's test source, and `systemd-analyze verify` of the unit
 #                   installed into a staging root
@@ -128,11 +128,11 @@ if [ "$test" = 1 ]; then
     # program that the kernel cannot start here.
     export GST_REGISTRY_FORK=no
 
-    step "tests under qemu-user: perception, dataset, ipc, sensors"
+    step "tests under qemu-user: vision, network, dataset, ipc, sensors"
     sensor_features=()
     [ "$gstreamer" = 1 ] && sensor_features=(--features gatelight-sensors/gstreamer)
     time cargo test --release --target "$TARGET" \
-        -p gatelight-perception -p gatelight-dataset -p gatelight-ipc -p gatelight-sensors \
+        -p gatelight-vision -p gatelight-network -p gatelight-dataset -p gatelight-ipc -p gatelight-sensors \
         "${sensor_features[@]}"
 
     step "a short gatelight run under qemu-user (every stage, 60 frames)"

@@ -6,14 +6,12 @@
 //! - [`domain`]: the iceoryx2 prefix per deployment and per test;
 //! - [`ports`]: typed publishers and subscribers with their paired event services;
 //! - [`histogram`]: latency without allocation;
-//! - [`exec`]: how a process of the stack starts another (through an emulator if asked).
 //!
 //! Nothing here knows about PencilNet or the file formats: this crate only moves bytes
 //! with a known layout.
 
 pub mod catalogue;
 pub mod domain;
-pub mod exec;
 pub mod histogram;
 pub mod messages;
 pub mod ports;

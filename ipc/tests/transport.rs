@@ -1,14 +1,80 @@
-//! Real iceoryx2 services between real processes: the test binary starts itself again as
-//! the publisher (`GATELIGHT_IPC_CHILD`), each test in its own domain.
+//! Real iceoryx2 services between real processes, each test in its own domain.
+//!
+//! The binary is its own harness (`harness = false`, libtest-mimic): started with
+//! `GATELIGHT_IPC_ROLE` set, it plays that child process (a publisher, a domain user, a
+//! node holder) instead of running the tests, so a child is never counted as a test.
 
-use std::process::Child;
+use std::process::{Child, ExitCode};
 use std::time::{Duration, Instant};
 
 use gatelight_ipc::messages::{FrameHeader, LAYOUT_VERSION, Stamps, now_ns};
 use gatelight_ipc::{Domain, SliceReceiver, SliceSender, Stream};
 use iceoryx2::prelude::*;
+use libtest_mimic::{Arguments, Trial};
 
 const CHILD: &str = "GATELIGHT_IPC_CHILD";
+const ROLE: &str = "GATELIGHT_IPC_ROLE";
+
+/// A child process's part: it gets the domain's name.
+type Role = fn(&str);
+
+/// The child processes the tests start, by role name.
+const ROLES: [(&str, Role); 3] = [
+    ("frame_publisher", child_frame_publisher),
+    ("domain_user", child_domain_user),
+    ("node_holder", child_node_holder),
+];
+
+fn main() -> ExitCode {
+    if let Ok(role) = std::env::var(ROLE) {
+        let Some((_, play)) = ROLES.iter().find(|(name, _)| *name == role) else {
+            eprintln!("{ROLE}={role}: no such role");
+            return ExitCode::FAILURE;
+        };
+        let Ok(domain) = std::env::var(CHILD) else {
+            eprintln!("{ROLE}={role} needs {CHILD}, the domain to use");
+            return ExitCode::FAILURE;
+        };
+        play(&domain);
+        return ExitCode::SUCCESS;
+    }
+    let tests: [(&str, fn()); 6] = [
+        (
+            "frames_cross_processes_through_a_waitset_with_their_headers",
+            frames_cross_processes_through_a_waitset_with_their_headers,
+        ),
+        (
+            "a_slow_subscriber_gets_only_the_latest_frame_and_never_slows_the_publisher",
+            a_slow_subscriber_gets_only_the_latest_frame_and_never_slows_the_publisher,
+        ),
+        (
+            "domains_do_not_see_each_other_and_leave_nothing_behind",
+            domains_do_not_see_each_other_and_leave_nothing_behind,
+        ),
+        (
+            "a_killed_process_is_found_as_a_dead_node_by_name_and_pid_then_cleaned",
+            a_killed_process_is_found_as_a_dead_node_by_name_and_pid_then_cleaned,
+        ),
+        (
+            "a_filled_loan_arrives_whole_when_sent_with_its_header",
+            a_filled_loan_arrives_whole_when_sent_with_its_header,
+        ),
+        (
+            "padded_rows_arrive_packed_in_one_copy",
+            padded_rows_arrive_packed_in_one_copy,
+        ),
+    ];
+    let trials = tests
+        .into_iter()
+        .map(|(name, test)| {
+            Trial::test(name, move || {
+                test();
+                Ok(())
+            })
+        })
+        .collect();
+    libtest_mimic::run(&Arguments::from_args(), trials).exit_code()
+}
 const W: usize = 160;
 const H: usize = 120;
 
@@ -16,10 +82,21 @@ fn domain(test: &str) -> Domain {
     Domain::new(&format!("t{}-{test}", std::process::id())).unwrap()
 }
 
-/// Runs `name` of this test binary in a child process with `env`.
-fn spawn(name: &str, env: &[(&str, String)]) -> Child {
-    let mut c = gatelight_ipc::exec::current_exe_command().unwrap();
-    c.args(["--exact", name, "--nocapture", "--test-threads=1"]);
+/// Runs this binary as the child `role` with `env`, through `GATELIGHT_EXEC_WRAPPER`
+/// (the emulator that runs a cross-built test binary, docs/DEPLOY.md) when it is set.
+fn spawn(role: &str, env: &[(&str, String)]) -> Child {
+    let exe = std::env::current_exe().unwrap();
+    let wrapper = std::env::var("GATELIGHT_EXEC_WRAPPER").unwrap_or_default();
+    let mut words = wrapper.split_whitespace();
+    let mut c = match words.next() {
+        Some(program) => {
+            let mut c = std::process::Command::new(program);
+            c.args(words).arg(&exe);
+            c
+        }
+        None => std::process::Command::new(&exe),
+    };
+    c.env(ROLE, role);
     for (k, v) in env {
         c.env(k, v);
     }
@@ -46,12 +123,8 @@ fn wait_for(marker: &std::path::Path, what: &str) {
 
 /// The child side: publishes `GL_FRAMES` pencil frames, frame `i` filled with `i`, one
 /// every `GL_PERIOD_MS` (after waiting for a subscriber).
-#[test]
-fn child_frame_publisher() {
-    let Ok(name) = std::env::var(CHILD) else {
-        return;
-    };
-    let d = Domain::new(&name).unwrap();
+fn child_frame_publisher(name: &str) {
+    let d = Domain::new(name).unwrap();
     let frames: u64 = std::env::var("GL_FRAMES").unwrap().parse().unwrap();
     let period: u64 = std::env::var("GL_PERIOD_MS").unwrap().parse().unwrap();
     let node = d.node("camera").unwrap();
@@ -82,13 +155,12 @@ fn child_frame_publisher() {
     std::thread::sleep(Duration::from_millis(500));
 }
 
-#[test]
 fn frames_cross_processes_through_a_waitset_with_their_headers() {
     let d = domain("frames");
     let node = d.node("pencil").unwrap();
     let rx = SliceReceiver::<FrameHeader>::open(&node, Stream::Pencil).unwrap();
     let mut child = spawn(
-        "child_frame_publisher",
+        "frame_publisher",
         &[
             (CHILD, d.name().to_string()),
             ("GL_FRAMES", "20".into()),
@@ -130,14 +202,13 @@ fn frames_cross_processes_through_a_waitset_with_their_headers() {
     assert_eq!(latency.len(), 20);
 }
 
-#[test]
 fn a_slow_subscriber_gets_only_the_latest_frame_and_never_slows_the_publisher() {
     let d = domain("latest");
     let node = d.node("infer").unwrap();
     let rx = SliceReceiver::<FrameHeader>::open(&node, Stream::Pencil).unwrap();
     let done = marker("latest");
     let mut child = spawn(
-        "child_frame_publisher",
+        "frame_publisher",
         &[
             (CHILD, d.name().to_string()),
             ("GL_FRAMES", "30".into()),
@@ -160,11 +231,7 @@ fn a_slow_subscriber_gets_only_the_latest_frame_and_never_slows_the_publisher() 
 }
 
 /// The child side of the domain test: uses two domains, then ends.
-#[test]
-fn child_domain_user() {
-    let Ok(name) = std::env::var(CHILD) else {
-        return;
-    };
+fn child_domain_user(name: &str) {
     let (a, b) = (
         Domain::new(&format!("{name}a")).unwrap(),
         Domain::new(&format!("{name}b")).unwrap(),
@@ -184,10 +251,9 @@ fn child_domain_user() {
     assert!(s.payload().iter().all(|&v| v == 7));
 }
 
-#[test]
 fn domains_do_not_see_each_other_and_leave_nothing_behind() {
     let name = format!("t{}-dom", std::process::id());
-    let status = spawn("child_domain_user", &[(CHILD, name.clone())])
+    let status = spawn("domain_user", &[(CHILD, name.clone())])
         .wait()
         .unwrap();
     assert!(status.success(), "the child failed");
@@ -204,23 +270,18 @@ fn domains_do_not_see_each_other_and_leave_nothing_behind() {
 }
 
 /// The child side of the dead-node test: holds a node until it is killed.
-#[test]
-fn child_node_holder() {
-    let Ok(name) = std::env::var(CHILD) else {
-        return;
-    };
-    let d = Domain::new(&name).unwrap();
+fn child_node_holder(name: &str) {
+    let d = Domain::new(name).unwrap();
     let _node = d.node("pencil").unwrap();
     std::fs::write(std::env::var("GL_DONE").unwrap(), b"").unwrap();
     std::thread::sleep(Duration::from_secs(60));
 }
 
-#[test]
 fn a_killed_process_is_found_as_a_dead_node_by_name_and_pid_then_cleaned() {
     let d = domain("deadnode");
     let ready = marker("deadnode");
     let mut child = spawn(
-        "child_node_holder",
+        "node_holder",
         &[
             (CHILD, d.name().to_string()),
             ("GL_DONE", ready.display().to_string()),
@@ -250,7 +311,6 @@ fn a_killed_process_is_found_as_a_dead_node_by_name_and_pid_then_cleaned() {
 /// `loan_copy` writes the bytes straight into the loan, every one of them (no stale byte
 /// of an earlier frame in a recycled chunk); nothing arrives until the filled loan is sent,
 /// with the header stamped then; a loan dropped unsent goes back to the publisher.
-#[test]
 fn a_filled_loan_arrives_whole_when_sent_with_its_header() {
     let d = domain("copy");
     {
@@ -296,7 +356,6 @@ fn a_filled_loan_arrives_whole_when_sent_with_its_header() {
     assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
 }
 
-#[test]
 fn padded_rows_arrive_packed_in_one_copy() {
     let d = domain("rows");
     {

@@ -1,11 +1,12 @@
 //! Samples in memory and their batches as tensors.
 
+use gatelight_network::spec::input_value;
 use std::path::Path;
 
 use candle_core::{Device, Result, Tensor};
 use gatelight_dataset::collection::{Dataset, SampleLoader, SampleRef, SplitFractions};
 use gatelight_dataset::sequence::Issue;
-use gatelight_perception::grid::GridSpec;
+use gatelight_vision::grid::GridSpec;
 use sha2::{Digest, Sha256};
 
 /// Which part of the split.
@@ -113,7 +114,7 @@ impl SampleSet {
         images.clear();
         grids.clear();
         for &i in indices {
-            images.extend(self.pencil[i].iter().map(|&v| v as f32 / 255.0));
+            images.extend(self.pencil[i].iter().map(|&v| input_value(v)));
             grids.extend_from_slice(&self.grids[i]);
         }
     }
@@ -129,7 +130,7 @@ impl SampleSet {
         let mut x = Vec::with_capacity(indices.len() * px);
         let mut y = Vec::with_capacity(indices.len() * grid.len());
         for &i in indices {
-            x.extend(self.pencil[i].iter().map(|&v| v as f32 / 255.0));
+            x.extend(self.pencil[i].iter().map(|&v| input_value(v)));
             y.extend_from_slice(&self.grids[i]);
         }
         let b = indices.len();

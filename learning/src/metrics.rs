@@ -11,7 +11,7 @@
 
 use std::collections::BTreeMap;
 
-use gatelight_perception::grid::{CHANNELS, GridSpec};
+use gatelight_vision::grid::{CHANNELS, GridSpec};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]

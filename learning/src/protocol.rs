@@ -8,7 +8,7 @@ use std::time::Instant;
 use candle_core::{Device, Result};
 use gatelight_dataset::collection::SplitFractions;
 use gatelight_dataset::sequence::Issue;
-use gatelight_perception::pencilnet::PencilNetConfig;
+use gatelight_network::spec::PencilNetConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::data::{SampleSet, SplitPart, open_split};

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use gatelight_dataset::collection::SplitFractions;
 use gatelight_dataset::synth::{PAPER_LEVELS, SynthConfig};
-use gatelight_perception::pencilnet::PencilNetConfig;
+use gatelight_network::spec::PencilNetConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::error_matrix::{Better, average_errors, forgetting, learning_error, mean_std};

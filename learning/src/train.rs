@@ -5,14 +5,17 @@
 //! (distillation, replay), see every batch after the step (to fill a buffer) and hear
 //! when a task starts, without a copy of this loop.
 
+use gatelight_network::spec::normalise_input;
 use std::ops::Range;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use gatelight_perception::cpu_train::CpuPencilNet;
-use gatelight_perception::folded::FoldedPencilNet;
-use gatelight_perception::grid::GridSpec;
-use gatelight_perception::pencilnet::{PencilNet, PencilNetConfig, named_tensors, to_safetensors};
+use gatelight_network::inference::InferenceNet;
+use gatelight_network::reference::ReferenceNet;
+use gatelight_network::spec::PencilNetConfig;
+use gatelight_network::training::TrainingNet;
+use gatelight_network::weights::{named_tensors, to_safetensors};
+use gatelight_vision::grid::GridSpec;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -284,7 +287,7 @@ fn msg(e: impl std::fmt::Display) -> candle_core::Error {
     candle_core::Error::Msg(e.to_string())
 }
 
-/// Training on the CPU with the hand-written passes of [`CpuPencilNet`] and a flat Adam.
+/// Training on the CPU with the hand-written passes of [`TrainingNet`] and a flat Adam.
 pub struct CpuStepper {
     main: Lane,
     /// Copies of the network for the groups beside the first (see [`Self::step`]), made
@@ -307,7 +310,7 @@ const SIDE_BY_SIDE: usize = 2;
 
 /// A network with the gradient buffers of its loss terms: what one group's pass needs.
 struct Lane {
-    net: CpuPencilNet,
+    net: TrainingNet,
     d_out: Vec<f32>,
     d_features: Vec<Vec<f32>>,
     /// The outputs of its groups this step (the main lane's: every group's, in order).
@@ -316,7 +319,7 @@ struct Lane {
 
 impl CpuStepper {
     pub fn new(model: &TrainableModel, config: &TrainConfig) -> Result<Self> {
-        let net = CpuPencilNet::from_tensors(&model.snapshot()?, &model.config).map_err(msg)?;
+        let net = TrainingNet::from_tensors(&model.snapshot()?, &model.config).map_err(msg)?;
         let ranges = |keep: fn(&str) -> bool| {
             net.slots()
                 .iter()
@@ -357,14 +360,14 @@ impl CpuStepper {
     }
 
     /// The gradients the last step applied (its L2 term included), laid out as
-    /// [`CpuPencilNet::params`].
+    /// [`TrainingNet::params`].
     pub fn gradients(&self) -> &[f32] {
         self.main.net.grads()
     }
 }
 
 impl Lane {
-    fn new(net: CpuPencilNet) -> Self {
+    fn new(net: TrainingNet) -> Self {
         Self {
             net,
             d_out: Vec::new(),
@@ -463,7 +466,7 @@ impl Stepper for CpuStepper {
             let mut beside = std::mem::take(&mut self.beside);
             while beside.len() < side_by_side - 1 {
                 beside.push(Lane::new(
-                    CpuPencilNet::from_tensors(&self.main.net.to_tensors()?, &self.config)
+                    TrainingNet::from_tensors(&self.main.net.to_tensors()?, &self.config)
                         .map_err(msg)?,
                 ));
             }
@@ -643,7 +646,7 @@ impl Stepper for CandleStepper<'_> {
 /// The model with its variables.
 pub struct TrainableModel {
     pub varmap: VarMap,
-    pub net: PencilNet,
+    pub net: ReferenceNet,
     pub config: PencilNetConfig,
     pub device: Device,
 }
@@ -655,7 +658,7 @@ impl TrainableModel {
     }
 
     fn from_varmap(varmap: VarMap, config: PencilNetConfig, device: &Device) -> Result<Self> {
-        let net = PencilNet::new(VarBuilder::from_varmap(&varmap, DType::F32, device), config)?;
+        let net = ReferenceNet::new(VarBuilder::from_varmap(&varmap, DType::F32, device), config)?;
         Ok(Self {
             varmap,
             net,
@@ -746,14 +749,12 @@ impl TrainableModel {
         let g = self.config.grid;
         let mut out = Vec::with_capacity(set.len() * g.len());
         if self.device.is_cpu() {
-            let mut fast = FoldedPencilNet::from_tensors(&self.snapshot()?, &self.config)
+            let mut fast = InferenceNet::from_tensors(&self.snapshot()?, &self.config)
                 .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
             let mut x = vec![0f32; g.width * g.height];
             let mut y = vec![0f32; g.len()];
             for p in &set.pencil {
-                for (d, s) in x.iter_mut().zip(p) {
-                    *d = *s as f32 / 255.0;
-                }
+                normalise_input(p, &mut x);
                 fast.forward(&x, &mut y)
                     .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
                 out.extend_from_slice(&y);
@@ -806,7 +807,7 @@ pub fn mirror_sample(image: &mut [f32], grid: &mut [f32], spec: &GridSpec) {
     for row in image.chunks_exact_mut(spec.width) {
         row.reverse();
     }
-    let c = gatelight_perception::grid::CHANNELS;
+    let c = gatelight_vision::grid::CHANNELS;
     for r in 0..spec.rows {
         let cells = &mut grid[r * spec.cols * c..(r + 1) * spec.cols * c];
         for j in 0..spec.cols / 2 {

@@ -14,8 +14,8 @@ use gatelight_learning::train::{
     Batch, CurrentTerm, Joined, Method, Plain, ReplayTarget, Silent, TrainConfig, TrainableModel,
     step_groups, train,
 };
-use gatelight_perception::cpu_train::CpuPencilNet;
-use gatelight_perception::pencilnet::{FILTERS, PencilNetConfig};
+use gatelight_network::spec::{FILTERS, PencilNetConfig};
+use gatelight_network::training::TrainingNet;
 
 fn config() -> PencilNetConfig {
     PencilNetConfig {
@@ -321,7 +321,7 @@ fn feature_gradients_match_candle_autograd() {
     let x: Vec<f32> = (0..3 * g.width * g.height).map(|_| rng.random()).collect();
     let weight = 0.8f64;
     for block in [0usize, 2, 5] {
-        let mut net = CpuPencilNet::from_tensors(&model.snapshot().unwrap(), &config()).unwrap();
+        let mut net = TrainingNet::from_tensors(&model.snapshot().unwrap(), &config()).unwrap();
         net.forward_train(&[&x]).unwrap();
         let feats = net.features(block).to_vec();
         let target: Vec<f32> = feats

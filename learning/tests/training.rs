@@ -6,7 +6,8 @@ use candle_nn::{VarBuilder, VarMap};
 use gatelight_learning::data::SampleSet;
 use gatelight_learning::loss::{LossWeights, gate_loss};
 use gatelight_learning::train::{Plain, Silent, TrainConfig, TrainableModel, train};
-use gatelight_perception::pencilnet::{PencilNet, PencilNetConfig};
+use gatelight_network::reference::ReferenceNet;
+use gatelight_network::spec::PencilNetConfig;
 use rand::{Rng, SeedableRng};
 
 mod common;
@@ -31,7 +32,7 @@ fn model_gradients_match_finite_differences() {
             dst.insert(name.clone(), Var::from_tensor(&t).unwrap());
         }
     }
-    let net = PencilNet::new(VarBuilder::from_varmap(&vm, DType::F64, &dev), config).unwrap();
+    let net = ReferenceNet::new(VarBuilder::from_varmap(&vm, DType::F64, &dev), config).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     let x: Vec<f64> = (0..2 * 120 * 160).map(|_| rng.random::<f64>()).collect();
     let x = Tensor::from_vec(x, (2, 1, 120, 160), &dev).unwrap();

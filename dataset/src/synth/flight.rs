@@ -7,7 +7,7 @@
 
 use std::f64::consts::{PI, TAU};
 
-use gatelight_perception::labels::{GatePose, Pose};
+use gatelight_vision::labels::{GatePose, Pose};
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
 use rand::Rng;
 use serde::{Deserialize, Serialize};

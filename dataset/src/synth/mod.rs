@@ -10,8 +10,8 @@ pub mod sensor;
 
 use std::path::{Path, PathBuf};
 
-use gatelight_perception::camera::{Extrinsics, KannalaBrandt};
-use gatelight_perception::labels::{LabelConfig, Pose, camera_pose};
+use gatelight_vision::camera::{Extrinsics, KannalaBrandt};
+use gatelight_vision::labels::{LabelConfig, Pose, camera_pose};
 use nalgebra::{Point2, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

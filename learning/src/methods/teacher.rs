@@ -1,14 +1,14 @@
 //! The frozen teacher of the distillation methods.
 
 use candle_core::Result;
-use gatelight_perception::folded::FoldedPencilNet;
+use gatelight_network::inference::InferenceNet;
 
 use crate::train::TrainableModel;
 
 /// A frozen copy of the model, run in inference mode (running statistics). It owns its
 /// weights (folded into its own buffers), so the student's updates never reach it.
 pub struct Teacher {
-    net: FoldedPencilNet,
+    net: InferenceNet,
     pixels: usize,
     cells: usize,
 }
@@ -16,7 +16,7 @@ pub struct Teacher {
 impl Teacher {
     pub fn snapshot(model: &TrainableModel) -> Result<Self> {
         let g = model.config.grid;
-        let net = FoldedPencilNet::from_tensors(&model.snapshot()?, &model.config)
+        let net = InferenceNet::from_tensors(&model.snapshot()?, &model.config)
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         Ok(Self {
             net,

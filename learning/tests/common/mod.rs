@@ -3,7 +3,7 @@
 use gatelight_dataset::collection::{Dataset, SplitFractions};
 use gatelight_dataset::synth::{SynthConfig, render_dataset};
 use gatelight_learning::data::SampleSet;
-use gatelight_perception::pencilnet::PencilNetConfig;
+use gatelight_network::spec::PencilNetConfig;
 
 /// `samples` rendered frames at full light, all in one set (and the folder they live in).
 pub fn tiny_set(samples: usize, seed: u64) -> (SampleSet, tempfile::TempDir) {

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::Args;
 use gatelight_dataset::synth::{self, SynthConfig};
-use gatelight_perception::pencil::{FrameView, PencilPipeline, PixelFormat};
+use gatelight_vision::pencil::{FrameView, PencilPipeline, PixelFormat};
 use serde::Serialize;
 
 use crate::peers;

@@ -170,7 +170,7 @@ fn case(
             .to_string(),
     };
     let _ = std::fs::remove_file(&endpoint);
-    let mut child = gatelight_ipc::exec::current_exe_command()?
+    let mut child = crate::supervisor::exec::current_exe_command()?
         .args(["bench", "ipc-part", "--transport"])
         .arg(match transport {
             Transport::Iceoryx2 => "iceoryx2",

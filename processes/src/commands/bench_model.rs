@@ -13,8 +13,8 @@ use clap::Args;
 use gatelight_learning::train::{
     CandleStepper, Group, Objective, Stepper, TrainConfig, TrainableModel, stepper,
 };
-use gatelight_perception::folded::FoldedPencilNet;
-use gatelight_perception::pencilnet::PencilNetConfig;
+use gatelight_network::inference::InferenceNet;
+use gatelight_network::spec::PencilNetConfig;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 use serde_json::{Value, json};
@@ -227,7 +227,7 @@ pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
     let mut out = json!({ "threads": candle_core::utils::get_num_threads() });
     match args.part.as_str() {
         "infer" => {
-            let mut fast = FoldedPencilNet::from_tensors(&model.snapshot()?, &config)?;
+            let mut fast = InferenceNet::from_tensors(&model.snapshot()?, &config)?;
             // As ONNX Runtime's intra-op threads: the pool's (RAYON_NUM_THREADS per case).
             fast.set_threads(rayon::current_num_threads());
             out["infer_threads"] = json!(fast.threads());
@@ -311,7 +311,7 @@ fn ours(
     input: &Path,
     iterations: usize,
 ) -> anyhow::Result<Value> {
-    let o = gatelight_ipc::exec::current_exe_command()
+    let o = crate::supervisor::exec::current_exe_command()
         .context("finding the gatelight binary")?
         .args([
             "bench",

@@ -3,7 +3,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Args;
-use gatelight_perception::camera::{Calibration, Extrinsics, KannalaBrandt};
+use gatelight_vision::camera::{Calibration, Extrinsics, KannalaBrandt};
 
 use crate::cli::Size;
 

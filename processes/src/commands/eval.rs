@@ -11,7 +11,7 @@ use gatelight_dataset::collection::SplitFractions;
 use gatelight_learning::data::{SampleSet, SplitPart, open_split};
 use gatelight_learning::metrics::{MetricsBuilder, Report};
 use gatelight_learning::train::TrainableModel;
-use gatelight_perception::pencilnet::PencilNetConfig;
+use gatelight_network::spec::PencilNetConfig;
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {

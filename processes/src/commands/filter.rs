@@ -3,7 +3,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Args;
-use gatelight_perception::pencil::{FrameView, PencilPipeline, PixelFormat};
+use gatelight_vision::pencil::{FrameView, PencilPipeline, PixelFormat};
 
 use crate::cli::Size;
 

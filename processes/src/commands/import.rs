@@ -4,7 +4,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Args;
 use gatelight_dataset::import::import_pencilnet;
-use gatelight_perception::camera::Calibration;
+use gatelight_vision::camera::Calibration;
 
 #[derive(Debug, Args)]
 pub struct PencilnetArgs {

@@ -12,7 +12,7 @@ use gatelight_learning::optim::Schedule;
 use gatelight_learning::train::{
     EpochReport, Plain, Progress, Selection, TrainConfig, TrainableModel, train,
 };
-use gatelight_perception::pencilnet::PencilNetConfig;
+use gatelight_network::spec::PencilNetConfig;
 use serde::Serialize;
 
 use crate::progress;

@@ -2,6 +2,7 @@
 //! above the threshold published as detections with the model version that made them.
 //! It never waits for anything but the next frame.
 
+use gatelight_network::spec::normalise_input;
 use std::path::PathBuf;
 
 use anyhow::{Context, anyhow};
@@ -13,9 +14,9 @@ use gatelight_ipc::messages::{
     now_ns,
 };
 use gatelight_ipc::{Sender, SliceReceiver, Stream};
-use gatelight_perception::detector::Detector;
-use gatelight_perception::grid::GridSpec;
-use gatelight_perception::pencilnet::PencilNetConfig;
+use gatelight_network::detector::Detector;
+use gatelight_network::spec::PencilNetConfig;
+use gatelight_vision::grid::GridSpec;
 
 use super::trace::{TraceRow, TraceWriter};
 use super::weights::{Builder, ModelId, check};
@@ -197,9 +198,7 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
             ));
             return Ok(());
         }
-        for (d, s) in x.iter_mut().zip(frame.payload()) {
-            *d = *s as f32 / 255.0;
-        }
+        normalise_input(frame.payload(), &mut x);
         drop(frame);
         match &oracle {
             Some(seq) => seq.label_detections(h.frame as usize, &spec, MAX_DETECTIONS, &mut cells),

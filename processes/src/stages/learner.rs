@@ -4,6 +4,7 @@
 //! DER++ (or ER, or naive fine-tuning) steps run under a budget of steps per second, and
 //! every N steps the weights go out on the weights service for infer to swap in.
 
+use gatelight_network::spec::input_value;
 use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -26,10 +27,11 @@ use gatelight_learning::optim::Schedule;
 use gatelight_learning::train::{
     Batch, Joined, Method, Stepper, TrainConfig, TrainableModel, step_groups, stepper,
 };
-use gatelight_perception::folded::FoldedPencilNet;
-use gatelight_perception::grid::GridSpec;
-use gatelight_perception::labels::{GatePose, label_frame};
-use gatelight_perception::pencilnet::{PencilNetConfig, to_safetensors};
+use gatelight_network::inference::InferenceNet;
+use gatelight_network::spec::PencilNetConfig;
+use gatelight_network::weights::to_safetensors;
+use gatelight_vision::grid::GridSpec;
+use gatelight_vision::labels::{GatePose, label_frame};
 use nalgebra::Vector3;
 
 use super::{CameraModelArgs, DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset};
@@ -183,7 +185,7 @@ fn seed_memory(
     for issue in &skipped {
         tracing::warn!("learner: memory set: skipped {issue}");
     }
-    let mut net = FoldedPencilNet::from_safetensors(weights, &config)?;
+    let mut net = InferenceNet::from_safetensors(weights, &config)?;
     let mut logits = vec![0f32; config.grid.len()];
     for i in 0..set.len() {
         let (image, labels) = set.batch_values(&[i]);
@@ -215,7 +217,7 @@ fn validate(
     if held_out.is_empty() {
         return Ok((f64::NAN, 0.0));
     }
-    let mut net = FoldedPencilNet::from_safetensors(weights, config)?;
+    let mut net = InferenceNet::from_safetensors(weights, config)?;
     let spec = config.grid;
     let mut out = vec![0f32; spec.len()];
     let mut grad = vec![0f32; spec.len()];
@@ -272,9 +274,10 @@ const POSE_GAP_NS: u64 = 100_000_000;
 
 pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     // Before any pool starts: the learner's share of the cores.
-    let _ = rayon::ThreadPoolBuilder::new()
+    rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads.max(1))
-        .build_global();
+        .build_global()
+        .with_context(|| format!("building the learner's pool of {} thread(s)", args.threads))?;
     if let Some(dir) = &args.keep_published {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -503,7 +506,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
             camera_model.camera.height as usize,
             &mut grid,
         )?;
-        let image: Vec<f32> = frame.payload().iter().map(|&v| v as f32 / 255.0).collect();
+        let image: Vec<f32> = frame.payload().iter().map(|&v| input_value(v)).collect();
         drop(frame);
         progress.frames += 1;
         stage.frame_out(started, h.stamps.capture_ns);

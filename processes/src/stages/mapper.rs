@@ -8,8 +8,8 @@ use gatelight_ipc::messages::{
     GateMap, GatePoses, LAYOUT_VERSION, MAX_DETECTIONS, MAX_GATES, MapGate, now_ns,
 };
 use gatelight_ipc::{Receiver, Sender, Stream};
-use gatelight_perception::labels::Pose;
-use gatelight_perception::mapping::{GateMap as Map, HeightRange, MapConfig, Observation};
+use gatelight_vision::labels::Pose;
+use gatelight_vision::mapping::{GateMap as Map, HeightRange, MapConfig, Observation};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use super::{Stage, StageCommon, event_loop, waitset};

@@ -3,6 +3,8 @@
 //! memory, and reports a heartbeat with its statistics.
 
 pub mod camera;
+#[cfg(feature = "fault-injection")]
+mod fault;
 pub mod infer;
 pub mod learner;
 pub mod mapper;
@@ -23,9 +25,9 @@ use gatelight_dataset::sequence::Sequence;
 use gatelight_ipc::histogram::Histogram;
 use gatelight_ipc::messages::{DronePose, LAYOUT_VERSION, StageStats, now_ns};
 use gatelight_ipc::{Domain, Sender, Stream};
-use gatelight_perception::camera::{Calibration, Extrinsics, KannalaBrandt};
-use gatelight_perception::labels::LabelConfig;
 use gatelight_sensors::track::{Lookup, NoPose, PoseSample, PoseTrack};
+use gatelight_vision::camera::{Calibration, Extrinsics, KannalaBrandt};
+use gatelight_vision::labels::LabelConfig;
 use iceoryx2::prelude::*;
 
 /// How often a stage reports (its heartbeat).
@@ -247,10 +249,14 @@ pub fn event_loop(
         .map_err(|e| anyhow::anyhow!("attaching the heartbeat: {e:?}"))?;
     stage.beat()?;
     tracing::info!("{} ready (pid {})", stage.name, std::process::id());
-    let fault = Fault::from_env(stage.name);
-    let ready = std::time::Instant::now();
+    #[cfg(feature = "fault-injection")]
+    let (fault, ready) = (
+        fault::Fault::from_env(stage.name),
+        std::time::Instant::now(),
+    );
     let mut failure = None;
     while !signals::terminated() && failure.is_none() {
+        #[cfg(feature = "fault-injection")]
         if let Some(f) = fault {
             f.strike(ready);
         }
@@ -363,8 +369,8 @@ impl Default for DronePoses {
 }
 
 /// A pose sample as the perception library's pose type.
-pub fn drone_pose(s: &PoseSample) -> gatelight_perception::labels::Pose {
-    gatelight_perception::labels::Pose {
+pub fn drone_pose(s: &PoseSample) -> gatelight_vision::labels::Pose {
+    gatelight_vision::labels::Pose {
         position: s.pose.translation.vector,
         orientation: s.pose.rotation,
     }
@@ -375,56 +381,4 @@ pub fn waitset() -> anyhow::Result<WaitSet<ipc::Service>> {
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
         .map_err(|e| anyhow::anyhow!("creating a waitset: {e:?}"))
-}
-
-/// A misbehaviour injected by `GATELIGHT_FAULT=STAGE:crash|hang:AFTER_MS` or
-/// `STAGE:slow:MS` (every wake-up takes that much longer) for the supervisor's tests, as
-/// dora-rs tests its daemon with misbehaving nodes.
-#[derive(Debug, Clone, Copy)]
-struct Fault {
-    kind: FaultKind,
-    after: Duration,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum FaultKind {
-    Crash,
-    Hang,
-    Slow,
-}
-
-impl Fault {
-    fn from_env(stage: &str) -> Option<Self> {
-        let spec = std::env::var("GATELIGHT_FAULT").ok()?;
-        let mut parts = spec.split(':');
-        let (name, kind, ms) = (parts.next()?, parts.next()?, parts.next()?);
-        if name != stage {
-            return None;
-        }
-        let after = Duration::from_millis(ms.parse().ok()?);
-        let kind = match kind {
-            "crash" => FaultKind::Crash,
-            "hang" => FaultKind::Hang,
-            "slow" => FaultKind::Slow,
-            _ => return None,
-        };
-        Some(Self { kind, after })
-    }
-
-    fn strike(self, since: std::time::Instant) {
-        if self.kind == FaultKind::Slow {
-            std::thread::sleep(self.after);
-            return;
-        }
-        if since.elapsed() < self.after {
-            return;
-        }
-        tracing::warn!("injected fault: {:?}", self.kind);
-        if self.kind == FaultKind::Hang {
-            loop {
-                std::thread::sleep(Duration::from_secs(3600));
-            }
-        }
-        std::process::abort();
-    }
 }

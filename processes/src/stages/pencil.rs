@@ -5,8 +5,8 @@ use anyhow::anyhow;
 use clap::Args;
 use gatelight_ipc::messages::{FrameHeader, LAYOUT_VERSION, now_ns};
 use gatelight_ipc::{SliceReceiver, SliceSender, Stream};
-use gatelight_perception::grid::GridSpec;
-use gatelight_perception::pencil::{FrameView, PencilPipeline, PixelFormat};
+use gatelight_vision::grid::GridSpec;
+use gatelight_vision::pencil::{FrameView, PencilPipeline, PixelFormat};
 
 use super::{Stage, StageCommon, event_loop, waitset};
 

@@ -11,10 +11,10 @@ use anyhow::anyhow;
 use clap::Args;
 use gatelight_ipc::messages::{Detections, DronePose, GatePose, GatePoses, LAYOUT_VERSION, now_ns};
 use gatelight_ipc::{Receiver, Sender, Stream};
-use gatelight_perception::camera::{Extrinsics, KannalaBrandt};
-use gatelight_perception::grid::{Detection, GridSpec};
-use gatelight_perception::labels::camera_pose;
-use gatelight_perception::mapping::back_project;
+use gatelight_vision::camera::{Extrinsics, KannalaBrandt};
+use gatelight_vision::grid::{Detection, GridSpec};
+use gatelight_vision::labels::camera_pose;
+use gatelight_vision::mapping::back_project;
 
 use super::{
     CameraModel, CameraModelArgs, DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset,

@@ -17,7 +17,7 @@ use gatelight_dataset::recorder::{RecordError, SequenceWriter, free_bytes};
 use gatelight_dataset::sequence::{FORMAT, Provenance, Sequence, SequenceMeta, TimedPose};
 use gatelight_ipc::messages::{DronePose, FrameHeader, LAYOUT_VERSION, now_ns};
 use gatelight_ipc::{Receiver, SliceReceiver, Stream};
-use gatelight_perception::camera::{Calibration, Extrinsics, KannalaBrandt};
+use gatelight_vision::camera::{Calibration, Extrinsics, KannalaBrandt};
 
 use super::{DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset};
 use crate::cli::Size;
@@ -95,7 +95,7 @@ struct Setup {
     camera: KannalaBrandt,
     extrinsics: Extrinsics,
     gate: gatelight_dataset::sequence::GateGeometry,
-    label: gatelight_perception::labels::LabelConfig,
+    label: gatelight_vision::labels::LabelConfig,
 }
 
 /// The calibration, read before anything is recorded: a bad file stops the stage at once.

@@ -7,8 +7,8 @@ use std::sync::mpsc;
 
 use candle_core::Device;
 use gatelight_ipc::messages::{LAYOUT_VERSION, WeightsHeader, fnv1a64};
-use gatelight_perception::detector::Detector;
-use gatelight_perception::pencilnet::PencilNetConfig;
+use gatelight_network::detector::Detector;
+use gatelight_network::spec::PencilNetConfig;
 
 /// Why weights were not taken.
 #[derive(Debug, thiserror::Error, PartialEq)]

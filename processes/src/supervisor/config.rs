@@ -204,8 +204,7 @@ fn check_calibration(stages: &[crate::stages::StageCommand]) -> Result<(), Strin
         if path.to_string_lossy().contains('{') {
             continue;
         }
-        let cal =
-            gatelight_perception::camera::Calibration::load(path).map_err(|e| e.to_string())?;
+        let cal = gatelight_vision::camera::Calibration::load(path).map_err(|e| e.to_string())?;
         if !cal.camera.fits(camera.live.width, camera.live.height) {
             return Err(format!(
                 "{}: a {}x{} calibration cannot describe the camera's {}x{} frames (another \

@@ -5,6 +5,7 @@
 //! everything cleanly.
 
 pub mod config;
+pub mod exec;
 pub mod systemd;
 
 use std::collections::BTreeMap;
@@ -15,7 +16,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use gatelight_ipc::messages::{GateMap, StageStats, Truth};
 use gatelight_ipc::{Domain, Receiver, Stream};
-use gatelight_perception::mapping::map_error;
+use gatelight_vision::mapping::map_error;
 use nalgebra::Vector3;
 use serde::Serialize;
 
@@ -216,8 +217,7 @@ fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
                 .replace("{state}", &spec.state.display().to_string())
         })
         .collect();
-    let mut cmd =
-        gatelight_ipc::exec::current_exe_command().context("finding the gatelight executable")?;
+    let mut cmd = exec::current_exe_command().context("finding the gatelight executable")?;
     // systemd's notification socket is the supervisor's to use.
     for var in ["NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"] {
         cmd.env_remove(var);

@@ -4,6 +4,7 @@
 //! be compared run against run; `gatelight run` gives the same map up to the frames its
 //! latest-wins streams drop.
 
+use gatelight_network::spec::normalise_input;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -13,11 +14,11 @@ use gatelight_dataset::collection::SplitFractions;
 use gatelight_dataset::sequence::Sequence;
 use gatelight_ipc::messages::MAX_DETECTIONS;
 use gatelight_learning::data::{SampleSet, SplitPart, open_split};
-use gatelight_perception::detection_noise::{DetectionNoise, NoiseRates};
-use gatelight_perception::detector::Detector;
-use gatelight_perception::labels::{GatePose, camera_pose};
-use gatelight_perception::mapping::{GateMap, Observation, back_project, map_error};
-use gatelight_perception::pencilnet::PencilNetConfig;
+use gatelight_network::detector::Detector;
+use gatelight_network::spec::PencilNetConfig;
+use gatelight_vision::detection_noise::{DetectionNoise, NoiseRates};
+use gatelight_vision::labels::{GatePose, camera_pose};
+use gatelight_vision::mapping::{GateMap, Observation, back_project, map_error};
 use nalgebra::Vector3;
 use serde::Serialize;
 
@@ -319,9 +320,7 @@ pub fn replay_traced(
         };
         match args.detector {
             DetectorKind::Net => {
-                for (d, s) in image.iter_mut().zip(pencil) {
-                    *d = *s as f32 / 255.0;
-                }
+                normalise_input(pencil, &mut image);
                 net.forward(&image, &mut out)?;
                 spec.decode_into(&out, args.threshold, &mut cells)?;
             }

@@ -148,7 +148,7 @@ impl ScenarioRun<'_> {
             Sequence::open(&live).with_context(|| format!("opening {}", live.display()))?;
         let held_set = load_all(&held)?;
         let held_samples = held_set.len();
-        let spec = gatelight_perception::pencilnet::PencilNetConfig::default().grid;
+        let spec = gatelight_network::spec::PencilNetConfig::default().grid;
         let mut results = Vec::new();
         for &variant in &s.runs {
             let dir = self.out.join(variant.key());
@@ -257,7 +257,7 @@ fn load_all(dir: &Path) -> anyhow::Result<SampleSet> {
     let set = SampleSet::load(
         &ds,
         &refs,
-        gatelight_perception::pencilnet::PencilNetConfig::default().grid,
+        gatelight_network::spec::PencilNetConfig::default().grid,
         &mut skipped,
     );
     for issue in &skipped {

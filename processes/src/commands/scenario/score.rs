@@ -2,6 +2,7 @@
 //! outputs it published, with the model it had), and the remembered AP of the model in
 //! use at the window's end on the held-out set.
 
+use gatelight_network::spec::normalise_input;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -9,9 +10,9 @@ use anyhow::Context;
 use gatelight_dataset::sequence::Sequence;
 use gatelight_learning::data::SampleSet;
 use gatelight_learning::metrics::MetricsBuilder;
-use gatelight_perception::folded::FoldedPencilNet;
-use gatelight_perception::grid::GridSpec;
-use gatelight_perception::pencilnet::PencilNetConfig;
+use gatelight_network::inference::InferenceNet;
+use gatelight_network::spec::PencilNetConfig;
+use gatelight_vision::grid::GridSpec;
 use serde::Serialize;
 
 use crate::stages::learner::published_path;
@@ -150,15 +151,13 @@ impl Remembered {
             _ => self.start.clone(),
         };
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
-        let mut net = FoldedPencilNet::from_safetensors(&bytes, &self.config)
+        let mut net = InferenceNet::from_safetensors(&bytes, &self.config)
             .with_context(|| format!("loading {}", path.display()))?;
         let mut b = MetricsBuilder::new(self.spec);
         let mut x = vec![0f32; self.spec.width * self.spec.height];
         let mut y = vec![0f32; self.spec.len()];
         for (pencil, grid) in self.set.pencil.iter().zip(&self.set.grids) {
-            for (d, s) in x.iter_mut().zip(pencil) {
-                *d = *s as f32 / 255.0;
-            }
+            normalise_input(pencil, &mut x);
             net.forward(&x, &mut y)?;
             b.add(&y, grid);
         }

@@ -1,7 +1,7 @@
 //! PencilNet's training pass on the CPU: the train-mode forward pass (batch statistics)
 //! and its backward pass written out by hand, every convolution an im2col and one GEMM,
 //! the batch split over the threads of the current rayon pool, every buffer reused from
-//! step to step. The same function and gradients as [`crate::pencilnet::PencilNet`] in
+//! step to step. The same function and gradients as [`crate::reference::PencilNet`] in
 //! train mode with candle's autograd (tested to 1e-4), several times faster: candle's
 //! elementwise ops and reductions are single-threaded and allocate per op, and its conv
 //! backward computes an input gradient the first layer never needs (REFERENCE §10).
@@ -11,6 +11,7 @@
 //! that groups can also go one pass each (the trainer's way: DER++'s three batches then
 //! keep the buffers, and the cache, of one).
 
+use gatelight_vision::simd_kernel;
 use std::ops::Range;
 
 use candle_core::{Device, Tensor};
@@ -21,10 +22,8 @@ use crate::kernels::{
     Mat, affine_relu, affine_relu_pool, band_rows, centred_affine, col2im3x3_rows_add,
     conv3x3_plane, gemm, gemm_to_rows, im2col3x3_rows, pad_plane, sum_and_squares,
 };
-use crate::pencilnet::{
-    BN_EPS, FILTERS, PencilNetConfig, STORED_INPUT_CHANNELS, WeightsError, check_shapes,
-    read_tensor,
-};
+use crate::spec::{BLOCKS, BN_EPS, PencilNetConfig, STORED_INPUT_CHANNELS};
+use crate::weights::{WeightsError, check_shapes, read_tensor};
 
 #[derive(Debug, Error)]
 pub enum PassError {
@@ -123,7 +122,7 @@ struct Coef {
     mean: f32,
 }
 
-pub struct CpuPencilNet {
+pub struct TrainingNet {
     config: PencilNetConfig,
     slots: Vec<Slot>,
     params: Vec<f32>,
@@ -158,8 +157,8 @@ pub struct CpuPencilNet {
     frozen_norms: bool,
 }
 
-impl CpuPencilNet {
-    /// From named tensors (those of [`crate::pencilnet::named_tensors`] or a weights
+impl TrainingNet {
+    /// From named tensors (those of [`crate::weights::named_tensors`] or a weights
     /// file); checks names, sizes and finite values.
     pub fn from_tensors(
         tensors: &[(String, Tensor)],
@@ -188,10 +187,14 @@ impl CpuPencilNet {
         };
         let (mut h, mut w) = (config.grid.height, config.grid.width);
         let mut blocks = Vec::new();
-        let mut cin = 1;
-        for (i, &cout) in FILTERS.iter().enumerate() {
-            let b = format!("block{}", i + 1);
-            let pool = i < 5;
+        for block in &BLOCKS {
+            let (b, cout, pool) = (block.name, block.filters, block.pool);
+            // A single-channel block runs its summed kernel on one channel.
+            let cin = if block.single_channel_input {
+                1
+            } else {
+                block.stored_input_channels
+            };
             blocks.push(Block {
                 cin,
                 cout,
@@ -209,7 +212,6 @@ impl CpuPencilNet {
                 h /= 2;
                 w /= 2;
             }
-            cin = cout;
         }
         let threads = rayon::current_num_threads().max(1);
         let (mut cols, mut conv, mut dw) = (0, 0, 0);
@@ -239,13 +241,13 @@ impl CpuPencilNet {
             groups: Vec::new(),
             group_of: Vec::new(),
             batch: 0,
-            acts: vec![Vec::new(); FILTERS.len() + 1],
-            zs: vec![Vec::new(); FILTERS.len()],
-            argmax: vec![Vec::new(); FILTERS.len()],
+            acts: vec![Vec::new(); BLOCKS.len() + 1],
+            zs: vec![Vec::new(); BLOCKS.len()],
+            argmax: vec![Vec::new(); BLOCKS.len()],
             winner_z: Vec::new(),
-            dacts: vec![Vec::new(); FILTERS.len() + 1],
-            norms: vec![Vec::new(); FILTERS.len()],
-            batch_stats: vec![Vec::new(); FILTERS.len()],
+            dacts: vec![Vec::new(); BLOCKS.len() + 1],
+            norms: vec![Vec::new(); BLOCKS.len()],
+            batch_stats: vec![Vec::new(); BLOCKS.len()],
             partial: Vec::new(),
             coefs: Vec::new(),
             out: Vec::new(),
@@ -470,7 +472,7 @@ impl CpuPencilNet {
                 self.dacts[l].resize(n * b.cin * b.h * b.w, 0.0);
             }
         }
-        let cmax = FILTERS.iter().copied().max().unwrap_or(0);
+        let cmax = BLOCKS.iter().map(|b| b.filters).max().unwrap_or(0);
         self.partial.resize(n * cmax * 2, 0.0);
         self.out.resize(n * self.config.grid.len(), 0.0);
     }
@@ -622,7 +624,7 @@ impl CpuPencilNet {
 
     /// Takes `other`'s parameters (running statistics included) and batch-norm mode, so
     /// that a pass on `other` is the pass this network would run.
-    pub fn copy_state_from(&mut self, other: &CpuPencilNet) {
+    pub fn copy_state_from(&mut self, other: &TrainingNet) {
         self.params.copy_from_slice(&other.params);
         self.frozen_norms = other.frozen_norms;
     }
@@ -631,7 +633,7 @@ impl CpuPencilNet {
     /// [`Self::copy_state_from`]), as if it had run here next: its gradients to this
     /// one's, its batch statistics to the running statistics, in the order one pass
     /// after the other would have folded them.
-    pub fn absorb_pass(&mut self, other: &CpuPencilNet) {
+    pub fn absorb_pass(&mut self, other: &TrainingNet) {
         for (g, o) in self.grads.iter_mut().zip(&other.grads) {
             *g += o;
         }
@@ -1178,15 +1180,16 @@ impl Plane {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::grid::GridSpec;
-    use crate::pencilnet::{PencilNet, named_tensors, trained_like};
+    use crate::reference::ReferenceNet;
+    use crate::weights::{named_tensors, trained_like};
     use candle_core::{DType, Var};
     use candle_nn::{VarBuilder, VarMap};
+    use gatelight_vision::grid::GridSpec;
     use rand::{Rng, SeedableRng};
 
     /// The smallest gap between the winner and the runner-up of any pool window that
     /// passed a gradient (winner above zero) in the last forward pass.
-    fn min_pool_margin(net: &CpuPencilNet) -> f32 {
+    fn min_pool_margin(net: &TrainingNet) -> f32 {
         let mut margin = f32::INFINITY;
         for (l, b) in net.blocks.iter().enumerate().filter(|(_, b)| b.pool) {
             let (hw, (ho, wo)) = (b.h * b.w, b.out_size());
@@ -1262,7 +1265,7 @@ mod tests {
         let dev = Device::Cpu;
         let vm = trained_like(&config, seed);
         let tensors = named_tensors(&vm, &config).unwrap();
-        let mut fast = CpuPencilNet::from_tensors(&tensors, &config).unwrap();
+        let mut fast = TrainingNet::from_tensors(&tensors, &config).unwrap();
         fast.set_frozen_norms(frozen);
         // The reference runs in f64, so that the comparison measures our error alone.
         let vm64 = VarMap::new();
@@ -1276,7 +1279,8 @@ mod tests {
             }
         }
         let vm = vm64;
-        let net = PencilNet::new(VarBuilder::from_varmap(&vm, DType::F64, &dev), config).unwrap();
+        let net =
+            ReferenceNet::new(VarBuilder::from_varmap(&vm, DType::F64, &dev), config).unwrap();
         let (h, w) = (config.grid.height, config.grid.width);
         let n: usize = groups.iter().sum();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -1449,7 +1453,7 @@ mod tests {
                 .build()
                 .unwrap();
             pool.install(|| {
-                let mut fast = CpuPencilNet::from_tensors(&tensors, &config).unwrap();
+                let mut fast = TrainingNet::from_tensors(&tensors, &config).unwrap();
                 fast.forward_train(&[&x]).unwrap();
                 fast.backward(&r).unwrap();
                 fast.grads().to_vec()
@@ -1463,7 +1467,7 @@ mod tests {
     fn bad_calls_are_refused() {
         let config = PencilNetConfig::default();
         let tensors = named_tensors(&trained_like(&config, 7), &config).unwrap();
-        let mut fast = CpuPencilNet::from_tensors(&tensors, &config).unwrap();
+        let mut fast = TrainingNet::from_tensors(&tensors, &config).unwrap();
         assert!(matches!(
             fast.backward(&[0.0; 60]),
             Err(PassError::NoForward)

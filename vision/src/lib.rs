@@ -1,24 +1,24 @@
-//! gatelight-perception: everything that turns a camera frame into gate observations.
+//! gatelight-vision: from a camera frame to gates in the world, without machine learning.
 //!
 //! - [`pencil`]: the PencilNet pencil filter and the bilinear resize in front of it;
 //! - [`camera`]: the Kannala–Brandt fisheye model, calibration files, extrinsics;
 //! - [`labels`]: poses, gate poses and the labels a frame should carry;
-//! - [`grid`]: encoding labels into the 3x4x5 output grid and decoding network outputs;
-//! - [`pencilnet`]: the detector in candle, its seeded initialisation and weights files;
-//! - [`folded`]: the CPU inference fast path (batch norm folded, im2col + GEMM);
-//! - [`detector`]: what infer runs: the fast path on the CPU, candle's model on a GPU;
-//! - [`cpu_train`]: the CPU training passes, forward and backward written out by hand;
-//! - [`kernels`]: the im2col, GEMM, direct-convolution and vector loops both share.
+//! - [`grid`]: the network's 3x4x5 output grid: encoding labels into it, decoding it into
+//!   detections;
+//! - [`mapping`]: back-projection of detections with the drone's pose, and the gate map;
+//! - [`detection_noise`]: seeded detection errors, to measure how the map degrades.
 //!
-//! Back-projection and the gate map come here too; nothing in this
-//! crate knows about processes or transport.
+//! The network itself (its definition, fast path, trainer and kernels) is
+//! `gatelight-network`; nothing in this crate knows about processes or transport.
 
 /// Defines a kernel that runs compiled for the widest vector unit this CPU has.
 ///
 /// The kernels are plain loops that LLVM vectorises; compiling them once more under
 /// `target_feature` lets the same source use AVX2 or AVX-512 where the CPU has them,
 /// while the binary still runs on any x86-64 (and on aarch64, where NEON is the baseline).
-/// No well-kept crate does just this without pulling in a proc-macro stack.
+/// No well-kept crate does just this without pulling in a proc-macro stack. Exported for
+/// the network's kernels (`gatelight-network`), which use the same dispatch.
+#[macro_export]
 macro_rules! simd_kernel {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
         $(#[$meta])*
@@ -51,13 +51,8 @@ macro_rules! simd_kernel {
 }
 
 pub mod camera;
-pub mod cpu_train;
 pub mod detection_noise;
-pub mod detector;
-pub mod folded;
 pub mod grid;
-pub mod kernels;
 pub mod labels;
 pub mod mapping;
 pub mod pencil;
-pub mod pencilnet;

@@ -1,6 +1,6 @@
 //! Starting another process of the stack from the binary that is running.
 //!
-//! A stage, a bench peer or a test child is the running executable started again. On a
+//! A stage or a bench peer is the running executable started again. On a
 //! machine that runs a foreign-architecture binary under qemu-user without binfmt_misc
 //! (a cross-built aarch64 gatelight on an x86-64 host, docs/DEPLOY.md), the kernel cannot
 //! execute that file itself: `GATELIGHT_EXEC_WRAPPER` names the command that runs it

@@ -1,20 +1,22 @@
 //! The detector the infer stage runs, on the device it was given: the CPU fast path
-//! ([`FoldedPencilNet`]) on the CPU, candle's [`PencilNet`] in eval mode anywhere else
+//! ([`InferenceNet`]) on the CPU, candle's [`PencilNet`] in eval mode anywhere else
 //! (the Jetson's GPU with the `cuda` feature). Both check the weights the same way
 //! (names, shapes, finite values) before anything runs.
 
 use candle_core::{DType, Device, Tensor};
 
-use crate::folded::FoldedPencilNet;
-use crate::pencilnet::{PencilNet, PencilNetConfig, WeightsError};
+use crate::inference::InferenceNet;
+use crate::reference::ReferenceNet;
+use crate::spec::PencilNetConfig;
+use crate::weights::WeightsError;
 
 pub enum Detector {
-    Cpu(FoldedPencilNet),
+    Cpu(InferenceNet),
     Candle(CandleDetector),
 }
 
 pub struct CandleDetector {
-    net: PencilNet,
+    net: ReferenceNet,
     device: Device,
     config: PencilNetConfig,
 }
@@ -34,7 +36,7 @@ impl Detector {
         device: &Device,
     ) -> Result<Self, WeightsError> {
         if device.is_cpu() {
-            return Ok(Self::Cpu(FoldedPencilNet::from_safetensors(bytes, config)?));
+            return Ok(Self::Cpu(InferenceNet::from_safetensors(bytes, config)?));
         }
         Self::load_candle(bytes, config, device)
     }
@@ -47,8 +49,8 @@ impl Detector {
         device: &Device,
     ) -> Result<Self, WeightsError> {
         // The fast path's loader is the one check of names, shapes and values.
-        FoldedPencilNet::from_safetensors(bytes, config)?;
-        let net = PencilNet::from_safetensors(bytes, *config, device).map_err(read_error)?;
+        InferenceNet::from_safetensors(bytes, config)?;
+        let net = ReferenceNet::from_safetensors(bytes, *config, device).map_err(read_error)?;
         Ok(Self::Candle(CandleDetector {
             net,
             device: device.clone(),
@@ -125,7 +127,7 @@ impl CandleDetector {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pencilnet::{named_tensors, to_safetensors, trained_like};
+    use crate::weights::{named_tensors, to_safetensors, trained_like};
 
     fn weights(config: &PencilNetConfig) -> Vec<u8> {
         let vm = trained_like(config, 7);

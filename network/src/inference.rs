@@ -1,15 +1,16 @@
 //! The inference fast path on the CPU: PencilNet with batch norm folded into the
 //! convolutions, each convolution an im2col and one GEMM, bias, ReLU and pool fused in one
-//! pass, every buffer allocated once. The same function as [`crate::pencilnet::PencilNet`]
+//! pass, every buffer allocated once. The same function as [`crate::reference::PencilNet`]
 //! in eval mode (tested to 1e-4); candle's ops stay the fallback and the training path.
 
 use candle_core::Tensor;
 
-use crate::grid::GridSpec;
 use crate::kernels::{
     Mat, band_rows, conv3x3_relu_pool, gemm_to_rows, im2col3x3_rows, max2, pad_plane,
 };
-use crate::pencilnet::{BN_EPS, FILTERS, PencilNetConfig, WeightsError, check_shapes, read_tensor};
+use crate::spec::{BLOCKS, BN_EPS, PencilNetConfig};
+use crate::weights::{WeightsError, check_shapes, read_tensor};
+use gatelight_vision::grid::GridSpec;
 
 struct Layer {
     cin: usize,
@@ -20,7 +21,7 @@ struct Layer {
     pool: bool,
 }
 
-pub struct FoldedPencilNet {
+pub struct InferenceNet {
     layers: Vec<Layer>,
     dense_w: Vec<f32>,
     dense_b: Vec<f32>,
@@ -59,8 +60,8 @@ struct LaneSizes {
 /// More threads than the narrowest layer has output channels would leave some idle.
 const MAX_THREADS: usize = 16;
 
-impl FoldedPencilNet {
-    /// From named tensors as [`crate::pencilnet::named_tensors`] gives them (or the
+impl InferenceNet {
+    /// From named tensors as [`crate::weights::named_tensors`] gives them (or the
     /// tensors of a weights file); checks names, sizes and finite values.
     pub fn from_tensors(
         tensors: &[(String, Tensor)],
@@ -69,24 +70,25 @@ impl FoldedPencilNet {
         check_shapes(tensors, config)?;
         let get = |name: &str, expected: usize| read_tensor(tensors, name, expected);
         let mut layers = Vec::new();
-        let mut stored_cin = crate::pencilnet::STORED_INPUT_CHANNELS;
-        for (i, &cout) in FILTERS.iter().enumerate() {
-            let b = format!("block{}", i + 1);
+        for block in &BLOCKS {
+            let b = block.name;
+            let (stored_cin, cout) = (block.stored_input_channels, block.filters);
             let w = get(&format!("{b}.conv.weight"), cout * stored_cin * 9)?;
             let cb = get(&format!("{b}.conv.bias"), cout)?;
             let gamma = get(&format!("{b}.bn.weight"), cout)?;
             let beta = get(&format!("{b}.bn.bias"), cout)?;
             let mean = get(&format!("{b}.bn.running_mean"), cout)?;
             let var = get(&format!("{b}.bn.running_var"), cout)?;
-            // The first layer's three equal input channels become one: sum the kernel.
-            let cin = if i == 0 { 1 } else { stored_cin };
+            // A single-channel block's equal input channels become one: sum the kernel.
+            let single = block.single_channel_input;
+            let cin = if single { 1 } else { stored_cin };
             let mut weight = vec![0f32; cout * cin * 9];
             let mut bias = vec![0f32; cout];
             for o in 0..cout {
                 let scale = gamma[o] / (var[o] + BN_EPS as f32).sqrt();
                 for c in 0..stored_cin {
                     for k in 0..9 {
-                        let dst = o * cin * 9 + (if i == 0 { 0 } else { c }) * 9 + k;
+                        let dst = o * cin * 9 + (if single { 0 } else { c }) * 9 + k;
                         weight[dst] += w[(o * stored_cin + c) * 9 + k] * scale;
                     }
                 }
@@ -97,9 +99,8 @@ impl FoldedPencilNet {
                 cout,
                 weight,
                 bias,
-                pool: i < 5,
+                pool: block.pool,
             });
-            stored_cin = cout;
         }
         let g = config.grid;
         let flat = config.flat_features();
@@ -273,7 +274,7 @@ impl FoldedPencilNet {
         }
         let act = &self.act[0];
         // Dense over the H, W, C flattening.
-        let c = FILTERS[5];
+        let c = BLOCKS[BLOCKS.len() - 1].filters;
         for (o, (row, b)) in self
             .dense_w
             .chunks_exact(c * h * w)
@@ -392,14 +393,15 @@ fn bias_relu_pool_band(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pencilnet::{PencilNet, named_tensors};
+    use crate::reference::ReferenceNet;
+    use crate::weights::named_tensors;
     use candle_core::{DType, Device};
     use candle_nn::VarBuilder;
     use rand::{Rng, SeedableRng};
 
     fn trained_like(seed: u64) -> (candle_nn::VarMap, PencilNetConfig) {
         let c = PencilNetConfig::default();
-        (crate::pencilnet::trained_like(&c, seed), c)
+        (crate::weights::trained_like(&c, seed), c)
     }
 
     #[test]
@@ -407,9 +409,9 @@ mod tests {
         let dev = Device::Cpu;
         for seed in [1, 2] {
             let (vm, c) = trained_like(seed);
-            let net = PencilNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), c).unwrap();
+            let net = ReferenceNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), c).unwrap();
             let mut fast =
-                FoldedPencilNet::from_tensors(&named_tensors(&vm, &c).unwrap(), &c).unwrap();
+                InferenceNet::from_tensors(&named_tensors(&vm, &c).unwrap(), &c).unwrap();
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
             for _ in 0..3 {
                 let x: Vec<f32> = (0..120 * 160).map(|_| rng.random::<f32>()).collect();
@@ -441,7 +443,7 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         let x: Vec<f32> = (0..120 * 160).map(|_| rng.random::<f32>()).collect();
         let run = |threads: usize| {
-            let mut net = FoldedPencilNet::from_tensors(&tensors, &c).unwrap();
+            let mut net = InferenceNet::from_tensors(&tensors, &c).unwrap();
             net.set_threads(threads);
             let mut features = Vec::new();
             let mut out = vec![0f32; 60];
@@ -478,14 +480,14 @@ mod tests {
             .position(|(n, _)| n == "block3.bn.running_var")
             .unwrap();
         t[i].1 = Tensor::from_vec(vec![f32::NAN; 16], 16, &Device::Cpu).unwrap();
-        let err = FoldedPencilNet::from_tensors(&t, &c)
+        let err = InferenceNet::from_tensors(&t, &c)
             .err()
             .unwrap()
             .to_string();
         assert!(err.contains("block3.bn.running_var"), "{err}");
         let mut t = good;
         t.retain(|(n, _)| n != "dense.bias");
-        let err = FoldedPencilNet::from_tensors(&t, &c)
+        let err = InferenceNet::from_tensors(&t, &c)
             .err()
             .unwrap()
             .to_string();

@@ -3,6 +3,8 @@
 //! one-channel 3x3 convolution of the first layer, and the vectorised batch-norm, ReLU
 //! and pool loops.
 
+use gatelight_vision::simd_kernel;
+
 /// A GEMM operand: a slice and its column and row strides (`cs`, `rs`, in elements).
 #[derive(Clone, Copy)]
 pub struct Mat<'a> {

@@ -7,8 +7,8 @@ use common::*;
 
 /// The default recording of `gatelight run` (150 frames at 30 Hz, seed 7) with the
 /// shipped weights: the mapper keeps the near, repeated detections and drops the rest
-/// (0.15 m, one gate). Before the range window, confirmation and the ray's covariance (the
-/// mapper until 2026-12-13) the map of this flight was 15 gates and 3.00 m off.
+/// (0.15 m, one gate). Without the range window, the confirmation rules and the ray's
+/// covariance the map of this flight has many false gates (below).
 #[test]
 fn the_shipped_weights_map_the_default_flight() {
     let dir = tempfile::tempdir().unwrap();
@@ -30,8 +30,9 @@ fn the_shipped_weights_map_the_default_flight() {
     assert!(mean <= max && max <= 0.3, "{r}");
     assert!(r["true_gates_found"].as_u64().unwrap() >= 1, "{r}");
 
-    // The old mapper's settings, all of them loosened, give back a map full of false gates:
-    // what the defaults remove.
+    // Every rule loosened (no range window, 3 observations confirm, no merging, a wide
+    // gate, no baseline, no loss of support) gives back a map full of false gates: what the
+    // defaults remove.
     let loose: serde_json::Value = serde_json::from_str(&ok(&[
         "map",
         "--recording",

@@ -1,5 +1,5 @@
 //! The rehearsal memory: a reservoir (Vitter's Algorithm R) with the global counter of
-//! the DER authors' implementation (REFERENCE §6).
+//! the DER authors' implementation (docs/STUDY.md, "Methods").
 
 use rand::Rng;
 use rand::SeedableRng;

@@ -1,4 +1,4 @@
-//! The continual-learning figures of an error matrix (REFERENCE §5): `e[i][j]` is the
+//! The continual-learning figures of an error matrix (docs/STUDY.md, "Protocol and figures"): `e[i][j]` is the
 //! error on task `j`'s test set after learning task `i`, rows in learning order.
 //!
 //! - learning error `LE = mean_i e[i][i]`;

@@ -1,6 +1,6 @@
 //! gatelight-learning: training and judging the detector.
 //!
-//! - [`loss`]: the gate loss (REFERENCE §3), on candle tensors and with its closed-form
+//! - [`loss`]: the gate loss (docs/MODEL.md, "Gate loss"), on candle tensors and with its closed-form
 //!   gradient on flat buffers;
 //! - [`optim`]: Adam as Keras runs it (on candle variables and on flat buffers), and the
 //!   step schedule;

@@ -1,4 +1,4 @@
-//! The gate loss (REFERENCE §3), with the authors' Keras reduction: summed over the
+//! The gate loss (docs/MODEL.md, "Gate loss"), with the authors' Keras reduction: summed over the
 //! columns, averaged over rows and batch.
 
 use candle_core::{D, Result, Tensor};

@@ -1,4 +1,4 @@
-//! The paper's detection metrics (REFERENCE §5) from output and label grids.
+//! The paper's detection metrics (docs/STUDY.md, "Metrics") from output and label grids.
 //!
 //! - Per-gate errors over the label cells that hold a gate: `E_c` = |du| + |dv| in pixels
 //!   of the model input, `E_d` in metres, `E_theta` in radians.

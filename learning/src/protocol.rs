@@ -1,4 +1,4 @@
-//! The study's protocol (REFERENCE §5): tasks are light levels, learnt one after another
+//! The study's protocol (docs/STUDY.md, "Protocol and figures"): tasks are light levels, learnt one after another
 //! (or jointly, for Offline), each with its own train / validation / test split; after
 //! every task the model is judged on every task's test set.
 

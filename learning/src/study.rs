@@ -451,7 +451,7 @@ fn method_results(method: MethodKind, runs: &[&SequenceResult], levels: &[f64]) 
     }
 }
 
-/// The paper's figures (REFERENCE §5, real data, 5 seeds): final E_c, E_d, E_theta (the
+/// The paper's figures (its tables, on real data, 5 seeds; docs/STUDY.md): final E_c, E_d, E_theta (the
 /// authors' cell-averaged units) and AP.
 pub fn paper_final(order: &str, method: MethodKind) -> Option<[f64; 4]> {
     use MethodKind::*;

@@ -84,7 +84,7 @@ fn model_gradients_match_finite_differences() {
         let fd = (at(h) - at(-h)) / (2.0 * h);
         if name.ends_with("conv.bias") {
             // Batch norm removes the mean in train mode: a conv bias in front of it has no
-            // gradient at all (REFERENCE §10).
+            // gradient at all (docs/MODEL.md, "Network").
             assert!(
                 g.abs() < 1e-10 && fd.abs() < 1e-7,
                 "{name}[{i}]: {g:e} / {fd:e}, expected 0"

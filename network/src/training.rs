@@ -4,7 +4,7 @@
 //! step to step. The same function and gradients as [`crate::reference::PencilNet`] in
 //! train mode with candle's autograd (tested to 1e-4), several times faster: candle's
 //! elementwise ops and reductions are single-threaded and allocate per op, and its conv
-//! backward computes an input gradient the first layer never needs (REFERENCE §10).
+//! backward computes an input gradient the first layer never needs (docs/MODEL.md, "Network").
 //!
 //! A batch may hold several groups with their own batch-norm statistics, as separate
 //! forward passes would; and a backward pass may add its gradients to the last one's, so

@@ -1,14 +1,14 @@
 """Independent checks of gatelight against OpenCV and numpy (used by the test suite).
 
   crosscheck.py filter OUT_DIR IMAGE...
-      For each IMAGE, recompute REFERENCE §1 with numpy (BT.601 integer gray), OpenCV
+      For each IMAGE, recompute the pencil filter (docs/MODEL.md) with numpy (BT.601 integer gray), OpenCV
       (dilate with its own 5x5 ellipse, border taps ignored) and numpy's integer
       floor(255*G/D), and compare
       bit for bit with OUT_DIR/<stem>.png written by `gatelight filter`.
 
   crosscheck.py labels SEQUENCE_DIR [TOLERANCE_PX]
       Re-derive every label of a recorded sequence with cv2.fisheye.projectPoints from the
-      recorded poses and gates (own quaternion and frame algebra, REFERENCE §4 and §11) and
+      recorded poses and gates (own quaternion and frame algebra, docs/DATA.md "Conventions") and
       compare with labels.jsonl.
 
 Prints one JSON object; exits 1 when anything disagrees.
@@ -28,7 +28,7 @@ def reference_pencil(path):
     bgr = cv2.imread(path, cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError(f"{path}: OpenCV cannot read it")
-    # REFERENCE §1's BT.601 integer gray is OpenCV 4's cvtColor; OpenCV 5 moved to
+    # The filter's BT.601 integer gray is OpenCV 4's cvtColor; OpenCV 5 moved to
     # 15-bit coefficients (9798, 19235, 3735), which differ by one level on a few pixels.
     b, g, r = (bgr[..., i].astype(np.int64) for i in range(3))
     gray = ((r * 4899 + g * 9617 + b * 1868 + 8192) >> 14).astype(np.uint8)

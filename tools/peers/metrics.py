@@ -1,5 +1,5 @@
 """Recomputes the metrics of `gatelight eval --predictions-out FILE` independently (numpy
-only), as REFERENCE §5 and docs/MODEL.md define them, and prints them as JSON with the keys
+only), as docs/STUDY.md and docs/MODEL.md define them, and prints them as JSON with the keys
 of `gatelight eval --json`.
 
 argv: predictions.jsonl [rows cols width height]

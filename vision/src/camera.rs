@@ -1,5 +1,6 @@
-//! The Kannala–Brandt fisheye model as OpenCV's `cv::fisheye` defines it (REFERENCE §4),
-//! its calibration files, and the camera-to-body extrinsics (REFERENCE §11).
+//! The Kannala–Brandt fisheye model as OpenCV's `cv::fisheye` defines it (docs/DATA.md,
+//! "Conventions"),
+//! its calibration files, and the camera-to-body extrinsics.
 
 use std::path::{Path, PathBuf};
 
@@ -48,7 +49,7 @@ pub enum UnprojectError {
 }
 
 impl KannalaBrandt {
-    /// The lab's calibration of its 1440x1080, 140° fisheye (REFERENCE §4).
+    /// The lab's calibration of its 1440x1080, 140° fisheye (docs/DATA.md, "Conventions").
     pub const LAB_1440X1080: KannalaBrandt = KannalaBrandt {
         model: ModelName::KannalaBrandt,
         width: 1440,
@@ -209,7 +210,7 @@ impl KannalaBrandt {
     }
 }
 
-/// Camera-to-body transform: `p_body = R_bc * p_cam + t_bc` (REFERENCE §11).
+/// Camera-to-body transform: `p_body = R_bc * p_cam + t_bc` (docs/DATA.md, "Conventions").
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Extrinsics {
     pub rotation: UnitQuaternion<f64>,

@@ -1,4 +1,4 @@
-//! The PencilNet output grid (REFERENCE §2): rows x cols cells of
+//! The PencilNet output grid (docs/MODEL.md, "Output grid"): rows x cols cells of
 //! `[confidence, cx, cy, distance, orientation]`, row-major, channels last.
 
 use serde::{Deserialize, Serialize};

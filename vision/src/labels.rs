@@ -1,5 +1,5 @@
 //! Gate labels from poses: what a detector should see in a frame, derived the way the
-//! paper derived its labels from motion capture (REFERENCE §4, §11).
+//! paper derived its labels from motion capture (docs/DATA.md, "Conventions").
 
 use nalgebra::{Point2, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};

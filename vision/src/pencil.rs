@@ -1,4 +1,4 @@
-//! The pencil filter of PencilNet (REFERENCE §1) and the bilinear resize in front of it.
+//! The pencil filter of PencilNet (docs/MODEL.md, "Pencil filter") and the bilinear resize in front of it.
 //!
 //! `P = floor(255 * G / D)`, with `G` the BT.601 integer gray image and `D` its grey-scale
 //! dilation over the 5x5 elliptical element. Everything works on caller-owned buffers: the
@@ -349,7 +349,7 @@ fn horizontal_max5(src: &[u8], dst: &mut [u8]) {
     }
 }
 
-/// Resize to the model input, then filter (REFERENCE §1, order as flown onboard).
+/// Resize to the model input, then filter (the order flown onboard, docs/MODEL.md).
 pub struct PencilPipeline {
     resizer: GrayResizer,
     filter: PencilFilter,
@@ -402,7 +402,7 @@ fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), Penc
     }
 }
 
-/// REFERENCE §1's golden vector, produced by the authors' function.
+/// The filter's golden vector, produced by the authors' function (docs/MODEL.md).
 pub mod golden {
     /// Input gray image, 8 wide x 6 high.
     pub const GRAY: [u8; 48] = [

@@ -1,4 +1,4 @@
-//! The paper's continual-learning methods (REFERENCE §6) behind [`crate::train::Method`]:
+//! The paper's continual-learning methods (docs/STUDY.md, "Methods") behind [`crate::train::Method`]:
 //! one file each, chosen by [`MethodKind`] with [`MethodParams`].
 
 mod der;
@@ -91,7 +91,7 @@ impl std::str::FromStr for MethodKind {
     }
 }
 
-/// The methods' weights and sizes; the defaults are the reference ones (REFERENCE §6).
+/// The methods' weights and sizes; the defaults are the paper's (docs/STUDY.md, "Methods").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MethodParams {

@@ -14,17 +14,22 @@
 //! - [`methods`]: Offline, Naive, PredKD, FeatKD, ER, DER, DER++;
 //! - [`protocol`]: tasks (light levels) learnt in order, judged after each on every task;
 //! - [`error_matrix`]: LE, FM and AE of the error matrices;
-//! - [`study`]: profiles, orders, one file per run, and the aggregated results.
+//! - [`study`]: profiles, orders, one file per run, and the aggregated results;
+//! - [`online`]: the online learner of the stack (held-out slice, window, publish rule,
+//!   checkpoints), driven by the learner stage;
+//! - [`config`]: training configuration files.
 //!
 //! Nothing here knows about processes.
 
 pub mod buffer;
 pub mod checkpoint;
+pub mod config;
 pub mod data;
 pub mod error_matrix;
 pub mod loss;
 pub mod methods;
 pub mod metrics;
+pub mod online;
 pub mod optim;
 pub mod protocol;
 pub mod study;

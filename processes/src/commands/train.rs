@@ -7,7 +7,6 @@ use anyhow::Context;
 use clap::Args;
 use gatelight_dataset::collection::SplitFractions;
 use gatelight_learning::data::{SampleSet, content_hash, open_split};
-use gatelight_learning::loss::LossWeights;
 use gatelight_learning::optim::Schedule;
 use gatelight_learning::train::{
     EpochReport, Plain, Progress, Selection, TrainConfig, TrainableModel, train,
@@ -136,44 +135,10 @@ pub fn provenance_path(weights: &Path) -> PathBuf {
     weights.with_extension("json")
 }
 
-/// A training configuration file (config/train/*.toml); a bad key or value names the
-/// file.
-pub fn read_train_config(path: &Path) -> anyhow::Result<TrainConfig> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    toml::from_str::<TrainConfig>(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
-}
-
-/// A training configuration's `[loss]` table alone: what the learner's `--loss-from`
-/// reads (the rest of a file is not read) and what a scenario writes for it.
-#[derive(serde::Serialize, serde::Deserialize)]
-struct LossTable {
-    loss: Option<LossWeights>,
-}
-
-/// The `[loss]` table of a training configuration (the rest of the file is not read, so
-/// a file of that table alone will do).
-pub fn read_loss_weights(path: &Path) -> anyhow::Result<LossWeights> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let table: LossTable =
-        toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    table
-        .loss
-        .ok_or_else(|| anyhow::anyhow!("{}: no `[loss]` table", path.display()))
-}
-
-/// Writes `loss` to `path` as a `[loss]` table, for [`read_loss_weights`].
-pub fn write_loss_weights(path: &Path, loss: &LossWeights) -> anyhow::Result<()> {
-    let text =
-        toml::to_string(&LossTable { loss: Some(*loss) }).context("writing the loss weights")?;
-    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
-}
-
 /// The configuration file (or the defaults) with the flags applied over it.
 pub fn train_config(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     let mut config = match &args.config {
-        Some(path) => read_train_config(path)?,
+        Some(path) => gatelight_learning::config::read_train_config(path)?,
         None => TrainConfig::default(),
     };
     if let Some(name) = &args.schedule {

@@ -301,7 +301,7 @@ pub fn run(pipeline: &Pipeline, spec: &RunSpec) -> anyhow::Result<RunSummary> {
     let result = supervise(pipeline, spec, &domain, &mut running, &mut systemd);
     systemd.stopping();
     stop_all(&mut running, pipeline.supervisor.grace_ms);
-    domain.alive_nodes()?;
+    wait_for_nodes_gone(&domain, pipeline.supervisor.grace_ms)?;
     if let Err(e) = domain.tear_down() {
         tracing::warn!("{e}");
     }
@@ -548,6 +548,25 @@ fn supervise(
 fn failed_status() -> std::process::ExitStatus {
     use std::os::unix::process::ExitStatusExt;
     std::process::ExitStatus::from_raw(libc::SIGKILL)
+}
+
+/// Waits up to `grace_ms` until no node of the domain is alive (a dead one's resources
+/// go with each scan). A stage behind a wrapper that forks it (a container shim) can
+/// outlive the wrapper, its node with it; tearing the domain down under it would leave
+/// files that it then cannot remove.
+fn wait_for_nodes_gone(domain: &Domain, grace_ms: u64) -> anyhow::Result<()> {
+    let deadline = Instant::now() + Duration::from_millis(grace_ms);
+    loop {
+        let alive = domain.alive_nodes()?;
+        if alive.is_empty() {
+            return Ok(());
+        }
+        if Instant::now() > deadline {
+            tracing::warn!("nodes still alive after the stages stopped: {alive:?}");
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
 }
 
 /// SIGTERM to every stage's group, SIGKILL to what is left after the grace period, and

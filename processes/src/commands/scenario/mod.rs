@@ -18,9 +18,9 @@ use serde::Serialize;
 pub use config::{Scenario, Variant};
 use score::{Remembered, Window};
 
-use crate::commands::train::write_loss_weights;
 use crate::stages::trace::read_trace;
 use crate::supervisor::{self, Pipeline, Restart, RunSpec, RunSummary, StageConfig};
+use gatelight_learning::config::write_loss_weights;
 
 /// The starting weights of the built-in scenarios: the Offline recipe at 100 % light only.
 const WEIGHTS_100: &[u8] = include_bytes!("../../../../models/pencilnet-synth-100.safetensors");

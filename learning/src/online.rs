@@ -567,6 +567,12 @@ impl<'m> OnlineLearner<'m> {
     }
 }
 
+/// Where a run keeps published version `version` (the learner stage's
+/// `--keep-published DIR`), to be scored afterwards on what infer was given.
+pub fn published_path(dir: &Path, version: u64) -> PathBuf {
+    dir.join(format!("v{version:06}.safetensors"))
+}
+
 /// `k` items spread evenly over `recent`, oldest first (all of them if fewer).
 fn spread<T>(recent: &VecDeque<T>, k: usize) -> impl Iterator<Item = &T> {
     let n = recent.len();

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use gatelight_dataset::collection::SplitFractions;
-use gatelight_dataset::synth::{PAPER_LEVELS, SynthConfig};
+use gatelight_dataset::synth::{self, PAPER_LEVELS, SynthConfig};
 use gatelight_network::spec::PencilNetConfig;
 use serde::{Deserialize, Serialize};
 
@@ -23,6 +23,141 @@ pub enum StudyError {
     Order(String),
     #[error("{path}: {message}")]
     RunFile { path: PathBuf, message: String },
+    #[error("profile `{0}` is neither ci, lite, paper nor a readable TOML file")]
+    UnknownProfile(String),
+    #[error("{path}: {source}", path = path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error(
+        "{dir} was started with profile `{started}`, not `{given}`: use that profile or a new folder",
+        dir = dir.display()
+    )]
+    OtherProfile {
+        dir: PathBuf,
+        started: String,
+        given: String,
+    },
+    #[error(
+        "{dir} holds another rendering than this profile's; remove it or use a new folder",
+        dir = .0.display()
+    )]
+    OtherData(PathBuf),
+    #[error("rendering into {dir}: {message}", dir = dir.display())]
+    Render { dir: PathBuf, message: String },
+}
+
+/// The profiles shipped in config/experiment/, by name.
+pub const SHIPPED_PROFILES: [(&str, &str); 3] = [
+    ("ci", include_str!("../../config/experiment/ci.toml")),
+    ("lite", include_str!("../../config/experiment/lite.toml")),
+    ("paper", include_str!("../../config/experiment/paper.toml")),
+];
+
+/// The profile `name` refers to: a shipped one or a TOML file.
+pub fn load_profile(name: &str) -> Result<Profile, StudyError> {
+    let text = match SHIPPED_PROFILES.iter().find(|(n, _)| *n == name) {
+        Some((_, t)) => t.to_string(),
+        None => std::fs::read_to_string(name)
+            .map_err(|_| StudyError::UnknownProfile(name.to_string()))?,
+    };
+    Profile::parse(&text, name)
+}
+
+/// A study folder: the profile it was started with (`profile.toml`), one result file per
+/// run (`runs/`), and the rendered data unless the study was given other data. A
+/// re-run finds what is finished; a folder started with another profile is refused.
+#[derive(Debug, Clone)]
+pub struct StudyFolder {
+    pub dir: PathBuf,
+    pub profile: Profile,
+}
+
+/// The profile a study folder was started with.
+pub const PROFILE_FILE: &str = "profile.toml";
+/// Beside rendered data: the synthetic-data settings it was rendered with.
+pub const DATA_MARKER: &str = "synth-config.json";
+
+impl StudyFolder {
+    /// Opens or starts the folder `dir` for `profile` (given as `given`, for the message).
+    pub fn open(dir: &Path, profile: Profile, given: &str) -> Result<Self, StudyError> {
+        let io = |path: &Path| {
+            let path = path.to_path_buf();
+            move |source| StudyError::Io { path, source }
+        };
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let stored = dir.join(PROFILE_FILE);
+        if stored.exists() {
+            let text = std::fs::read_to_string(&stored).map_err(io(&stored))?;
+            let old = Profile::parse(&text, &stored.display().to_string())?;
+            if old != profile {
+                return Err(StudyError::OtherProfile {
+                    dir: dir.to_path_buf(),
+                    started: old.name,
+                    given: given.to_string(),
+                });
+            }
+        } else {
+            let text = toml::to_string_pretty(&profile).map_err(|e| StudyError::Profile {
+                origin: given.to_string(),
+                message: e.to_string(),
+            })?;
+            std::fs::write(&stored, text).map_err(io(&stored))?;
+        }
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            profile,
+        })
+    }
+
+    /// Whether `key`'s run has a readable result file. A damaged one counts as not run
+    /// (it is run again), and says so.
+    pub fn finished(&self, key: &RunKey) -> bool {
+        let path = key.path(&self.dir);
+        match RunFile::read(&path) {
+            Ok(_) => true,
+            Err(e) if path.exists() => {
+                tracing::warn!("{e}; running it again");
+                false
+            }
+            Err(_) => false,
+        }
+    }
+}
+
+/// Renders `config`'s dataset into `dir` unless it holds that rendering already
+/// (`DATA_MARKER`); another rendering there is refused. `on_frame` runs per frame.
+pub fn render_once(
+    config: &SynthConfig,
+    dir: &Path,
+    on_frame: &(dyn Fn() + Sync),
+) -> Result<(), StudyError> {
+    let marker = dir.join(DATA_MARKER);
+    let io = |source| StudyError::Io {
+        path: marker.clone(),
+        source,
+    };
+    if marker.exists() {
+        let text = std::fs::read_to_string(&marker).map_err(io)?;
+        let old: SynthConfig = serde_json::from_str(&text).map_err(|e| StudyError::RunFile {
+            path: marker.clone(),
+            message: format!("not a synthetic-data config: {e}"),
+        })?;
+        if &old == config {
+            return Ok(());
+        }
+        return Err(StudyError::OtherData(dir.to_path_buf()));
+    }
+    let render = |message: String| StudyError::Render {
+        dir: dir.to_path_buf(),
+        message,
+    };
+    config.validate().map_err(|e| render(e.to_string()))?;
+    synth::render_dataset(config, dir, on_frame).map_err(|e| render(e.to_string()))?;
+    let text = serde_json::to_string_pretty(config).map_err(|e| render(e.to_string()))?;
+    std::fs::write(&marker, text).map_err(io)?;
+    Ok(())
 }
 
 /// The rendered synthetic dataset of a profile.
@@ -524,16 +659,11 @@ mod tests {
 
     #[test]
     fn the_shipped_profiles_parse() {
-        for (name, text) in [
-            ("ci", include_str!("../../config/experiment/ci.toml")),
-            ("lite", include_str!("../../config/experiment/lite.toml")),
-            ("paper", include_str!("../../config/experiment/paper.toml")),
-        ] {
-            let p = Profile::parse(text, name).unwrap();
+        for (name, _) in SHIPPED_PROFILES {
+            let p = load_profile(name).unwrap();
             assert_eq!(p.name, name);
         }
-        let paper =
-            Profile::parse(include_str!("../../config/experiment/paper.toml"), "p").unwrap();
+        let paper = load_profile("paper").unwrap();
         assert_eq!(paper.data.samples, 6760);
         assert_eq!(
             (paper.train.max_epochs, paper.train.patience, paper.seeds),
@@ -544,12 +674,11 @@ mod tests {
 
     #[test]
     fn a_bad_profile_names_its_origin_and_key() {
-        let text =
-            include_str!("../../config/experiment/ci.toml").replace("seeds = 1", "seeds = 0");
+        let ci = SHIPPED_PROFILES[0].1;
+        let text = ci.replace("seeds = 1", "seeds = 0");
         let e = Profile::parse(&text, "mine.toml").unwrap_err().to_string();
         assert!(e.contains("mine.toml") && e.contains("seeds"), "{e}");
-        let text = include_str!("../../config/experiment/ci.toml")
-            .replace("featkd_blocks = [0, 1, 2, 3, 4, 5]", "featkd_blocks = [6]");
+        let text = ci.replace("featkd_blocks = [0, 1, 2, 3, 4, 5]", "featkd_blocks = [6]");
         let e = Profile::parse(&text, "mine.toml").unwrap_err().to_string();
         assert!(e.contains("block 6"), "{e}");
     }
@@ -656,5 +785,31 @@ mod tests {
             naive.seeds[1].matrices["E_c_px"],
             vec![vec![0.4, 0.9], vec![0.6, 0.3]]
         );
+    }
+
+    #[test]
+    fn a_study_folder_keeps_its_profile_and_knows_its_finished_runs() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("study");
+        let ci = load_profile("ci").unwrap();
+        let folder = StudyFolder::open(&dir, ci.clone(), "ci").unwrap();
+        assert!(dir.join(PROFILE_FILE).is_file());
+        // Reopened with the same profile: fine; with another: refused, naming both.
+        StudyFolder::open(&dir, ci.clone(), "ci").unwrap();
+        let e = StudyFolder::open(&dir, load_profile("lite").unwrap(), "lite").unwrap_err();
+        let text = e.to_string();
+        assert!(text.contains("profile `ci`, not `lite`"), "{text}");
+        let key = RunKey {
+            order: Order::bright_to_dark(),
+            method: MethodKind::Naive,
+            seed: 0,
+        };
+        assert!(!folder.finished(&key));
+        let path = key.path(&dir);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(&path, "not a run file").unwrap();
+        assert!(!folder.finished(&key), "a damaged run file is run again");
+        let e = load_profile("no-such-profile.toml").unwrap_err();
+        assert!(matches!(e, StudyError::UnknownProfile(_)), "{e}");
     }
 }

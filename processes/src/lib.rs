@@ -3,6 +3,7 @@
 
 pub mod cli;
 pub mod commands;
+pub mod common;
 pub mod peers;
 pub mod progress;
 pub mod stages;

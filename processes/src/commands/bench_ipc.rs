@@ -21,7 +21,7 @@ use gatelight_ipc::{Domain, SliceReceiver, SliceSender, Stream};
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::stages::camera::{fill_lead, sleep_until};
+use crate::common::pacing::{fill_lead, sleep_until};
 
 #[derive(Debug, Args)]
 pub struct IpcBenchArgs {
@@ -102,7 +102,7 @@ pub fn run_part(args: &IpcPartArgs) -> anyhow::Result<ExitCode> {
             let domain = Domain::new(&args.endpoint)?;
             let node = domain.node("bench_rx")?;
             let rx = SliceReceiver::<FrameHeader>::open(&node, Stream::Frames)?;
-            let ws = crate::stages::waitset()?;
+            let ws = crate::common::waitset::waitset()?;
             let guard = ws
                 .attach_notification(&rx)
                 .map_err(|e| anyhow::anyhow!("{e:?}"))?;

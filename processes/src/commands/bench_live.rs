@@ -57,7 +57,7 @@ mod live {
     use serde::Serialize;
 
     use super::LiveBenchArgs;
-    use crate::commands::run::{cache_dir_or, cached_render, shipped_weights_in};
+    use crate::common::render_cache::{cache_dir_or, cached_render, shipped_weights_in};
     use crate::supervisor::{self, Percentiles, Pipeline, RunSpec, RunSummary};
 
     const SHIPPED: &str = include_str!("../../../config/pipeline.toml");

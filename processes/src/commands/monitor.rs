@@ -15,7 +15,7 @@ use ratatui::layout::Constraint;
 use ratatui::style::{Modifier, Style};
 use ratatui::widgets::{Block, Borders, Row, Table};
 
-use crate::stages::signals;
+use crate::common::signals;
 
 #[derive(Debug, Args)]
 pub struct MonitorArgs {

@@ -3,18 +3,18 @@
 //! stage with the shipped weights, then prints a per-stage table and the map against the
 //! truth.
 
+use crate::common::render_cache::{cache_dir_or, cached_render, shipped_weights_in};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Args;
-use gatelight_dataset::synth::{self, SynthConfig};
+use gatelight_dataset::synth::SynthConfig;
 
 use super::scenario::{self, Scenario, ScenarioRun};
 use crate::supervisor::{self, Pipeline, RunSpec, RunSummary};
 
 /// The shipped Offline weights, built in so that the default run needs no files.
-pub const SHIPPED_WEIGHTS: &[u8] = include_bytes!("../../../models/pencilnet-synth.safetensors");
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -79,29 +79,6 @@ fn cache_dir(args: &RunArgs) -> PathBuf {
     cache_dir_or(args.cache.as_deref())
 }
 
-/// The shipped weights as a file in `cache` (written when absent or different), for the
-/// stages to load.
-pub fn shipped_weights_in(cache: &Path) -> anyhow::Result<PathBuf> {
-    std::fs::create_dir_all(cache).with_context(|| format!("creating {}", cache.display()))?;
-    let w = cache.join("pencilnet-synth.safetensors");
-    if std::fs::read(&w).ok().as_deref() != Some(SHIPPED_WEIGHTS) {
-        std::fs::write(&w, SHIPPED_WEIGHTS).with_context(|| format!("writing {}", w.display()))?;
-    }
-    Ok(w)
-}
-
-/// `cache`, or the user's cache folder for gatelight.
-pub fn cache_dir_or(cache: Option<&Path>) -> PathBuf {
-    if let Some(c) = cache {
-        return c.to_path_buf();
-    }
-    std::env::var_os("XDG_CACHE_HOME")
-        .map(PathBuf::from)
-        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
-        .unwrap_or_else(std::env::temp_dir)
-        .join("gatelight")
-}
-
 /// The default recording: one continuous flight at full light, 30 Hz.
 fn default_recording(cache: &Path, frames: usize) -> anyhow::Result<PathBuf> {
     let config = SynthConfig {
@@ -113,36 +90,6 @@ fn default_recording(cache: &Path, frames: usize) -> anyhow::Result<PathBuf> {
         ..SynthConfig::default()
     };
     cached_render(cache, "recording", &config)
-}
-
-/// A one-level synthetic recording rendered once into `cache`, under a key made of
-/// `kind` and a hash of its settings; returns its sequence folder.
-pub fn cached_render(cache: &Path, kind: &str, config: &SynthConfig) -> anyhow::Result<PathBuf> {
-    config.validate()?;
-    anyhow::ensure!(config.levels.len() == 1, "a cached recording has one level");
-    let settings = serde_json::to_vec(config)?;
-    let key = format!(
-        "{kind}-{}-r{}-{:016x}",
-        config.samples,
-        synth::RENDERER_VERSION,
-        gatelight_ipc::messages::fnv1a64(&settings)
-    );
-    let root = cache.join(key);
-    let seq = root.join(synth::sequence_name(config.levels[0]));
-    if seq.join(gatelight_dataset::sequence::META_FILE).is_file() && root.join("complete").is_file()
-    {
-        return Ok(seq);
-    }
-    tracing::info!(
-        "rendering the {kind} ({} frames) into {}",
-        config.samples,
-        root.display()
-    );
-    let _ = std::fs::remove_dir_all(&root);
-    synth::render_dataset(config, &root, &|| {})
-        .with_context(|| format!("rendering into {}", root.display()))?;
-    std::fs::write(root.join("complete"), b"")?;
-    Ok(seq)
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {

@@ -10,7 +10,7 @@ use clap::{Args, Subcommand};
 use gatelight_ipc::messages::{LAYOUT_VERSION, WeightsHeader, fnv1a64, now_ns};
 use gatelight_ipc::{Domain, SliceSender, Stream};
 
-use crate::stages::signals;
+use crate::common::signals;
 
 #[derive(Debug, Subcommand)]
 pub enum WeightsCommand {

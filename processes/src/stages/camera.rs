@@ -20,6 +20,7 @@ use gatelight_ipc::messages::{
 use gatelight_ipc::{Sender, SliceSender, Stream};
 
 use super::{Stage, StageCommon, signals};
+use crate::common::pacing::{fill_lead, sleep_until};
 
 mod live;
 
@@ -177,18 +178,6 @@ impl CameraArgs {
 pub enum PoseFeed {
     Recording,
     None,
-}
-
-/// How long before its moment a frame is written into its loan: half a period, at most
-/// 5 ms.
-pub fn fill_lead(period: Duration) -> Duration {
-    (period / 2).min(Duration::from_millis(5))
-}
-
-pub fn sleep_until(when: Instant) {
-    if let Some(wait) = when.checked_duration_since(Instant::now()) {
-        std::thread::sleep(wait);
-    }
 }
 
 /// Sleeps until `when`, beating the stage's heartbeat on the way (a replay that starts

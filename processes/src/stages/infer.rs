@@ -18,9 +18,9 @@ use gatelight_network::detector::Detector;
 use gatelight_network::spec::PencilNetConfig;
 use gatelight_vision::grid::GridSpec;
 
-use super::trace::{TraceRow, TraceWriter};
 use super::weights::{Builder, ModelId, check};
 use super::{Stage, StageCommon, event_loop, waitset};
+use crate::common::trace::{TraceRow, TraceWriter};
 
 #[derive(Debug, Args, Clone)]
 pub struct InferArgs {

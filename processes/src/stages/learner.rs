@@ -17,7 +17,7 @@ use gatelight_ipc::messages::{
 use gatelight_ipc::{Receiver, SliceReceiver, SliceSender, Stream};
 use gatelight_learning::config::read_loss_weights;
 use gatelight_learning::methods::MethodKind;
-use gatelight_learning::online::{self, OnlineConfig, OnlineLearner, Resumed};
+use gatelight_learning::online::{self, OnlineConfig, OnlineLearner, Resumed, published_path};
 use gatelight_learning::train::{TrainConfig, TrainableModel};
 use gatelight_network::spec::{PencilNetConfig, input_value};
 use gatelight_vision::grid::GridSpec;
@@ -142,11 +142,6 @@ pub struct LearnerArgs {
     /// afterwards on what infer was given).
     #[arg(long)]
     pub keep_published: Option<PathBuf>,
-}
-
-/// Where `--keep-published` puts version `version`.
-pub fn published_path(dir: &std::path::Path, version: u64) -> PathBuf {
-    dir.join(format!("v{version:06}.safetensors"))
 }
 
 /// The widest gap between two poses a frame's pose is interpolated from.

@@ -12,9 +12,10 @@ pub mod odometry;
 pub mod pencil;
 pub mod pose;
 pub mod record;
-pub mod signals;
-pub mod trace;
 pub mod weights;
+
+pub use crate::common::signals;
+pub use crate::common::waitset::waitset;
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -374,11 +375,4 @@ pub fn drone_pose(s: &PoseSample) -> gatelight_vision::labels::Pose {
         position: s.pose.translation.vector,
         orientation: s.pose.rotation,
     }
-}
-
-pub fn waitset() -> anyhow::Result<WaitSet<ipc::Service>> {
-    WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(|e| anyhow::anyhow!("creating a waitset: {e:?}"))
 }

@@ -22,7 +22,7 @@ use serde::Serialize;
 
 pub use config::{Pipeline, Restart, StageConfig};
 
-use crate::stages::signals;
+use crate::common::signals;
 
 /// What the run needs besides the pipeline.
 pub struct RunSpec {

@@ -6,21 +6,21 @@
 //! `results.json`, `report.md` and `plots/`. A re-run skips the finished runs, so a
 //! killed study resumes where it stopped.
 
-pub(crate) mod plots;
 mod report;
 
 use std::collections::BTreeSet;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
 use candle_core::Device;
 use clap::{Args, Subcommand};
-use gatelight_dataset::synth::{self, SynthConfig};
 use gatelight_learning::methods::MethodKind;
 use gatelight_learning::protocol::{SequenceProgress, Task, load_tasks, run_sequence};
-use gatelight_learning::study::{Order, Profile, RunFile, RunKey};
+use gatelight_learning::study::{
+    Order, Profile, RunFile, RunKey, StudyFolder, load_profile, render_once,
+};
 use gatelight_learning::train::{EpochReport, Progress};
 
 use crate::progress;
@@ -266,79 +266,41 @@ fn union_levels(orders: &[Order]) -> Vec<f64> {
     levels
 }
 
-/// Names the profile `name` refers to: a shipped one or a file.
-pub fn load_profile(name: &str) -> anyhow::Result<Profile> {
-    let shipped = match name {
-        "ci" => Some(include_str!("../../../../config/experiment/ci.toml")),
-        "lite" => Some(include_str!("../../../../config/experiment/lite.toml")),
-        "paper" => Some(include_str!("../../../../config/experiment/paper.toml")),
-        _ => None,
-    };
-    let text = match shipped {
-        Some(t) => t.to_string(),
-        None => std::fs::read_to_string(name).with_context(|| {
-            format!("profile `{name}` is neither ci, lite, paper nor a readable TOML file")
-        })?,
-    };
-    Ok(Profile::parse(&text, name)?)
-}
-
-/// An opened study folder.
+/// An opened study folder and the data its runs learn from.
 pub struct Study {
     pub dir: PathBuf,
     pub profile: Profile,
     pub data: PathBuf,
+    folder: StudyFolder,
 }
-
-const PROFILE_FILE: &str = "profile.toml";
-const DATA_MARKER: &str = "synth-config.json";
 
 impl Study {
     /// Opens or starts the study folder: its profile must be the one it was started
     /// with, and its data is rendered once (or taken from `--data`).
     pub fn prepare(common: &Common) -> anyhow::Result<Self> {
         let profile = load_profile(&common.profile)?;
-        let dir = common.out.clone();
-        std::fs::create_dir_all(&dir)
-            .with_context(|| format!("creating the study folder {}", dir.display()))?;
-        let stored = dir.join(PROFILE_FILE);
-        if stored.exists() {
-            let text = std::fs::read_to_string(&stored)
-                .with_context(|| format!("reading {}", stored.display()))?;
-            let old = Profile::parse(&text, &stored.display().to_string())?;
-            if old != profile {
-                bail!(
-                    "{} was started with profile `{}`, not `{}`: use that profile or a new folder",
-                    dir.display(),
-                    old.name,
-                    common.profile
-                );
-            }
-        } else {
-            std::fs::write(&stored, toml::to_string_pretty(&profile)?)
-                .with_context(|| format!("writing {}", stored.display()))?;
-        }
+        let folder = StudyFolder::open(&common.out, profile, &common.profile)?;
         let data = match &common.data {
             Some(d) => d.clone(),
             None => {
-                let d = dir.join("data");
-                render_once(&profile.synth_config(), &d)?;
+                let d = folder.dir.join("data");
+                let config = folder.profile.synth_config();
+                let bar = progress::bar(config.samples as u64, "rendering");
+                render_once(&config, &d, &|| bar.inc(1))?;
+                bar.finish_and_clear();
                 d
             }
         };
-        Ok(Self { dir, profile, data })
+        Ok(Self {
+            dir: folder.dir.clone(),
+            profile: folder.profile.clone(),
+            data,
+            folder,
+        })
     }
 
     fn finished(&self, key: &RunKey) -> bool {
-        let path = key.path(&self.dir);
-        match RunFile::read(&path) {
-            Ok(_) => true,
-            Err(e) if path.exists() => {
-                tracing::warn!("{e}; running it again");
-                false
-            }
-            Err(_) => false,
-        }
+        self.folder.finished(key)
     }
 
     fn load(&self, levels: &[f64]) -> anyhow::Result<Vec<Task>> {
@@ -454,32 +416,6 @@ fn passes(method: MethodKind) -> usize {
         MethodKind::DerPp => 3,
         _ => 1,
     }
-}
-
-/// Renders the profile's dataset into `dir` unless it holds that rendering already.
-fn render_once(config: &SynthConfig, dir: &Path) -> anyhow::Result<()> {
-    let marker = dir.join(DATA_MARKER);
-    if marker.exists() {
-        let text = std::fs::read_to_string(&marker)
-            .with_context(|| format!("reading {}", marker.display()))?;
-        let old: SynthConfig = serde_json::from_str(&text)
-            .with_context(|| format!("{} is not a synthetic-data config", marker.display()))?;
-        if &old == config {
-            return Ok(());
-        }
-        bail!(
-            "{} holds another rendering than this profile's; remove it or use a new folder",
-            dir.display()
-        );
-    }
-    config.validate()?;
-    let bar = progress::bar(config.samples as u64, "rendering");
-    synth::render_dataset(config, dir, &|| bar.inc(1))
-        .with_context(|| format!("rendering into {}", dir.display()))?;
-    bar.finish_and_clear();
-    std::fs::write(&marker, serde_json::to_string_pretty(config)?)
-        .with_context(|| format!("writing {}", marker.display()))?;
-    Ok(())
 }
 
 /// Moves the study's bar with the batches of a run.

@@ -11,7 +11,7 @@ use gatelight_learning::study::{
     paper_final, paper_le_fm,
 };
 
-use super::plots;
+use crate::common::plots;
 
 /// The plotted figures: the paper's three errors (cell-averaged, its units) and AP.
 const PLOTTED: [(&str, &str); 4] = [

@@ -22,7 +22,7 @@ use gatelight_vision::mapping::{GateMap, Observation, back_project, map_error};
 use nalgebra::Vector3;
 use serde::Serialize;
 
-use crate::stages::mapper::MapOptions;
+use crate::common::map_options::MapOptions;
 use crate::supervisor::MapGateSummary;
 
 mod plot;
@@ -269,7 +269,7 @@ pub fn replay_traced(
     let config = PencilNetConfig::default();
     let bytes = match &args.weights {
         Some(w) => std::fs::read(w).with_context(|| format!("reading {}", w.display()))?,
-        None => super::run::SHIPPED_WEIGHTS.to_vec(),
+        None => crate::common::render_cache::SHIPPED_WEIGHTS.to_vec(),
     };
     let mut net = Detector::load(&bytes, &config, &candle_core::Device::Cpu)
         .context("loading the weights")?;

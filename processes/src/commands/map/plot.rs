@@ -8,7 +8,7 @@ use anyhow::{Context, anyhow};
 use plotters::prelude::*;
 
 use super::HistoryRow;
-use crate::commands::experiment::plots::{HEIGHT, WIDTH, legend, register_font};
+use crate::common::plots::{HEIGHT, WIDTH, legend, register_font};
 
 const PALETTE: [RGBColor; 8] = [
     RGBColor(31, 119, 180),

@@ -18,7 +18,8 @@ use serde::Serialize;
 pub use config::{Scenario, Variant};
 use score::{Remembered, Window};
 
-use crate::stages::trace::read_trace;
+use crate::common::render_cache::cached_render;
+use crate::common::trace::read_trace;
 use crate::supervisor::{self, Pipeline, Restart, RunSpec, RunSummary, StageConfig};
 use gatelight_learning::config::write_loss_weights;
 
@@ -54,9 +55,9 @@ pub struct ScenarioSummary {
 /// the memory set.
 fn recordings(s: &Scenario, cache: &Path) -> anyhow::Result<[PathBuf; 3]> {
     Ok([
-        super::run::cached_render(cache, "scenario", &s.live_synth())?,
-        super::run::cached_render(cache, "held-out", &s.set_synth(&s.held_out))?,
-        super::run::cached_render(cache, "memory", &s.set_synth(&s.memory))?,
+        cached_render(cache, "scenario", &s.live_synth())?,
+        cached_render(cache, "held-out", &s.set_synth(&s.held_out))?,
+        cached_render(cache, "memory", &s.set_synth(&s.memory))?,
     ])
 }
 
@@ -188,7 +189,7 @@ impl ScenarioRun<'_> {
                     duration: None,
                 },
             )?;
-            if crate::stages::signals::terminated() {
+            if crate::common::signals::terminated() {
                 anyhow::bail!("interrupted");
             }
             let rows = read_trace(&trace)?;

@@ -7,7 +7,7 @@ use anyhow::{Context, anyhow};
 use plotters::prelude::*;
 
 use super::VariantResult;
-use crate::commands::experiment::plots::{HEIGHT, WIDTH, colour, legend, register_font};
+use crate::common::plots::{HEIGHT, WIDTH, colour, legend, register_font};
 
 fn run_colour(key: &str) -> RGBColor {
     match key {

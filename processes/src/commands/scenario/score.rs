@@ -15,8 +15,8 @@ use gatelight_network::spec::PencilNetConfig;
 use gatelight_vision::grid::GridSpec;
 use serde::Serialize;
 
-use crate::stages::learner::published_path;
-use crate::stages::trace::TraceRow;
+use crate::common::trace::TraceRow;
+use gatelight_learning::online::published_path;
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Window {

@@ -9,7 +9,7 @@ use plotters::prelude::*;
 
 /// A subset of DejaVu Sans (printable ASCII and a few symbols; licence in
 /// processes/assets/DejaVu-LICENSE), so that plots have text on any machine.
-const FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans-ascii.ttf");
+const FONT: &[u8] = include_bytes!("../../assets/DejaVuSans-ascii.ttf");
 
 pub(crate) const WIDTH: u32 = 720;
 pub(crate) const HEIGHT: u32 = 480;

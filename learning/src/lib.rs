@@ -19,12 +19,17 @@
 //!   checkpoints), driven by the learner stage;
 //! - [`config`]: training configuration files.
 //!
+//! Errors: [`error::Error`] for training, the methods and the protocol (candle's, a CPU
+//! pass's and a weights file's errors as variants); the study, checkpoints and
+//! configuration files have their own.
+//!
 //! Nothing here knows about processes.
 
 pub mod buffer;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod error;
 pub mod error_matrix;
 pub mod loss;
 pub mod methods;

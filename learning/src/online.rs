@@ -99,6 +99,8 @@ pub struct OnlineConfig {
 #[derive(Debug, Error)]
 pub enum OnlineError {
     #[error(transparent)]
+    Learning(#[from] crate::error::Error),
+    #[error(transparent)]
     Candle(#[from] candle_core::Error),
     #[error(transparent)]
     Weights(#[from] WeightsError),

@@ -4,7 +4,8 @@
 //! hold them) and its defaults (weight decay 0.01, eps 1e-8) are not Keras's (no decay,
 //! eps 1e-7).
 
-use candle_core::{Result, Tensor, Var, backprop::GradStore};
+use crate::error::Result;
+use candle_core::{Tensor, Var, backprop::GradStore};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -99,13 +100,11 @@ impl Adam {
     pub fn restore(&mut self, state: &OptimiserState) -> Result<()> {
         let want: usize = self.vars.iter().map(|(x, _, _)| x.elem_count()).sum();
         if state.m.len() != want || state.v.len() != want {
-            return Err(candle_core::Error::Msg(
-                StateMismatch {
-                    got: state.m.len(),
-                    want,
-                }
-                .to_string(),
-            ));
+            return Err(StateMismatch {
+                got: state.m.len(),
+                want,
+            }
+            .into());
         }
         let mut at = 0;
         for (var, m, v) in &mut self.vars {

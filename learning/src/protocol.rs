@@ -2,10 +2,11 @@
 //! (or jointly, for Offline), each with its own train / validation / test split; after
 //! every task the model is judged on every task's test set.
 
+use crate::error::Result;
 use std::path::Path;
 use std::time::Instant;
 
-use candle_core::{Device, Result};
+use candle_core::Device;
 use gatelight_dataset::collection::SplitFractions;
 use gatelight_dataset::sequence::Issue;
 use gatelight_network::spec::PencilNetConfig;

@@ -3,9 +3,8 @@
 //! a second, independent memory batch with its stored labels. Each replayed batch gets
 //! its own forward pass (three per DER++ step).
 
-use candle_core::Result;
-
 use super::MemoryBuffer;
+use crate::error::Result;
 use crate::train::{Batch, Method, Replay, ReplayTarget, StepTerms};
 
 pub struct Der {

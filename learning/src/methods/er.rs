@@ -1,9 +1,8 @@
 //! ER: the current batch and a batch drawn from the memory in one forward pass under one
 //! mean gate loss; the current batch is offered to the memory.
 
-use candle_core::Result;
-
 use super::MemoryBuffer;
+use crate::error::Result;
 use crate::train::{Batch, Method, Replay, ReplayTarget, StepTerms};
 
 pub struct Er {

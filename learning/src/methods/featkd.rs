@@ -6,9 +6,8 @@
 //! block's 76,800 values per sample would outweigh the gate loss by orders of magnitude
 //! and the other blocks would hardly count; `featkd_lambda` scales the sum.
 
-use candle_core::Result;
-
 use super::Teacher;
+use crate::error::Result;
 use crate::train::{Batch, CurrentTerm, Method, StepTerms, TrainableModel};
 
 pub struct FeatKd {

@@ -1,9 +1,8 @@
 //! PredKD: the gate loss between the student's and the frozen teacher's outputs on the
 //! current inputs, the teacher's confidences clamped at 0 as the object indicator.
 
-use candle_core::Result;
-
 use super::Teacher;
+use crate::error::Result;
 use crate::train::{Batch, CurrentTerm, Method, StepTerms, TrainableModel};
 
 pub struct PredKd {

@@ -1,6 +1,6 @@
 //! The frozen teacher of the distillation methods.
 
-use candle_core::Result;
+use crate::error::Result;
 use gatelight_network::inference::InferenceNet;
 
 use crate::train::TrainableModel;
@@ -16,8 +16,7 @@ pub struct Teacher {
 impl Teacher {
     pub fn snapshot(model: &TrainableModel) -> Result<Self> {
         let g = model.config.grid;
-        let net = InferenceNet::from_tensors(&model.snapshot()?, &model.config)
-            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let net = InferenceNet::from_tensors(&model.snapshot()?, &model.config)?;
         Ok(Self {
             net,
             pixels: g.width * g.height,
@@ -44,13 +43,11 @@ impl Teacher {
             .chunks_exact(self.pixels)
             .zip(out.chunks_exact_mut(self.cells))
         {
-            self.net
-                .forward_features(image, y, &mut |b, values| {
-                    for (slot, _) in blocks.iter().enumerate().filter(|(_, k)| **k == b) {
-                        feats[slot].extend_from_slice(values);
-                    }
-                })
-                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+            self.net.forward_features(image, y, &mut |b, values| {
+                for (slot, _) in blocks.iter().enumerate().filter(|(_, k)| **k == b) {
+                    feats[slot].extend_from_slice(values);
+                }
+            })?;
         }
         Ok((out, feats))
     }

@@ -1,6 +1,7 @@
 //! An exponential moving average of the weights (`ema_decay`).
 
-use candle_core::{Device, Result, Tensor};
+use crate::error::Result;
+use candle_core::{Device, Tensor};
 
 /// An exponential moving average of every tensor of the model: `a = d a + (1 - d) w`.
 pub(super) struct WeightAverage {
@@ -12,7 +13,7 @@ pub(super) struct WeightAverage {
 impl WeightAverage {
     pub(super) fn new(decay: f64, start: &[(String, Tensor)]) -> Result<Self> {
         if !(0.0..1.0).contains(&decay) {
-            candle_core::bail!("ema_decay {decay} is not within [0, 1)");
+            crate::error::bail!("ema_decay {decay} is not within [0, 1)");
         }
         let tensors = start
             .iter()
@@ -31,7 +32,7 @@ impl WeightAverage {
         let d = self.decay;
         for ((name, _, a), (n, t)) in self.tensors.iter_mut().zip(now) {
             if name != n {
-                candle_core::bail!("weights changed order: {name} against {n}");
+                crate::error::bail!("weights changed order: {name} against {n}");
             }
             for (a, w) in a.iter_mut().zip(t.flatten_all()?.to_vec1::<f32>()?) {
                 *a = d * *a + (1.0 - d) * w;

@@ -14,7 +14,8 @@
 //! - `average`: the weights' moving average;
 //! - here: the loop with early stopping ([`train`]).
 
-use candle_core::{Result, Tensor};
+use crate::error::Result;
+use candle_core::Tensor;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -89,7 +90,7 @@ pub fn train(
     progress: &mut dyn Progress,
 ) -> Result<TrainReport> {
     if train.is_empty() {
-        candle_core::bail!("no training samples");
+        crate::error::bail!("no training samples");
     }
     let mut stepper = stepper(model, config)?;
     let mut average = match config.ema_decay {
@@ -182,7 +183,7 @@ pub fn train(
             break;
         }
     }
-    let best = best.ok_or_else(|| candle_core::Error::Msg("no epoch ran".into()))?;
+    let best = best.ok_or_else(|| crate::error::Error::Invalid("no epoch ran".into()))?;
     model.restore(&best.weights)?;
     Ok(TrainReport {
         epochs_run: epochs.len(),

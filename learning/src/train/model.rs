@@ -1,9 +1,10 @@
 //! The model under training: its variables on a candle device, snapshots, prediction
 //! and evaluation.
 
+use crate::error::Result;
 use gatelight_network::spec::normalise_input;
 
-use candle_core::{DType, Device, Result, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use gatelight_network::inference::InferenceNet;
 use gatelight_network::reference::ReferenceNet;
@@ -52,13 +53,13 @@ impl TrainableModel {
             let mut data = varmap
                 .data()
                 .lock()
-                .map_err(|_| candle_core::Error::Msg("varmap lock poisoned".into()))?;
+                .map_err(|_| crate::error::Error::Invalid("varmap lock poisoned".into()))?;
             for (name, shape) in config.tensor_shapes() {
                 let t = loaded.get(&name).ok_or_else(|| {
-                    candle_core::Error::Msg(format!("weights lack tensor `{name}`"))
+                    crate::error::Error::Invalid(format!("weights lack tensor `{name}`"))
                 })?;
                 if t.dims() != shape.as_slice() {
-                    candle_core::bail!(
+                    crate::error::bail!(
                         "tensor `{name}` has shape {:?}, expected {shape:?}",
                         t.dims()
                     );
@@ -74,10 +75,10 @@ impl TrainableModel {
             .varmap
             .data()
             .lock()
-            .map_err(|_| candle_core::Error::Msg("varmap lock poisoned".into()))?;
+            .map_err(|_| crate::error::Error::Invalid("varmap lock poisoned".into()))?;
         data.get(name)
             .cloned()
-            .ok_or_else(|| candle_core::Error::Msg(format!("no variable {name}")))
+            .ok_or_else(|| crate::error::Error::Invalid(format!("no variable {name}")))
     }
 
     /// Trainable variables (everything but the batch-norm running statistics).
@@ -102,7 +103,7 @@ impl TrainableModel {
 
     /// An owned copy of every tensor (it does not follow later updates).
     pub fn snapshot(&self) -> Result<Vec<(String, Tensor)>> {
-        named_tensors(&self.varmap, &self.config)
+        Ok(named_tensors(&self.varmap, &self.config)?)
     }
 
     pub fn restore(&self, snapshot: &[(String, Tensor)]) -> Result<()> {
@@ -113,7 +114,7 @@ impl TrainableModel {
     }
 
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
-        to_safetensors(&self.snapshot()?)
+        Ok(to_safetensors(&self.snapshot()?)?)
     }
 
     /// Eval-mode outputs for every sample, in order: the folded fast path on the CPU,
@@ -122,14 +123,12 @@ impl TrainableModel {
         let g = self.config.grid;
         let mut out = Vec::with_capacity(set.len() * g.len());
         if self.device.is_cpu() {
-            let mut fast = InferenceNet::from_tensors(&self.snapshot()?, &self.config)
-                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+            let mut fast = InferenceNet::from_tensors(&self.snapshot()?, &self.config)?;
             let mut x = vec![0f32; g.width * g.height];
             let mut y = vec![0f32; g.len()];
             for p in &set.pencil {
                 normalise_input(p, &mut x);
-                fast.forward(&x, &mut y)
-                    .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+                fast.forward(&x, &mut y)?;
                 out.extend_from_slice(&y);
             }
             return Ok(out);

@@ -1,9 +1,8 @@
 //! What one step trains towards: the batch as a method sees it, the terms a method adds
 //! (replay, distillation), and the groups of images that pass the network together.
 
-use candle_core::Result;
-
 use super::*;
+use crate::error::Result;
 
 /// A training batch as a method sees it: images `[n, H, W]` in [0, 1] and label grids
 /// `[n, rows, cols, 5]`, flat.
@@ -132,7 +131,7 @@ pub fn step_groups<'a>(
     joined.grids.clear();
     for r in terms.replays.iter().filter(|r| r.joined) {
         let ReplayTarget::Labels(t) = &r.target else {
-            candle_core::bail!("a joined replay needs labels");
+            crate::error::bail!("a joined replay needs labels");
         };
         if joined.images.is_empty() {
             joined.images.extend_from_slice(images);

@@ -1,8 +1,9 @@
 //! One optimisation step at a time: the CPU fast path and candle's autograd.
 
+use crate::error::Result;
 use std::ops::Range;
 
-use candle_core::{DType, Result, Tensor, Var};
+use candle_core::{DType, Tensor, Var};
 use gatelight_network::spec::PencilNetConfig;
 use gatelight_network::training::TrainingNet;
 use rayon::prelude::*;
@@ -48,10 +49,6 @@ pub(super) fn is_regularised(name: &str) -> bool {
     name.contains("conv.") || name.starts_with("dense.")
 }
 
-pub(super) fn msg(e: impl std::fmt::Display) -> candle_core::Error {
-    candle_core::Error::Msg(e.to_string())
-}
-
 /// Training on the CPU with the hand-written passes of [`TrainingNet`] and a flat Adam.
 pub struct CpuStepper {
     main: Lane,
@@ -84,7 +81,7 @@ pub(super) struct Lane {
 
 impl CpuStepper {
     pub fn new(model: &TrainableModel, config: &TrainConfig) -> Result<Self> {
-        let net = TrainingNet::from_tensors(&model.snapshot()?, &model.config).map_err(msg)?;
+        let net = TrainingNet::from_tensors(&model.snapshot()?, &model.config)?;
         let ranges = |keep: fn(&str) -> bool| {
             net.slots()
                 .iter()
@@ -145,7 +142,7 @@ impl Lane {
     /// (`first`: starts them from zero) and its outputs to the lane's. Returns the
     /// group's weighted loss.
     fn pass(&mut self, g: &Group<'_>, first: bool, loss: &LossWeights, cols: usize) -> Result<f64> {
-        self.net.forward_train(&[g.images]).map_err(msg)?;
+        self.net.forward_train(&[g.images])?;
         let out = self.net.outputs();
         self.outputs.extend_from_slice(out);
         self.d_out.clear();
@@ -157,7 +154,7 @@ impl Lane {
             if let Objective::Gate { target, .. } | Objective::Match { target, .. } = *o
                 && target.len() != out.len()
             {
-                candle_core::bail!(
+                crate::error::bail!(
                     "a target of {} values for a group of {} outputs",
                     target.len(),
                     out.len()
@@ -177,10 +174,10 @@ impl Lane {
                 } => {
                     let feats = self.net.features(block);
                     if feats.is_empty() {
-                        candle_core::bail!("PencilNet has no block {block}");
+                        crate::error::bail!("PencilNet has no block {block}");
                     }
                     if target.len() != feats.len() {
-                        candle_core::bail!(
+                        crate::error::bail!(
                             "block {block}'s target has {} values, the features {}",
                             target.len(),
                             feats.len()
@@ -207,8 +204,7 @@ impl Lane {
             .map(|(d, &u)| u.then_some(d.as_slice()))
             .collect();
         self.net
-            .backward_with_features(&self.d_out, &d_features, !first)
-            .map_err(msg)?;
+            .backward_with_features(&self.d_out, &d_features, !first)?;
         Ok(total)
     }
 }
@@ -230,10 +226,10 @@ impl Stepper for CpuStepper {
         if side_by_side >= 2 {
             let mut beside = std::mem::take(&mut self.beside);
             while beside.len() < side_by_side - 1 {
-                beside.push(Lane::new(
-                    TrainingNet::from_tensors(&self.main.net.to_tensors()?, &self.config)
-                        .map_err(msg)?,
-                ));
+                beside.push(Lane::new(TrainingNet::from_tensors(
+                    &self.main.net.to_tensors()?,
+                    &self.config,
+                )?));
             }
             for lane in &mut beside {
                 lane.net.copy_state_from(&self.main.net);
@@ -280,11 +276,11 @@ impl Stepper for CpuStepper {
     }
 
     fn snapshot(&self) -> Result<Vec<(String, Tensor)>> {
-        self.main.net.to_tensors()
+        Ok(self.main.net.to_tensors()?)
     }
 
     fn restore(&mut self, snapshot: &[(String, Tensor)]) -> Result<()> {
-        self.main.net.load_tensors(snapshot).map_err(msg)
+        Ok(self.main.net.load_tensors(snapshot)?)
     }
 
     fn optimiser_state(&self) -> Result<OptimiserState> {
@@ -292,7 +288,7 @@ impl Stepper for CpuStepper {
     }
 
     fn restore_optimiser(&mut self, state: &OptimiserState) -> Result<()> {
-        self.adam.restore(state).map_err(msg)
+        Ok(self.adam.restore(state)?)
     }
 }
 
@@ -364,7 +360,7 @@ impl Stepper for CandleStepper<'_> {
                         weight,
                     } => {
                         let f = features.blocks.get(block).ok_or_else(|| {
-                            candle_core::Error::Msg(format!("PencilNet has no block {block}"))
+                            crate::error::Error::Invalid(format!("PencilNet has no block {block}"))
                         })?;
                         let t = Tensor::from_slice(target, f.shape(), dev)?;
                         ((f - t)?.sqr()?.mean_all()? * weight)?

@@ -196,28 +196,11 @@ pub fn free_bytes(path: &Path) -> Option<u64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sequence::{Provenance, Sequence};
-    use gatelight_vision::camera::{Extrinsics, KannalaBrandt};
+    use crate::sequence::Sequence;
     use gatelight_vision::labels::Pose;
 
     fn meta() -> SequenceMeta {
-        SequenceMeta {
-            format: crate::sequence::FORMAT.into(),
-            name: "flight".into(),
-            light_percent: 100.0,
-            light_steps: Vec::new(),
-            frame_rate_hz: 30.0,
-            camera: KannalaBrandt::LAB_1440X1080.scaled(32, 24),
-            extrinsics: Extrinsics::lab_default().to_file(),
-            gate: Default::default(),
-            label: Default::default(),
-            provenance: Provenance {
-                source: "recorded".into(),
-                tool: "test".into(),
-                seed: None,
-                notes: None,
-            },
-        }
+        crate::sequence::test_meta()
     }
 
     fn pose(t_ns: u64) -> TimedPose {

@@ -805,28 +805,34 @@ pub fn write_gates(dir: &Path, track: &GateTrack) -> std::io::Result<()> {
     write_atomic(&dir.join(GATES_FILE), text.as_bytes())
 }
 
+/// A small valid `sequence.toml` for tests: the lab camera at 32x24.
+#[cfg(test)]
+pub(crate) fn test_meta() -> SequenceMeta {
+    SequenceMeta {
+        format: FORMAT.into(),
+        name: "flight".into(),
+        light_percent: 100.0,
+        light_steps: Vec::new(),
+        frame_rate_hz: 30.0,
+        camera: KannalaBrandt::LAB_1440X1080.scaled(32, 24),
+        extrinsics: Extrinsics::lab_default().to_file(),
+        gate: GateGeometry::default(),
+        label: LabelConfig::default(),
+        provenance: Provenance {
+            source: "recorded".into(),
+            tool: "test".into(),
+            seed: None,
+            notes: None,
+        },
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn meta() -> SequenceMeta {
-        SequenceMeta {
-            format: FORMAT.into(),
-            name: "flight".into(),
-            light_percent: 100.0,
-            light_steps: Vec::new(),
-            frame_rate_hz: 30.0,
-            camera: KannalaBrandt::LAB_1440X1080.scaled(32, 24),
-            extrinsics: Extrinsics::lab_default().to_file(),
-            gate: GateGeometry::default(),
-            label: LabelConfig::default(),
-            provenance: Provenance {
-                source: "recorded".into(),
-                tool: "test".into(),
-                seed: None,
-                notes: None,
-            },
-        }
+        test_meta()
     }
 
     const POSES: &str = "t_ns,x,y,z,qw,qx,qy,qz\n0,0,0,1,1,0,0,0\n33000000,0.1,0,1,1,0,0,0\n";
@@ -852,10 +858,16 @@ mod tests {
         seq.issues.iter().map(ToString::to_string).collect()
     }
 
-    fn has(issues: &[String], file: &str, line: usize, text: &str) -> bool {
-        issues
-            .iter()
-            .any(|i| i.contains(&format!("{file}:{line}")) && i.contains(text))
+    /// Every `(line, text)` of `file` is among `issues`.
+    fn expect_issues(issues: &[String], file: &str, expected: &[(usize, &str)]) {
+        for (line, text) in expected {
+            assert!(
+                issues
+                    .iter()
+                    .any(|i| i.contains(&format!("{file}:{line}")) && i.contains(text)),
+                "{file}:{line} `{text}` not among {issues:?}"
+            );
+        }
     }
 
     #[test]
@@ -966,34 +978,17 @@ mod tests {
         let tmp = fixture(&[(POSES_FILE, poses)]);
         let seq = Sequence::open(tmp.path()).unwrap();
         let text: Vec<String> = seq.issues.iter().map(ToString::to_string).collect();
-        assert!(
-            has(&text, "poses.csv", 3, "expected 8 fields, found 7"),
-            "{text:?}"
-        );
-        assert!(
-            has(&text, "poses.csv", 4, "`x` = `zero` is not a number"),
-            "{text:?}"
-        );
-        assert!(
-            has(&text, "poses.csv", 5, "`z` = `inf` is not finite"),
-            "{text:?}"
-        );
-        assert!(
-            has(&text, "poses.csv", 6, "not a non-negative integer"),
-            "{text:?}"
-        );
-        assert!(
-            has(&text, "poses.csv", 7, "norm 2.000000, not 1"),
-            "{text:?}"
-        );
-        assert!(
-            has(
-                &text,
-                "poses.csv",
-                9,
-                "t_ns 55 does not increase (previous 60)"
-            ),
-            "{text:?}"
+        expect_issues(
+            &text,
+            "poses.csv",
+            &[
+                (3, "expected 8 fields, found 7"),
+                (4, "`x` = `zero` is not a number"),
+                (5, "`z` = `inf` is not finite"),
+                (6, "not a non-negative integer"),
+                (7, "norm 2.000000, not 1"),
+                (9, "t_ns 55 does not increase (previous 60)"),
+            ],
         );
         assert_eq!(seq.frame_count, 9);
         assert_eq!(
@@ -1013,15 +1008,15 @@ mod tests {
                      0,2,3,0,nan,0\n\
                      40000000,0,4,0,1.5,0\n";
         let text = issues(&[(POSES_FILE, POSES), (GATES_FILE, gates)]);
-        assert!(
-            has(&text, "gates.csv", 3, "non-negative integers"),
-            "{text:?}"
+        expect_issues(
+            &text,
+            "gates.csv",
+            &[
+                (3, "non-negative integers"),
+                (4, "non-negative integers"),
+                (5, "is not finite"),
+            ],
         );
-        assert!(
-            has(&text, "gates.csv", 4, "non-negative integers"),
-            "{text:?}"
-        );
-        assert!(has(&text, "gates.csv", 5, "is not finite"), "{text:?}");
         let tmp = fixture(&[(POSES_FILE, POSES), (GATES_FILE, gates)]);
         let seq = Sequence::open(tmp.path()).unwrap();
         assert_eq!(seq.gates.sets.len(), 2);
@@ -1041,18 +1036,15 @@ mod tests {
         let tmp = fixture(&[(POSES_FILE, POSES), (LABELS_FILE, labels)]);
         let seq = Sequence::open(tmp.path()).unwrap();
         let text: Vec<String> = seq.issues.iter().map(ToString::to_string).collect();
-        assert!(has(&text, "labels.jsonl", 2, "expected"), "{text:?}");
-        assert!(
-            has(&text, "labels.jsonl", 3, "frame 0 is labelled twice"),
-            "{text:?}"
-        );
-        assert!(
-            has(&text, "labels.jsonl", 4, "outside the 32x24 image"),
-            "{text:?}"
-        );
-        assert!(
-            has(&text, "labels.jsonl", 5, "distance 0 is not positive"),
-            "{text:?}"
+        expect_issues(
+            &text,
+            "labels.jsonl",
+            &[
+                (2, "expected"),
+                (3, "frame 0 is labelled twice"),
+                (4, "outside the 32x24 image"),
+                (5, "distance 0 is not positive"),
+            ],
         );
         assert!(
             text.iter()

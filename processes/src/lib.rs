@@ -1,5 +1,8 @@
-//! gatelight, the one binary: the command line, and (as the stack grows) the supervisor
-//! and one module per stage process. Each command is a thin `run` over the libraries.
+//! gatelight, the one binary: the command line ([`cli`]), one module per command
+//! ([`commands`]), one per stage process ([`stages`]), the [`supervisor`] that launches,
+//! restarts and monitors the stages, and what commands and stages share ([`common`]).
+//! Each command and each stage is a thin `run` over the libraries; commands and stages
+//! never import one another.
 
 pub mod cli;
 pub mod commands;

@@ -272,7 +272,7 @@ fn cpu_and_candle_steppers_agree() {
         Group {
             images: &bx,
             objectives: vec![
-                Objective::Match {
+                Objective::Outputs {
                     target: &stored,
                     weight: 0.1,
                 },
@@ -320,7 +320,7 @@ fn groups_side_by_side_step_as_one_after_the_other() {
         labelled(&x, &y, 1.0),
         Group {
             images: &bx,
-            objectives: vec![Objective::Match {
+            objectives: vec![Objective::Outputs {
                 target: &stored,
                 weight: 0.3,
             }],

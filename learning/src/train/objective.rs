@@ -95,7 +95,7 @@ pub enum Objective<'a> {
         weight: f64,
     },
     /// The mean squared difference to stored outputs.
-    Match { target: &'a [f32], weight: f64 },
+    Outputs { target: &'a [f32], weight: f64 },
     /// The mean squared difference of block `block`'s output (`[n, C, H, W]`) to
     /// `target`.
     Features {
@@ -186,7 +186,7 @@ pub fn step_groups<'a>(
                     indicator: None,
                     weight: r.weight,
                 },
-                ReplayTarget::Outputs(t) => Objective::Match {
+                ReplayTarget::Outputs(t) => Objective::Outputs {
                     target: t,
                     weight: r.weight,
                 },

@@ -151,7 +151,7 @@ impl Lane {
         let mut used = vec![false; self.d_features.len()];
         let mut total = 0.0;
         for o in &g.objectives {
-            if let Objective::Gate { target, .. } | Objective::Match { target, .. } = *o
+            if let Objective::Gate { target, .. } | Objective::Outputs { target, .. } = *o
                 && target.len() != out.len()
             {
                 crate::error::bail!(
@@ -166,7 +166,7 @@ impl Lane {
                     indicator,
                     weight,
                 } => weight * gate_loss_grad(out, target, indicator, cols, loss, weight, d),
-                Objective::Match { target, weight } => weight * mse_grad(out, target, weight, d),
+                Objective::Outputs { target, weight } => weight * mse_grad(out, target, weight, d),
                 Objective::Features {
                     block,
                     target,
@@ -350,7 +350,7 @@ impl Stepper for CandleStepper<'_> {
                         };
                         (l * weight)?
                     }
-                    Objective::Match { target, weight } => {
+                    Objective::Outputs { target, weight } => {
                         let t = Tensor::from_slice(target, out.shape(), dev)?;
                         ((&out - t)?.sqr()?.mean_all()? * weight)?
                     }

@@ -195,7 +195,7 @@ impl Batches {
         let mut groups = self.plain();
         groups.push(Group {
             images: &self.bx1,
-            objectives: vec![Objective::Match {
+            objectives: vec![Objective::Outputs {
                 target: &self.stored,
                 weight: 0.1,
             }],

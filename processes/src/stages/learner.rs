@@ -17,7 +17,9 @@ use gatelight_ipc::messages::{
 use gatelight_ipc::{Receiver, SliceReceiver, SliceSender, Stream};
 use gatelight_learning::config::read_loss_weights;
 use gatelight_learning::methods::MethodKind;
-use gatelight_learning::online::{self, OnlineConfig, OnlineLearner, Resumed, published_path};
+use gatelight_learning::online::{
+    self, OnlineConfig, OnlineLearner, Publication, Resumed, published_path,
+};
 use gatelight_learning::train::{TrainConfig, TrainableModel};
 use gatelight_network::spec::{PencilNetConfig, input_value};
 use gatelight_vision::grid::GridSpec;
@@ -166,86 +168,8 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     let spec: GridSpec = config.grid;
     let model = TrainableModel::from_safetensors(&bytes, config, &Device::Cpu)
         .with_context(|| format!("loading the weights {}", args.weights.display()))?;
-    let loss = match &args.loss_from {
-        Some(path) => read_loss_weights(path)?,
-        None => TrainConfig::default().loss,
-    };
-    tracing::info!(
-        "learner: loss weights xy {} obj {} noobj {} distance {} orientation {} ({})",
-        loss.xy,
-        loss.obj,
-        loss.noobj,
-        loss.distance,
-        loss.orientation,
-        args.loss_from
-            .as_ref()
-            .map_or_else(|| "the paper's".to_string(), |p| p.display().to_string())
-    );
-    let method = match args.method {
-        OnlineMethod::Derpp => MethodKind::DerPp,
-        OnlineMethod::Er => MethodKind::Er,
-        OnlineMethod::Naive => MethodKind::Naive,
-    };
-    let online_config = OnlineConfig {
-        method,
-        batch: args.batch,
-        window: args.window,
-        buffer: args.buffer,
-        lr: args.lr,
-        publish_every: args.publish_every,
-        publish: args.publish.into(),
-        holdout_every: args.holdout_every,
-        holdout: args.holdout,
-        holdout_recent: args.holdout_recent,
-        seed: args.seed,
-        train_norms: args.train_norms,
-        loss,
-        checkpoint: args.checkpoint.clone(),
-        checkpoint_every: args.checkpoint_every,
-    };
-    let mut learner = OnlineLearner::new(&model, bytes, online_config, now_ns())?;
-    let resumed = match learner.resume()? {
-        Resumed::Fresh => false,
-        Resumed::From {
-            step,
-            weights_version,
-            window_frames,
-        } => {
-            let window_note =
-                window_frames.map_or_else(String::new, |n| format!(", window {n} frames"));
-            tracing::info!(
-                "learner: resumed from {} at step {step}{window_note}, weights version {weights_version}",
-                args.checkpoint
-                    .as_deref()
-                    .map_or_else(String::new, |p| p.display().to_string()),
-            );
-            true
-        }
-        Resumed::Rejected { reason, moved_to } => {
-            tracing::error!(
-                "learner: checkpoint not used ({reason}); moved to {}",
-                moved_to.display()
-            );
-            false
-        }
-    };
-    if !resumed && let Some(dir) = &args.memory_from {
-        match learner.seed_memory(dir)? {
-            Some((n, skipped)) => {
-                for issue in &skipped {
-                    tracing::warn!("learner: memory set: skipped {issue}");
-                }
-                tracing::info!(
-                    "learner: memory seeded with {n} samples of {}",
-                    dir.display()
-                );
-            }
-            None => tracing::info!(
-                "learner: {} keeps no memory; --memory-from ignored",
-                learner.method_key()
-            ),
-        }
-    }
+    let mut learner = OnlineLearner::new(&model, bytes, online_config(args)?, now_ns())?;
+    start_learning(&mut learner, args)?;
     let max_len = learner.weights_len() + 4096;
 
     let mut stage = Stage::open("learner", &args.common)?;
@@ -271,33 +195,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         // A restarted infer gets the current weights (history 1) at the next frame.
         weights_tx.update_connections()?;
         poses.drain(&pose_rx, stage)?;
-        let as_label = |id: u32, position: [f64; 3], yaw: f64| GatePose {
-            id,
-            position: Vector3::from(position),
-            yaw,
-        };
-        match args.labels {
-            LabelSource::Truth => {
-                if let (Some(t), _) = truth_rx.latest()? {
-                    let t = t.payload();
-                    gates = t
-                        .filled()
-                        .iter()
-                        .map(|g| as_label(g.id, g.position, g.yaw))
-                        .collect();
-                }
-            }
-            LabelSource::Map => {
-                if let (Some(m), _) = map_rx.latest()? {
-                    gates = m
-                        .payload()
-                        .filled()
-                        .iter()
-                        .map(|g| as_label(g.id, g.position, g.yaw))
-                        .collect();
-                }
-            }
-        }
+        update_gates(args.labels, &truth_rx, &map_rx, &mut gates)?;
         if !id.has_event_from(&frames) {
             return Ok(());
         }
@@ -366,36 +264,172 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
             );
         }
         if let Some(p) = report.publication {
-            let version = p.weights_version;
-            let header = WeightsHeader {
-                version: LAYOUT_VERSION,
-                weights_version: version,
-                generation: p.generation,
-                length: p.bytes.len() as u64,
-                checksum: fnv1a64(&p.bytes),
-                step: p.step,
-                validation_ap: p.validation_ap,
-                validation_loss: p.validation_loss,
-                ..WeightsHeader::default()
-            };
-            weights_tx.send_copy(header, &p.bytes)?;
-            stage.stats.model_version = version;
-            stage.stats.weights_published += 1;
-            // At once, not at the next heartbeat: a learner killed in between would
-            // leave the supervisor short of what it published.
-            stage.beat()?;
-            if let Some(dir) = &args.keep_published {
-                let path = published_path(dir, version);
-                write_atomic(&path, &p.bytes)
-                    .with_context(|| format!("keeping the weights in {}", path.display()))?;
-            }
-            tracing::info!(
-                "learner: published weights version {version} after {} steps (held-out loss {:.4}, AP {:.3})",
-                p.step,
-                p.validation_loss,
-                p.validation_ap
-            );
+            publish(&p, &weights_tx, stage, args.keep_published.as_deref())?;
         }
         Ok(())
     })
+}
+
+/// The learner's settings from its flags, the loss from `--loss-from` (or the paper's).
+fn online_config(args: &LearnerArgs) -> anyhow::Result<OnlineConfig> {
+    let loss = match &args.loss_from {
+        Some(path) => read_loss_weights(path)?,
+        None => TrainConfig::default().loss,
+    };
+    tracing::info!(
+        "learner: loss weights xy {} obj {} noobj {} distance {} orientation {} ({})",
+        loss.xy,
+        loss.obj,
+        loss.noobj,
+        loss.distance,
+        loss.orientation,
+        args.loss_from
+            .as_ref()
+            .map_or_else(|| "the paper's".to_string(), |p| p.display().to_string())
+    );
+    let method = match args.method {
+        OnlineMethod::Derpp => MethodKind::DerPp,
+        OnlineMethod::Er => MethodKind::Er,
+        OnlineMethod::Naive => MethodKind::Naive,
+    };
+    Ok(OnlineConfig {
+        method,
+        batch: args.batch,
+        window: args.window,
+        buffer: args.buffer,
+        lr: args.lr,
+        publish_every: args.publish_every,
+        publish: args.publish.into(),
+        holdout_every: args.holdout_every,
+        holdout: args.holdout,
+        holdout_recent: args.holdout_recent,
+        seed: args.seed,
+        train_norms: args.train_norms,
+        loss,
+        checkpoint: args.checkpoint.clone(),
+        checkpoint_every: args.checkpoint_every,
+    })
+}
+
+/// Resumes from the checkpoint, or seeds the replay memory (`--memory-from`), and says which.
+fn start_learning(learner: &mut OnlineLearner<'_>, args: &LearnerArgs) -> anyhow::Result<()> {
+    let resumed = match learner.resume()? {
+        Resumed::Fresh => false,
+        Resumed::From {
+            step,
+            weights_version,
+            window_frames,
+        } => {
+            let window_note =
+                window_frames.map_or_else(String::new, |n| format!(", window {n} frames"));
+            tracing::info!(
+                "learner: resumed from {} at step {step}{window_note}, weights version {weights_version}",
+                args.checkpoint
+                    .as_deref()
+                    .map_or_else(String::new, |p| p.display().to_string()),
+            );
+            true
+        }
+        Resumed::Rejected { reason, moved_to } => {
+            tracing::error!(
+                "learner: checkpoint not used ({reason}); moved to {}",
+                moved_to.display()
+            );
+            false
+        }
+    };
+    if !resumed && let Some(dir) = &args.memory_from {
+        match learner.seed_memory(dir)? {
+            Some((n, skipped)) => {
+                for issue in &skipped {
+                    tracing::warn!("learner: memory set: skipped {issue}");
+                }
+                tracing::info!(
+                    "learner: memory seeded with {n} samples of {}",
+                    dir.display()
+                );
+            }
+            None => tracing::info!(
+                "learner: {} keeps no memory; --memory-from ignored",
+                learner.method_key()
+            ),
+        }
+    }
+    Ok(())
+}
+
+/// Sends a publication to infer, counts it, and keeps a copy when asked.
+fn publish(
+    p: &Publication,
+    weights_tx: &SliceSender<WeightsHeader>,
+    stage: &mut Stage,
+    keep_published: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
+    let version = p.weights_version;
+    let header = WeightsHeader {
+        version: LAYOUT_VERSION,
+        weights_version: version,
+        generation: p.generation,
+        length: p.bytes.len() as u64,
+        checksum: fnv1a64(&p.bytes),
+        step: p.step,
+        validation_ap: p.validation_ap,
+        validation_loss: p.validation_loss,
+        ..WeightsHeader::default()
+    };
+    weights_tx.send_copy(header, &p.bytes)?;
+    stage.stats.model_version = version;
+    stage.stats.weights_published += 1;
+    // At once, not at the next heartbeat: a learner killed in between would
+    // leave the supervisor short of what it published.
+    stage.beat()?;
+    if let Some(dir) = keep_published {
+        let path = published_path(dir, version);
+        write_atomic(&path, &p.bytes)
+            .with_context(|| format!("keeping the weights in {}", path.display()))?;
+    }
+    tracing::info!(
+        "learner: published weights version {version} after {} steps (held-out loss {:.4}, AP {:.3})",
+        p.step,
+        p.validation_loss,
+        p.validation_ap
+    );
+    Ok(())
+}
+
+/// The gates the frames are labelled with: the newest truth, or (in flight) the newest map.
+fn update_gates(
+    source: LabelSource,
+    truth_rx: &Receiver<Truth>,
+    map_rx: &Receiver<GateMap>,
+    gates: &mut Vec<GatePose>,
+) -> anyhow::Result<()> {
+    let as_label = |id: u32, position: [f64; 3], yaw: f64| GatePose {
+        id,
+        position: Vector3::from(position),
+        yaw,
+    };
+    match source {
+        LabelSource::Truth => {
+            if let (Some(t), _) = truth_rx.latest()? {
+                *gates = t
+                    .payload()
+                    .filled()
+                    .iter()
+                    .map(|g| as_label(g.id, g.position, g.yaw))
+                    .collect();
+            }
+        }
+        LabelSource::Map => {
+            if let (Some(m), _) = map_rx.latest()? {
+                *gates = m
+                    .payload()
+                    .filled()
+                    .iter()
+                    .map(|g| as_label(g.id, g.position, g.yaw))
+                    .collect();
+            }
+        }
+    }
+    Ok(())
 }

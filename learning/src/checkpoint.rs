@@ -108,7 +108,8 @@ pub fn save(
             for (part, values) in [
                 ("images", cat(|m| &m.image)),
                 ("labels", cat(|m| &m.labels)),
-                ("logits", cat(|m| &m.logits)),
+                // Stored under `logits`, the name checkpoints have always used.
+                ("logits", cat(|m| &m.outputs)),
             ] {
                 let per = values.len().checked_div(n).unwrap_or(0);
                 let t = Tensor::from_vec(values, (n, per), &Device::Cpu).map_err(tensor_err)?;
@@ -204,7 +205,7 @@ pub fn load(path: &Path) -> Result<Checkpoint, CheckpointError> {
                 .map(|i| Memory {
                     image: images[i * px..(i + 1) * px].to_vec(),
                     labels: labels[i * cells..(i + 1) * cells].to_vec(),
-                    logits: logits[i * outs..(i + 1) * outs].to_vec(),
+                    outputs: logits[i * outs..(i + 1) * outs].to_vec(),
                 })
                 .collect()
         };

@@ -332,14 +332,14 @@ impl<'m> OnlineLearner<'m> {
         let mut skipped = Vec::new();
         let set = SampleSet::load(&ds, &refs, config.grid, &mut skipped);
         let mut net = InferenceNet::from_safetensors(&self.deployed, &config)?;
-        let mut logits = vec![0f32; config.grid.len()];
+        let mut outputs = vec![0f32; config.grid.len()];
         for i in 0..set.len() {
             let (image, labels) = set.batch_values(&[i]);
-            net.forward(&image, &mut logits)?;
+            net.forward(&image, &mut outputs)?;
             memory.offer(Memory {
                 image,
                 labels,
-                logits: logits.clone(),
+                outputs: outputs.clone(),
             });
         }
         Ok(Some((
@@ -368,7 +368,7 @@ impl<'m> OnlineLearner<'m> {
         let sample = Memory {
             image,
             labels,
-            logits: Vec::new(),
+            outputs: Vec::new(),
         };
         if self.progress.frames % self.config.holdout_every.max(2) == 0 {
             if self.config.holdout_recent {

@@ -107,7 +107,7 @@ fn der_replays_the_stored_outputs_and_the_memory_stores_what_the_step_saw() {
     for (i, m) in items.iter().enumerate() {
         assert_eq!(m.image, x[i * px..(i + 1) * px]);
         assert_eq!(m.labels, y[i * g.len()..(i + 1) * g.len()]);
-        assert_eq!(m.logits, out[i * g.len()..(i + 1) * g.len()]);
+        assert_eq!(m.outputs, out[i * g.len()..(i + 1) * g.len()]);
     }
     let terms = der.terms(&batch_of(&x, &y, &[0])).unwrap();
     assert_eq!(terms.replays.len(), 1, "DER has no label replay");
@@ -120,7 +120,7 @@ fn der_replays_the_stored_outputs_and_the_memory_stores_what_the_step_saw() {
     for k in 0..3 {
         let img = &r.images[k * px..(k + 1) * px];
         let slot = items.iter().position(|m| m.image == img).unwrap();
-        assert_eq!(z[k * g.len()..(k + 1) * g.len()], items[slot].logits);
+        assert_eq!(z[k * g.len()..(k + 1) * g.len()], items[slot].outputs);
     }
 }
 

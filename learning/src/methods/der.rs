@@ -29,13 +29,13 @@ impl Der {
 impl Method for Der {
     fn terms(&mut self, _batch: &Batch<'_>) -> Result<StepTerms> {
         let mut replays = Vec::new();
-        let logits = self.memory.draw(self.replay);
-        if logits.is_empty() {
+        let drawn = self.memory.draw(self.replay);
+        if drawn.is_empty() {
             return Ok(StepTerms::default());
         }
         replays.push(Replay {
-            images: logits.images,
-            target: ReplayTarget::Outputs(logits.logits),
+            images: drawn.images,
+            target: ReplayTarget::Outputs(drawn.outputs),
             weight: self.alpha,
             joined: false,
         });

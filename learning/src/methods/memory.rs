@@ -13,7 +13,7 @@ pub struct Memory {
     pub labels: Vec<f32>,
     /// The train-mode outputs of the step that offered it (before that step's update);
     /// never refreshed.
-    pub logits: Vec<f32>,
+    pub outputs: Vec<f32>,
 }
 
 /// Samples drawn from the memory, flat.
@@ -21,7 +21,7 @@ pub struct Memory {
 pub struct Drawn {
     pub images: Vec<f32>,
     pub labels: Vec<f32>,
-    pub logits: Vec<f32>,
+    pub outputs: Vec<f32>,
 }
 
 impl Drawn {
@@ -56,7 +56,7 @@ impl MemoryBuffer {
             let _: Offer = self.reservoir.offer(Memory {
                 image: batch.images[i * px..(i + 1) * px].to_vec(),
                 labels: batch.grids[i * cells..(i + 1) * cells].to_vec(),
-                logits: outputs[i * cells..(i + 1) * cells].to_vec(),
+                outputs: outputs[i * cells..(i + 1) * cells].to_vec(),
             });
         }
     }
@@ -84,7 +84,7 @@ impl MemoryBuffer {
             let m = &self.reservoir.items()[s];
             d.images.extend_from_slice(&m.image);
             d.labels.extend_from_slice(&m.labels);
-            d.logits.extend_from_slice(&m.logits);
+            d.outputs.extend_from_slice(&m.outputs);
         }
         d
     }

@@ -17,7 +17,7 @@
 //!   `checkpoint_every` steps and before each publication, so that a learner killed
 //!   between the two resumes past the version it published, never below it.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
 use candle_core::Tensor;
@@ -552,13 +552,16 @@ impl<'m> OnlineLearner<'m> {
     }
 
     /// The held-out slice's frames.
-    pub fn held_out(&self) -> &[Memory] {
+    #[cfg(test)]
+    fn held_out(&self) -> &[Memory] {
         self.held_out.reservoir().items()
     }
 
-    /// The memories a checkpoint holds, by name (for tests and tools).
-    pub fn memory_sizes(&self) -> BTreeMap<&'static str, usize> {
-        let mut out = BTreeMap::from([(HOLDOUT, self.held_out.reservoir().items().len())]);
+    /// The sizes of the memories a checkpoint holds, by name.
+    #[cfg(test)]
+    fn memory_sizes(&self) -> std::collections::BTreeMap<&'static str, usize> {
+        let mut out =
+            std::collections::BTreeMap::from([(HOLDOUT, self.held_out.reservoir().items().len())]);
         if let Some(m) = self.method.memory() {
             out.insert(REPLAY, m.reservoir().items().len());
         }
@@ -587,6 +590,7 @@ mod tests {
     use super::*;
     use candle_core::Device;
     use rand::{Rng, SeedableRng};
+    use std::collections::BTreeMap;
 
     fn model() -> TrainableModel {
         TrainableModel::new(PencilNetConfig::default(), 3, &Device::Cpu).unwrap()

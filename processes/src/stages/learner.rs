@@ -409,27 +409,24 @@ fn update_gates(
         position: Vector3::from(position),
         yaw,
     };
-    match source {
-        LabelSource::Truth => {
-            if let (Some(t), _) = truth_rx.latest()? {
-                *gates = t
-                    .payload()
-                    .filled()
-                    .iter()
-                    .map(|g| as_label(g.id, g.position, g.yaw))
-                    .collect();
-            }
-        }
-        LabelSource::Map => {
-            if let (Some(m), _) = map_rx.latest()? {
-                *gates = m
-                    .payload()
-                    .filled()
-                    .iter()
-                    .map(|g| as_label(g.id, g.position, g.yaw))
-                    .collect();
-            }
-        }
+    let latest: Option<Vec<GatePose>> = match source {
+        LabelSource::Truth => truth_rx.latest()?.0.map(|t| {
+            let t = t.payload();
+            t.filled()
+                .iter()
+                .map(|g| as_label(g.id, g.position, g.yaw))
+                .collect()
+        }),
+        LabelSource::Map => map_rx.latest()?.0.map(|m| {
+            let m = m.payload();
+            m.filled()
+                .iter()
+                .map(|g| as_label(g.id, g.position, g.yaw))
+                .collect()
+        }),
+    };
+    if let Some(latest) = latest {
+        *gates = latest;
     }
     Ok(())
 }

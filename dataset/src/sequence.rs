@@ -852,10 +852,16 @@ mod tests {
     }
 
     /// The issues of a sequence that opens, as their displayed text.
-    fn issues(files: &[(&str, &str)]) -> Vec<String> {
+    /// The sequence of `files`, its issues as text, and the folder it lives in.
+    fn opened(files: &[(&str, &str)]) -> (Sequence, Vec<String>, tempfile::TempDir) {
         let tmp = fixture(files);
         let seq = Sequence::open(tmp.path()).unwrap();
-        seq.issues.iter().map(ToString::to_string).collect()
+        let text = seq.issues.iter().map(ToString::to_string).collect();
+        (seq, text, tmp)
+    }
+
+    fn issues(files: &[(&str, &str)]) -> Vec<String> {
+        opened(files).1
     }
 
     /// Every `(line, text)` of `file` is among `issues`.
@@ -975,9 +981,7 @@ mod tests {
                      60,0,0,1,1,0,0,0\n\
                      55,0,0,1,1,0,0,0\n\
                      70,0,0,1,1,0,0,0\n";
-        let tmp = fixture(&[(POSES_FILE, poses)]);
-        let seq = Sequence::open(tmp.path()).unwrap();
-        let text: Vec<String> = seq.issues.iter().map(ToString::to_string).collect();
+        let (seq, text, _tmp) = opened(&[(POSES_FILE, poses)]);
         expect_issues(
             &text,
             "poses.csv",
@@ -1033,9 +1037,7 @@ mod tests {
                       {\"frame\":1,\"gates\":[{\"id\":0,\"u\":9,\"v\":3,\"distance\":0,\"orientation\":0}]}\n\
                       \n\
                       {\"frame\":5,\"gates\":[]}\n";
-        let tmp = fixture(&[(POSES_FILE, POSES), (LABELS_FILE, labels)]);
-        let seq = Sequence::open(tmp.path()).unwrap();
-        let text: Vec<String> = seq.issues.iter().map(ToString::to_string).collect();
+        let (seq, text, _tmp) = opened(&[(POSES_FILE, POSES), (LABELS_FILE, labels)]);
         expect_issues(
             &text,
             "labels.jsonl",

@@ -34,7 +34,7 @@ use crate::methods::{Memory, MemoryBuffer, MethodKind, MethodParams, build};
 use crate::metrics::MetricsBuilder;
 use crate::optim::Schedule;
 use crate::train::{
-    Batch, Joined, Method, Stepper, TrainConfig, TrainableModel, step_groups, stepper,
+    Batch, Joined, Method, Stepper, TrainConfig, TrainedModel, step_groups, stepper,
 };
 
 /// When a candidate replaces the weights infer runs.
@@ -101,10 +101,6 @@ pub enum OnlineError {
     #[error(transparent)]
     Learning(#[from] crate::error::Error),
     #[error(transparent)]
-    Candle(#[from] candle_core::Error),
-    #[error(transparent)]
-    Weights(#[from] WeightsError),
-    #[error(transparent)]
     Checkpoint(#[from] CheckpointError),
     #[error("opening the memory set {path}: {source}", path = path.display())]
     MemorySet { path: PathBuf, source: DatasetError },
@@ -114,6 +110,18 @@ pub enum OnlineError {
         got: usize,
         expected: usize,
     },
+}
+
+// Candle and weights errors are `learning`'s own variants; one path for both.
+impl From<candle_core::Error> for OnlineError {
+    fn from(e: candle_core::Error) -> Self {
+        Self::Learning(e.into())
+    }
+}
+impl From<WeightsError> for OnlineError {
+    fn from(e: WeightsError) -> Self {
+        Self::Learning(e.into())
+    }
 }
 
 /// Where a frame offered to the learner went.
@@ -195,7 +203,7 @@ impl<'m> OnlineLearner<'m> {
     /// A learner that starts from `model`, whose safetensors bytes `start` are what infer
     /// runs now; `generation` tells this learner's publications from an earlier one's.
     pub fn new(
-        model: &'m TrainableModel,
+        model: &'m TrainedModel,
         start: Vec<u8>,
         config: OnlineConfig,
         generation: u64,
@@ -592,8 +600,24 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use std::collections::BTreeMap;
 
-    fn model() -> TrainableModel {
-        TrainableModel::new(PencilNetConfig::default(), 3, &Device::Cpu).unwrap()
+    fn model() -> TrainedModel {
+        TrainedModel::new(PencilNetConfig::default(), 3, &Device::Cpu).unwrap()
+    }
+
+    /// A learner starting from `m`'s own weights.
+    fn learner<'m>(
+        m: &'m TrainedModel,
+        method: MethodKind,
+        dir: &Path,
+        generation: u64,
+    ) -> OnlineLearner<'m> {
+        OnlineLearner::new(
+            m,
+            m.to_safetensors().unwrap(),
+            config(method, dir),
+            generation,
+        )
+        .unwrap()
     }
 
     fn config(method: MethodKind, dir: &Path) -> OnlineConfig {
@@ -647,13 +671,7 @@ mod tests {
     fn one_frame_in_n_is_held_out_and_never_trained_on() {
         let tmp = tempfile::tempdir().unwrap();
         let m = model();
-        let mut l = OnlineLearner::new(
-            &m,
-            m.to_safetensors().unwrap(),
-            config(MethodKind::Naive, tmp.path()),
-            1,
-        )
-        .unwrap();
+        let mut l = learner(&m, MethodKind::Naive, tmp.path(), 1);
         let got: Vec<Offered> = frames(6, 1)
             .into_iter()
             .map(|(i, g)| l.offer(i, g).unwrap())
@@ -681,9 +699,7 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let m = model();
         let start = m.to_safetensors().unwrap();
-        let mut l =
-            OnlineLearner::new(&m, start.clone(), config(MethodKind::DerPp, tmp.path()), 11)
-                .unwrap();
+        let mut l = learner(&m, MethodKind::DerPp, tmp.path(), 11);
         assert!(matches!(l.resume().unwrap(), Resumed::Fresh));
         let reports = fly(&mut l, frames(12, 2));
         assert_eq!(reports.len(), 4, "8 training frames, batch 2");
@@ -731,13 +747,7 @@ mod tests {
         let run = || {
             let tmp = tempfile::tempdir().unwrap();
             let m = model();
-            let mut l = OnlineLearner::new(
-                &m,
-                m.to_safetensors().unwrap(),
-                config(MethodKind::Er, tmp.path()),
-                1,
-            )
-            .unwrap();
+            let mut l = learner(&m, MethodKind::Er, tmp.path(), 1);
             fly(&mut l, frames(12, 4))
                 .into_iter()
                 .filter_map(|r| r.publication)
@@ -751,13 +761,9 @@ mod tests {
     fn a_checkpoint_of_another_method_is_moved_aside() {
         let tmp = tempfile::tempdir().unwrap();
         let m = model();
-        let start = m.to_safetensors().unwrap();
-        let mut naive =
-            OnlineLearner::new(&m, start.clone(), config(MethodKind::Naive, tmp.path()), 1)
-                .unwrap();
+        let mut naive = learner(&m, MethodKind::Naive, tmp.path(), 1);
         fly(&mut naive, frames(6, 5));
-        let mut derpp =
-            OnlineLearner::new(&m, start, config(MethodKind::DerPp, tmp.path()), 1).unwrap();
+        let mut derpp = learner(&m, MethodKind::DerPp, tmp.path(), 1);
         match derpp.resume().unwrap() {
             Resumed::Rejected { reason, moved_to } => {
                 assert!(reason.contains("checkpoint of naive"), "{reason}");

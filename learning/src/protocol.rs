@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::data::{SampleSet, SplitPart, open_split};
 use crate::methods::{MethodKind, MethodParams, build};
 use crate::metrics::{Metrics, MetricsBuilder};
-use crate::train::{Progress, TrainConfig, TrainableModel, train};
+use crate::train::{Progress, TrainConfig, TrainedModel, train};
 
 /// One light level's samples.
 #[derive(Debug, Clone)]
@@ -106,7 +106,7 @@ pub fn run_sequence(
     progress: &mut dyn SequenceProgress,
 ) -> Result<SequenceResult> {
     let started = Instant::now();
-    let model = TrainableModel::new(model_config, seed, device)?;
+    let model = TrainedModel::new(model_config, seed, device)?;
     let mut hooks = build(method, params, train_config.batch_size, seed);
     let mut matrix = Vec::new();
     let mut records = Vec::new();

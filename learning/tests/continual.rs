@@ -11,8 +11,7 @@ use gatelight_learning::methods::{Der, Er, FeatKd, MemoryBuffer, MethodKind, Met
 use gatelight_learning::methods::{PredKd, Teacher};
 use gatelight_learning::protocol::{Task, run_sequence};
 use gatelight_learning::train::{
-    Batch, CurrentTerm, Joined, Method, Plain, ReplayTarget, Silent, TrainConfig, TrainableModel,
-    step_groups, train,
+    Batch, Joined, Method, Objective, Plain, Silent, TrainConfig, TrainedModel, step_groups, train,
 };
 use gatelight_network::spec::{FILTERS, PencilNetConfig};
 use gatelight_network::training::TrainingNet;
@@ -63,8 +62,12 @@ fn derpp_draws_twice_independently() {
         let terms = der.terms(&batch_of(&x, &y, &[0])).unwrap();
         assert_eq!(terms.replays.len(), 2);
         let (a, b) = (&terms.replays[0], &terms.replays[1]);
-        assert!(matches!(a.target, ReplayTarget::Outputs(_)) && (a.weight - 0.1).abs() < 1e-12);
-        assert!(matches!(b.target, ReplayTarget::Labels(_)) && (b.weight - 0.5).abs() < 1e-12);
+        assert!(
+            matches!(a.objective, Objective::Outputs { weight, .. } if (weight - 0.1).abs() < 1e-12)
+        );
+        assert!(
+            matches!(b.objective, Objective::Gate { indicator: None, weight, .. } if (weight - 0.5).abs() < 1e-12)
+        );
         assert!(
             !a.joined && !b.joined,
             "DER++'s replays get their own passes"
@@ -112,7 +115,7 @@ fn der_replays_the_stored_outputs_and_the_memory_stores_what_the_step_saw() {
     let terms = der.terms(&batch_of(&x, &y, &[0])).unwrap();
     assert_eq!(terms.replays.len(), 1, "DER has no label replay");
     let r = &terms.replays[0];
-    let ReplayTarget::Outputs(z) = &r.target else {
+    let Objective::Outputs { target: z, .. } = &r.objective else {
         panic!("DER replays outputs");
     };
     // Clamped to the three stored samples, each with its own stored outputs.
@@ -139,7 +142,7 @@ fn er_concatenates_the_replay_with_the_current_batch() {
     assert_eq!(&groups[0].images[..2 * px], &x[..]);
     assert_eq!(groups[0].objectives.len(), 1, "one mean loss");
     match &groups[0].objectives[0] {
-        gatelight_learning::train::Objective::Gate { target, weight, .. } => {
+        Objective::Gate { target, weight, .. } => {
             assert_eq!(target.len(), 6 * g.len());
             assert_eq!(&target[..2 * g.len()], &y[..]);
             assert_eq!(*weight, 1.0);
@@ -149,7 +152,7 @@ fn er_concatenates_the_replay_with_the_current_batch() {
 }
 
 /// Trainable parameters of a model (everything but the running statistics).
-fn trainable(model: &TrainableModel) -> Vec<(String, Vec<f32>)> {
+fn trainable(model: &TrainedModel) -> Vec<(String, Vec<f32>)> {
     model
         .snapshot()
         .unwrap()
@@ -179,7 +182,7 @@ fn der_and_derpp_with_zero_weights_take_naives_steps() {
         .unwrap();
     pool.install(|| {
         let run = |method: &mut dyn Method| {
-            let model = TrainableModel::new(config(), 2, &Device::Cpu).unwrap();
+            let model = TrainedModel::new(config(), 2, &Device::Cpu).unwrap();
             train(
                 &model,
                 &set,
@@ -208,7 +211,7 @@ fn der_and_derpp_with_zero_weights_take_naives_steps() {
 #[test]
 fn a_student_step_leaves_the_teachers_outputs_bit_identical() {
     let (set, _dir) = tiny_set(16, 22);
-    let model = TrainableModel::new(config(), 7, &Device::Cpu).unwrap();
+    let model = TrainedModel::new(config(), 7, &Device::Cpu).unwrap();
     let mut teacher = Teacher::snapshot(&model).unwrap();
     let idx: Vec<usize> = (0..4).collect();
     let (x, _) = set.batch_values(&idx);
@@ -248,7 +251,7 @@ fn a_student_step_leaves_the_teachers_outputs_bit_identical() {
 #[test]
 fn predkd_trains_towards_the_teacher_with_its_clamped_confidences() {
     let (set, _dir) = tiny_set(8, 23);
-    let model = TrainableModel::new(config(), 8, &Device::Cpu).unwrap();
+    let model = TrainedModel::new(config(), 8, &Device::Cpu).unwrap();
     let idx: Vec<usize> = (0..4).collect();
     let (x, y) = set.batch_values(&idx);
     let mut kd = PredKd::new(0.7);
@@ -259,7 +262,7 @@ fn predkd_trains_towards_the_teacher_with_its_clamped_confidences() {
     let terms = kd.terms(&batch_of(&x, &y, &idx)).unwrap();
     let (want, _) = Teacher::snapshot(&model).unwrap().run(&x, &[]).unwrap();
     let [
-        CurrentTerm::Gate {
+        Objective::Gate {
             target,
             indicator: Some(ind),
             weight,
@@ -283,7 +286,7 @@ fn predkd_trains_towards_the_teacher_with_its_clamped_confidences() {
 #[test]
 fn featkd_distils_every_block_by_default() {
     let (set, _dir) = tiny_set(8, 24);
-    let model = TrainableModel::new(config(), 9, &Device::Cpu).unwrap();
+    let model = TrainedModel::new(config(), 9, &Device::Cpu).unwrap();
     let idx: Vec<usize> = (0..3).collect();
     let (x, y) = set.batch_values(&idx);
     let p = MethodParams::default();
@@ -298,7 +301,7 @@ fn featkd_distils_every_block_by_default() {
             h /= 2;
             w /= 2;
         }
-        let CurrentTerm::Features { block, target, .. } = t else {
+        let Objective::Features { block, target, .. } = t else {
             panic!("FeatKD's terms are on features");
         };
         assert_eq!(*block, b);
@@ -315,7 +318,7 @@ fn featkd_distils_every_block_by_default() {
 fn feature_gradients_match_candle_autograd() {
     use rand::{Rng, SeedableRng};
     let dev = Device::Cpu;
-    let model = TrainableModel::new(config(), 10, &dev).unwrap();
+    let model = TrainedModel::new(config(), 10, &dev).unwrap();
     let g = config().grid;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(25);
     let x: Vec<f32> = (0..3 * g.width * g.height).map(|_| rng.random()).collect();
@@ -382,7 +385,7 @@ fn early_stopping_restores_the_best_weights_and_the_schedule_gives_its_rates() {
     use gatelight_learning::optim::Schedule;
     let (set, _d1) = tiny_set(24, 26);
     let (val, _d2) = tiny_set(12, 27);
-    let model = TrainableModel::new(config(), 11, &Device::Cpu).unwrap();
+    let model = TrainedModel::new(config(), 11, &Device::Cpu).unwrap();
     let schedule: Schedule =
         toml::from_str("steps = [[0, 0.003], [2, 0.0005], [4, 0.0001]]").unwrap();
     let cfg = TrainConfig {

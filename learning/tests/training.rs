@@ -5,7 +5,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use gatelight_learning::data::SampleSet;
 use gatelight_learning::loss::{LossWeights, gate_loss};
-use gatelight_learning::train::{Plain, Silent, TrainConfig, TrainableModel, train};
+use gatelight_learning::train::{Plain, Silent, TrainConfig, TrainedModel, train};
 use gatelight_network::reference::ReferenceNet;
 use gatelight_network::spec::PencilNetConfig;
 use rand::{Rng, SeedableRng};
@@ -107,7 +107,7 @@ fn short_training_learns_more_than_the_mean() {
         bn_momentum: 0.1,
         ..PencilNetConfig::default()
     };
-    let model = TrainableModel::new(config, 1, &dev).unwrap();
+    let model = TrainedModel::new(config, 1, &dev).unwrap();
     let w = LossWeights::default();
     let (before, _) = model.evaluate(&set, &w, 64).unwrap();
     let cfg = TrainConfig {
@@ -161,7 +161,7 @@ fn same_seed_gives_bit_identical_weights() {
         ..TrainConfig::default()
     };
     let run = |seed: u64| {
-        let model = TrainableModel::new(PencilNetConfig::default(), seed, &dev).unwrap();
+        let model = TrainedModel::new(PencilNetConfig::default(), seed, &dev).unwrap();
         train(
             &model,
             &set,
@@ -190,7 +190,7 @@ fn a_weight_average_with_decay_zero_is_the_last_step_and_otherwise_is_not() {
     let (set, _dir) = tiny_set(20, 4);
     let dev = Device::Cpu;
     let run = |ema_decay: Option<f64>| {
-        let model = TrainableModel::new(PencilNetConfig::default(), 3, &dev).unwrap();
+        let model = TrainedModel::new(PencilNetConfig::default(), 3, &dev).unwrap();
         let report = train(
             &model,
             &set,
@@ -228,16 +228,16 @@ fn a_weight_average_with_decay_zero_is_the_last_step_and_otherwise_is_not() {
 fn weights_load_back_with_identical_outputs() {
     let (set, _dir) = tiny_set(4, 6);
     let dev = Device::Cpu;
-    let model = TrainableModel::new(PencilNetConfig::default(), 2, &dev).unwrap();
+    let model = TrainedModel::new(PencilNetConfig::default(), 2, &dev).unwrap();
     let bytes = model.to_safetensors().unwrap();
-    let back = TrainableModel::from_safetensors(&bytes, PencilNetConfig::default(), &dev).unwrap();
+    let back = TrainedModel::from_safetensors(&bytes, PencilNetConfig::default(), &dev).unwrap();
     assert_eq!(
         model.predict(&set, 4).unwrap(),
         back.predict(&set, 4).unwrap()
     );
     let mut broken = bytes.clone();
     broken.truncate(bytes.len() / 2);
-    assert!(TrainableModel::from_safetensors(&broken, PencilNetConfig::default(), &dev).is_err());
+    assert!(TrainedModel::from_safetensors(&broken, PencilNetConfig::default(), &dev).is_err());
 }
 
 /// A group of images with their label grids under the gate loss.
@@ -284,8 +284,8 @@ fn cpu_and_candle_steppers_agree() {
             ],
         },
     ];
-    let a = TrainableModel::new(config, 4, &dev).unwrap();
-    let b = TrainableModel::new(config, 4, &dev).unwrap();
+    let a = TrainedModel::new(config, 4, &dev).unwrap();
+    let b = TrainedModel::new(config, 4, &dev).unwrap();
     let mut cpu = CpuStepper::new(&a, &cfg).unwrap();
     let mut candle = CandleStepper::new(&b, &cfg).unwrap();
     let (l1, l2) = (
@@ -341,7 +341,7 @@ fn groups_side_by_side_step_as_one_after_the_other() {
         .build()
         .unwrap();
     pool.install(|| {
-        let model = TrainableModel::new(config, 3, &Device::Cpu).unwrap();
+        let model = TrainedModel::new(config, 3, &Device::Cpu).unwrap();
         let mut side = CpuStepper::new(&model, &cfg).unwrap();
         let mut serial = CpuStepper::new(&model, &cfg).unwrap();
         serial.set_parallel_groups(false);
@@ -416,7 +416,7 @@ fn selection_by_ap_keeps_the_epoch_with_the_best_validation_ap() {
         bn_momentum: 0.1,
         ..PencilNetConfig::default()
     };
-    let model = TrainableModel::new(config, 1, &dev).unwrap();
+    let model = TrainedModel::new(config, 1, &dev).unwrap();
     let cfg = TrainConfig {
         max_epochs: 5,
         patience: 5,

@@ -583,11 +583,7 @@ impl TrainingNet {
         for g in &self.groups {
             let m = (g.len() * hw) as f64;
             for c in 0..cout {
-                let (mut s1, mut s2) = (0.0, 0.0);
-                for s in g.clone() {
-                    s1 += self.partial[(s * cout + c) * 2];
-                    s2 += self.partial[(s * cout + c) * 2 + 1];
-                }
+                let (s1, s2) = group_sums(&self.partial, g.clone(), cout, c);
                 let mean = s1 / m;
                 let var = (s2 / m - mean * mean).max(0.0);
                 norms.push(Norm {
@@ -846,11 +842,7 @@ impl TrainingNet {
         for (gi, g) in self.groups.iter().enumerate() {
             let m = (g.len() * hw) as f64;
             for c in 0..cout {
-                let (mut sdy, mut sdyx) = (0.0, 0.0);
-                for s in g.clone() {
-                    sdy += self.partial[(s * cout + c) * 2];
-                    sdyx += self.partial[(s * cout + c) * 2 + 1];
-                }
+                let (sdy, sdyx) = group_sums(&self.partial, g.clone(), cout, c);
                 self.grads[b.gamma.start + c] += sdyx as f32;
                 self.grads[b.beta.start + c] += sdy as f32;
                 let nm = self.norms[l][gi * cout + c];
@@ -1135,6 +1127,15 @@ simd_kernel! {
             *d += a as f32;
         }
     }
+}
+
+/// Channel `c`'s two per-sample partial sums (`partial`: per sample, per channel, two
+/// values) added over the samples of one group.
+fn group_sums(partial: &[f64], group: Range<usize>, cout: usize, c: usize) -> (f64, f64) {
+    group.fold((0.0, 0.0), |(a, b), s| {
+        let i = (s * cout + c) * 2;
+        (a + partial[i], b + partial[i + 1])
+    })
 }
 
 /// The conv-output pixel (row-major, width `w`) that won pool window (`y`, `x`):

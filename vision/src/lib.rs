@@ -5,7 +5,7 @@
 //! - [`labels`]: poses, gate poses and the labels a frame should carry;
 //! - [`grid`]: the network's 3x4x5 output grid: encoding labels into it, decoding it into
 //!   detections;
-//! - [`mapping`]: back-projection of detections with the drone's pose, and the gate map;
+//! - [`map`]: back-projection of detections with the drone's pose, and the gate map;
 //! - [`detection_noise`]: seeded detection errors, to measure how the map degrades.
 //!
 //! The network itself (its definition, fast path, trainer and kernels) is
@@ -54,5 +54,5 @@ pub mod camera;
 pub mod detection_noise;
 pub mod grid;
 pub mod labels;
-pub mod mapping;
+pub mod map;
 pub mod pencil;

@@ -5,7 +5,7 @@
 
 use super::MemoryBuffer;
 use crate::error::Result;
-use crate::train::{Batch, Method, Replay, ReplayTarget, StepTerms};
+use crate::train::{Batch, Method, Objective, Replay, StepTerms};
 
 pub struct Der {
     memory: MemoryBuffer,
@@ -35,16 +35,21 @@ impl Method for Der {
         }
         replays.push(Replay {
             images: drawn.images,
-            target: ReplayTarget::Outputs(drawn.outputs),
-            weight: self.alpha,
+            objective: Objective::Outputs {
+                target: drawn.outputs,
+                weight: self.alpha,
+            },
             joined: false,
         });
         if let Some(beta) = self.beta {
             let labels = self.memory.draw(self.replay);
             replays.push(Replay {
                 images: labels.images,
-                target: ReplayTarget::Labels(labels.labels),
-                weight: beta,
+                objective: Objective::Gate {
+                    target: labels.labels,
+                    indicator: None,
+                    weight: beta,
+                },
                 joined: false,
             });
         }
@@ -52,11 +57,6 @@ impl Method for Der {
             current: Vec::new(),
             replays,
         })
-    }
-
-    fn after_step(&mut self, batch: &Batch<'_>, outputs: &[f32]) -> Result<()> {
-        self.memory.offer_batch(batch, outputs);
-        Ok(())
     }
 
     fn memory(&self) -> Option<&MemoryBuffer> {

@@ -3,7 +3,7 @@
 
 use super::MemoryBuffer;
 use crate::error::Result;
-use crate::train::{Batch, Method, Replay, ReplayTarget, StepTerms};
+use crate::train::{Batch, Method, Objective, Replay, StepTerms};
 
 pub struct Er {
     memory: MemoryBuffer,
@@ -26,16 +26,14 @@ impl Method for Er {
             current: Vec::new(),
             replays: vec![Replay {
                 images: drawn.images,
-                target: ReplayTarget::Labels(drawn.labels),
-                weight: 1.0,
+                objective: Objective::Gate {
+                    target: drawn.labels,
+                    indicator: None,
+                    weight: 1.0,
+                },
                 joined: true,
             }],
         })
-    }
-
-    fn after_step(&mut self, batch: &Batch<'_>, outputs: &[f32]) -> Result<()> {
-        self.memory.offer_batch(batch, outputs);
-        Ok(())
     }
 
     fn memory(&self) -> Option<&MemoryBuffer> {

@@ -8,7 +8,7 @@
 
 use super::Teacher;
 use crate::error::Result;
-use crate::train::{Batch, CurrentTerm, Method, StepTerms, TrainableModel};
+use crate::train::{Batch, Method, Objective, StepTerms, TrainedModel};
 
 pub struct FeatKd {
     lambda: f64,
@@ -27,7 +27,7 @@ impl FeatKd {
 }
 
 impl Method for FeatKd {
-    fn start_task(&mut self, task: usize, model: &TrainableModel) -> Result<()> {
+    fn start_task(&mut self, task: usize, model: &TrainedModel) -> Result<()> {
         self.teacher = Teacher::for_task(task, model)?;
         Ok(())
     }
@@ -42,7 +42,7 @@ impl Method for FeatKd {
                 .blocks
                 .iter()
                 .zip(feats)
-                .map(|(&block, target)| CurrentTerm::Features {
+                .map(|(&block, target)| Objective::Features {
                     block,
                     target,
                     weight: self.lambda,

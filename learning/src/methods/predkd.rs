@@ -3,7 +3,7 @@
 
 use super::Teacher;
 use crate::error::Result;
-use crate::train::{Batch, CurrentTerm, Method, StepTerms, TrainableModel};
+use crate::train::{Batch, Method, Objective, StepTerms, TrainedModel};
 
 pub struct PredKd {
     lambda: f64,
@@ -20,7 +20,7 @@ impl PredKd {
 }
 
 impl Method for PredKd {
-    fn start_task(&mut self, task: usize, model: &TrainableModel) -> Result<()> {
+    fn start_task(&mut self, task: usize, model: &TrainedModel) -> Result<()> {
         self.teacher = Teacher::for_task(task, model)?;
         Ok(())
     }
@@ -32,7 +32,7 @@ impl Method for PredKd {
         let (target, _) = teacher.run(batch.images, &[])?;
         let indicator = target.chunks_exact(5).map(|c| c[0].max(0.0)).collect();
         Ok(StepTerms {
-            current: vec![CurrentTerm::Gate {
+            current: vec![Objective::Gate {
                 target,
                 indicator: Some(indicator),
                 weight: self.lambda,

@@ -3,7 +3,7 @@
 use crate::error::Result;
 use gatelight_network::inference::InferenceNet;
 
-use crate::train::TrainableModel;
+use crate::train::TrainedModel;
 
 /// A frozen copy of the model, run in inference mode (running statistics). It owns its
 /// weights (folded into its own buffers), so the student's updates never reach it.
@@ -14,7 +14,7 @@ pub struct Teacher {
 }
 
 impl Teacher {
-    pub fn snapshot(model: &TrainableModel) -> Result<Self> {
+    pub fn snapshot(model: &TrainedModel) -> Result<Self> {
         let g = model.config.grid;
         let net = InferenceNet::from_tensors(&model.snapshot()?, &model.config)?;
         Ok(Self {
@@ -25,7 +25,7 @@ impl Teacher {
     }
 
     /// The teacher for task `task`: none on the first, the model as it is on later ones.
-    pub fn for_task(task: usize, model: &TrainableModel) -> Result<Option<Self>> {
+    pub fn for_task(task: usize, model: &TrainedModel) -> Result<Option<Self>> {
         if task == 0 {
             Ok(None)
         } else {

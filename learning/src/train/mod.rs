@@ -6,10 +6,10 @@
 //! when a task starts, without a copy of this loop.
 //!
 //! - `config`: [`TrainConfig`] (config/train/*.toml);
-//! - `objective`: what a step trains towards ([`Batch`], [`StepTerms`], [`Group`]) and the
-//!   [`Method`] hooks;
+//! - `objective`: what a step trains towards ([`Objective`], one type for every method's
+//!   terms, [`Batch`], [`StepTerms`], [`Group`]) and the [`Method`] hooks;
 //! - `stepper`: one optimisation step ([`CpuStepper`], [`CandleStepper`]);
-//! - `model`: [`TrainableModel`], the weights under training;
+//! - `model`: [`TrainedModel`], the weights a run learns, with prediction and evaluation;
 //! - `augment`: [`mirror_sample`];
 //! - `average`: the weights' moving average;
 //! - here: the loop with early stopping ([`train`]).
@@ -34,10 +34,9 @@ mod stepper;
 pub use augment::mirror_sample;
 use average::WeightAverage;
 pub use config::{Selection, TrainConfig};
-pub use model::TrainableModel;
+pub use model::TrainedModel;
 pub use objective::{
-    Batch, CurrentTerm, Group, Joined, Method, Objective, Plain, Replay, ReplayTarget, StepTerms,
-    step_groups,
+    Batch, Group, Joined, Method, Objective, Plain, Replay, StepTerms, step_groups,
 };
 pub use stepper::{CandleStepper, CpuStepper, Stepper, stepper};
 
@@ -82,7 +81,7 @@ impl Progress for Silent {}
 /// Trains `model` on `train` with early stopping on `val`, and restores the best weights.
 /// A fresh optimiser per call, as per task in the paper's protocol.
 pub fn train(
-    model: &TrainableModel,
+    model: &TrainedModel,
     train: &SampleSet,
     val: &SampleSet,
     config: &TrainConfig,

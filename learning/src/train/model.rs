@@ -18,14 +18,14 @@ use crate::metrics::{Metrics, MetricsBuilder};
 use super::stepper::{is_regularised, is_trainable};
 
 /// The model with its variables.
-pub struct TrainableModel {
+pub struct TrainedModel {
     pub varmap: VarMap,
     pub net: ReferenceNet,
     pub config: PencilNetConfig,
     pub device: Device,
 }
 
-impl TrainableModel {
+impl TrainedModel {
     pub fn new(config: PencilNetConfig, seed: u64, device: &Device) -> Result<Self> {
         let varmap = config.init_varmap(seed, device)?;
         Self::from_varmap(varmap, config, device)
@@ -83,20 +83,19 @@ impl TrainableModel {
 
     /// Trainable variables (everything but the batch-norm running statistics).
     pub fn trainable(&self) -> Result<Vec<Var>> {
-        self.config
-            .tensor_shapes()
-            .iter()
-            .filter(|(n, _)| is_trainable(n))
-            .map(|(n, _)| self.var(n))
-            .collect()
+        self.vars_where(is_trainable)
     }
 
     /// Conv and dense kernels and biases, the ones the L2 penalty covers.
     pub fn regularised(&self) -> Result<Vec<Var>> {
+        self.vars_where(is_regularised)
+    }
+
+    fn vars_where(&self, keep: fn(&str) -> bool) -> Result<Vec<Var>> {
         self.config
             .tensor_shapes()
             .iter()
-            .filter(|(n, _)| is_regularised(n))
+            .filter(|(n, _)| keep(n))
             .map(|(n, _)| self.var(n))
             .collect()
     }

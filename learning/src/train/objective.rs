@@ -13,46 +13,75 @@ pub struct Batch<'a> {
     pub indices: &'a [usize],
 }
 
-/// What replayed samples are trained towards.
-pub enum ReplayTarget {
-    /// Label grids, under the gate loss (ER, DER++'s second term).
-    Labels(Vec<f32>),
-    /// Stored outputs, under the mean squared difference (DER's logit replay).
-    Outputs(Vec<f32>),
+/// What a set of images is trained towards, with its weight in the step's loss. Methods
+/// hand it out owning its targets (`Objective`); a step's groups borrow them
+/// (`Objective<&[f32]>`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Objective<D = Vec<f32>> {
+    /// The gate loss against label grids (`[n, rows, cols, 5]`); `indicator`
+    /// (`[n, rows, cols]`) replaces the labels' confidence as the object indicator
+    /// (PredKD, where the teacher's outputs are the labels).
+    Gate {
+        target: D,
+        indicator: Option<D>,
+        weight: f64,
+    },
+    /// The mean squared difference to stored outputs (DER's logit replay).
+    Outputs { target: D, weight: f64 },
+    /// The mean squared difference of block `block`'s output (`[n, C, H, W]`) to
+    /// `target` (FeatKD).
+    Features {
+        block: usize,
+        target: D,
+        weight: f64,
+    },
 }
 
-/// Samples a method adds to a step.
+impl Objective {
+    /// The same objective, borrowing its targets.
+    pub fn borrowed(&self) -> Objective<&[f32]> {
+        match self {
+            Objective::Gate {
+                target,
+                indicator,
+                weight,
+            } => Objective::Gate {
+                target,
+                indicator: indicator.as_deref(),
+                weight: *weight,
+            },
+            Objective::Outputs { target, weight } => Objective::Outputs {
+                target,
+                weight: *weight,
+            },
+            Objective::Features {
+                block,
+                target,
+                weight,
+            } => Objective::Features {
+                block: *block,
+                target,
+                weight: *weight,
+            },
+        }
+    }
+}
+
+/// Samples a method adds to a step, and what they are trained towards.
 pub struct Replay {
     pub images: Vec<f32>,
-    pub target: ReplayTarget,
-    pub weight: f64,
+    pub objective: Objective,
     /// Joined to the current batch: one forward pass, one set of batch statistics and
-    /// one mean loss over both (ER; needs `Labels`, and the weight of the current batch).
+    /// one mean loss over both (ER; needs a gate objective of the current batch's weight).
     /// Otherwise the samples get their own forward pass (DER, DER++).
     pub joined: bool,
 }
 
-/// Further terms on the current batch (distillation).
-pub enum CurrentTerm {
-    /// The gate loss towards `target` (`[n, rows, cols, 5]`) with `indicator`
-    /// (`[n, rows, cols]`) as the object indicator (PredKD).
-    Gate {
-        target: Vec<f32>,
-        indicator: Option<Vec<f32>>,
-        weight: f64,
-    },
-    /// The mean squared difference of block `block`'s output to `target` (FeatKD).
-    Features {
-        block: usize,
-        target: Vec<f32>,
-        weight: f64,
-    },
-}
-
-/// What a method adds to one step.
+/// What a method adds to one step: further objectives on the current batch
+/// (distillation) and replayed samples.
 #[derive(Default)]
 pub struct StepTerms {
-    pub current: Vec<CurrentTerm>,
+    pub current: Vec<Objective>,
     pub replays: Vec<Replay>,
 }
 
@@ -60,7 +89,7 @@ pub struct StepTerms {
 pub trait Method {
     /// Called before training on task `task` (0-based) starts, with the model as the
     /// previous task left it (distillation takes its teacher here).
-    fn start_task(&mut self, _task: usize, _model: &TrainableModel) -> Result<()> {
+    fn start_task(&mut self, _task: usize, _model: &TrainedModel) -> Result<()> {
         Ok(())
     }
     /// Extra terms and replayed samples for this step.
@@ -68,8 +97,12 @@ pub trait Method {
         Ok(StepTerms::default())
     }
     /// Called after the update with the batch's train-mode outputs of this step's
-    /// forward pass (before the update), to offer the batch to a replay buffer.
-    fn after_step(&mut self, _batch: &Batch<'_>, _outputs: &[f32]) -> Result<()> {
+    /// forward pass (before the update); by default the batch is offered to the
+    /// rehearsal memory, if the method keeps one.
+    fn after_step(&mut self, batch: &Batch<'_>, outputs: &[f32]) -> Result<()> {
+        if let Some(memory) = self.memory_mut() {
+            memory.offer_batch(batch, outputs);
+        }
         Ok(())
     }
     /// The rehearsal memory, for methods that keep one (what a checkpoint must hold).
@@ -85,31 +118,11 @@ pub trait Method {
 pub struct Plain;
 impl Method for Plain {}
 
-/// What one group of a step is trained towards.
-pub enum Objective<'a> {
-    /// The gate loss against label grids; `indicator` (`n * rows * cols`) replaces the
-    /// labels' confidence as the object indicator.
-    Gate {
-        target: &'a [f32],
-        indicator: Option<&'a [f32]>,
-        weight: f64,
-    },
-    /// The mean squared difference to stored outputs.
-    Outputs { target: &'a [f32], weight: f64 },
-    /// The mean squared difference of block `block`'s output (`[n, C, H, W]`) to
-    /// `target`.
-    Features {
-        block: usize,
-        target: &'a [f32],
-        weight: f64,
-    },
-}
-
 /// Images that go through the network together (one set of batch statistics), and what
 /// they are trained towards.
 pub struct Group<'a> {
     pub images: &'a [f32],
-    pub objectives: Vec<Objective<'a>>,
+    pub objectives: Vec<Objective<&'a [f32]>>,
 }
 
 /// Buffers of the current batch with its joined replays (ER), reused across steps.
@@ -130,7 +143,12 @@ pub fn step_groups<'a>(
     joined.images.clear();
     joined.grids.clear();
     for r in terms.replays.iter().filter(|r| r.joined) {
-        let ReplayTarget::Labels(t) = &r.target else {
+        let Objective::Gate {
+            target: t,
+            indicator: None,
+            ..
+        } = &r.objective
+        else {
             crate::error::bail!("a joined replay needs labels");
         };
         if joined.images.is_empty() {
@@ -151,28 +169,7 @@ pub fn step_groups<'a>(
         indicator: None,
         weight: 1.0,
     }];
-    for t in &terms.current {
-        first.push(match t {
-            CurrentTerm::Gate {
-                target,
-                indicator,
-                weight,
-            } => Objective::Gate {
-                target,
-                indicator: indicator.as_deref(),
-                weight: *weight,
-            },
-            CurrentTerm::Features {
-                block,
-                target,
-                weight,
-            } => Objective::Features {
-                block: *block,
-                target,
-                weight: *weight,
-            },
-        });
-    }
+    first.extend(terms.current.iter().map(Objective::borrowed));
     let mut groups = vec![Group {
         images: first_images,
         objectives: first,
@@ -180,17 +177,7 @@ pub fn step_groups<'a>(
     for r in terms.replays.iter().filter(|r| !r.joined) {
         groups.push(Group {
             images: &r.images,
-            objectives: vec![match &r.target {
-                ReplayTarget::Labels(t) => Objective::Gate {
-                    target: t,
-                    indicator: None,
-                    weight: r.weight,
-                },
-                ReplayTarget::Outputs(t) => Objective::Outputs {
-                    target: t,
-                    weight: r.weight,
-                },
-            }],
+            objectives: vec![r.objective.borrowed()],
         });
     }
     Ok(groups)

@@ -28,10 +28,7 @@ pub trait Stepper {
 }
 
 /// The fast path on the CPU ([`CpuStepper`]), candle's autograd elsewhere.
-pub fn stepper<'m>(
-    model: &'m TrainableModel,
-    config: &TrainConfig,
-) -> Result<Box<dyn Stepper + 'm>> {
+pub fn stepper<'m>(model: &'m TrainedModel, config: &TrainConfig) -> Result<Box<dyn Stepper + 'm>> {
     if model.device.is_cpu() {
         Ok(Box::new(CpuStepper::new(model, config)?))
     } else {
@@ -80,7 +77,7 @@ pub(super) struct Lane {
 }
 
 impl CpuStepper {
-    pub fn new(model: &TrainableModel, config: &TrainConfig) -> Result<Self> {
+    pub fn new(model: &TrainedModel, config: &TrainConfig) -> Result<Self> {
         let net = TrainingNet::from_tensors(&model.snapshot()?, &model.config)?;
         let ranges = |keep: fn(&str) -> bool| {
             net.slots()
@@ -294,7 +291,7 @@ impl Stepper for CpuStepper {
 
 /// Training through candle's autograd on the model's own variables (the CUDA path).
 pub struct CandleStepper<'m> {
-    model: &'m TrainableModel,
+    model: &'m TrainedModel,
     adam: Adam,
     regularised: Vec<Var>,
     l2: f64,
@@ -304,7 +301,7 @@ pub struct CandleStepper<'m> {
 }
 
 impl<'m> CandleStepper<'m> {
-    pub fn new(model: &'m TrainableModel, config: &TrainConfig) -> Result<Self> {
+    pub fn new(model: &'m TrainedModel, config: &TrainConfig) -> Result<Self> {
         Ok(Self {
             adam: Adam::new(model.trainable()?, config.adam, config.schedule.lr_at(0))?,
             regularised: model.regularised()?,

@@ -52,7 +52,7 @@ mod live {
     use gatelight_dataset::synth::SynthConfig;
     use gatelight_ipc::messages::now_ns;
     use gatelight_sensors::autopilot::{Autopilot, Flight};
-    use gatelight_vision::mapping::map_error;
+    use gatelight_vision::map::map_error;
     use nalgebra::{Isometry3, Translation3, Vector3};
     use serde::Serialize;
 

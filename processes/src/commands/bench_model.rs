@@ -11,7 +11,7 @@ use anyhow::Context;
 use candle_core::{Device, Tensor};
 use clap::Args;
 use gatelight_learning::train::{
-    CandleStepper, Group, Objective, Stepper, TrainConfig, TrainableModel, stepper,
+    CandleStepper, Group, Objective, Stepper, TrainConfig, TrainedModel, stepper,
 };
 use gatelight_network::inference::InferenceNet;
 use gatelight_network::spec::PencilNetConfig;
@@ -219,9 +219,9 @@ pub fn run_part(args: &ModelPartArgs) -> anyhow::Result<ExitCode> {
     let model = match &args.weights {
         Some(w) => {
             let bytes = std::fs::read(w).with_context(|| format!("reading {}", w.display()))?;
-            TrainableModel::from_safetensors(&bytes, config, &device)?
+            TrainedModel::from_safetensors(&bytes, config, &device)?
         }
-        None => TrainableModel::new(config, 0, &device)?,
+        None => TrainedModel::new(config, 0, &device)?,
     };
     let x1 = read_npy_f32(&args.input)?;
     let mut out = json!({ "threads": candle_core::utils::get_num_threads() });
@@ -385,7 +385,7 @@ pub fn run(args: &ModelBenchArgs) -> anyhow::Result<ExitCode> {
         Some(w) => w.clone(),
         None => {
             let path = tmp.path().join("pencilnet.safetensors");
-            let model = TrainableModel::new(config, 0, &Device::Cpu)?;
+            let model = TrainedModel::new(config, 0, &Device::Cpu)?;
             std::fs::write(&path, model.to_safetensors()?)?;
             path
         }

@@ -10,7 +10,7 @@ use clap::Args;
 use gatelight_dataset::collection::SplitFractions;
 use gatelight_learning::data::{SampleSet, SplitPart, open_split};
 use gatelight_learning::metrics::{MetricsBuilder, Report};
-use gatelight_learning::train::TrainableModel;
+use gatelight_learning::train::TrainedModel;
 use gatelight_network::spec::PencilNetConfig;
 
 #[derive(Debug, Args)]
@@ -47,7 +47,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     let bytes = std::fs::read(&args.weights)
         .with_context(|| format!("reading {}", args.weights.display()))?;
     let device = candle_core::Device::Cpu;
-    let model = TrainableModel::from_safetensors(&bytes, config, &device)
+    let model = TrainedModel::from_safetensors(&bytes, config, &device)
         .with_context(|| format!("loading weights {}", args.weights.display()))?;
     let (dataset, split) = open_split(
         &args.data,

@@ -9,7 +9,7 @@ use gatelight_dataset::collection::SplitFractions;
 use gatelight_learning::data::{SampleSet, content_hash, open_split};
 use gatelight_learning::optim::Schedule;
 use gatelight_learning::train::{
-    EpochReport, Plain, Progress, Selection, TrainConfig, TrainableModel, train,
+    EpochReport, Plain, Progress, Selection, TrainConfig, TrainedModel, train,
 };
 use gatelight_network::spec::PencilNetConfig;
 use serde::Serialize;
@@ -243,7 +243,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<ExitCode> {
         dataset.light_levels()
     );
     let device = candle_core::Device::Cpu;
-    let model = TrainableModel::new(net_config, config.seed, &device)?;
+    let model = TrainedModel::new(net_config, config.seed, &device)?;
     let mut bar = Bar {
         bar: progress::bar(0, "training"),
         last: None,

@@ -3,7 +3,7 @@
 
 use clap::Args;
 use gatelight_ipc::messages::MAX_GATES;
-use gatelight_vision::mapping::{HeightRange, MapConfig};
+use gatelight_vision::map::{HeightRange, MapConfig};
 
 #[derive(Debug, Args, Clone)]
 pub struct MapOptions {

@@ -1,9 +1,11 @@
-//! The paper's figures: the average error `AE_i` after each task, one line per method.
+//! What every plot shares (the font, the size, the legend, colours, writing the PNG) and
+//! the paper's figure: the average error `AE_i` after each task, one line per method.
 
 use std::path::Path;
 
 use anyhow::{Context, anyhow};
 use gatelight_learning::study::OrderResults;
+use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
@@ -24,6 +26,27 @@ pub(crate) fn register_font() -> anyhow::Result<()> {
     } else {
         Err(anyhow!("the plot font in processes/assets does not load"))
     }
+}
+
+/// A `w` x `h` PNG at `path` (its folder made): a white canvas that `draw` draws on.
+pub(crate) fn write_png(
+    path: &Path,
+    (w, h): (u32, u32),
+    draw: impl for<'b> FnOnce(&DrawingArea<BitMapBackend<'b>, Shift>) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    register_font()?;
+    let mut pixels = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+        draw(&root)?;
+        root.present().map_err(|e| anyhow!("{e}"))?;
+    }
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    image::save_buffer(path, &pixels, w, h, image::ExtendedColorType::Rgb8)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// The series' legend, boxed, at `position`.
@@ -60,8 +83,6 @@ pub fn average_error(
     title: &str,
     path: &Path,
 ) -> anyhow::Result<()> {
-    register_font()?;
-    let mut pixels = vec![255u8; (WIDTH * HEIGHT * 3) as usize];
     let tasks = order.levels.len().max(1);
     let series: Vec<(&str, &str, &Vec<f64>)> = order
         .methods
@@ -81,10 +102,8 @@ pub fn average_error(
     } else {
         (0.0, 1.0)
     };
-    {
-        let root = BitMapBackend::with_buffer(&mut pixels, (WIDTH, HEIGHT)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
-        let mut chart = ChartBuilder::on(&root)
+    write_png(path, (WIDTH, HEIGHT), |root| {
+        let mut chart = ChartBuilder::on(root)
             .caption(title, ("sans-serif", 20))
             .margin(12)
             .x_label_area_size(40)
@@ -131,12 +150,6 @@ pub fn average_error(
                 }))
                 .map_err(|e| anyhow!("{e}"))?;
         }
-        legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
-        root.present().map_err(|e| anyhow!("{e}"))?;
-    }
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    image::save_buffer(path, &pixels, WIDTH, HEIGHT, image::ExtendedColorType::Rgb8)
-        .with_context(|| format!("writing {}", path.display()))
+        legend(&mut chart, SeriesLabelPosition::UpperLeft)
+    })
 }

@@ -20,7 +20,7 @@ use gatelight_learning::methods::MethodKind;
 use gatelight_learning::online::{
     self, OnlineConfig, OnlineLearner, Publication, Resumed, published_path,
 };
-use gatelight_learning::train::{TrainConfig, TrainableModel};
+use gatelight_learning::train::{TrainConfig, TrainedModel};
 use gatelight_network::spec::{PencilNetConfig, input_value};
 use gatelight_vision::grid::GridSpec;
 use gatelight_vision::labels::{GatePose, label_frame};
@@ -166,7 +166,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         ..PencilNetConfig::default()
     };
     let spec: GridSpec = config.grid;
-    let model = TrainableModel::from_safetensors(&bytes, config, &Device::Cpu)
+    let model = TrainedModel::from_safetensors(&bytes, config, &Device::Cpu)
         .with_context(|| format!("loading the weights {}", args.weights.display()))?;
     let mut learner = OnlineLearner::new(&model, bytes, online_config(args)?, now_ns())?;
     start_learning(&mut learner, args)?;
@@ -404,25 +404,19 @@ fn update_gates(
     map_rx: &Receiver<GateMap>,
     gates: &mut Vec<GatePose>,
 ) -> anyhow::Result<()> {
-    let as_label = |id: u32, position: [f64; 3], yaw: f64| GatePose {
+    let as_label = |(id, position, yaw): (u32, [f64; 3], f64)| GatePose {
         id,
         position: Vector3::from(position),
         yaw,
     };
     let latest: Option<Vec<GatePose>> = match source {
         LabelSource::Truth => truth_rx.latest()?.0.map(|t| {
-            let t = t.payload();
-            t.filled()
-                .iter()
-                .map(|g| as_label(g.id, g.position, g.yaw))
-                .collect()
+            let gates = t.payload().filled().iter();
+            gates.map(|g| as_label((g.id, g.position, g.yaw))).collect()
         }),
         LabelSource::Map => map_rx.latest()?.0.map(|m| {
-            let m = m.payload();
-            m.filled()
-                .iter()
-                .map(|g| as_label(g.id, g.position, g.yaw))
-                .collect()
+            let gates = m.payload().filled().iter();
+            gates.map(|g| as_label((g.id, g.position, g.yaw))).collect()
         }),
     };
     if let Some(latest) = latest {

@@ -9,7 +9,7 @@ use gatelight_ipc::messages::{
 };
 use gatelight_ipc::{Receiver, Sender, Stream};
 use gatelight_vision::labels::Pose;
-use gatelight_vision::mapping::{GateMap as Map, Observation};
+use gatelight_vision::map::{GateMap as Map, Observation};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use super::{Stage, StageCommon, event_loop, waitset};
@@ -23,7 +23,7 @@ pub struct MapperArgs {
     pub map: MapOptions,
 }
 
-/// The map's settings (the mapper stage's and `gatelight map`'s).
+/// Runs the mapper stage until it is stopped.
 pub fn run(args: &MapperArgs) -> anyhow::Result<()> {
     let mut stage = Stage::open("mapper", &args.common)?;
     let rx = Receiver::<GatePoses>::open(&stage.node, Stream::GatePoses)?;

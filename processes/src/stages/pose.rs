@@ -14,7 +14,7 @@ use gatelight_ipc::{Receiver, Sender, Stream};
 use gatelight_vision::camera::{Extrinsics, KannalaBrandt};
 use gatelight_vision::grid::{Detection, GridSpec};
 use gatelight_vision::labels::camera_pose;
-use gatelight_vision::mapping::back_project;
+use gatelight_vision::map::back_project;
 
 use super::{
     CameraModel, CameraModelArgs, DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset,

@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use gatelight_ipc::messages::{GateMap, StageStats, Truth};
 use gatelight_ipc::{Domain, Receiver, Stream};
-use gatelight_vision::mapping::map_error;
+use gatelight_vision::map::map_error;
 use nalgebra::Vector3;
 use serde::Serialize;
 

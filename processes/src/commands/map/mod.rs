@@ -18,7 +18,7 @@ use gatelight_network::detector::Detector;
 use gatelight_network::spec::PencilNetConfig;
 use gatelight_vision::detection_noise::{DetectionNoise, NoiseRates};
 use gatelight_vision::labels::{GatePose, camera_pose};
-use gatelight_vision::mapping::{GateMap, Observation, back_project, map_error};
+use gatelight_vision::map::{GateMap, Observation, back_project, map_error};
 use nalgebra::Vector3;
 use serde::Serialize;
 

@@ -4,11 +4,11 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use anyhow::{Context, anyhow};
+use anyhow::anyhow;
 use plotters::prelude::*;
 
 use super::HistoryRow;
-use crate::common::plots::{HEIGHT, WIDTH, legend, register_font};
+use crate::common::plots::{HEIGHT, WIDTH, legend, write_png};
 
 const PALETTE: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
@@ -25,7 +25,6 @@ const PALETTE: [RGBColor; 8] = [
 /// gate) and its standard deviation in its worst direction; a gate's line starts when it
 /// is confirmed.
 pub fn write(history: &[HistoryRow], title: &str, path: &Path) -> anyhow::Result<()> {
-    register_font()?;
     let mut gates: BTreeMap<u32, Vec<&HistoryRow>> = BTreeMap::new();
     for r in history.iter().filter(|r| r.confirmed) {
         gates.entry(r.id).or_default().push(r);
@@ -40,11 +39,7 @@ pub fn write(history: &[HistoryRow], title: &str, path: &Path) -> anyhow::Result
             .min(5.0)
             * 1.05
     };
-    let (w, h) = (WIDTH * 2, HEIGHT);
-    let mut pixels = vec![255u8; (w * h * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut pixels, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    write_png(path, (WIDTH * 2, HEIGHT), |root| {
         let root = root
             .titled(title, ("sans-serif", 16))
             .map_err(|e| anyhow!("{e}"))?;
@@ -87,11 +82,6 @@ pub fn write(history: &[HistoryRow], title: &str, path: &Path) -> anyhow::Result
                 legend(&mut chart, SeriesLabelPosition::UpperRight)?;
             }
         }
-        root.present().map_err(|e| anyhow!("{e}"))?;
-    }
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    image::save_buffer(path, &pixels, w, h, image::ExtendedColorType::Rgb8)
-        .with_context(|| format!("writing {}", path.display()))
+        Ok(())
+    })
 }

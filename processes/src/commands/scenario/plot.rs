@@ -3,11 +3,11 @@
 
 use std::path::Path;
 
-use anyhow::{Context, anyhow};
+use anyhow::anyhow;
 use plotters::prelude::*;
 
 use super::VariantResult;
-use crate::common::plots::{HEIGHT, WIDTH, colour, legend, register_font};
+use crate::common::plots::{HEIGHT, WIDTH, colour, legend, write_png};
 
 fn run_colour(key: &str) -> RGBColor {
     match key {
@@ -23,12 +23,7 @@ pub fn write(
     title: &str,
     path: &Path,
 ) -> anyhow::Result<()> {
-    register_font()?;
-    let (w, h) = (WIDTH * 2, HEIGHT);
-    let mut pixels = vec![255u8; (w * h * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut pixels, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    write_png(path, (WIDTH * 2, HEIGHT), |root| {
         let root = root
             .titled(title, ("sans-serif", 20))
             .map_err(|e| anyhow!("{e}"))?;
@@ -86,11 +81,6 @@ pub fn write(
             }
             legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         }
-        root.present().map_err(|e| anyhow!("{e}"))?;
-    }
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    image::save_buffer(path, &pixels, w, h, image::ExtendedColorType::Rgb8)
-        .with_context(|| format!("writing {}", path.display()))
+        Ok(())
+    })
 }

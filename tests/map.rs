@@ -245,3 +245,79 @@ fn bad_detector_noise_stops_it_naming_the_setting() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("distance_m"), "{}", stderr(&o));
 }
+
+/// The rows of an `--observations` CSV: (true range, range, refined).
+fn observation_rows(path: &std::path::Path) -> Vec<(f64, f64, bool)> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| head.iter().position(|h| *h == name).unwrap();
+    let (t, r, f) = (col("true_range_m"), col("range_m"), col("refined"));
+    lines
+        .map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            (v[t].parse().unwrap(), v[r].parse().unwrap(), v[f] == "true")
+        })
+        .collect()
+}
+
+/// The gate's outline fitted to the pencil image moves the network's detections nearer
+/// their true range (docs/MAP.md, "The gate's size as a range cue"), and is off on
+/// request.
+#[test]
+fn the_range_fit_brings_near_detections_to_their_true_range() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = synth_flight(dir.path(), 150);
+    let (on, off) = (dir.path().join("on.csv"), dir.path().join("off.csv"));
+    let fitted = map_report(&rec, &["--observations", path_str(&on)]);
+    let plain = map_report(
+        &rec,
+        &["--range-fit", "false", "--observations", path_str(&off)],
+    );
+    assert_eq!(plain["refined"], 0, "{plain}");
+    assert!(fitted["refined"].as_u64().unwrap() > 0, "{fitted}");
+    assert_eq!(
+        fitted["detections"], plain["detections"],
+        "the fit makes no detection"
+    );
+    let near = |rows: &[(f64, f64, bool)], refined_only: bool| {
+        let e: Vec<f64> = rows
+            .iter()
+            .filter(|(t, _, f)| (1.0..3.0).contains(t) && (*f || !refined_only))
+            .map(|(t, r, _)| (r - t).abs())
+            .collect();
+        (e.iter().sum::<f64>() / e.len().max(1) as f64, e.len())
+    };
+    let (moved, n_moved) = near(&observation_rows(&on), true);
+    let (network, n) = near(&observation_rows(&off), false);
+    assert!(
+        n_moved >= 5 && n >= 10,
+        "{n_moved} moved of {n} near detections"
+    );
+    assert!(
+        moved < 0.75 * network,
+        "moved detections {moved:.2} m from their range, the network's {network:.2} m"
+    );
+}
+
+#[test]
+fn a_gate_without_a_frame_stops_the_pose_stage_naming_its_flags() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = synth_flight(dir.path(), 10);
+    let o = run(&[
+        "stage",
+        "pose",
+        "--recording",
+        path_str(&rec),
+        "--gate-inner-size-m",
+        "2.0",
+        "--gate-outer-size-m",
+        "1.5",
+    ]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(
+        e.contains("--gate-inner-size-m") && e.contains("outer larger"),
+        "{e}"
+    );
+}

@@ -6,6 +6,7 @@
 //! - [`grid`]: the network's 3x4x5 output grid: encoding labels into it, decoding it into
 //!   detections;
 //! - [`map`]: back-projection of detections with the drone's pose, and the gate map;
+//! - [`gate_fit`]: the gate's known outline fitted to the pencil image, a second range cue;
 //! - [`detection_noise`]: seeded detection errors, to measure how the map degrades.
 //!
 //! The network itself (its definition, fast path, trainer and kernels) is
@@ -52,6 +53,7 @@ macro_rules! simd_kernel {
 
 pub mod camera;
 pub mod detection_noise;
+pub mod gate_fit;
 pub mod grid;
 pub mod labels;
 pub mod map;

@@ -22,12 +22,13 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use gatelight_dataset::sequence::Sequence;
+use gatelight_dataset::sequence::{META_FILE, Sequence};
 use gatelight_ipc::histogram::Histogram;
 use gatelight_ipc::messages::{DronePose, LAYOUT_VERSION, StageStats, now_ns};
 use gatelight_ipc::{Domain, Sender, Stream};
 use gatelight_sensors::track::{Lookup, NoPose, PoseSample, PoseTrack};
 use gatelight_vision::camera::{Calibration, Extrinsics, KannalaBrandt};
+use gatelight_vision::gate_fit::GateShape;
 use gatelight_vision::labels::LabelConfig;
 use iceoryx2::prelude::*;
 
@@ -69,6 +70,9 @@ pub struct CameraModel {
     pub extrinsics: Extrinsics,
     /// The recording's own; a live camera's is the default.
     pub label: LabelConfig,
+    /// The gates' shape: the recording's own; for a live camera the paper's gates (1.5 m
+    /// inside, 2.1 m outside).
+    pub gate: GateShape,
 }
 
 impl CameraModelArgs {
@@ -76,10 +80,14 @@ impl CameraModelArgs {
         if let Some(rec) = &self.recording {
             let seq = Sequence::open(rec)
                 .with_context(|| format!("opening the recording {}", rec.display()))?;
+            let g = seq.meta.gate;
+            let gate = GateShape::from_sizes(g.inner_size_m, g.outer_size_m)
+                .with_context(|| format!("{}: [gate]", rec.join(META_FILE).display()))?;
             return Ok(CameraModel {
                 camera: seq.meta.camera,
                 extrinsics: seq.extrinsics,
                 label: seq.meta.label,
+                gate,
             });
         }
         let Some(path) = &self.calibration else {
@@ -91,6 +99,7 @@ impl CameraModelArgs {
             camera,
             extrinsics,
             label: LabelConfig::default(),
+            gate: GateShape::default(),
         })
     }
 }
@@ -105,7 +114,8 @@ pub enum StageCommand {
     /// PencilNet on every pencil frame; publish the detections.
     Infer(infer::InferArgs),
     /// Back-project detections into the world with the drone pose at their frame's
-    /// capture, interpolated between the two nearest poses.
+    /// capture, interpolated between the two nearest poses, each first refined by fitting
+    /// the gate's outline to its frame's pencil image.
     Pose(pose::PoseArgs),
     /// The drone's pose from a PX4 or ArduPilot flight controller over MAVLink, on the
     /// local clock (TIMESYNC), published for the pose stage.

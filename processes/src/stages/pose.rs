@@ -2,16 +2,21 @@
 //! the extrinsics and the drone pose at its frame's capture time, interpolated between
 //! the two nearest poses of the pose stream. A detection newer than every pose waits
 //! (in order) for the pose after it, at most `--max-pose-gap-ms`; a frame with no pose
-//! close enough is counted (`no_pose`) and not mapped.
+//! close enough is counted (`no_pose`) and not mapped. With `--range-fit` (the default)
+//! each detection's distance, centre and yaw are first refined by fitting the gate's
+//! outline to its frame's pencil image (`vision::gate_fit`, docs/MAP.md).
 
 use std::collections::VecDeque;
 use std::time::Duration;
 
-use anyhow::anyhow;
+use anyhow::{Context, anyhow};
 use clap::Args;
-use gatelight_ipc::messages::{Detections, DronePose, GatePose, GatePoses, LAYOUT_VERSION, now_ns};
-use gatelight_ipc::{Receiver, Sender, Stream};
+use gatelight_ipc::messages::{
+    Detections, DronePose, FrameHeader, GatePose, GatePoses, LAYOUT_VERSION, now_ns,
+};
+use gatelight_ipc::{Receiver, Sender, SliceReceiver, Stream};
 use gatelight_vision::camera::{Extrinsics, KannalaBrandt};
+use gatelight_vision::gate_fit::{EdgeImage, FitConfig, GateShape, fit_detection};
 use gatelight_vision::grid::{Detection, GridSpec};
 use gatelight_vision::labels::camera_pose;
 use gatelight_vision::map::back_project;
@@ -30,6 +35,18 @@ pub struct PoseArgs {
     /// long a frame newer than every pose waits for the next one (ms).
     #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
     pub max_pose_gap_ms: u64,
+    /// Refine each detection by fitting the gate's known outline to its frame's pencil
+    /// image (docs/MAP.md, "The gate's size as a range cue"); `false` maps the network's
+    /// detections as they come.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub range_fit: bool,
+    /// The gates' opening, metres, for the range fit [default: the recording's, or the
+    /// paper's 1.5 m] ...
+    #[arg(long, requires = "gate_outer_size_m")]
+    pub gate_inner_size_m: Option<f64>,
+    /// ... and their frame's outer side [default: the recording's, or 2.1 m].
+    #[arg(long, requires = "gate_inner_size_m")]
+    pub gate_outer_size_m: Option<f64>,
 }
 
 /// Detections waiting for a pose: at most this many (a second at 30 Hz).
@@ -37,17 +54,52 @@ const WAITING: usize = 32;
 /// How often waiting detections are looked at when no pose or detection wakes the stage.
 const WAITING_TICK: Duration = Duration::from_millis(10);
 
+/// The pencil images of the newest frames, by sequence number, for the range fit.
+#[derive(Default)]
+struct PencilFrames {
+    frames: VecDeque<(u64, Vec<u8>)>,
+}
+
+impl PencilFrames {
+    /// Enough for every waiting detection's frame.
+    const KEPT: usize = WAITING + 2;
+
+    fn keep(&mut self, seq: u64, pixels: &[u8]) {
+        let mut buffer = if self.frames.len() >= Self::KEPT {
+            self.frames.pop_front().map(|(_, b)| b).unwrap_or_default()
+        } else {
+            Vec::new()
+        };
+        buffer.clear();
+        buffer.extend_from_slice(pixels);
+        self.frames.push_back((seq, buffer));
+    }
+
+    fn get(&self, seq: u64) -> Option<&[u8]> {
+        self.frames
+            .iter()
+            .rev()
+            .find(|(s, _)| *s == seq)
+            .map(|(_, b)| b.as_slice())
+    }
+}
+
 struct Projector {
     camera: KannalaBrandt,
     extrinsics: Extrinsics,
     max_gap_ns: u64,
+    spec: GridSpec,
+    fit: Option<FitConfig>,
 }
 
 impl Projector {
     /// The gate poses of `d` if its frame has a pose; `None` while it may still come.
+    /// `pencil` is the frame's pencil image when the range fit has it.
     fn project(
         &self,
         d: &Detections,
+        pencil: Option<&[u8]>,
+        edges: &mut EdgeImage,
         poses: &DronePoses,
         now: u64,
     ) -> Option<Result<GatePoses, String>> {
@@ -67,6 +119,13 @@ impl Projector {
             camera_orientation: [q.w, q.i, q.j, q.k],
             ..GatePoses::default()
         };
+        let fit = match (&self.fit, pencil) {
+            (Some(config), Some(pixels)) => {
+                edges.update(pixels, self.spec.width, self.spec.height);
+                Some(config)
+            }
+            _ => None,
+        };
         let mut n = 0;
         for det in d.filled() {
             let cell = Detection {
@@ -77,6 +136,13 @@ impl Projector {
                 v: det.v_px,
                 distance: det.distance_m,
                 orientation: det.orientation_rad,
+            };
+            let cell = match fit {
+                Some(config) => {
+                    fit_detection(edges, &self.camera, &camera, drone.heading(), &cell, config)
+                        .detection
+                }
+                None => cell,
             };
             if let Some(o) = back_project(&cell, &self.camera, &self.extrinsics, &drone) {
                 out.items[n] = GatePose {
@@ -95,19 +161,40 @@ impl Projector {
 
 pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
     let CameraModel {
-        camera, extrinsics, ..
+        camera,
+        extrinsics,
+        gate,
+        ..
     } = args.model.load()?;
+    let shape = match (args.gate_inner_size_m, args.gate_outer_size_m) {
+        (Some(inner), Some(outer)) => GateShape::from_sizes(inner, outer)
+            .context("--gate-inner-size-m and --gate-outer-size-m")?,
+        _ => gate,
+    };
     let spec = GridSpec::default();
     let projector = Projector {
         camera: camera.scaled(spec.width as u32, spec.height as u32),
         extrinsics,
         max_gap_ns: args.max_pose_gap_ms * 1_000_000,
+        spec,
+        fit: args.range_fit.then(|| FitConfig {
+            shape,
+            ..FitConfig::default()
+        }),
     };
     let mut stage = Stage::open("pose", &args.common)?;
     let det_rx = Receiver::<Detections>::open(&stage.node, Stream::Detections)?;
     let pose_rx = Receiver::<DronePose>::open(&stage.node, Stream::DronePose)?;
+    let pencil_rx = match args.range_fit {
+        true => Some(SliceReceiver::<FrameHeader>::open(
+            &stage.node,
+            Stream::Pencil,
+        )?),
+        false => None,
+    };
     let tx = Sender::<GatePoses>::open(&stage.node, Stream::GatePoses)?;
     let mut poses = DronePoses::new();
+    let (mut pencils, mut edges) = (PencilFrames::default(), EdgeImage::default());
     let mut waiting: VecDeque<(Detections, u64)> = VecDeque::new();
     let ws = waitset()?;
     let detections = ws
@@ -120,8 +207,26 @@ pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
         .attach_interval(WAITING_TICK)
         .map_err(|e| anyhow!("attaching the waiting tick: {e:?}"))?;
     event_loop(&mut stage, &ws, |stage, id| {
-        // Poses first, so that a detection finds the pose of its frame.
+        // Poses first, so that a detection finds the pose of its frame; the pencil image
+        // too (it is published before the frame's detections).
         poses.drain(&pose_rx, stage)?;
+        if let Some(rx) = &pencil_rx {
+            if let Some(frame) = rx.newest()? {
+                let h = *frame.user_header();
+                if (h.width as usize, h.height as usize, h.channels) == (spec.width, spec.height, 1)
+                    && frame.payload().len() == spec.width * spec.height
+                {
+                    if pencils.get(h.seq).is_none() {
+                        pencils.keep(h.seq, frame.payload());
+                    }
+                } else {
+                    stage.bad_input(format_args!(
+                        "pencil frame {} is {}x{}x{}, not {}x{}x1",
+                        h.seq, h.width, h.height, h.channels, spec.width, spec.height
+                    ));
+                }
+            }
+        }
         if id.has_event_from(&detections)
             && let Some(d) = det_rx.newest()?
         {
@@ -137,7 +242,8 @@ pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
         }
         // In order: a frame waits while the one before it does.
         while let Some((d, started)) = waiting.front().copied() {
-            let Some(result) = projector.project(&d, &poses, now_ns()) else {
+            let pencil = pencils.get(d.seq);
+            let Some(result) = projector.project(&d, pencil, &mut edges, &poses, now_ns()) else {
                 break;
             };
             waiting.pop_front();

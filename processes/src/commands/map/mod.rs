@@ -17,6 +17,7 @@ use gatelight_learning::data::{SampleSet, SplitPart, open_split};
 use gatelight_network::detector::Detector;
 use gatelight_network::spec::PencilNetConfig;
 use gatelight_vision::detection_noise::{DetectionNoise, NoiseRates};
+use gatelight_vision::gate_fit::{EdgeImage, FitConfig, GateShape, fit_detection};
 use gatelight_vision::labels::{GatePose, camera_pose};
 use gatelight_vision::map::{GateMap, Observation, back_project, map_error};
 use nalgebra::Vector3;
@@ -57,6 +58,19 @@ pub struct MapArgs {
     /// Seed of the detector errors.
     #[arg(long, default_value_t = 0)]
     pub noise_seed: u64,
+    /// Refine each detection's distance, centre and yaw by fitting the gate's known
+    /// outline to the pencil image, as the pose stage does (docs/MAP.md, "The gate's size
+    /// as a range cue") [default: true with the network, false with the oracle, whose
+    /// detections are exact].
+    #[arg(long, action = clap::ArgAction::Set)]
+    pub range_fit: Option<bool>,
+    /// The range fit moves a detection only where the fitted outline's edge contrast
+    /// reaches this ...
+    #[arg(long, default_value_t = FitConfig::default().min_score)]
+    pub fit_min_score: f64,
+    /// ... and beats the network's own outline by this.
+    #[arg(long, default_value_t = FitConfig::default().min_gain)]
+    pub fit_min_gain: f64,
     /// Write every observation the map was given, with its error against the nearest
     /// true gate along and across its ray, as CSV.
     #[arg(long)]
@@ -94,6 +108,8 @@ pub struct MapGateReport {
 pub struct MapReport {
     pub frames: usize,
     pub detections: usize,
+    /// Detections the range fit moved (`--range-fit`).
+    pub refined: usize,
     pub observations_used: usize,
     pub gates: Vec<MapGateReport>,
     /// Over the confirmed gates, as `gatelight run` reports it.
@@ -132,6 +148,8 @@ pub struct ObservationRow {
     pub true_range_m: f64,
     pub error_along_m: f64,
     pub error_across_m: f64,
+    /// Whether the range fit moved the detection (`--range-fit`).
+    pub refined: bool,
 }
 
 /// One gate after one frame (`--history`).
@@ -292,7 +310,22 @@ pub fn replay_traced(
     let mut out = vec![0f32; spec.len()];
     let mut cells = Vec::new();
     let mut obs: Vec<Observation> = Vec::new();
-    let (mut detections, mut used) = (0, 0);
+    let (mut detections, mut used, mut refined) = (0, 0, 0);
+    let mut edges = EdgeImage::default();
+    let (mut moved, mut obs_moved) = (Vec::new(), Vec::new());
+    let range_fit = args.range_fit.unwrap_or(args.detector == DetectorKind::Net);
+    anyhow::ensure!(
+        args.fit_min_score.is_finite() && args.fit_min_gain.is_finite(),
+        "--fit-min-score and --fit-min-gain must be finite"
+    );
+    let g = seq.meta.gate;
+    let fit_config = FitConfig {
+        shape: GateShape::from_sizes(g.inner_size_m, g.outer_size_m)
+            .with_context(|| format!("{}: [gate]", rec.display()))?,
+        min_score: args.fit_min_score,
+        min_gain: args.fit_min_gain,
+        ..FitConfig::default()
+    };
     let nearest_gate = |p: &Vector3<f64>| {
         seq.gates
             .at(0)
@@ -328,14 +361,28 @@ pub fn replay_traced(
         }
         noise.apply(&mut cells, &spec);
         detections += cells.len();
+        let camera_at = camera_pose(&pose.pose, &seq.extrinsics);
+        moved.clear();
+        moved.resize(cells.len(), false);
+        if range_fit {
+            edges.update(pencil, spec.width, spec.height);
+            let heading = pose.pose.heading();
+            for (c, moved) in cells.iter_mut().zip(moved.iter_mut()) {
+                let fit = fit_detection(&edges, &camera, &camera_at, heading, c, &fit_config);
+                refined += usize::from(fit.refined);
+                *moved = fit.refined;
+                *c = fit.detection;
+            }
+        }
         obs.clear();
-        obs.extend(
-            cells
-                .iter()
-                .filter_map(|c| back_project(c, &camera, &seq.extrinsics, &pose.pose)),
-        );
-        let camera = camera_pose(&pose.pose, &seq.extrinsics);
-        used += map.update(Some(&camera), &obs);
+        obs_moved.clear();
+        for (c, &m) in cells.iter().zip(&moved) {
+            if let Some(o) = back_project(c, &camera, &seq.extrinsics, &pose.pose) {
+                obs.push(o);
+                obs_moved.push(m);
+            }
+        }
+        used += map.update(Some(&camera_at), &obs);
         let t = frame as f64 / frame_rate;
         let labels = seq.frame_labels(frame).unwrap_or(&[]);
         let confirmed: Vec<Vector3<f64>> = map.confirmed().map(|g| g.position).collect();
@@ -353,7 +400,7 @@ pub fn replay_traced(
             }
         }
         if args.observations.is_some() {
-            for o in &obs {
+            for (o, &refined) in obs.iter().zip(&obs_moved) {
                 let Some((gate, t, _)) = nearest_gate(&o.position) else {
                     continue;
                 };
@@ -374,6 +421,7 @@ pub fn replay_traced(
                     true_range_m: (t - o.camera).norm(),
                     error_along_m: along,
                     error_across_m: (e - ray * along).norm(),
+                    refined,
                 });
             }
         }
@@ -422,6 +470,7 @@ pub fn replay_traced(
     let report = MapReport {
         frames: set.len(),
         detections,
+        refined,
         observations_used: used,
         gates,
         map_error_m: map_error(&confirmed, &truth),

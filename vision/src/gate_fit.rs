@@ -1,0 +1,506 @@
+//! The gate's known size as a second range cue: a detection's distance, centre and yaw
+//! refined by fitting the gate's outline to the pencil image (docs/MAP.md, "The gate's
+//! size as a range cue").
+//!
+//! The network's distance to a gate is biased, each gate its own way, and a flight that
+//! approaches a gate from one direction cannot average the bias out. The gate's size
+//! is known (1.5 m inside), and the pencil image draws its edges, so the distance at
+//! which the gate's projected outline lies on those edges measures the range from the
+//! picture itself. The fit is a local search around the network's estimate: it never
+//! invents a gate, and where the image does not clearly prefer another distance the
+//! network's stands.
+
+use nalgebra::{Point2, Vector3};
+
+use crate::camera::KannalaBrandt;
+use crate::grid::Detection;
+use crate::labels::Pose;
+
+/// The gate as the fit draws it: a square opening in a square frame, standing upright.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GateShape {
+    /// Half the opening's side, metres (the paper's gates: 1.5 m inside).
+    pub inner_half_m: f64,
+    /// Half the frame's outer side, metres.
+    pub outer_half_m: f64,
+}
+
+/// A gate shape that cannot be fitted.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error(
+    "a gate {inner_size_m} m inside and {outer_size_m} m outside: the sizes must be finite, positive and the outer larger"
+)]
+pub struct GateShapeError {
+    pub inner_size_m: f64,
+    pub outer_size_m: f64,
+}
+
+impl GateShape {
+    /// From the opening's and the frame's outer side, metres (a recording's `[gate]`).
+    pub fn from_sizes(inner_size_m: f64, outer_size_m: f64) -> Result<Self, GateShapeError> {
+        if inner_size_m.is_finite()
+            && outer_size_m.is_finite()
+            && inner_size_m > 0.0
+            && outer_size_m > inner_size_m
+        {
+            Ok(Self {
+                inner_half_m: inner_size_m / 2.0,
+                outer_half_m: outer_size_m / 2.0,
+            })
+        } else {
+            Err(GateShapeError {
+                inner_size_m,
+                outer_size_m,
+            })
+        }
+    }
+}
+
+impl Default for GateShape {
+    fn default() -> Self {
+        Self {
+            inner_half_m: 0.75,
+            outer_half_m: 1.05,
+        }
+    }
+}
+
+/// How far the fit may move a detection, and how sure it must be.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitConfig {
+    pub shape: GateShape,
+    /// The distance is searched within the network's times `exp(±max_log_scale)`.
+    pub max_log_scale: f64,
+    /// Distances tried across that span.
+    pub distance_steps: usize,
+    /// The yaw is searched within ± this of the network's, radians.
+    pub max_yaw_rad: f64,
+    /// The centre is searched within ± this of the network's, model-input pixels.
+    pub max_shift_px: f64,
+    /// The fitted outline's mean edge strength (0..1) must beat the network's own
+    /// outline by this much, or the network's estimate stands.
+    pub min_gain: f64,
+    /// ... and reach at least this.
+    pub min_score: f64,
+}
+
+impl Default for FitConfig {
+    fn default() -> Self {
+        Self {
+            shape: GateShape::default(),
+            max_log_scale: 0.35,
+            distance_steps: 29,
+            max_yaw_rad: 0.35,
+            max_shift_px: 3.0,
+            min_gain: 0.02,
+            min_score: 0.15,
+        }
+    }
+}
+
+/// Edge strength of a pencil image (edges are dark in it), smoothed over 3x3 pixels so
+/// that an outline a pixel off still finds its edge; 0 (flat) to 1 (black line).
+#[derive(Debug, Clone, Default)]
+pub struct EdgeImage {
+    width: usize,
+    height: usize,
+    strength: Vec<f32>,
+}
+
+impl EdgeImage {
+    /// From a pencil image, `width x height` gray bytes, row-major.
+    pub fn from_pencil(pencil: &[u8], width: usize, height: usize) -> Self {
+        let mut e = Self::default();
+        e.update(pencil, width, height);
+        e
+    }
+
+    /// Re-uses the buffers for the next frame. A `pencil` of the wrong size leaves an
+    /// empty image (every score 0, so nothing moves).
+    pub fn update(&mut self, pencil: &[u8], width: usize, height: usize) {
+        self.width = width;
+        self.height = height;
+        self.strength.clear();
+        if pencil.len() != width * height || width < 3 || height < 3 {
+            self.width = 0;
+            self.height = 0;
+            return;
+        }
+        self.strength.resize(width * height, 0.0);
+        let dark = |x: usize, y: usize| 1.0 - pencil[y * width + x] as f32 / 255.0;
+        for y in 0..height {
+            let (y0, y1) = (y.saturating_sub(1), (y + 1).min(height - 1));
+            for x in 0..width {
+                let (x0, x1) = (x.saturating_sub(1), (x + 1).min(width - 1));
+                let mut sum = 0.0;
+                for yy in y0..=y1 {
+                    for xx in x0..=x1 {
+                        sum += dark(xx, yy);
+                    }
+                }
+                let n = ((y1 - y0 + 1) * (x1 - x0 + 1)) as f32;
+                self.strength[y * width + x] = sum / n;
+            }
+        }
+    }
+
+    /// Bilinear edge strength at a pixel; `None` outside the image.
+    fn at(&self, p: &Point2<f64>) -> Option<f32> {
+        let (x, y) = (p.x - 0.5, p.y - 0.5);
+        if !(x >= 0.0 && y >= 0.0) {
+            return None;
+        }
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        if x0 + 1 >= self.width || y0 + 1 >= self.height {
+            return None;
+        }
+        let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
+        let s = |xx: usize, yy: usize| self.strength[yy * self.width + xx];
+        let top = s(x0, y0) * (1.0 - fx) + s(x0 + 1, y0) * fx;
+        let bottom = s(x0, y0 + 1) * (1.0 - fx) + s(x0 + 1, y0 + 1) * fx;
+        Some(top * (1.0 - fy) + bottom * fy)
+    }
+}
+
+/// What the fit made of a detection.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fit {
+    /// The detection as refined, or as it came where the image did not decide.
+    pub detection: Detection,
+    /// Mean edge strength along the network's outline and along the fitted one.
+    pub prior_score: f64,
+    pub score: f64,
+    /// Whether the fit moved the detection.
+    pub refined: bool,
+}
+
+/// Where the fit looks, in the gate's own plane: points along each side of the opening
+/// (short of the corners, where the frame's pattern and the poles draw edges of their
+/// own), each with the side's outward normal; across the side the fit samples the frame
+/// (dark in the pencil image) and what lies either side of it (light).
+struct Probe {
+    /// A point on the side's centre line and the side's outward normal, in (lateral, up).
+    base: (f64, f64),
+    normal: (f64, f64),
+}
+
+fn probes(shape: &GateShape) -> Vec<Probe> {
+    const PER_SIDE: usize = 12;
+    let half = shape.inner_half_m;
+    let mut probes = Vec::with_capacity(4 * PER_SIDE);
+    for i in 0..PER_SIDE {
+        let t = (-0.8 + 1.6 * i as f64 / (PER_SIDE - 1) as f64) * half;
+        probes.extend([
+            Probe {
+                base: (t, 0.0),
+                normal: (0.0, 1.0),
+            },
+            Probe {
+                base: (t, 0.0),
+                normal: (0.0, -1.0),
+            },
+            Probe {
+                base: (0.0, t),
+                normal: (1.0, 0.0),
+            },
+            Probe {
+                base: (0.0, t),
+                normal: (-1.0, 0.0),
+            },
+        ]);
+    }
+    probes
+}
+
+/// Fits the gate's outline to the edges around one detection. `camera` is the
+/// model-input calibration, `camera_pose` the camera's pose in the world (its optical
+/// frame: x right, y down, z forward) and `heading` the drone's, which turns the
+/// detection's relative yaw into the gate's world yaw; gates stand upright.
+pub fn fit_detection(
+    edges: &EdgeImage,
+    camera: &KannalaBrandt,
+    camera_pose: &Pose,
+    heading: f64,
+    detection: &Detection,
+    config: &FitConfig,
+) -> Fit {
+    let unchanged = |prior_score| Fit {
+        detection: *detection,
+        prior_score,
+        score: prior_score,
+        refined: false,
+    };
+    let probes = probes(&config.shape);
+    let (inner, outer) = (config.shape.inner_half_m, config.shape.outer_half_m);
+    let width = (outer - inner).max(0.0);
+    // Pairs straddling each edge a quarter of the frame's width to either side, and the
+    // frame's middle: a fit centred on both edges at once, not biased towards a smaller
+    // or larger outline.
+    let quarter = 0.25 * width;
+    let frame = [inner + quarter, 0.5 * (inner + outer), outer - quarter];
+    let light = [inner - quarter, outer + quarter];
+    let ray_at = |u: f64, v: f64| camera.unproject(&Point2::new(u, v)).ok();
+    let up = camera_pose
+        .orientation
+        .inverse_transform_vector(&Vector3::z());
+    // In the camera's frame: the centre `distance` along `ray`, the gate's lateral and
+    // up axes turned into it; no allocation, as it runs some 10^4 times a detection.
+    let score = |ray: Option<Vector3<f64>>, distance: f64, yaw: f64| -> f64 {
+        let Some(ray) = ray else {
+            return 0.0;
+        };
+        let centre = ray * distance;
+        let world_yaw = yaw + heading;
+        let lateral = camera_pose
+            .orientation
+            .inverse_transform_vector(&Vector3::new(-world_yaw.sin(), world_yaw.cos(), 0.0));
+        let at = |a: f64, b: f64| {
+            camera
+                .project(&(centre + lateral * a + up * b))
+                .and_then(|px| edges.at(&px))
+                .map(f64::from)
+        };
+        let (mut sum, mut inside) = (0.0f64, 0usize);
+        'probes: for probe in &probes {
+            let point = |r: f64| {
+                at(
+                    probe.base.0 + probe.normal.0 * r,
+                    probe.base.1 + probe.normal.1 * r,
+                )
+            };
+            let (mut dark, mut bright) = (0.0, 0.0);
+            for &r in &frame {
+                let Some(e) = point(r) else { continue 'probes };
+                dark += e;
+            }
+            for &r in &light {
+                let Some(e) = point(r) else { continue 'probes };
+                bright += e;
+            }
+            sum += dark / 3.0 - bright / 2.0;
+            inside += 1;
+        }
+        // An outline mostly outside the image says little.
+        if inside * 3 < probes.len() * 2 {
+            0.0
+        } else {
+            sum / inside as f64
+        }
+    };
+    let (u0, v0) = (detection.u as f64, detection.v as f64);
+    let (d0, yaw0) = (detection.distance as f64, detection.orientation as f64);
+    if !(d0 > 0.0 && d0.is_finite() && u0.is_finite() && v0.is_finite() && yaw0.is_finite()) {
+        return unchanged(0.0);
+    }
+    let mut ray = ray_at(u0, v0);
+    let prior = score(ray, d0, yaw0);
+    let (mut u, mut v, mut d, mut yaw, mut best) = (u0, v0, d0, yaw0, prior);
+    let steps = config.distance_steps.max(2);
+    let distance_at =
+        |i: usize| d0 * (config.max_log_scale * (2.0 * i as f64 / (steps - 1) as f64 - 1.0)).exp();
+    let yaw_at = |i: usize| yaw0 + config.max_yaw_rad * (i as f64 / 4.0 - 1.0);
+    let shift = config.max_shift_px.max(0.0);
+    // Coordinate ascent within spans anchored at the network's values (so no round can
+    // drift away): every distance of the span, then every yaw, then the centre climbing
+    // pixel by pixel; later rounds look only near the distance and yaw they start from,
+    // and a round that moves nothing ends the fit (at most three).
+    let (mut di, mut yi) = (None::<usize>, 4usize);
+    for round in 0..3 {
+        let before = (u, v, d, yaw);
+        let (lo, hi) = match (round, di) {
+            (0, _) | (_, None) => (0, steps - 1),
+            (_, Some(i)) => (i.saturating_sub(2), (i + 2).min(steps - 1)),
+        };
+        for i in lo..=hi {
+            let sc = score(ray, distance_at(i), yaw);
+            if sc > best {
+                (best, d, di) = (sc, distance_at(i), Some(i));
+            }
+        }
+        let (lo, hi) = if round == 0 {
+            (0, 8)
+        } else {
+            (yi.saturating_sub(1), (yi + 1).min(8))
+        };
+        for i in lo..=hi {
+            let sc = score(ray, d, yaw_at(i));
+            if sc > best {
+                (best, yaw, yi) = (sc, yaw_at(i), i);
+            }
+        }
+        loop {
+            let mut step = None;
+            for (dx, dy) in [
+                (-1.0, 0.0),
+                (1.0, 0.0),
+                (0.0, -1.0),
+                (0.0, 1.0),
+                (-1.0, -1.0),
+                (1.0, -1.0),
+                (-1.0, 1.0),
+                (1.0, 1.0),
+            ] {
+                let (cu, cv) = (u + dx, v + dy);
+                if (cu - u0).abs() > shift || (cv - v0).abs() > shift {
+                    continue;
+                }
+                let r = ray_at(cu, cv);
+                let sc = score(r, d, yaw);
+                if sc > best {
+                    (best, step) = (sc, Some((cu, cv, r)));
+                }
+            }
+            let Some((cu, cv, r)) = step else { break };
+            (u, v, ray) = (cu, cv, r);
+        }
+        if (u, v, d, yaw) == before {
+            break;
+        }
+    }
+    if best < config.min_score || best - prior < config.min_gain {
+        return Fit {
+            score: best,
+            ..unchanged(prior)
+        };
+    }
+    let mut refined = *detection;
+    refined.u = u as f32;
+    refined.v = v as f32;
+    refined.distance = d as f32;
+    refined.orientation = crate::labels::wrap_half_turn(yaw) as f32;
+    Fit {
+        detection: refined,
+        prior_score: prior,
+        score: best,
+        refined: true,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
+
+    /// A camera at the origin looking along world x (optical x right = world -y, y down
+    /// = world -z).
+    fn camera_pose() -> Pose {
+        let m = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
+        Pose {
+            position: Vector3::zeros(),
+            orientation: UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m)),
+        }
+    }
+
+    /// A pencil image of an upright gate facing the camera `distance` ahead, its frame
+    /// a dark band on white, as the filter draws the rendered gates.
+    fn pencil_of_gate(camera: &KannalaBrandt, distance: f64, shape: &GateShape) -> Vec<u8> {
+        let pose = camera_pose();
+        let (w, h) = (160, 120);
+        let mut image = vec![255u8; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let Ok(ray) = camera.unproject(&Point2::new(x as f64 + 0.5, y as f64 + 0.5)) else {
+                    continue;
+                };
+                let d = pose.orientation * ray;
+                if d.x <= 0.0 {
+                    continue;
+                }
+                let p = d * (distance / d.x);
+                let r = p.y.abs().max(p.z.abs());
+                if (shape.inner_half_m..=shape.outer_half_m).contains(&r) {
+                    image[y * w + x] = 40;
+                }
+            }
+        }
+        image
+    }
+
+    fn detection_at(camera: &KannalaBrandt, distance: f64, reported: f32) -> Detection {
+        let px = camera
+            .project(&Vector3::new(0.0, 0.0, distance))
+            .expect("ahead of the camera");
+        Detection {
+            row: 1,
+            col: 1,
+            confidence: 0.9,
+            u: px.x as f32,
+            v: px.y as f32,
+            distance: reported,
+            orientation: 0.0,
+        }
+    }
+
+    #[test]
+    fn a_biased_distance_is_pulled_to_where_the_outline_fits() {
+        let camera = KannalaBrandt::lab_160x120();
+        let config = FitConfig::default();
+        for (truth, reported) in [(2.0, 2.5f32), (3.0, 2.4), (3.0, 3.75)] {
+            let edges =
+                EdgeImage::from_pencil(&pencil_of_gate(&camera, truth, &config.shape), 160, 120);
+            let det = detection_at(&camera, truth, reported);
+            let fit = fit_detection(&edges, &camera, &camera_pose(), 0.0, &det, &config);
+            assert!(fit.refined, "{truth} m reported as {reported}: {fit:?}");
+            let got = fit.detection.distance as f64;
+            assert!(
+                (got - truth).abs() < 0.05 * truth,
+                "{truth} m reported as {reported}: fitted {got}"
+            );
+            assert!(fit.score > fit.prior_score + config.min_gain);
+        }
+    }
+
+    #[test]
+    fn a_distance_that_fits_stays_where_it_is() {
+        let camera = KannalaBrandt::lab_160x120();
+        let config = FitConfig::default();
+        let edges = EdgeImage::from_pencil(&pencil_of_gate(&camera, 2.5, &config.shape), 160, 120);
+        let det = detection_at(&camera, 2.5, 2.5);
+        let fit = fit_detection(&edges, &camera, &camera_pose(), 0.0, &det, &config);
+        assert!((fit.detection.distance - 2.5).abs() < 0.05, "{fit:?}");
+        assert!((fit.detection.u - det.u).abs() <= 1.0 && (fit.detection.v - det.v).abs() <= 1.0);
+    }
+
+    #[test]
+    fn a_gate_shape_needs_a_frame_around_its_opening() {
+        assert_eq!(
+            GateShape::from_sizes(1.5, 2.1).unwrap(),
+            GateShape::default()
+        );
+        for (inner, outer) in [
+            (2.1, 1.5),
+            (0.0, 1.0),
+            (1.5, f64::NAN),
+            (-1.0, 2.0),
+            (1.5, 1.5),
+        ] {
+            let e = GateShape::from_sizes(inner, outer).unwrap_err();
+            assert!(e.to_string().contains("outer larger"), "{e}");
+        }
+    }
+
+    #[test]
+    fn without_a_gate_in_the_image_the_network_stands() {
+        let camera = KannalaBrandt::lab_160x120();
+        let config = FitConfig::default();
+        let det = detection_at(&camera, 3.0, 3.6);
+        let blank = EdgeImage::from_pencil(&[255u8; 160 * 120], 160, 120);
+        let fit = fit_detection(&blank, &camera, &camera_pose(), 0.0, &det, &config);
+        assert!(!fit.refined);
+        assert_eq!(fit.detection, det);
+        // A pencil image of the wrong size gives no edges at all.
+        let wrong = EdgeImage::from_pencil(&[0u8; 100], 160, 120);
+        let fit = fit_detection(&wrong, &camera, &camera_pose(), 0.0, &det, &config);
+        assert!(!fit.refined && fit.score == 0.0);
+        // Nor does a detection with no finite distance move.
+        let edges = EdgeImage::from_pencil(&pencil_of_gate(&camera, 3.0, &config.shape), 160, 120);
+        for bad in [f32::NAN, f32::INFINITY, 0.0, -1.0] {
+            let d = Detection {
+                distance: bad,
+                ..det
+            };
+            let fit = fit_detection(&edges, &camera, &camera_pose(), 0.0, &d, &config);
+            assert!(!fit.refined, "{bad}");
+        }
+    }
+}

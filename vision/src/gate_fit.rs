@@ -317,6 +317,11 @@ pub fn fit_detection(
                 (best, d, di) = (sc, distance_at(i), Some(i));
             }
         }
+        // No outline near the network's centre and yaw at any distance: most detections
+        // the image cannot judge end here, at a third of the search's cost.
+        if round == 0 && best < 0.25 * config.min_score {
+            break;
+        }
         let (lo, hi) = if round == 0 {
             (0, 8)
         } else {

@@ -20,6 +20,32 @@ fn filter_reproduces_the_golden_vector() {
 }
 
 #[test]
+fn filter_takes_a_folder_of_images() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = dir.path().join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    write_gray_png(&frames.join("000001.png"), 8, 6, &GOLDEN_G);
+    write_gray_png(&frames.join("000000.png"), 8, 6, &GOLDEN_G);
+    std::fs::write(frames.join("notes.txt"), b"not an image").unwrap();
+    let out = dir.path().join("out");
+    let text = ok(&["filter", path_str(&frames), "--out", path_str(&out)]);
+    assert!(text.contains("filtered 2 images"), "{text}");
+    for f in ["000000.png", "000001.png"] {
+        let p = image::open(out.join(f)).unwrap().into_luma8();
+        assert_eq!(p.into_raw(), GOLDEN_P, "{f}");
+    }
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let o = run(&["filter", path_str(&empty), "--out", path_str(&out)]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("no PNG or JPEG files"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
 fn filter_reports_bad_files_by_name_and_goes_on() {
     let dir = tempfile::tempdir().unwrap();
     let good = dir.path().join("good.png");

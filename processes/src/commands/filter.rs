@@ -9,7 +9,8 @@ use crate::cli::Size;
 
 #[derive(Debug, Args)]
 pub struct FilterArgs {
-    /// Image files (PNG or JPEG; colour or gray).
+    /// Image files (PNG or JPEG; colour or gray), or folders of them (their `.png`,
+    /// `.jpg` and `.jpeg` files, in name order; a recording's `frames/`, for one).
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
     /// Folder for the filtered images (8-bit gray PNG, same file stem).
@@ -26,7 +27,7 @@ pub fn run(args: &FilterArgs) -> anyhow::Result<ExitCode> {
     let mut written = 0;
     let mut failed = 0;
     let mut used = std::collections::HashSet::new();
-    for input in &args.inputs {
+    for input in &images_of(&args.inputs)? {
         match filter_file(input, &args.out, args.resize, &mut used) {
             Ok(out) => {
                 tracing::debug!("{} -> {}", input.display(), out.display());
@@ -47,6 +48,41 @@ pub fn run(args: &FilterArgs) -> anyhow::Result<ExitCode> {
     } else {
         ExitCode::FAILURE
     })
+}
+
+/// Each input as given, a folder replaced by the images in it.
+fn images_of(inputs: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
+    let is_image = |p: &Path| {
+        p.extension()
+            .and_then(|e| e.to_str())
+            .is_some_and(|e| ["png", "jpg", "jpeg"].contains(&e.to_ascii_lowercase().as_str()))
+    };
+    let mut images = Vec::new();
+    for input in inputs {
+        if !input.is_dir() {
+            images.push(input.clone());
+            continue;
+        }
+        let mut found = Vec::new();
+        for entry in
+            std::fs::read_dir(input).with_context(|| format!("reading {}", input.display()))?
+        {
+            let path = entry
+                .with_context(|| format!("reading {}", input.display()))?
+                .path();
+            if path.is_file() && is_image(&path) {
+                found.push(path);
+            }
+        }
+        anyhow::ensure!(
+            !found.is_empty(),
+            "{}: no PNG or JPEG files in it",
+            input.display()
+        );
+        found.sort();
+        images.extend(found);
+    }
+    Ok(images)
 }
 
 fn filter_file(

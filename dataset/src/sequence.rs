@@ -18,6 +18,9 @@ use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 
 use gatelight_vision::camera::{CalibrationError, Extrinsics, ExtrinsicsFile, KannalaBrandt};
+use gatelight_vision::gate_fit::{
+    GateShape, GateShapeError, PAPER_INNER_SIZE_M, PAPER_OUTER_SIZE_M,
+};
 use gatelight_vision::grid::{Detection, GridSpec};
 use gatelight_vision::labels::{GateLabel, GatePose, LabelConfig, Pose};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
@@ -90,9 +93,16 @@ pub struct GateGeometry {
 impl Default for GateGeometry {
     fn default() -> Self {
         Self {
-            inner_size_m: 1.5,
-            outer_size_m: 2.1,
+            inner_size_m: PAPER_INNER_SIZE_M,
+            outer_size_m: PAPER_OUTER_SIZE_M,
         }
+    }
+}
+
+impl GateGeometry {
+    /// The shape the pose stage's range fit draws (checked when the sequence opens).
+    pub fn shape(&self) -> Result<GateShape, GateShapeError> {
+        GateShape::from_sizes(self.inner_size_m, self.outer_size_m)
     }
 }
 
@@ -451,6 +461,9 @@ fn read_meta(path: &Path) -> Result<SequenceMeta, OpenError> {
     }
     if !(meta.frame_rate_hz.is_finite() && meta.frame_rate_hz > 0.0) {
         return Err(bad("key `frame_rate_hz`: must be positive".into()));
+    }
+    if let Err(e) = meta.gate.shape() {
+        return Err(bad(format!("key `gate`: {e}")));
     }
     meta.camera
         .validate(Some(path))
@@ -905,7 +918,7 @@ mod tests {
     #[test]
     fn sequence_toml_errors_name_the_file_and_key() {
         type Spoil = fn(&mut SequenceMeta);
-        let cases: [(&str, Spoil); 4] = [
+        let cases: [(&str, Spoil); 5] = [
             ("key `format`", |m| m.format = "other/2".into()),
             ("key `light_percent`", |m| m.light_percent = 0.0),
             ("key `light_steps`, entry 1", |m| {
@@ -921,6 +934,7 @@ mod tests {
                 ]
             }),
             ("key `frame_rate_hz`", |m| m.frame_rate_hz = -1.0),
+            ("key `gate`", |m| m.gate.outer_size_m = m.gate.inner_size_m),
         ];
         for (key, spoil) in cases {
             let tmp = tempfile::tempdir().unwrap();

@@ -16,6 +16,10 @@ use crate::camera::KannalaBrandt;
 use crate::grid::Detection;
 use crate::labels::Pose;
 
+/// The paper's gates: the opening's side and the frame's outer side, metres.
+pub const PAPER_INNER_SIZE_M: f64 = 1.5;
+pub const PAPER_OUTER_SIZE_M: f64 = 2.1;
+
 /// The gate as the fit draws it: a square opening in a square frame, standing upright.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GateShape {
@@ -59,8 +63,8 @@ impl GateShape {
 impl Default for GateShape {
     fn default() -> Self {
         Self {
-            inner_half_m: 0.75,
-            outer_half_m: 1.05,
+            inner_half_m: PAPER_INNER_SIZE_M / 2.0,
+            outer_half_m: PAPER_OUTER_SIZE_M / 2.0,
         }
     }
 }
@@ -77,8 +81,9 @@ pub struct FitConfig {
     pub max_yaw_rad: f64,
     /// The centre is searched within ± this of the network's, model-input pixels.
     pub max_shift_px: f64,
-    /// The fitted outline's mean edge strength (0..1) must beat the network's own
-    /// outline by this much, or the network's estimate stands.
+    /// The fitted outline's score (the frame's darkness less its surroundings', -1..1)
+    /// must beat the network's own outline by this much, or the network's estimate
+    /// stands.
     pub min_gain: f64,
     /// ... and reach at least this.
     pub min_score: f64,
@@ -167,7 +172,7 @@ impl EdgeImage {
 pub struct Fit {
     /// The detection as refined, or as it came where the image did not decide.
     pub detection: Detection,
-    /// Mean edge strength along the network's outline and along the fitted one.
+    /// The score of the network's outline and of the fitted one.
     pub prior_score: f64,
     pub score: f64,
     /// Whether the fit moved the detection.
@@ -184,32 +189,17 @@ struct Probe {
     normal: (f64, f64),
 }
 
-fn probes(shape: &GateShape) -> Vec<Probe> {
-    const PER_SIDE: usize = 12;
-    let half = shape.inner_half_m;
-    let mut probes = Vec::with_capacity(4 * PER_SIDE);
-    for i in 0..PER_SIDE {
-        let t = (-0.8 + 1.6 * i as f64 / (PER_SIDE - 1) as f64) * half;
-        probes.extend([
-            Probe {
-                base: (t, 0.0),
-                normal: (0.0, 1.0),
-            },
-            Probe {
-                base: (t, 0.0),
-                normal: (0.0, -1.0),
-            },
-            Probe {
-                base: (0.0, t),
-                normal: (1.0, 0.0),
-            },
-            Probe {
-                base: (0.0, t),
-                normal: (-1.0, 0.0),
-            },
-        ]);
-    }
-    probes
+const PROBES_PER_SIDE: usize = 12;
+
+fn probes(shape: &GateShape) -> [Probe; 4 * PROBES_PER_SIDE] {
+    const NORMALS: [(f64, f64); 4] = [(0.0, 1.0), (0.0, -1.0), (1.0, 0.0), (-1.0, 0.0)];
+    std::array::from_fn(|k| {
+        let (i, normal) = (k / 4, NORMALS[k % 4]);
+        let t = (-0.8 + 1.6 * i as f64 / (PROBES_PER_SIDE - 1) as f64) * shape.inner_half_m;
+        // Along the side: across the normal.
+        let base = if normal.0 == 0.0 { (t, 0.0) } else { (0.0, t) };
+        Probe { base, normal }
+    })
 }
 
 /// Fits the gate's outline to the edges around one detection. `camera` is the
@@ -244,7 +234,8 @@ pub fn fit_detection(
         .orientation
         .inverse_transform_vector(&Vector3::z());
     // In the camera's frame: the centre `distance` along `ray`, the gate's lateral and
-    // up axes turned into it; no allocation, as it runs some 10^4 times a detection.
+    // up axes turned into it; no allocation, as it runs up to some hundred times a
+    // detection.
     let score = |ray: Option<Vector3<f64>>, distance: f64, yaw: f64| -> f64 {
         let Some(ray) = ray else {
             return 0.0;
@@ -298,13 +289,15 @@ pub fn fit_detection(
     let steps = config.distance_steps.max(2);
     let distance_at =
         |i: usize| d0 * (config.max_log_scale * (2.0 * i as f64 / (steps - 1) as f64 - 1.0)).exp();
-    let yaw_at = |i: usize| yaw0 + config.max_yaw_rad * (i as f64 / 4.0 - 1.0);
+    const YAW_STEPS: usize = 9;
+    let yaw_at =
+        |i: usize| yaw0 + config.max_yaw_rad * (2.0 * i as f64 / (YAW_STEPS - 1) as f64 - 1.0);
     let shift = config.max_shift_px.max(0.0);
     // Coordinate ascent within spans anchored at the network's values (so no round can
     // drift away): every distance of the span, then every yaw, then the centre climbing
     // pixel by pixel; later rounds look only near the distance and yaw they start from,
     // and a round that moves nothing ends the fit (at most three).
-    let (mut di, mut yi) = (None::<usize>, 4usize);
+    let (mut di, mut yi) = (None::<usize>, YAW_STEPS / 2);
     for round in 0..3 {
         let before = (u, v, d, yaw);
         let (lo, hi) = match (round, di) {
@@ -323,9 +316,9 @@ pub fn fit_detection(
             break;
         }
         let (lo, hi) = if round == 0 {
-            (0, 8)
+            (0, YAW_STEPS - 1)
         } else {
-            (yi.saturating_sub(1), (yi + 1).min(8))
+            (yi.saturating_sub(1), (yi + 1).min(YAW_STEPS - 1))
         };
         for i in lo..=hi {
             let sc = score(ray, d, yaw_at(i));

@@ -19,7 +19,7 @@ use gatelight_network::spec::PencilNetConfig;
 use gatelight_vision::grid::GridSpec;
 
 use super::weights::{Builder, ModelId, check};
-use super::{Stage, StageCommon, event_loop, waitset};
+use super::{Stage, StageCommon, check_pencil_frame, event_loop, waitset};
 use crate::common::trace::{TraceRow, TraceWriter};
 
 #[derive(Debug, Args, Clone)]
@@ -189,13 +189,8 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         swapped = false;
         let h = *frame.user_header();
         stage.frame_in(h.seq);
-        if (h.width as usize, h.height as usize, h.channels) != (spec.width, spec.height, 1)
-            || frame.payload().len() != x.len()
-        {
-            stage.bad_input(format_args!(
-                "pencil frame {} is {}x{}x{}, not {}x{}x1",
-                h.seq, h.width, h.height, h.channels, spec.width, spec.height
-            ));
+        if let Err(why) = check_pencil_frame(&h, frame.payload().len(), &spec) {
+            stage.bad_input(format_args!("{why}"));
             return Ok(());
         }
         normalise_input(frame.payload(), &mut x);

@@ -24,11 +24,12 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 use gatelight_dataset::sequence::{META_FILE, Sequence};
 use gatelight_ipc::histogram::Histogram;
-use gatelight_ipc::messages::{DronePose, LAYOUT_VERSION, StageStats, now_ns};
+use gatelight_ipc::messages::{DronePose, FrameHeader, LAYOUT_VERSION, StageStats, now_ns};
 use gatelight_ipc::{Domain, Sender, Stream};
 use gatelight_sensors::track::{Lookup, NoPose, PoseSample, PoseTrack};
 use gatelight_vision::camera::{Calibration, Extrinsics, KannalaBrandt};
 use gatelight_vision::gate_fit::GateShape;
+use gatelight_vision::grid::GridSpec;
 use gatelight_vision::labels::LabelConfig;
 use iceoryx2::prelude::*;
 
@@ -80,8 +81,10 @@ impl CameraModelArgs {
         if let Some(rec) = &self.recording {
             let seq = Sequence::open(rec)
                 .with_context(|| format!("opening the recording {}", rec.display()))?;
-            let g = seq.meta.gate;
-            let gate = GateShape::from_sizes(g.inner_size_m, g.outer_size_m)
+            let gate = seq
+                .meta
+                .gate
+                .shape()
                 .with_context(|| format!("{}: [gate]", rec.join(META_FILE).display()))?;
             return Ok(CameraModel {
                 camera: seq.meta.camera,
@@ -376,6 +379,21 @@ impl DronePoses {
 impl Default for DronePoses {
     fn default() -> Self {
         Self::new()
+    }
+}
+
+/// Whether a pencil frame (its header and payload length) is the model input `spec`
+/// wants: gray, of the input's size; the reason when not.
+pub fn check_pencil_frame(h: &FrameHeader, len: usize, spec: &GridSpec) -> Result<(), String> {
+    if (h.width as usize, h.height as usize, h.channels) == (spec.width, spec.height, 1)
+        && len == spec.width * spec.height
+    {
+        Ok(())
+    } else {
+        Err(format!(
+            "pencil frame {} is {}x{}x{}, not {}x{}x1",
+            h.seq, h.width, h.height, h.channels, spec.width, spec.height
+        ))
     }
 }
 

@@ -22,7 +22,8 @@ use gatelight_vision::labels::camera_pose;
 use gatelight_vision::map::back_project;
 
 use super::{
-    CameraModel, CameraModelArgs, DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset,
+    CameraModel, CameraModelArgs, DronePoses, Stage, StageCommon, check_pencil_frame, drone_pose,
+    event_loop, waitset,
 };
 
 #[derive(Debug, Args, Clone)]
@@ -119,8 +120,9 @@ impl Projector {
             camera_orientation: [q.w, q.i, q.j, q.k],
             ..GatePoses::default()
         };
+        // The edges only for a frame with something to fit.
         let fit = match (&self.fit, pencil) {
-            (Some(config), Some(pixels)) => {
+            (Some(config), Some(pixels)) if d.count > 0 => {
                 edges.update(pixels, self.spec.width, self.spec.height);
                 Some(config)
             }
@@ -213,17 +215,10 @@ pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
         if let Some(rx) = &pencil_rx {
             if let Some(frame) = rx.newest()? {
                 let h = *frame.user_header();
-                if (h.width as usize, h.height as usize, h.channels) == (spec.width, spec.height, 1)
-                    && frame.payload().len() == spec.width * spec.height
-                {
-                    if pencils.get(h.seq).is_none() {
-                        pencils.keep(h.seq, frame.payload());
-                    }
-                } else {
-                    stage.bad_input(format_args!(
-                        "pencil frame {} is {}x{}x{}, not {}x{}x1",
-                        h.seq, h.width, h.height, h.channels, spec.width, spec.height
-                    ));
+                match check_pencil_frame(&h, frame.payload().len(), &spec) {
+                    Ok(()) if pencils.get(h.seq).is_none() => pencils.keep(h.seq, frame.payload()),
+                    Ok(()) => {}
+                    Err(why) => stage.bad_input(format_args!("{why}")),
                 }
             }
         }

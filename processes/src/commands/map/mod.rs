@@ -17,7 +17,7 @@ use gatelight_learning::data::{SampleSet, SplitPart, open_split};
 use gatelight_network::detector::Detector;
 use gatelight_network::spec::PencilNetConfig;
 use gatelight_vision::detection_noise::{DetectionNoise, NoiseRates};
-use gatelight_vision::gate_fit::{EdgeImage, FitConfig, GateShape, fit_detection};
+use gatelight_vision::gate_fit::{EdgeImage, FitConfig, fit_detection};
 use gatelight_vision::labels::{GatePose, camera_pose};
 use gatelight_vision::map::{GateMap, Observation, back_project, map_error};
 use nalgebra::Vector3;
@@ -312,15 +312,17 @@ pub fn replay_traced(
     let mut obs: Vec<Observation> = Vec::new();
     let (mut detections, mut used, mut refined) = (0, 0, 0);
     let mut edges = EdgeImage::default();
-    let (mut moved, mut obs_moved) = (Vec::new(), Vec::new());
+    let mut obs_moved = Vec::new();
     let range_fit = args.range_fit.unwrap_or(args.detector == DetectorKind::Net);
     anyhow::ensure!(
         args.fit_min_score.is_finite() && args.fit_min_gain.is_finite(),
         "--fit-min-score and --fit-min-gain must be finite"
     );
-    let g = seq.meta.gate;
     let fit_config = FitConfig {
-        shape: GateShape::from_sizes(g.inner_size_m, g.outer_size_m)
+        shape: seq
+            .meta
+            .gate
+            .shape()
             .with_context(|| format!("{}: [gate]", rec.display()))?,
         min_score: args.fit_min_score,
         min_gain: args.fit_min_gain,
@@ -362,24 +364,30 @@ pub fn replay_traced(
         noise.apply(&mut cells, &spec);
         detections += cells.len();
         let camera_at = camera_pose(&pose.pose, &seq.extrinsics);
-        moved.clear();
-        moved.resize(cells.len(), false);
-        if range_fit {
+        let fitting = range_fit && !cells.is_empty();
+        if fitting {
             edges.update(pencil, spec.width, spec.height);
-            let heading = pose.pose.heading();
-            for (c, moved) in cells.iter_mut().zip(moved.iter_mut()) {
-                let fit = fit_detection(&edges, &camera, &camera_at, heading, c, &fit_config);
-                refined += usize::from(fit.refined);
-                *moved = fit.refined;
-                *c = fit.detection;
-            }
         }
         obs.clear();
         obs_moved.clear();
-        for (c, &m) in cells.iter().zip(&moved) {
-            if let Some(o) = back_project(c, &camera, &seq.extrinsics, &pose.pose) {
+        for c in &cells {
+            let (c, moved) = if fitting {
+                let fit = fit_detection(
+                    &edges,
+                    &camera,
+                    &camera_at,
+                    pose.pose.heading(),
+                    c,
+                    &fit_config,
+                );
+                (fit.detection, fit.refined)
+            } else {
+                (*c, false)
+            };
+            refined += usize::from(moved);
+            if let Some(o) = back_project(&c, &camera, &seq.extrinsics, &pose.pose) {
                 obs.push(o);
-                obs_moved.push(m);
+                obs_moved.push(moved);
             }
         }
         used += map.update(Some(&camera_at), &obs);

@@ -110,36 +110,75 @@ fn same_flights_pairs_the_levels() {
     );
 }
 
+/// Mean grey level and relative pixel-to-pixel difference of a level's first frames.
+fn mean_and_noise(data: &Path, level: &str) -> (f64, f64) {
+    let mut mean = 0.0;
+    let mut noise = 0.0;
+    for f in 0..6 {
+        let img = image::open(data.join(level).join("frames").join(format!("{f:06}.png")))
+            .unwrap()
+            .into_luma8();
+        let (w, h) = img.dimensions();
+        let px = |x: u32, y: u32| img.get_pixel(x, y)[0] as f64;
+        let mut m = 0.0;
+        let mut d = 0.0;
+        for y in 0..h {
+            for x in 1..w {
+                m += px(x, y);
+                d += (px(x, y) - px(x - 1, y)).abs();
+            }
+        }
+        let n = (w - 1) as f64 * h as f64;
+        mean += m / n;
+        noise += d / m;
+    }
+    (mean / 6.0, noise / 6.0)
+}
+
+/// `exposure.csv`'s exposure times and gains.
+fn exposures(seq: &Path) -> Vec<(f64, f64)> {
+    let text = std::fs::read_to_string(seq.join("exposure.csv")).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next(),
+        Some("t_ns,light_percent,exposure_s,gain,wb_r,wb_g,wb_b")
+    );
+    lines
+        .map(|l| {
+            let f: Vec<f64> = l.split(',').map(|v| v.parse().unwrap()).collect();
+            (f[2], f[3])
+        })
+        .collect()
+}
+
+/// Renders 12 frames at 100 and 10 % (seed 3) with `extra` flags into `data`; the mean
+/// and noise of each level.
+fn bright_and_dark(data: &Path, extra: &[&str]) -> ((f64, f64), (f64, f64)) {
+    let mut args = vec![
+        "synth",
+        "--out",
+        path_str(data),
+        "--samples",
+        "12",
+        "--levels",
+        "100,10",
+        "--seed",
+        "3",
+    ];
+    args.extend_from_slice(extra);
+    ok(&args);
+    (
+        mean_and_noise(data, "light-100"),
+        mean_and_noise(data, "light-010"),
+    )
+}
+
 #[test]
-fn dark_frames_are_darker_and_noisier() {
+fn fixed_exposure_dark_frames_are_darker_and_noisier() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d");
-    synth(&data, 12, "100,10", 3);
-    let mean_and_noise = |level: &str| {
-        let mut mean = 0.0;
-        let mut noise = 0.0;
-        for f in 0..6 {
-            let img = image::open(data.join(level).join("frames").join(format!("{f:06}.png")))
-                .unwrap()
-                .into_luma8();
-            let (w, h) = img.dimensions();
-            let px = |x: u32, y: u32| img.get_pixel(x, y)[0] as f64;
-            let mut m = 0.0;
-            let mut d = 0.0;
-            for y in 0..h {
-                for x in 1..w {
-                    m += px(x, y);
-                    d += (px(x, y) - px(x - 1, y)).abs();
-                }
-            }
-            let n = (w - 1) as f64 * h as f64;
-            mean += m / n;
-            noise += d / m;
-        }
-        (mean / 6.0, noise / 6.0)
-    };
-    let (bright, bright_noise) = mean_and_noise("light-100");
-    let (dark, dark_noise) = mean_and_noise("light-010");
+    let ((bright, bright_noise), (dark, dark_noise)) =
+        bright_and_dark(&data, &["--exposure", "fixed"]);
     assert!(
         dark < 0.6 * bright,
         "10 % light must be darker: {dark} vs {bright}"
@@ -148,6 +187,92 @@ fn dark_frames_are_darker_and_noisier() {
         dark_noise > 1.2 * bright_noise,
         "relative noise {dark_noise} vs {bright_noise}"
     );
+    assert!(
+        exposures(&data.join("light-010"))
+            .iter()
+            .all(|&(e, g)| e == 0.0025 && g == 1.0)
+    );
+}
+
+#[test]
+fn auto_exposure_brightens_dim_light_with_longer_exposure_and_gain_and_noise() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    // A sensor five times as sensitive as the default: full light needs a short
+    // exposure, so the controller's whole range shows.
+    let ((bright, bright_noise), (dark, dark_noise)) =
+        bright_and_dark(&data, &["--sensitivity", "3e6"]);
+    assert!(
+        dark > 0.6 * bright,
+        "auto-exposure lifts 10 % light: {dark} vs {bright}"
+    );
+    assert!(
+        dark_noise > 1.3 * bright_noise,
+        "the gain shows as noise: {dark_noise} vs {bright_noise}"
+    );
+    let (full, dim) = (
+        exposures(&data.join("light-100")),
+        exposures(&data.join("light-010")),
+    );
+    let median = |v: &[(f64, f64)], pick: fn(&(f64, f64)) -> f64| {
+        let mut x: Vec<f64> = v.iter().map(pick).collect();
+        x.sort_by(f64::total_cmp);
+        x[x.len() / 2]
+    };
+    assert!(
+        median(&dim, |s| s.0) > 2.0 * median(&full, |s| s.0),
+        "{full:?} {dim:?}"
+    );
+    assert!(median(&dim, |s| s.1) > 2.0, "{dim:?}");
+    assert!(
+        dim.iter().all(|&(e, _)| e <= 0.005 + 1e-9),
+        "capped at 5 ms: {dim:?}"
+    );
+    // With the default sensitivity, 10 % light is beyond what 5 ms and a gain of 8 make
+    // up for: the camera is at its limits and the frames come out darker.
+    let default = dir.path().join("default");
+    let ((bright, _), (dark, _)) = bright_and_dark(&default, &[]);
+    let dim = exposures(&default.join("light-010"));
+    assert!(dim.iter().all(|&(e, g)| e == 0.005 && g == 8.0), "{dim:?}");
+    assert!(dark < 0.9 * bright, "{dark} vs {bright}");
+}
+
+#[test]
+fn the_camera_follows_a_light_step_with_a_lag() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = gatelight_dataset::synth::SynthConfig {
+        samples: 45,
+        levels: vec![100.0],
+        seed: 5,
+        width: 160,
+        height: 120,
+        frame_rate_hz: 30.0,
+        clip_frames: 45,
+        race_share: 1.0,
+        light_steps: vec![gatelight_dataset::sequence::LightStep {
+            from_s: 0.5,
+            percent: 10.0,
+        }],
+        // Sensitive enough that the step stays within the controller's range.
+        sensor: gatelight_dataset::synth::sensor::SensorModel {
+            electrons_per_unit_s: 3e6,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    gatelight_dataset::synth::render_dataset(&config, dir.path(), &|| {}).unwrap();
+    let totals: Vec<f64> = exposures(&dir.path().join("light-100"))
+        .iter()
+        .map(|(e, g)| e * g)
+        .collect();
+    // The step is at frame 15; the camera takes several frames to open up.
+    let before = totals[14];
+    assert!(totals[15] < 2.0 * before, "{totals:?}");
+    assert!(
+        totals[15..30].windows(2).all(|w| w[1] >= w[0]),
+        "{totals:?}"
+    );
+    assert!(totals[44] > 5.0 * before, "{totals:?}");
 }
 
 /// A copy of a rendered sequence to damage.
@@ -344,4 +469,60 @@ fn pencilnet_layout_imports_and_skips_bad_images() {
     ]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("annotations.json"), "{}", stderr(&o));
+}
+
+#[test]
+fn every_light_and_camera_effect_can_be_switched() {
+    let dir = tempfile::tempdir().unwrap();
+    let render = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut args = vec![
+            "synth",
+            "--out",
+            path_str(&out),
+            "--samples",
+            "6",
+            "--levels",
+            "10",
+            "--seed",
+            "2",
+            "--width",
+            "160",
+            "--height",
+            "120",
+        ];
+        args.extend_from_slice(extra);
+        ok(&args);
+        (0..6)
+            .map(|f| std::fs::read(out.join(format!("light-010/frames/{f:06}.png"))).unwrap())
+            .collect::<Vec<_>>()
+    };
+    let default = render("default", &[]);
+    assert_eq!(
+        default,
+        render("again", &[]),
+        "the same seed renders the same frames"
+    );
+    for (i, switch) in [
+        &["--lighting", "daylight"][..],
+        &["--shadows", "false"],
+        &["--bloom", "false"],
+        &["--exposure", "fixed"],
+        &["--white-balance", "fixed"],
+        &["--motion-blur", "false"],
+        &["--rolling-shutter", "0.03"],
+        &["--jpeg-quality", "70"],
+        &["--row-noise", "0"],
+        &["--hot-pixels", "0"],
+        &["--blur-samples", "2"],
+    ]
+    .iter()
+    .enumerate()
+    {
+        assert_ne!(
+            default,
+            render(&format!("v{i}"), switch),
+            "{switch:?} changed nothing"
+        );
+    }
 }

@@ -279,3 +279,83 @@ echo $RANDOM
     assert_eq!(run_files(&dir).len(), 13, "{slurm_log}");
     assert!(dir.join("report.md").exists(), "{slurm_log}");
 }
+
+#[test]
+fn the_transfer_matrix_trains_one_detector_per_level_and_resumes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("study");
+    let d = path_str(&dir);
+    let transfer = |extra: &[&str]| {
+        let mut args = vec![
+            "transfer",
+            "--profile",
+            "ci",
+            "--out",
+            d,
+            "--levels",
+            "100,10",
+        ];
+        args.extend_from_slice(extra);
+        study(&args)
+    };
+    let ok = |o: std::process::Output| {
+        assert!(o.status.success(), "{}", stderr(&o));
+        (stdout(&o), stderr(&o))
+    };
+    let (out, _) = ok(transfer(&["--seeds", "2"]));
+    assert!(
+        out.contains("trained on") && out.contains("keeps: 10 %"),
+        "{out}"
+    );
+    let m = json(&dir.join("transfer.json"));
+    assert_eq!(m["levels"], serde_json::json!([100.0, 10.0]));
+    assert_eq!(m["seeds"], serde_json::json!([0, 1]));
+    for key in ["ap", "E_d_m"] {
+        let rows = m[key].as_array().unwrap();
+        assert_eq!(rows.len(), 2, "{key}");
+        for row in rows {
+            for c in row.as_array().unwrap() {
+                assert!(c["mean"].as_f64().unwrap().is_finite(), "{key}: {c}");
+            }
+        }
+    }
+    let row = json(&dir.join("transfer/train-100-seed0.json"));
+    assert_eq!(row["row"]["train_level"], 100.0);
+    assert_eq!(row["row"]["levels"], serde_json::json!([100.0, 10.0]));
+    let png = std::fs::read(dir.join("plots/transfer.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    assert!(
+        std::fs::read_to_string(dir.join("transfer.md"))
+            .unwrap()
+            .contains("| 10 % |")
+    );
+    // A re-run trains nothing and writes the same matrix; a lost row is trained alone.
+    let before = std::fs::read_to_string(dir.join("transfer/train-010-seed1.json")).unwrap();
+    std::fs::remove_file(dir.join("transfer/train-100-seed1.json")).unwrap();
+    let (_, err) = ok(transfer(&["--seeds", "2"]));
+    assert!(err.contains("4 detectors, 3 finished, 1 to train"), "{err}");
+    let after = std::fs::read_to_string(dir.join("transfer/train-010-seed1.json")).unwrap();
+    assert_eq!(before, after);
+    let again = json(&dir.join("transfer.json"));
+    assert_eq!(again, m, "the same seed trains the same detector");
+    // By default the levels fly the same flights, split by the same frames.
+    assert!(dir.join("transfer-data/light-010/frames").is_dir());
+    assert_eq!(
+        std::fs::read(dir.join("transfer-data/light-100/poses.csv")).unwrap(),
+        std::fs::read(dir.join("transfer-data/light-010/poses.csv")).unwrap()
+    );
+    // The study's own data, where each level flies its own layouts: only on request.
+    let (out, _) = ok(transfer(&["--independent-flights"]));
+    assert!(out.contains("trained on"), "{out}");
+    assert!(
+        dir.join("transfer-independent/train-010-seed0.json")
+            .is_file()
+    );
+    assert!(dir.join("transfer-independent.md").is_file());
+    let o = transfer(&["--data", path_str(&dir.join("data"))]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--same-flights"),
+        "{}",
+        stderr(&o)
+    );
+}

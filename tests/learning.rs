@@ -201,3 +201,27 @@ fn shipped_weights_run_and_their_provenance_matches_the_docs() {
         );
     }
 }
+
+#[test]
+fn the_night_weights_run_and_their_provenance_matches_the_docs() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let bytes = std::fs::read(root.join("models/pencilnet-synth-night.safetensors")).unwrap();
+    let config = gatelight_network::spec::PencilNetConfig::default();
+    let mut net =
+        gatelight_network::inference::InferenceNet::from_safetensors(&bytes, &config).unwrap();
+    let mut out = vec![0f32; 60];
+    net.forward(&vec![0.2; 120 * 160], &mut out).unwrap();
+    assert!(out.iter().all(|v| v.is_finite()));
+    let provenance: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root.join("models/pencilnet-synth-night.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(provenance["train_samples"], 4735);
+    assert_eq!(provenance["best_epoch"], 16);
+    let ap = provenance["final_validation"]["AP"].as_f64().unwrap();
+    let readme = std::fs::read_to_string(root.join("models/README.md")).unwrap();
+    assert!(
+        readme.contains(&format!("validation AP {ap:.3}")),
+        "models/README.md quotes another validation AP than {ap:.3}"
+    );
+}

@@ -39,17 +39,75 @@ pub fn load_tasks(
     let mut tasks = Vec::new();
     for &level in levels {
         let (ds, split) = open_split(root, &[level], split_seed, fractions)?;
-        let load = |part: SplitPart, skipped: &mut Vec<Issue>| {
-            SampleSet::load(&ds, &part.refs(&split), model.grid, skipped)
-        };
-        tasks.push(Task {
-            level,
-            train: load(SplitPart::Train, &mut skipped),
-            val: load(SplitPart::Validation, &mut skipped),
-            test: load(SplitPart::Test, &mut skipped),
-        });
+        tasks.push(Task::load(&ds, &split, level, model, &mut skipped));
     }
     Ok((tasks, skipped))
+}
+
+/// Like [`load_tasks`], but every level split by the same frame indices: the first
+/// level's split, applied to each. With the same flights at every level (`synth
+/// --same-flights`), each level's test set is then the same poses under other light, and
+/// no level's training set holds another's test poses. Levels flown otherwise (other
+/// poses or frame counts) are refused.
+pub fn load_paired_tasks(
+    root: &Path,
+    levels: &[f64],
+    split_seed: u64,
+    fractions: SplitFractions,
+    model: &PencilNetConfig,
+) -> std::result::Result<(Vec<Task>, Vec<Issue>), String> {
+    let first = *levels.first().ok_or("no level given")?;
+    let (ds, split) =
+        open_split(root, &[first], split_seed, fractions).map_err(|e| e.to_string())?;
+    let [seq] = ds.sequences.as_slice() else {
+        return Err(format!(
+            "{}: paired levels need one sequence per level, {first} % has {}",
+            root.display(),
+            ds.sequences.len()
+        ));
+    };
+    let frames = seq.frame_count;
+    let poses = seq.poses.clone();
+    let mut skipped = Vec::new();
+    let mut tasks = Vec::new();
+    for &level in levels {
+        let (ds, _) =
+            open_split(root, &[level], split_seed, fractions).map_err(|e| e.to_string())?;
+        match ds.sequences.as_slice() {
+            [s] if s.frame_count == frames && s.poses == poses => {}
+            other => {
+                return Err(format!(
+                    "{}: {level} % is not the same flights as {first} % ({} sequences, {} frames against {frames}, or other poses): render with --same-flights",
+                    root.display(),
+                    other.len(),
+                    other.first().map_or(0, |s| s.frame_count)
+                ));
+            }
+        }
+        tasks.push(Task::load(&ds, &split, level, model, &mut skipped));
+    }
+    Ok((tasks, skipped))
+}
+
+impl Task {
+    /// Level `level`'s samples of `dataset` as `split` divides them.
+    fn load(
+        dataset: &gatelight_dataset::collection::Dataset,
+        split: &gatelight_dataset::collection::Split,
+        level: f64,
+        model: &PencilNetConfig,
+        skipped: &mut Vec<Issue>,
+    ) -> Self {
+        let load = |part: SplitPart, skipped: &mut Vec<Issue>| {
+            SampleSet::load(dataset, &part.refs(split), model.grid, skipped)
+        };
+        Self {
+            level,
+            train: load(SplitPart::Train, skipped),
+            val: load(SplitPart::Validation, skipped),
+            test: load(SplitPart::Test, skipped),
+        }
+    }
 }
 
 /// What training on one task did.
@@ -164,6 +222,68 @@ pub fn run_sequence(
         final_metrics: union.finish(),
         tasks: records,
         seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// One row of the transfer matrix: a detector trained on one level alone, judged on
+/// every level's test set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TransferRow {
+    pub train_level: f64,
+    pub seed: u64,
+    pub record: TaskRecord,
+    /// The levels judged, and the metrics on each one's test set.
+    pub levels: Vec<f64>,
+    pub metrics: Vec<Metrics>,
+}
+
+/// Trains a fresh model on `train_task` alone (plain training, as Naive's first task)
+/// and judges it on each of `tasks`' test sets, seeded by `seed`.
+pub fn transfer_row(
+    train_task: &Task,
+    tasks: &[Task],
+    train_config: &TrainConfig,
+    model_config: PencilNetConfig,
+    seed: u64,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<TransferRow> {
+    let t0 = Instant::now();
+    let model = TrainedModel::new(model_config, seed, device)?;
+    let mut hooks = build(
+        MethodKind::Naive,
+        &MethodParams::default(),
+        train_config.batch_size,
+        seed,
+    );
+    hooks.start_task(0, &model)?;
+    let report = train(
+        &model,
+        &train_task.train,
+        &train_task.val,
+        &task_config(train_config, seed, 0),
+        hooks.as_mut(),
+        progress,
+    )?;
+    let record = TaskRecord {
+        level: Some(train_task.level),
+        train_samples: train_task.train.len(),
+        epochs_run: report.epochs_run,
+        best_epoch: report.best_epoch,
+        best_val_loss: report.best_val_loss,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    let mut metrics = Vec::with_capacity(tasks.len());
+    for t in tasks {
+        let preds = model.predict(&t.test, 64)?;
+        metrics.push(metrics_of(&model_config, &preds, &t.test));
+    }
+    Ok(TransferRow {
+        train_level: train_task.level,
+        seed,
+        record,
+        levels: tasks.iter().map(|t| t.level).collect(),
+        metrics,
     })
 }
 

@@ -114,15 +114,20 @@ impl StudyFolder {
     /// Whether `key`'s run has a readable result file. A damaged one counts as not run
     /// (it is run again), and says so.
     pub fn finished(&self, key: &RunKey) -> bool {
-        let path = key.path(&self.dir);
-        match RunFile::read(&path) {
-            Ok(_) => true,
-            Err(e) if path.exists() => {
-                tracing::warn!("{e}; running it again");
-                false
-            }
-            Err(_) => false,
+        is_finished(&key.path(&self.dir), RunFile::read)
+    }
+}
+
+/// Whether `path` holds a result file that `read` accepts; a damaged one counts as not
+/// there (the work is done again) and says so.
+pub fn is_finished<T>(path: &Path, read: fn(&Path) -> Result<T, StudyError>) -> bool {
+    match read(path) {
+        Ok(_) => true,
+        Err(e) if path.exists() => {
+            tracing::warn!("{e}; doing it again");
+            false
         }
+        Err(_) => false,
     }
 }
 
@@ -142,7 +147,10 @@ pub fn render_once(
         let text = std::fs::read_to_string(&marker).map_err(io)?;
         let old: SynthConfig = serde_json::from_str(&text).map_err(|e| StudyError::RunFile {
             path: marker.clone(),
-            message: format!("not a synthetic-data config: {e}"),
+            message: format!(
+                "not this renderer's settings ({e}): the data was rendered by another gatelight (renderer version {} now); remove the data or use a new study folder",
+                synth::RENDERER_VERSION
+            ),
         })?;
         if &old == config {
             return Ok(());
@@ -362,32 +370,137 @@ pub struct RunFile {
 }
 
 impl RunFile {
-    /// Writes it atomically (a temporary file, then a rename), so that a killed run
-    /// leaves no half-written result.
+    /// Writes it atomically, so that a killed run leaves no half-written result.
     pub fn write(&self, path: &Path) -> Result<(), StudyError> {
-        let err = |e: std::io::Error| StudyError::RunFile {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        };
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir).map_err(err)?;
-        }
-        let tmp = path.with_extension("json.tmp");
-        let text = serde_json::to_string_pretty(self).map_err(|e| StudyError::RunFile {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-        std::fs::write(&tmp, text).map_err(err)?;
-        std::fs::rename(&tmp, path).map_err(err)
+        write_json(path, self)
     }
 
     pub fn read(path: &Path) -> Result<Self, StudyError> {
-        let err = |message: String| StudyError::RunFile {
-            path: path.to_path_buf(),
-            message,
+        read_json(path)
+    }
+}
+
+/// `value` as pretty JSON at `path`, its folder made, written atomically (a unique
+/// temporary file, synced, then renamed).
+fn write_json(path: &Path, value: &impl Serialize) -> Result<(), StudyError> {
+    let err = |message: String| StudyError::RunFile {
+        path: path.to_path_buf(),
+        message,
+    };
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
+    }
+    let text = serde_json::to_string_pretty(value).map_err(|e| err(e.to_string()))?;
+    gatelight_dataset::sequence::write_atomic(path, text.as_bytes()).map_err(|e| err(e.to_string()))
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, StudyError> {
+    let err = |message: String| StudyError::RunFile {
+        path: path.to_path_buf(),
+        message,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+    serde_json::from_str(&text).map_err(|e| err(e.to_string()))
+}
+
+/// One row of the transfer experiment: the detector trained on `level` alone.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TransferKey {
+    pub level: f64,
+    pub seed: u64,
+}
+
+impl TransferKey {
+    /// The row's file under the study folder's `rows` folder.
+    pub fn path(&self, study: &Path, rows: &str) -> PathBuf {
+        study.join(rows).join(format!(
+            "train-{:03}-seed{}.json",
+            self.level.round() as u32,
+            self.seed
+        ))
+    }
+}
+
+/// What a transfer row's file holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TransferFile {
+    pub tool: String,
+    pub profile: String,
+    pub row: crate::protocol::TransferRow,
+}
+
+impl TransferFile {
+    /// Writes it atomically, as a run file.
+    pub fn write(&self, path: &Path) -> Result<(), StudyError> {
+        write_json(path, self)
+    }
+
+    pub fn read(path: &Path) -> Result<Self, StudyError> {
+        read_json(path)
+    }
+}
+
+/// The transfer matrix over seeds: `ap[i][j]` and `e_d_m[i][j]` are the means of the
+/// detector trained on `levels[i]`, judged on `levels[j]`'s test set.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TransferMatrix {
+    pub profile: String,
+    pub levels: Vec<f64>,
+    pub seeds: Vec<u64>,
+    pub ap: Vec<Vec<MeanStd>>,
+    #[serde(rename = "E_d_m")]
+    pub e_d_m: Vec<Vec<MeanStd>>,
+}
+
+impl TransferMatrix {
+    /// The matrix of `rows` over the levels they were trained on (in `levels`' order);
+    /// a level with no row, or a row that was not judged on a level, is an error.
+    pub fn of(
+        profile: &str,
+        levels: &[f64],
+        rows: &[crate::protocol::TransferRow],
+    ) -> Result<Self, String> {
+        let mut seeds: Vec<u64> = rows.iter().map(|r| r.seed).collect();
+        seeds.sort_unstable();
+        seeds.dedup();
+        let cell =
+            |from: f64, to: f64, pick: &dyn Fn(&Metrics) -> f64| -> Result<MeanStd, String> {
+                let values: Vec<f64> = rows
+                    .iter()
+                    .filter(|r| r.train_level == from)
+                    .map(|r| {
+                        r.levels
+                            .iter()
+                            .position(|l| *l == to)
+                            .map(|j| pick(&r.metrics[j]))
+                            .ok_or_else(|| {
+                                format!("the row trained on {from} % was not judged on {to} %")
+                            })
+                    })
+                    .collect::<Result<_, _>>()?;
+                summary(&values).ok_or_else(|| format!("no detector trained on {from} %"))
+            };
+        let table = |pick: &dyn Fn(&Metrics) -> f64| -> Result<Vec<Vec<MeanStd>>, String> {
+            levels
+                .iter()
+                .map(|&from| levels.iter().map(|&to| cell(from, to, pick)).collect())
+                .collect()
         };
-        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
-        serde_json::from_str(&text).map_err(|e| err(e.to_string()))
+        Ok(Self {
+            profile: profile.to_string(),
+            levels: levels.to_vec(),
+            seeds,
+            ap: table(&|m| m.ap)?,
+            e_d_m: table(&|m| m.e_d_m)?,
+        })
+    }
+
+    /// The share of its own level's AP that the detector trained on `from` keeps on `to`.
+    pub fn retention(&self, from: f64, to: f64) -> Option<f64> {
+        let i = self.levels.iter().position(|l| *l == from)?;
+        let j = self.levels.iter().position(|l| *l == to)?;
+        let own = self.ap[i][i].mean;
+        (own > 0.0).then(|| self.ap[i][j].mean / own)
     }
 }
 
@@ -656,6 +769,50 @@ pub fn paper_le_fm(order: &str, method: MethodKind) -> Option<([f64; 3], [f64; 3
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn row(train_level: f64, seed: u64, aps: &[f64]) -> crate::protocol::TransferRow {
+        crate::protocol::TransferRow {
+            train_level,
+            seed,
+            record: crate::protocol::TaskRecord {
+                level: Some(train_level),
+                train_samples: 1,
+                epochs_run: 1,
+                best_epoch: 0,
+                best_val_loss: 0.0,
+                seconds: 0.0,
+            },
+            levels: vec![100.0, 10.0],
+            metrics: aps
+                .iter()
+                .map(|&ap| Metrics {
+                    ap,
+                    e_d_m: 1.0 - ap,
+                    ..Metrics::default()
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn the_transfer_matrix_averages_seeds_and_reads_retention() {
+        let rows = [
+            row(100.0, 0, &[0.8, 0.4]),
+            row(100.0, 1, &[0.6, 0.2]),
+            row(10.0, 0, &[0.5, 0.7]),
+        ];
+        let m = TransferMatrix::of("lite", &[100.0, 10.0], &rows).unwrap();
+        assert_eq!(m.seeds, vec![0, 1]);
+        assert!((m.ap[0][0].mean - 0.7).abs() < 1e-12 && (m.ap[0][1].mean - 0.3).abs() < 1e-12);
+        assert!((m.e_d_m[1][1].mean - 0.3).abs() < 1e-12);
+        assert!((m.retention(100.0, 10.0).unwrap() - 0.3 / 0.7).abs() < 1e-12);
+        assert!(m.retention(100.0, 50.0).is_none());
+        // A level nobody trained on, or one a row was not judged on, is named.
+        let e = TransferMatrix::of("lite", &[100.0, 50.0], &rows).unwrap_err();
+        assert!(e.contains("50"), "{e}");
+        let e = TransferMatrix::of("lite", &[100.0, 10.0], &rows[..2]).unwrap_err();
+        assert!(e.contains("no detector trained on 10"), "{e}");
+    }
 
     #[test]
     fn the_shipped_profiles_parse() {

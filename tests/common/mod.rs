@@ -65,7 +65,7 @@ pub fn synth(dir: &Path, samples: usize, levels: &str, seed: u64) {
 }
 
 /// Renders one continuous 30 Hz flight of `frames` frames at full light (seed 7) into
-/// `dir`: a recording for the stack, in `dir/light-100`.
+/// `dir` in the daylight look: `gatelight run`'s default recording, in `dir/light-100`.
 pub fn synth_flight(dir: &Path, frames: usize) -> PathBuf {
     let frames = frames.to_string();
     ok(&[
@@ -82,6 +82,9 @@ pub fn synth_flight(dir: &Path, frames: usize) -> PathBuf {
         "30",
         "--clip-frames",
         &frames,
+        // The look the shipped weights were trained on, as `gatelight run` renders it.
+        "--look",
+        "daylight",
     ]);
     dir.join("light-100")
 }

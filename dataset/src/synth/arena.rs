@@ -4,9 +4,20 @@
 //!
 //! A hand-written ray caster: the scene is a few dozen boxes and planes, and a general
 //! renderer (or a GPU) would be far heavier than the few hundred lines this takes.
+//!
+//! Light (docs/DATA.md): each strip light is a point source whose intensity falls with
+//! the angle from straight down (a quarter of it sideways, from the diffuser); direct
+//! light falls off with the square of the distance and the cosine at the surface. The two
+//! strongest lamps at a point cast shadows (gates, poles and clutter; the trusses hang
+//! above the lamps), each tested from two points along the 1.4 m strip so that their
+//! edges are soft. Light that bounces off the floor comes back as the irradiance the
+//! floor below the point receives, times its albedo, weighted towards surfaces that
+//! face down. In daylight the sky adds a term from the roof as well.
 
 use nalgebra::Vector3;
 use rand::Rng;
+
+use super::lighting::{BANKS, LightState};
 
 pub type V3 = Vector3<f32>;
 
@@ -46,7 +57,8 @@ enum Material {
     Wall,
     Ceiling,
     Diffuse([f32; 3]),
-    Lamp,
+    /// A strip light of a bank.
+    Lamp(u8),
     GateFrame,
     Metal,
 }
@@ -84,22 +96,39 @@ struct Hit {
     uv: (f32, f32),
 }
 
-/// A point light (the hall's lamps), radiant intensity at 100 % light.
+/// A lamp as a light source: intensity straight down at full output, its bank.
 #[derive(Debug, Clone, Copy)]
 struct PointLight {
     position: V3,
     intensity: f32,
+    bank: usize,
 }
+
+/// Intensity straight down of each strip light at full output.
+const LAMP_INTENSITY: f32 = 3.6;
+/// Renderer version 2's lamps: the same intensity in every direction.
+const VERSION2_LAMP_INTENSITY: f32 = 2.4;
+/// A lit lamp's own radiance at full output.
+const LAMP_RADIANCE: f32 = 40.0;
+/// The floor's mean albedo, for the light it throws back.
+const FLOOR_ALBEDO: f32 = 0.6;
+/// Half the length of a strip light, metres.
+const LAMP_HALF_LENGTH: f32 = 0.7;
 
 /// The hall with its fixed furniture; gates are added per layout.
 #[derive(Debug, Clone)]
 pub struct Arena {
     groups: Vec<Group>,
+    /// What can shade a point from a lamp (clutter, by wall).
+    occluders: Vec<Group>,
     lights: Vec<PointLight>,
+    /// Each bank's colour (linear RGB, green 1).
+    bank_colours: [[f32; 3]; BANKS],
     skylights: Vec<(f32, f32, f32, f32)>,
     windows: Vec<(f32, f32, f32, f32)>,
     gates: Vec<GateShape>,
-    stands: Group,
+    /// Each gate's pole and feet.
+    stands: Vec<Group>,
 }
 
 impl Arena {
@@ -130,17 +159,18 @@ impl Arena {
         let mut lamps = Vec::new();
         let mut lights = Vec::new();
         for &x in &[-10.0f32, -5.0, 0.0, 5.0, 10.0] {
-            for &y in &[-6.0f32, 0.0, 6.0] {
+            for (bank, &y) in [-6.0f32, 0.0, 6.0].iter().enumerate() {
                 lamps.push(Boxy {
                     centre: V3::new(x, y, LAMP_Z),
-                    half: V3::new(0.7, 0.06, 0.03),
+                    half: V3::new(LAMP_HALF_LENGTH, 0.06, 0.03),
                     cos: 1.0,
                     sin: 0.0,
-                    material: Material::Lamp,
+                    material: Material::Lamp(bank as u8),
                 });
                 lights.push(PointLight {
-                    position: V3::new(x, y, LAMP_Z - 0.1),
-                    intensity: 2.4,
+                    position: V3::new(x, y, LAMP_Z - 0.05),
+                    intensity: LAMP_INTENSITY,
+                    bank,
                 });
             }
         }
@@ -153,7 +183,7 @@ impl Arena {
             [0.08, 0.08, 0.09],
             [0.40, 0.30, 0.12],
         ];
-        let mut clutter = Vec::new();
+        let mut clutter: [Vec<Boxy>; 4] = Default::default();
         for _ in 0..28 {
             let side = rng.random_range(0..4);
             let along = rng.random_range(-0.9f32..0.9);
@@ -166,7 +196,7 @@ impl Arena {
             };
             let h = rng.random_range(0.25f32..1.1);
             let yaw: f32 = rng.random_range(-0.4f32..0.4);
-            clutter.push(Boxy {
+            clutter[side].push(Boxy {
                 centre: V3::new(x, y, h),
                 half: V3::new(rng.random_range(0.2..0.9), rng.random_range(0.2..0.6), h),
                 cos: yaw.cos(),
@@ -179,21 +209,29 @@ impl Arena {
             .flat_map(|&x| [(x - 1.2, -7.0, x + 1.2, -5.2), (x - 1.2, 2.2, x + 1.2, 4.0)])
             .collect();
         let windows = vec![(-12.0, 4.2, -6.0, 5.2), (2.0, 4.2, 8.0, 5.2)];
+        // Each bank's tubes: a colour temperature between warm white and daylight.
+        let bank_colours = std::array::from_fn(|_| lamp_colour(rng.random_range(0.0..1.0)));
+        let occluders: Vec<Group> = clutter.into_iter().map(Group::new).collect();
+        let mut groups = vec![Group::new(truss), Group::new(lamps)];
+        groups.extend(occluders.iter().cloned());
         Self {
-            groups: vec![Group::new(truss), Group::new(lamps), Group::new(clutter)],
+            groups,
+            occluders,
             lights,
+            bank_colours,
             skylights,
             windows,
             gates: Vec::new(),
-            stands: Group::new(Vec::new()),
+            stands: Vec::new(),
         }
     }
 
     /// Stands the gates of a layout in the hall (replacing any before).
     pub fn set_gates(&mut self, gates: &[GateShape]) {
         self.gates = gates.to_vec();
-        let mut stands = Vec::new();
+        self.stands.clear();
         for g in gates {
+            let mut stands = Vec::new();
             let bottom = g.centre.z - g.outer_half;
             let (c, s) = (g.yaw.cos(), g.yaw.sin());
             if bottom > 0.0 {
@@ -215,14 +253,14 @@ impl Arena {
                     material: Material::Metal,
                 });
             }
+            self.stands.push(Group::new(stands));
         }
-        self.stands = Group::new(stands);
     }
 
     fn trace(&self, o: &V3, d: &V3) -> Hit {
         let mut hit = self.hall(o, d);
         let inv = V3::new(1.0 / d.x, 1.0 / d.y, 1.0 / d.z);
-        for group in self.groups.iter().chain(std::iter::once(&self.stands)) {
+        for group in self.groups.iter().chain(&self.stands) {
             if group.boxes.is_empty() || !aabb_hit(o, &inv, &group.min, &group.max, hit.t) {
                 continue;
             }
@@ -291,17 +329,20 @@ impl Arena {
         }
     }
 
-    /// Scene radiance along a ray at full light (linear RGB, 1.0 = a white wall under
-    /// the hall's lamps).
-    pub fn radiance(&self, o: &V3, d: &V3) -> [f32; 3] {
+    /// Scene radiance along a ray under `light` (linear RGB; about 1.0 for a white
+    /// wall under the hall's lamps at full light).
+    ///
+    /// `shadow_point` (-1 to 1) is where along each strip light the shadow test aims:
+    /// callers spread it over a pixel's rays for soft shadow edges.
+    pub fn radiance(&self, o: &V3, d: &V3, light: &Lit, shadow_point: f32) -> [f32; 3] {
         let hit = self.trace(o, d);
         let p = o + d * hit.t;
-        let mut rgb = match self.emission(&hit, &p) {
+        let mut rgb = match self.emission(&hit, &p, &light.state) {
             Some(e) => e,
             None => {
                 let albedo = self.albedo(&hit, &p);
-                let e = self.irradiance(&p, &hit.normal);
-                [albedo[0] * e, albedo[1] * e, albedo[2] * e]
+                let e = self.irradiance(&p, &hit.normal, light, shadow_point);
+                [albedo[0] * e[0], albedo[1] * e[1], albedo[2] * e[2]]
             }
         };
         // The cage's net: each crossing lets 85 % through and adds a little dark thread.
@@ -318,9 +359,9 @@ impl Arena {
                 let q = o + d * t;
                 let other = q[1 - axis];
                 if q.z < CAGE_Z && other.abs() < span {
-                    let e = self.irradiance(&q, &V3::z()) * 0.5;
-                    for c in &mut rgb {
-                        *c = *c * 0.85 + 0.15 * 0.08 * e;
+                    let e = self.irradiance_unshadowed(&q, &V3::z(), light);
+                    for (c, e) in rgb.iter_mut().zip(e) {
+                        *c = *c * 0.85 + 0.15 * 0.04 * e;
                     }
                 }
             }
@@ -328,14 +369,26 @@ impl Arena {
         rgb
     }
 
-    fn emission(&self, hit: &Hit, p: &V3) -> Option<[f32; 3]> {
+    fn emission(&self, hit: &Hit, p: &V3, light: &LightState) -> Option<[f32; 3]> {
+        // What the sky gives through glass: a bright day scaled by the daylight, and a
+        // faint night glow.
+        let glow = if light.version2_lamps { 0.0 } else { 0.0003 };
+        let sky = |day: [f32; 3]| day.map(|c| c * (light.daylight + glow));
         match hit.material {
-            Material::Lamp => Some([6.0, 6.0, 5.6]),
+            Material::Lamp(bank) => {
+                let bank = bank as usize;
+                if light.version2_lamps {
+                    return Some([6.0, 6.0, 5.6].map(|c| c * light.banks[bank]));
+                }
+                // A tube that is off still shows its diffuser, dimly.
+                let on = light.banks[bank] * LAMP_RADIANCE;
+                Some(self.bank_colours[bank].map(|c| c * on + 0.02))
+            }
             Material::Ceiling => self
                 .skylights
                 .iter()
                 .any(|&(x0, y0, x1, y1)| p.x > x0 && p.x < x1 && p.y > y0 && p.y < y1)
-                .then_some([3.0, 3.2, 3.6]),
+                .then(|| sky([3.0, 3.2, 3.6])),
             Material::Wall => {
                 let (a, z) = hit.uv;
                 let a = a.rem_euclid(100.0) - 50.0;
@@ -345,9 +398,9 @@ impl Arena {
                     .then(|| {
                         // Mullions every 1.5 m.
                         if (a.rem_euclid(1.5)) < 0.08 {
-                            [0.05, 0.05, 0.05]
+                            [0.05 * light.daylight; 3]
                         } else {
-                            [1.6, 1.7, 1.9]
+                            sky([1.6, 1.7, 1.9])
                         }
                     })
             }
@@ -411,25 +464,199 @@ impl Arena {
                 [c[0] * n, c[1] * n, c[2] * n]
             }
             Material::Metal => [0.35, 0.36, 0.38],
-            Material::Lamp => [0.9, 0.9, 0.9],
+            Material::Lamp(_) => [0.9, 0.9, 0.9],
             Material::GateFrame => gate_albedo(u, v),
         }
     }
 
-    /// Light falling on a surface at full light: a dim sky-like term from the roof
-    /// plus the lamps (no shadows).
-    fn irradiance(&self, p: &V3, n: &V3) -> f32 {
-        let mut e = 0.22 + 0.18 * n.z;
-        for l in &self.lights {
-            let to = l.position - p;
-            let d2 = to.norm_squared();
-            let cos = n.dot(&to) / d2.sqrt();
-            if cos > 0.0 {
-                e += l.intensity * cos / d2;
+    /// Light falling on a surface: the lamps (the two strongest shadowed when `light`
+    /// asks for shadows), their bounce off the floor, and daylight's sky term.
+    fn irradiance(&self, p: &V3, n: &V3, light: &Lit, shadow_point: f32) -> [f32; 3] {
+        if !light.shadows {
+            return self.irradiance_unshadowed(p, n, light);
+        }
+        let mut e = light.indirect(p, n);
+        // The two strongest lamps, kept aside to test for shadow.
+        let mut strongest: [(f32, usize); 2] = [(0.0, usize::MAX); 2];
+        for (i, l) in self.lights.iter().enumerate() {
+            let c = self.direct(l, p, n, &light.state);
+            if c <= 0.0 {
+                continue;
+            }
+            // What drops out of the two strongest is lit unshadowed.
+            let dropped = if c > strongest[0].0 {
+                let d = strongest[1];
+                strongest[1] = strongest[0];
+                strongest[0] = (c, i);
+                d
+            } else if c > strongest[1].0 {
+                std::mem::replace(&mut strongest[1], (c, i))
+            } else {
+                (c, i)
+            };
+            if dropped.1 != usize::MAX {
+                self.add_lamp(&mut e, &self.lights[dropped.1], dropped.0, &light.state);
+            }
+        }
+        let from = p + n * 2e-3;
+        for (c, i) in strongest {
+            if i == usize::MAX {
+                continue;
+            }
+            let l = &self.lights[i];
+            let aim = l.position + V3::new(shadow_point * LAMP_HALF_LENGTH, 0.0, 0.0);
+            if !self.shadowed(&from, &aim) {
+                self.add_lamp(&mut e, l, c, &light.state);
             }
         }
         e
     }
+
+    fn irradiance_unshadowed(&self, p: &V3, n: &V3, light: &Lit) -> [f32; 3] {
+        let mut e = light.indirect(p, n);
+        for l in &self.lights {
+            let c = self.direct(l, p, n, &light.state);
+            if c > 0.0 {
+                self.add_lamp(&mut e, l, c, &light.state);
+            }
+        }
+        e
+    }
+
+    fn add_lamp(&self, e: &mut [f32; 3], l: &PointLight, c: f32, light: &LightState) {
+        if light.version2_lamps {
+            e.iter_mut().for_each(|e| *e += c);
+            return;
+        }
+        for (e, k) in e.iter_mut().zip(self.bank_colours[l.bank]) {
+            *e += c * k;
+        }
+    }
+
+    /// One lamp's direct irradiance at `p` (facing `n`), unshadowed.
+    fn direct(&self, l: &PointLight, p: &V3, n: &V3, light: &LightState) -> f32 {
+        let out = light.banks[l.bank];
+        if out <= 0.0 {
+            return 0.0;
+        }
+        let to = l.position - p;
+        let d2 = to.norm_squared();
+        let d = d2.sqrt();
+        let cos_surface = n.dot(&to) / d;
+        if cos_surface <= 0.0 {
+            return 0.0;
+        }
+        // Strongest straight down, a quarter of it sideways, none straight up.
+        if light.version2_lamps {
+            return VERSION2_LAMP_INTENSITY * out * cos_surface / d2;
+        }
+        let down = to.z / d;
+        let profile = if down >= 0.0 {
+            0.25 + 0.75 * down
+        } else {
+            0.25 * (1.0 + down).powi(3)
+        };
+        l.intensity * out * profile * cos_surface / d2
+    }
+
+    /// The hall under `state`: the light on the floor tabulated for the bounce.
+    pub fn lit(&self, state: LightState, shadows: bool) -> Lit {
+        let (nx, ny) = (FLOOR_CELLS_X + 1, FLOOR_CELLS_Y + 1);
+        let mut floor = Vec::with_capacity(nx * ny);
+        for j in 0..ny {
+            for i in 0..nx {
+                let below = V3::new(
+                    -HALL_X + 2.0 * HALL_X * i as f32 / FLOOR_CELLS_X as f32,
+                    -HALL_Y + 2.0 * HALL_Y * j as f32 / FLOOR_CELLS_Y as f32,
+                    0.0,
+                );
+                let mut e = [0.0f32; 3];
+                for l in &self.lights {
+                    let c = self.direct(l, &below, &V3::z(), &state);
+                    if c > 0.0 && !state.version2_lamps {
+                        self.add_lamp(&mut e, l, c, &state);
+                    }
+                }
+                floor.push(e);
+            }
+        }
+        Lit {
+            state,
+            shadows,
+            floor,
+        }
+    }
+
+    /// Whether something stands between `p` and the lamp point `lamp`.
+    fn shadowed(&self, p: &V3, lamp: &V3) -> bool {
+        let to = lamp - p;
+        let t_max = to.norm();
+        let d = to / t_max;
+        for g in &self.gates {
+            if gate_hit(g, p, &d, t_max).is_some() {
+                return true;
+            }
+        }
+        let inv = V3::new(1.0 / d.x, 1.0 / d.y, 1.0 / d.z);
+        for group in self.occluders.iter().chain(&self.stands) {
+            if group.boxes.is_empty() || !aabb_hit(p, &inv, &group.min, &group.max, t_max) {
+                continue;
+            }
+            if group
+                .boxes
+                .iter()
+                .any(|b| box_hit(b, p, &d, t_max).is_some())
+            {
+                return true;
+            }
+        }
+        false
+    }
+}
+
+/// Cells of the floor's light table (0.25 m).
+const FLOOR_CELLS_X: usize = 112;
+const FLOOR_CELLS_Y: usize = 80;
+
+/// The light a frame is rendered under: the lamps and sky, whether lamps cast shadows,
+/// and the direct light on the floor (a grid over the hall) for the bounce.
+#[derive(Debug, Clone)]
+pub struct Lit {
+    pub state: LightState,
+    pub shadows: bool,
+    floor: Vec<[f32; 3]>,
+}
+
+impl Lit {
+    /// Light that does not come straight from a lamp: the floor's bounce (what the floor
+    /// below receives, times its albedo, mostly onto surfaces facing down or sideways)
+    /// and in daylight the sky through the roof.
+    fn indirect(&self, p: &V3, n: &V3) -> [f32; 3] {
+        let fx = ((p.x + HALL_X) / (2.0 * HALL_X) * FLOOR_CELLS_X as f32)
+            .clamp(0.0, FLOOR_CELLS_X as f32 - 1e-3);
+        let fy = ((p.y + HALL_Y) / (2.0 * HALL_Y) * FLOOR_CELLS_Y as f32)
+            .clamp(0.0, FLOOR_CELLS_Y as f32 - 1e-3);
+        let (i, j) = (fx as usize, fy as usize);
+        let (ax, ay) = (fx - i as f32, fy - j as f32);
+        let row = FLOOR_CELLS_X + 1;
+        let at = |i: usize, j: usize| self.floor[j * row + i];
+        let (a, b, c, d) = (at(i, j), at(i + 1, j), at(i, j + 1), at(i + 1, j + 1));
+        let facing = FLOOR_ALBEDO * (0.35 - 0.25 * n.z);
+        let sky = self.state.daylight * (0.22 + 0.18 * n.z);
+        std::array::from_fn(|k| {
+            let top = a[k] + ax * (b[k] - a[k]);
+            let bottom = c[k] + ax * (d[k] - c[k]);
+            (top + ay * (bottom - top)) * facing + sky
+        })
+    }
+}
+
+/// A fluorescent or LED tube's colour for `t` in [0, 1]: warm white (about 3,000 K) to
+/// daylight (about 6,500 K), green normalised to 1.
+fn lamp_colour(t: f32) -> [f32; 3] {
+    const WARM: [f32; 3] = [1.18, 1.0, 0.62];
+    const COOL: [f32; 3] = [0.92, 1.0, 1.08];
+    std::array::from_fn(|c| WARM[c] + t * (COOL[c] - WARM[c]))
 }
 
 /// Black frame with white chequered corners and a white badge on the top bar.
@@ -581,6 +808,7 @@ fn fbm(x: f32, y: f32) -> f32 {
 
 #[cfg(test)]
 mod tests {
+    use super::super::lighting::LightingMode;
     use super::*;
     use rand::SeedableRng;
 
@@ -618,7 +846,7 @@ mod tests {
         let up = a.trace(&o, &V3::new(0.01, 0.013, 1.0).normalize());
         assert!(matches!(
             up.material,
-            Material::Ceiling | Material::Metal | Material::Lamp
+            Material::Ceiling | Material::Metal | Material::Lamp(_)
         ));
     }
 
@@ -632,12 +860,50 @@ mod tests {
         assert!(corner.iter().any(|&c| c > 0.8) && corner.iter().any(|&c| c < 0.1));
     }
 
+    fn full(a: &Arena, shadows: bool) -> Lit {
+        a.lit(LightState::at(100.0, LightingMode::Night), shadows)
+    }
+
     #[test]
     fn lamps_light_the_floor_below_them() {
         let a = arena_with_gate();
-        let below = a.irradiance(&V3::new(0.0, 0.0, 0.0), &V3::z());
-        let corner = a.irradiance(&V3::new(13.5, 9.5, 0.0), &V3::z());
-        assert!(below > corner);
-        assert!(below > 0.5 && below < 2.0, "{below}");
+        let lit = full(&a, true);
+        let below = a.irradiance(&V3::new(0.0, 0.0, 0.0), &V3::z(), &lit, 0.0)[1];
+        let corner = a.irradiance(&V3::new(13.5, 9.5, 0.0), &V3::z(), &lit, 0.0)[1];
+        assert!(below > 2.0 * corner, "{below} {corner}");
+        assert!(below > 0.2 && below < 2.0, "{below}");
+    }
+
+    #[test]
+    fn a_gate_shadows_the_floor_behind_it_from_its_lamp() {
+        // A gate facing along y, 1 m beside the lamp at (5, 0): its bottom bar
+        // (z 2.95 to 3.25) shades the floor about 2 m from below the lamp.
+        let mut a = Arena::new(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
+        a.set_gates(&[GateShape {
+            centre: V3::new(5.0, 1.0, 4.0),
+            yaw: std::f32::consts::FRAC_PI_2,
+            inner_half: 0.75,
+            outer_half: 1.05,
+        }]);
+        let floor = |p: V3, shadows| a.irradiance(&p, &V3::z(), &full(&a, shadows), 0.0)[1];
+        let shaded = V3::new(5.0, 6.15 / (6.15 - 3.1), 0.0);
+        let open = V3::new(5.0, -2.0, 0.0);
+        assert!(floor(shaded, true) < 0.9 * floor(shaded, false));
+        assert!((floor(open, true) - floor(open, false)).abs() < 1e-5);
+    }
+
+    #[test]
+    fn night_switches_off_the_sky_and_dark_banks_darken_their_side() {
+        let a = arena_with_gate();
+        let day = a.lit(LightState::at(100.0, LightingMode::Daylight), false);
+        let up = V3::new(0.01, 0.013, 1.0).normalize();
+        // Looking up through a skylight (x 1.8 to 4.2, y 2.2 to 4), between trusses.
+        let o = V3::new(2.3, 3.1, 1.0);
+        let night = full(&a, false);
+        assert!(a.radiance(&o, &up, &day, 0.0)[2] > 10.0 * a.radiance(&o, &up, &night, 0.0)[2]);
+        let ten = a.lit(LightState::at(10.0, LightingMode::Night), false);
+        let north = a.irradiance(&V3::new(0.0, 8.0, 0.0), &V3::z(), &ten, 0.0)[1];
+        let centre = a.irradiance(&V3::new(0.0, 0.0, 0.0), &V3::z(), &ten, 0.0)[1];
+        assert!(centre > 4.0 * north, "{centre} {north}");
     }
 }

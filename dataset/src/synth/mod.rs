@@ -5,7 +5,9 @@
 //! and the frame index, so the output is the same whatever the number of threads.
 
 pub mod arena;
+pub mod exposure;
 pub mod flight;
+pub mod lighting;
 pub mod sensor;
 
 use std::path::{Path, PathBuf};
@@ -23,16 +25,23 @@ use crate::sequence::{
     FORMAT, FRAMES_DIR, GateGeometry, GateTrack, LightStep, Provenance, Sequence, SequenceMeta,
     TimedPose, frame_path, light_at, write_gates, write_labels, write_meta, write_poses,
 };
-use arena::{Arena, GateShape, V3};
+use arena::{Arena, GateShape, Lit, V3};
+use exposure::{Exposure, ExposureControl, Metering, Shot, WhiteBalance};
 use flight::{Clip, Layout};
-use sensor::SensorModel;
+use lighting::{LightState, LightingConfig};
+use sensor::{Readout, SensorModel};
 
-/// The paper's five light levels, brightest first.
 /// Bumped whenever the same settings render different frames, so that caches of renders
 /// (`gatelight run`'s) know theirs are stale. 2: gates at least
-/// [`flight::MIN_GATE_SPACING_M`] apart.
-pub const RENDERER_VERSION: u32 = 2;
+/// [`flight::MIN_GATE_SPACING_M`] apart. 3: the night hall (lamps the only light, banks
+/// dimmed and switched, shadows, bloom) and a camera with auto-exposure, auto white
+/// balance, motion blur over the exposure, row noise and hot pixels.
+pub const RENDERER_VERSION: u32 = 3;
 
+/// Per-frame camera settings written beside a synthetic recording's frames.
+pub const EXPOSURE_FILE: &str = "exposure.csv";
+
+/// The paper's five light levels, brightest first.
 pub const PAPER_LEVELS: [f64; 5] = [100.0, 50.0, 40.0, 20.0, 10.0];
 /// The paper's dataset size.
 pub const PAPER_SAMPLES: usize = 6760;
@@ -58,9 +67,18 @@ pub struct SynthConfig {
     /// Share of clips that race along the track (the rest drift and turn).
     pub race_share: f64,
     pub sensor: SensorModel,
-    /// Sub-frames averaged over the exposure time; 1 = no motion blur.
+    pub lighting: LightingConfig,
+    pub exposure: Exposure,
+    pub white_balance: WhiteBalance,
+    /// Rays per pixel, each at its own instant of the exposure (stratified).
     pub blur_samples: usize,
-    pub exposure_s: f64,
+    /// The camera moves during the exposure (off: every ray at the frame's instant).
+    pub motion_blur: bool,
+    /// Rolling shutter: the time from the first row's exposure to the last's (0: a
+    /// global shutter). The frame's stamp is the middle row's mid-exposure.
+    pub rolling_shutter_s: f64,
+    /// JPEG compression at this quality (1 to 100) before the frame is stored.
+    pub jpeg_quality: Option<u8>,
     pub label: LabelConfig,
     /// Every level flies the same layouts and poses (paired comparisons, figures); by
     /// default each level has flights of its own, like recordings made at other times.
@@ -84,8 +102,13 @@ impl Default for SynthConfig {
             clips_per_layout: 2,
             race_share: 0.75,
             sensor: SensorModel::default(),
+            lighting: LightingConfig::default(),
+            exposure: Exposure::default(),
+            white_balance: WhiteBalance::default(),
             blur_samples: 1,
-            exposure_s: 0.01,
+            motion_blur: true,
+            rolling_shutter_s: 0.0,
+            jpeg_quality: None,
             label: LabelConfig::default(),
             same_flights: false,
             light_steps: Vec::new(),
@@ -116,14 +139,24 @@ pub fn sequence_name(level: f64) -> String {
 struct PlannedFrame {
     t_ns: u64,
     layout: usize,
-    /// The pose at the capture instant, then the sub-frame poses for motion blur.
-    poses: Vec<Pose>,
+    clip: usize,
+    /// Seconds into the clip.
+    t_clip: f64,
+    /// The pose at the frame's stamp.
+    pose: Pose,
 }
 
 /// Flights of one light level.
 struct Plan {
     layouts: Vec<Layout>,
+    clips: Vec<Clip>,
     frames: Vec<PlannedFrame>,
+}
+
+impl Plan {
+    fn pose(&self, frame: &PlannedFrame, offset_s: f64) -> Pose {
+        self.clips[frame.clip].pose_at(&self.layouts[frame.layout], frame.t_clip + offset_s)
+    }
 }
 
 fn level_seed(seed: u64, level: f64) -> u64 {
@@ -136,11 +169,11 @@ fn plan(config: &SynthConfig, level: f64, frames: usize) -> Plan {
     let mut rng = ChaCha8Rng::seed_from_u64(level_seed(config.seed, flights_of));
     let dt = 1.0 / config.frame_rate_hz;
     let mut layouts = Vec::new();
+    let mut clips = Vec::new();
     let mut out = Vec::with_capacity(frames);
     let mut t0 = 0.0f64;
-    let mut clip_index = 0;
     while out.len() < frames {
-        if clip_index % config.clips_per_layout == 0 {
+        if clips.len() % config.clips_per_layout == 0 {
             layouts.push(Layout::random(&mut rng));
         }
         let layout_index = layouts.len() - 1;
@@ -148,28 +181,21 @@ fn plan(config: &SynthConfig, level: f64, frames: usize) -> Plan {
         let clip = Clip::random(&mut rng, layout, config.race_share);
         for k in 0..config.clip_frames.min(frames - out.len()) {
             let t = k as f64 * dt;
-            let poses = (0..config.blur_samples)
-                .map(|j| {
-                    let back = if config.blur_samples > 1 {
-                        config.exposure_s * j as f64 / (config.blur_samples - 1) as f64
-                    } else {
-                        0.0
-                    };
-                    clip.pose_at(layout, t - back)
-                })
-                .collect();
             out.push(PlannedFrame {
                 t_ns: ((t0 + t) * 1e9).round() as u64,
                 layout: layout_index,
-                poses,
+                clip: clips.len(),
+                t_clip: t,
+                pose: clip.pose_at(layout, t),
             });
         }
+        clips.push(clip);
         // A second's gap between clips, as between recorded flights.
         t0 += config.clip_frames as f64 * dt + 1.0;
-        clip_index += 1;
     }
     Plan {
         layouts,
+        clips,
         frames: out,
     }
 }
@@ -199,40 +225,177 @@ impl RayTable {
     }
 }
 
-/// Renders one frame (RGB8, row-major).
-#[allow(clippy::too_many_arguments)]
-fn render(
+/// Camera poses (optical frame) at evenly spaced instants around a frame's stamp, for
+/// the rays of a moving camera: motion blur over the exposure and a rolling shutter's
+/// row delay.
+struct PoseTable {
+    start_s: f64,
+    step_s: f64,
+    cams: Vec<(V3, nalgebra::Matrix3<f32>)>,
+}
+
+/// Instants of the pose table: a ray's instant lands within half a step of one.
+const POSE_STEPS: usize = 48;
+
+impl PoseTable {
+    fn new(plan: &Plan, frame: &PlannedFrame, extrinsics: &Extrinsics, span_s: f64) -> Self {
+        let steps = if span_s > 0.0 { POSE_STEPS } else { 1 };
+        let start_s = -span_s / 2.0;
+        let step_s = if steps > 1 {
+            span_s / (steps - 1) as f64
+        } else {
+            0.0
+        };
+        let cams = (0..steps)
+            .map(|k| {
+                let pose = if steps == 1 {
+                    frame.pose
+                } else {
+                    plan.pose(frame, start_s + k as f64 * step_s)
+                };
+                let c = camera_pose(&pose, extrinsics);
+                let r = c.orientation.to_rotation_matrix();
+                (c.position.cast::<f32>(), r.matrix().cast::<f32>())
+            })
+            .collect();
+        Self {
+            start_s,
+            step_s,
+            cams,
+        }
+    }
+
+    fn at(&self, offset_s: f64) -> &(V3, nalgebra::Matrix3<f32>) {
+        if self.cams.len() == 1 {
+            return &self.cams[0];
+        }
+        let k = ((offset_s - self.start_s) / self.step_s).round();
+        &self.cams[(k.max(0.0) as usize).min(self.cams.len() - 1)]
+    }
+}
+
+/// What one frame is rendered with.
+struct FrameSetup<'a> {
+    arena: &'a Arena,
+    rays: &'a RayTable,
+    lit: &'a Lit,
+    shot: Shot,
+    width: usize,
+    height: usize,
+}
+
+/// The pixel spacing of the exposure meter's grid.
+const METER_STRIDE: usize = 8;
+
+/// What the camera meters for a frame: the radiance reaching the sensor on a coarse grid
+/// at the stamp's pose, the brightest 2 % (lamps) left out.
+fn meter(
     arena: &Arena,
     rays: &RayTable,
-    extrinsics: &Extrinsics,
-    poses: &[Pose],
-    level: f32,
-    sensor: &SensorModel,
+    lit: &Lit,
+    cam: &(V3, nalgebra::Matrix3<f32>),
+    width: usize,
+) -> Metering {
+    let (o, r) = cam;
+    let mut samples: Vec<[f32; 3]> = rays
+        .rays
+        .iter()
+        .zip(&rays.vignette)
+        .enumerate()
+        .filter(|(i, _)| (i % width) % METER_STRIDE == 0 && (i / width) % METER_STRIDE == 0)
+        .map(|(_, (ray, vig))| arena.radiance(o, &(r * ray), lit, 0.0).map(|c| c * vig))
+        .collect();
+    Metering::from_samples(&mut samples, 0.02)
+}
+
+/// Renders one frame (RGB8, row-major).
+fn render(
+    setup: &FrameSetup,
+    poses: &PoseTable,
+    config: &SynthConfig,
+    camera_seed: u64,
     rng: &mut impl Rng,
     out: &mut [u8],
 ) {
-    let cams: Vec<(V3, nalgebra::Matrix3<f32>)> = poses
-        .iter()
-        .map(|p| {
-            let c = camera_pose(p, extrinsics);
-            let r = c.orientation.to_rotation_matrix();
-            (c.position.cast::<f32>(), r.matrix().cast::<f32>())
-        })
-        .collect();
-    let inv = 1.0 / cams.len() as f32;
-    for ((px, ray), vig) in out.chunks_exact_mut(3).zip(&rays.rays).zip(&rays.vignette) {
-        let mut acc = [0.0f32; 3];
-        for (o, r) in &cams {
-            let d = r * ray;
-            let rgb = arena.radiance(o, &d);
+    let FrameSetup {
+        arena,
+        rays,
+        lit,
+        shot,
+        width,
+        height,
+    } = *setup;
+    let readout = Readout::new(&config.sensor, shot, camera_seed);
+    let n = config.blur_samples;
+    let exposure = if config.motion_blur {
+        shot.exposure_s
+    } else {
+        0.0
+    };
+    let mut signal = vec![0.0f32; width * height * 3];
+    for v in 0..height {
+        let row_time = if height > 1 {
+            config.rolling_shutter_s * (v as f64 / (height - 1) as f64 - 0.5)
+        } else {
+            0.0
+        };
+        let row_offset = readout.row_offset(rng);
+        for u in 0..width {
+            let i = v * width + u;
+            let ray = &rays.rays[i];
+            let mut acc = [0.0f32; 3];
+            for j in 0..n {
+                let jitter: f64 = rng.random();
+                let t = row_time + exposure * ((j as f64 + jitter) / n as f64 - 0.5);
+                let (o, r) = poses.at(t);
+                // The shadow test's point along the lamp alternates between the rays of
+                // a pixel and between neighbours: soft edges at one test per ray.
+                let shadow_point = if (j + u + v) % 2 == 0 { -0.5 } else { 0.5 };
+                let rgb = arena.radiance(o, &(r * ray), lit, shadow_point);
+                for c in 0..3 {
+                    acc[c] += rgb[c];
+                }
+            }
+            let vig = rays.vignette[i] / n as f32;
             for c in 0..3 {
-                acc[c] += rgb[c];
+                signal[i * 3 + c] = readout.signal(acc[c] * vig, c, i, row_offset, rng);
             }
         }
-        for c in 0..3 {
-            px[c] = sensor.expose(acc[c] * inv * vig, level, rng);
-        }
     }
+    if config.lighting.bloom {
+        sensor::bloom(&mut signal, width, height, (width / 80).max(1), 0.35);
+    }
+    for (o, s) in out.iter_mut().zip(&signal) {
+        *o = readout.encode(*s);
+    }
+}
+
+/// The settings of every frame: the meter's readings run through the camera's
+/// controller, which starts settled at each clip (a separate recording).
+fn shots(config: &SynthConfig, plan: &Plan, metering: &[Metering]) -> Vec<Shot> {
+    let dt = 1.0 / config.frame_rate_hz;
+    let mut control = None;
+    plan.frames
+        .iter()
+        .zip(metering)
+        .enumerate()
+        .map(|(i, (f, m))| {
+            if i > 0 && plan.frames[i - 1].clip != f.clip {
+                control = None;
+            }
+            control
+                .get_or_insert_with(|| {
+                    ExposureControl::new(
+                        config.exposure,
+                        config.white_balance,
+                        config.sensor.electrons_per_unit_s,
+                        config.sensor.full_well,
+                        dt,
+                    )
+                })
+                .next(m, dt)
+        })
+        .collect()
 }
 
 /// What was written for one level.
@@ -246,9 +409,62 @@ pub struct SequenceSummary {
     pub frames_without_gates: usize,
     pub min_distance_m: f64,
     pub max_distance_m: f64,
+    /// The camera's exposure time (median and longest, ms) and gain (median, highest).
+    pub exposure_ms: [f64; 2],
+    pub gain: [f64; 2],
 }
 
+/// The hall and camera as a whole.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Look {
+    /// The night lab: lamps the only light, dimmed and switched by the level, shadows
+    /// and bloom, and a camera with auto-exposure, auto white balance, motion blur over
+    /// the exposure, row noise and hot pixels (the defaults).
+    Night,
+    /// Renderer version 2's hall and camera: daylight, its lamps, a fixed exposure that
+    /// gives its brightness, and none of the camera effects. The shipped weights were
+    /// trained on it.
+    Daylight,
+}
+
+/// Renderer version 2's fixed exposure: 1,400 electrons for radiance 1 at the default
+/// sensitivity.
+pub const VERSION2_EXPOSURE_S: f64 = 1400.0 / 0.6e6;
+
 impl SynthConfig {
+    /// These settings with `look`'s hall and camera.
+    pub fn with_look(self, look: Look) -> Self {
+        match look {
+            Look::Night => Self {
+                lighting: LightingConfig::default(),
+                exposure: Exposure::default(),
+                white_balance: WhiteBalance::default(),
+                motion_blur: true,
+                sensor: SensorModel::default(),
+                ..self
+            },
+            Look::Daylight => Self {
+                lighting: LightingConfig {
+                    mode: lighting::LightingMode::Daylight,
+                    shadows: false,
+                    bloom: false,
+                },
+                exposure: Exposure::Fixed {
+                    exposure_s: VERSION2_EXPOSURE_S,
+                    gain: 1.0,
+                },
+                white_balance: WhiteBalance::Fixed,
+                motion_blur: false,
+                sensor: SensorModel {
+                    row_noise: 0.0,
+                    hot_pixel_share: 0.0,
+                    ..SensorModel::default()
+                },
+                ..self
+            },
+        }
+    }
+
     pub fn validate(&self) -> Result<(), SynthError> {
         let bad = |m: &str| Err(SynthError::Config(m.into()));
         if self.levels.is_empty() {
@@ -265,6 +481,55 @@ impl SynthConfig {
         }
         if self.clip_frames == 0 || self.clips_per_layout == 0 || self.blur_samples == 0 {
             return bad("clip_frames, clips_per_layout and blur_samples must be positive");
+        }
+        match self.exposure {
+            Exposure::Fixed { exposure_s, gain } => {
+                if !(exposure_s > 0.0 && exposure_s < 1.0 && gain >= 1.0 && gain.is_finite()) {
+                    return bad("fixed exposure: a time in (0, 1) s and a gain of at least 1");
+                }
+            }
+            Exposure::Auto(ae) => {
+                if !(ae.min_exposure_s > 0.0
+                    && ae.min_exposure_s <= ae.max_exposure_s
+                    && ae.max_exposure_s < 1.0
+                    && ae.max_gain >= 1.0
+                    && ae.max_gain.is_finite()
+                    && ae.target > 0.0
+                    && ae.target < 1.0
+                    && ae.time_constant_s >= 0.0)
+                {
+                    return bad(
+                        "auto-exposure: 0 < min <= max exposure < 1 s, max gain >= 1, target in (0, 1), time constant >= 0",
+                    );
+                }
+            }
+        }
+        if let WhiteBalance::Auto {
+            time_constant_s,
+            max_gain,
+        } = self.white_balance
+            && !(time_constant_s >= 0.0 && max_gain >= 1.0 && max_gain.is_finite())
+        {
+            return bad("auto white balance: time constant >= 0 and max gain >= 1");
+        }
+        if !(self.rolling_shutter_s >= 0.0 && self.rolling_shutter_s < 1.0) {
+            return bad("rolling shutter readout: in [0, 1) s");
+        }
+        if self.jpeg_quality.is_some_and(|q| !(1..=100).contains(&q)) {
+            return bad("JPEG quality: 1 to 100");
+        }
+        let s = &self.sensor;
+        if !(s.electrons_per_unit_s > 0.0
+            && s.full_well > 0.0
+            && s.read_noise >= 0.0
+            && s.row_noise >= 0.0
+            && (0.0..=1.0).contains(&s.hot_pixel_share)
+            && s.hot_pixel_current >= 0.0
+            && s.gamma > 0.0)
+        {
+            return bad(
+                "sensor: positive rates, full well and gamma; noise >= 0; hot pixel share in [0, 1]",
+            );
         }
         if self.frame_rate_hz.is_nan()
             || self.frame_rate_hz <= 0.0
@@ -333,36 +598,76 @@ pub fn render_dataset(
             })
             .collect();
         let seed = level_seed(config.seed, level);
+        let (width, height) = (camera.width as usize, camera.height as usize);
+        // One light per distinct level of the recording (the level and its steps).
+        let percent_at =
+            |f: &PlannedFrame| light_at(level, &config.light_steps, f.t_ns as f64 * 1e-9);
+        let mut lits: Vec<(f64, Lit)> = Vec::new();
+        for f in &plan.frames {
+            let percent = percent_at(f);
+            if !lits.iter().any(|(p, _)| *p == percent) {
+                let state = LightState::at(percent, config.lighting.mode);
+                lits.push((percent, base.lit(state, config.lighting.shadows)));
+            }
+        }
+        let lit_at = |f: &PlannedFrame| -> &Lit {
+            let percent = percent_at(f);
+            lits.iter()
+                .find(|(p, _)| *p == percent)
+                .map_or(&lits[0].1, |(_, l)| l)
+        };
+        let metering: Vec<Metering> = plan
+            .frames
+            .par_iter()
+            .map(|f| {
+                let cam = PoseTable::new(&plan, f, &extrinsics, 0.0);
+                meter(&arenas[f.layout], &rays, lit_at(f), cam.at(0.0), width)
+            })
+            .collect();
+        let shots = shots(config, &plan, &metering);
         plan.frames
             .par_iter()
+            .zip(&shots)
             .enumerate()
-            .try_for_each(|(i, f)| -> Result<(), SynthError> {
+            .try_for_each(|(i, (f, shot))| -> Result<(), SynthError> {
                 let mut rng = ChaCha8Rng::seed_from_u64(
                     seed ^ (i as u64).wrapping_mul(0xA24B_AED4_963E_E407),
                 );
-                let mut rgb = vec![0u8; (camera.width * camera.height * 3) as usize];
-                render(
-                    &arenas[f.layout],
-                    &rays,
-                    &extrinsics,
-                    &f.poses,
-                    (light_at(level, &config.light_steps, f.t_ns as f64 * 1e-9) / 100.0) as f32,
-                    &config.sensor,
-                    &mut rng,
-                    &mut rgb,
-                );
+                let blur = if config.motion_blur {
+                    shot.exposure_s
+                } else {
+                    0.0
+                };
+                let poses = PoseTable::new(&plan, f, &extrinsics, blur + config.rolling_shutter_s);
+                let setup = FrameSetup {
+                    arena: &arenas[f.layout],
+                    rays: &rays,
+                    lit: lit_at(f),
+                    shot: *shot,
+                    width,
+                    height,
+                };
+                let mut rgb = vec![0u8; width * height * 3];
+                render(&setup, &poses, config, config.seed, &mut rng, &mut rgb);
+                if let Some(quality) = config.jpeg_quality {
+                    rgb = jpeg_round_trip(&rgb, camera.width, camera.height, quality)
+                        .map_err(|e| SynthError::Config(format!("JPEG compression: {e}")))?;
+                }
                 let path = frame_path(&dir, i);
                 save_png(&path, &rgb, camera.width, camera.height).map_err(io(&path))?;
                 progress();
                 Ok(())
             })?;
+        let exposure_path = dir.join(EXPOSURE_FILE);
+        write_exposure(&exposure_path, &plan, &shots, level, &config.light_steps)
+            .map_err(io(&exposure_path))?;
 
         let poses: Vec<TimedPose> = plan
             .frames
             .iter()
             .map(|f| TimedPose {
                 t_ns: f.t_ns,
-                pose: f.poses[0],
+                pose: f.pose,
             })
             .collect();
         // A gate set from the first frame of each layout on.
@@ -395,10 +700,15 @@ pub fn render_dataset(
                 ),
                 seed: Some(config.seed),
                 notes: Some(format!(
-                    "{} layouts, {} frames per clip, {:.0}% racing clips, {} blur samples",
+                    "{} layouts, {} frames per clip, {:.0}% racing clips, {:?} lighting, {} exposure, {} rays per pixel",
                     plan.layouts.len(),
                     config.clip_frames,
                     config.race_share * 100.0,
+                    config.lighting.mode,
+                    match config.exposure {
+                        Exposure::Auto(_) => "auto",
+                        Exposure::Fixed { .. } => "fixed",
+                    },
                     config.blur_samples
                 )),
             },
@@ -427,9 +737,20 @@ pub fn render_dataset(
             frames_without_gates: labels.iter().filter(|l| l.gates.is_empty()).count(),
             min_distance_m: distances.iter().copied().fold(f64::INFINITY, f64::min),
             max_distance_m: distances.iter().copied().fold(0.0, f64::max),
+            exposure_ms: median_max(shots.iter().map(|s| s.exposure_s * 1e3)),
+            gain: median_max(shots.iter().map(|s| s.gain as f64)),
         });
     }
     Ok(summaries)
+}
+
+fn median_max(values: impl Iterator<Item = f64>) -> [f64; 2] {
+    let mut v: Vec<f64> = values.collect();
+    v.sort_by(f64::total_cmp);
+    match v.last() {
+        Some(&max) => [v[v.len() / 2], max],
+        None => [0.0; 2],
+    }
 }
 
 fn gate_shapes(layout: &Layout, gate: &GateGeometry) -> Vec<GateShape> {
@@ -443,6 +764,53 @@ fn gate_shapes(layout: &Layout, gate: &GateGeometry) -> Vec<GateShape> {
             outer_half: (gate.outer_size_m / 2.0) as f32,
         })
         .collect()
+}
+
+/// The frame after JPEG compression at `quality`: what a camera streaming MJPEG gives.
+fn jpeg_round_trip(
+    rgb: &[u8],
+    width: u32,
+    height: u32,
+    quality: u8,
+) -> image::ImageResult<Vec<u8>> {
+    let mut bytes = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, quality).encode(
+        rgb,
+        width,
+        height,
+        image::ExtendedColorType::Rgb8,
+    )?;
+    Ok(
+        image::load_from_memory_with_format(&bytes, image::ImageFormat::Jpeg)?
+            .to_rgb8()
+            .into_raw(),
+    )
+}
+
+/// The camera's settings per frame, as a real camera's metadata gives them.
+fn write_exposure(
+    path: &Path,
+    plan: &Plan,
+    shots: &[Shot],
+    level: f64,
+    steps: &[LightStep],
+) -> std::io::Result<()> {
+    use std::fmt::Write;
+    let mut text = String::from("t_ns,light_percent,exposure_s,gain,wb_r,wb_g,wb_b\n");
+    for (f, s) in plan.frames.iter().zip(shots) {
+        let _ = writeln!(
+            text,
+            "{},{},{:.7},{:.4},{:.4},{:.4},{:.4}",
+            f.t_ns,
+            light_at(level, steps, f.t_ns as f64 * 1e-9),
+            s.exposure_s,
+            s.gain,
+            s.white_balance[0],
+            s.white_balance[1],
+            s.white_balance[2]
+        );
+    }
+    crate::sequence::write_atomic(path, text.as_bytes())
 }
 
 fn save_png(path: &Path, rgb: &[u8], width: u32, height: u32) -> std::io::Result<()> {
@@ -478,9 +846,9 @@ mod tests {
         assert_eq!(a.frames.len(), 60);
         for (x, y) in a.frames.iter().zip(&b.frames) {
             assert_eq!(x.t_ns, y.t_ns);
-            assert_eq!(x.poses[0], y.poses[0]);
+            assert_eq!(x.pose, y.pose);
         }
-        assert_ne!(a.frames[0].poses[0], d.frames[0].poses[0]);
+        assert_ne!(a.frames[0].pose, d.frames[0].pose);
         assert!(a.frames.windows(2).all(|w| w[0].t_ns < w[1].t_ns));
     }
 

@@ -9,7 +9,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Args;
-use gatelight_dataset::synth::SynthConfig;
+use gatelight_dataset::synth::{Look, SynthConfig};
 
 use super::scenario::{self, Scenario, ScenarioRun};
 use crate::supervisor::{self, Pipeline, RunSpec, RunSummary};
@@ -88,7 +88,8 @@ fn default_recording(cache: &Path, frames: usize) -> anyhow::Result<PathBuf> {
         frame_rate_hz: 30.0,
         clip_frames: frames,
         ..SynthConfig::default()
-    };
+    }
+    .with_look(Look::Daylight);
     cached_render(cache, "recording", &config)
 }
 

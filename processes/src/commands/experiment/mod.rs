@@ -7,6 +7,7 @@
 //! killed study resumes where it stopped.
 
 mod report;
+mod transfer;
 
 use std::collections::BTreeSet;
 use std::path::PathBuf;
@@ -43,6 +44,9 @@ pub enum ExperimentCommand {
     Prepare(PrepareArgs),
     /// Tables and plots of a study folder: results.json, report.md, plots/.
     Report(ReportArgs),
+    /// How far apart the light levels are: one detector trained per level alone, each
+    /// judged on every level (the transfer matrix of AP and E_d, with a heatmap).
+    Transfer(transfer::TransferArgs),
 }
 
 #[derive(Debug, Args, Clone)]
@@ -133,6 +137,7 @@ pub fn run(args: &ExperimentArgs) -> anyhow::Result<ExitCode> {
             println!("wrote {}", a.dir.join("report.md").display());
             Ok(ExitCode::SUCCESS)
         }
+        Some(ExperimentCommand::Transfer(a)) => transfer::run(a),
         None => run_study(&args.study),
     }
 }

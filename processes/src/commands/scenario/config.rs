@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use gatelight_dataset::sequence::LightStep;
-use gatelight_dataset::synth::SynthConfig;
+use gatelight_dataset::synth::{Look, SynthConfig};
 use gatelight_learning::loss::LossWeights;
 use serde::{Deserialize, Serialize};
 
@@ -205,6 +205,7 @@ impl Scenario {
             light_steps: r.light_steps.clone(),
             ..SynthConfig::default()
         }
+        .with_look(Look::Daylight)
     }
 
     /// A set's renderer settings: the dataset's kind of short clips, at one level.
@@ -215,6 +216,7 @@ impl Scenario {
             seed: set.seed,
             ..SynthConfig::default()
         }
+        .with_look(Look::Daylight)
     }
 }
 

@@ -560,8 +560,16 @@ impl Arena {
     }
 
     /// The hall under `state`: the light on the floor tabulated for the bounce.
+    /// Renderer version 2's lamps have no bounce: the table is left empty.
     pub fn lit(&self, state: LightState, shadows: bool) -> Lit {
         let (nx, ny) = (FLOOR_CELLS_X + 1, FLOOR_CELLS_Y + 1);
+        if state.version2_lamps {
+            return Lit {
+                state,
+                shadows,
+                floor: Vec::new(),
+            };
+        }
         let mut floor = Vec::with_capacity(nx * ny);
         for j in 0..ny {
             for i in 0..nx {
@@ -573,7 +581,7 @@ impl Arena {
                 let mut e = [0.0f32; 3];
                 for l in &self.lights {
                     let c = self.direct(l, &below, &V3::z(), &state);
-                    if c > 0.0 && !state.version2_lamps {
+                    if c > 0.0 {
                         self.add_lamp(&mut e, l, c, &state);
                     }
                 }
@@ -632,6 +640,10 @@ impl Lit {
     /// below receives, times its albedo, mostly onto surfaces facing down or sideways)
     /// and in daylight the sky through the roof.
     fn indirect(&self, p: &V3, n: &V3) -> [f32; 3] {
+        let sky = self.state.daylight * (0.22 + 0.18 * n.z);
+        if self.floor.is_empty() {
+            return [sky; 3];
+        }
         let fx = ((p.x + HALL_X) / (2.0 * HALL_X) * FLOOR_CELLS_X as f32)
             .clamp(0.0, FLOOR_CELLS_X as f32 - 1e-3);
         let fy = ((p.y + HALL_Y) / (2.0 * HALL_Y) * FLOOR_CELLS_Y as f32)
@@ -642,7 +654,6 @@ impl Lit {
         let at = |i: usize, j: usize| self.floor[j * row + i];
         let (a, b, c, d) = (at(i, j), at(i + 1, j), at(i, j + 1), at(i + 1, j + 1));
         let facing = FLOOR_ALBEDO * (0.35 - 0.25 * n.z);
-        let sky = self.state.daylight * (0.22 + 0.18 * n.z);
         std::array::from_fn(|k| {
             let top = a[k] + ax * (b[k] - a[k]);
             let bottom = c[k] + ax * (d[k] - c[k]);

@@ -22,6 +22,9 @@ pub enum Exposure {
     Auto(AutoExposure),
 }
 
+/// Fixed exposure's default time at night.
+pub const FIXED_EXPOSURE_S: f64 = 0.0025;
+
 impl Default for Exposure {
     fn default() -> Self {
         Exposure::Auto(AutoExposure::default())
@@ -92,8 +95,7 @@ impl Metering {
     pub fn from_samples(samples: &mut [[f32; 3]], clip_share: f32) -> Self {
         let lum = |c: &[f32; 3]| 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2];
         samples.sort_by(|a, b| lum(a).total_cmp(&lum(b)));
-        let keep = ((samples.len() as f32 * (1.0 - clip_share)).ceil() as usize)
-            .clamp(1.min(samples.len()), samples.len());
+        let keep = ((samples.len() as f32 * (1.0 - clip_share)).ceil() as usize).min(samples.len());
         let mut sum = [0.0f64; 3];
         for s in &samples[..keep] {
             for c in 0..3 {
@@ -125,9 +127,10 @@ pub struct ExposureControl {
     electrons_per_unit_s: f32,
     full_well: f32,
     frame_period_s: f64,
-    /// log(exposure time x gain), and the white-balance gains.
+    /// log(exposure time x gain) and the white-balance gains; `None` until the first
+    /// frame, which they start settled on.
     log_total: Option<f64>,
-    wb: [f32; 3],
+    wb: Option<[f32; 3]>,
 }
 
 impl ExposureControl {
@@ -145,14 +148,13 @@ impl ExposureControl {
             full_well,
             frame_period_s,
             log_total: None,
-            wb: [1.0; 3],
+            wb: None,
         }
     }
 
     /// The settings for the frame that `metering` describes, `dt_s` after the last one.
     /// The first frame of a recording starts settled, as a camera that has been running.
     pub fn next(&mut self, metering: &Metering, dt_s: f64) -> Shot {
-        let first = self.log_total.is_none();
         let (exposure_s, gain) = match self.exposure {
             Exposure::Fixed { exposure_s, gain } => (exposure_s, gain),
             Exposure::Auto(ae) => {
@@ -175,29 +177,27 @@ impl ExposureControl {
                 (exposure_s, gain)
             }
         };
-        if self.log_total.is_none() {
-            self.log_total = Some((exposure_s * gain as f64).ln());
-        }
         if let WhiteBalance::Auto {
             time_constant_s,
             max_gain,
         } = self.white_balance
         {
             let lum = metering.luminance().max(1e-9);
-            let a = if first {
-                1.0
-            } else {
-                lag(dt_s, time_constant_s) as f32
-            };
-            for c in 0..3 {
-                let wanted = (lum / metering.mean_rgb[c].max(1e-9)).clamp(1.0 / max_gain, max_gain);
-                self.wb[c] = (self.wb[c].ln() + a * (wanted.ln() - self.wb[c].ln())).exp();
-            }
+            let wanted: [f32; 3] = std::array::from_fn(|c| {
+                (lum / metering.mean_rgb[c].max(1e-9)).clamp(1.0 / max_gain, max_gain)
+            });
+            let a = lag(dt_s, time_constant_s) as f32;
+            self.wb = Some(match self.wb {
+                Some(now) => std::array::from_fn(|c| {
+                    (now[c].ln() + a * (wanted[c].ln() - now[c].ln())).exp()
+                }),
+                None => wanted,
+            });
         }
         Shot {
             exposure_s,
             gain,
-            white_balance: self.wb,
+            white_balance: self.wb.unwrap_or([1.0; 3]),
         }
     }
 }

@@ -120,6 +120,8 @@ impl Default for SynthConfig {
 pub enum SynthError {
     #[error("invalid synth settings: {0}")]
     Config(String),
+    #[error("JPEG-compressing frame {frame}: {message}")]
+    Jpeg { frame: usize, message: String },
     #[error("reading back what was written: {0}")]
     Reopen(String),
     #[error("writing {path}: {source}", path = path.display())]
@@ -248,12 +250,7 @@ impl PoseTable {
         };
         let cams = (0..steps)
             .map(|k| {
-                let pose = if steps == 1 {
-                    frame.pose
-                } else {
-                    plan.pose(frame, start_s + k as f64 * step_s)
-                };
-                let c = camera_pose(&pose, extrinsics);
+                let c = camera_pose(&plan.pose(frame, start_s + k as f64 * step_s), extrinsics);
                 let r = c.orientation.to_rotation_matrix();
                 (c.position.cast::<f32>(), r.matrix().cast::<f32>())
             })
@@ -294,18 +291,29 @@ fn meter(
     rays: &RayTable,
     lit: &Lit,
     cam: &(V3, nalgebra::Matrix3<f32>),
-    width: usize,
+    (width, height): (usize, usize),
 ) -> Metering {
     let (o, r) = cam;
-    let mut samples: Vec<[f32; 3]> = rays
-        .rays
-        .iter()
-        .zip(&rays.vignette)
-        .enumerate()
-        .filter(|(i, _)| (i % width) % METER_STRIDE == 0 && (i / width) % METER_STRIDE == 0)
-        .map(|(_, (ray, vig))| arena.radiance(o, &(r * ray), lit, 0.0).map(|c| c * vig))
+    let mut samples: Vec<[f32; 3]> = (0..height)
+        .step_by(METER_STRIDE)
+        .flat_map(|v| (0..width).step_by(METER_STRIDE).map(move |u| v * width + u))
+        .map(|i| {
+            let vig = rays.vignette[i];
+            arena
+                .radiance(o, &(r * rays.rays[i]), lit, 0.0)
+                .map(|c| c * vig)
+        })
         .collect();
     Metering::from_samples(&mut samples, 0.02)
+}
+
+/// How long the camera moves while a frame is exposed (0 without motion blur).
+fn blur_time(config: &SynthConfig, shot: &Shot) -> f64 {
+    if config.motion_blur {
+        shot.exposure_s
+    } else {
+        0.0
+    }
 }
 
 /// Renders one frame (RGB8, row-major).
@@ -313,7 +321,6 @@ fn render(
     setup: &FrameSetup,
     poses: &PoseTable,
     config: &SynthConfig,
-    camera_seed: u64,
     rng: &mut impl Rng,
     out: &mut [u8],
 ) {
@@ -325,13 +332,10 @@ fn render(
         width,
         height,
     } = *setup;
-    let readout = Readout::new(&config.sensor, shot, camera_seed);
+    // The seed is the camera's identity (its hot pixels).
+    let readout = Readout::new(&config.sensor, shot, config.seed);
     let n = config.blur_samples;
-    let exposure = if config.motion_blur {
-        shot.exposure_s
-    } else {
-        0.0
-    };
+    let exposure = blur_time(config, &shot);
     let mut signal = vec![0.0f32; width * height * 3];
     for v in 0..height {
         let row_time = if height > 1 {
@@ -600,28 +604,35 @@ pub fn render_dataset(
         let seed = level_seed(config.seed, level);
         let (width, height) = (camera.width as usize, camera.height as usize);
         // One light per distinct level of the recording (the level and its steps).
-        let percent_at =
-            |f: &PlannedFrame| light_at(level, &config.light_steps, f.t_ns as f64 * 1e-9);
         let mut lits: Vec<(f64, Lit)> = Vec::new();
-        for f in &plan.frames {
-            let percent = percent_at(f);
-            if !lits.iter().any(|(p, _)| *p == percent) {
-                let state = LightState::at(percent, config.lighting.mode);
-                lits.push((percent, base.lit(state, config.lighting.shadows)));
-            }
-        }
-        let lit_at = |f: &PlannedFrame| -> &Lit {
-            let percent = percent_at(f);
-            lits.iter()
-                .find(|(p, _)| *p == percent)
-                .map_or(&lits[0].1, |(_, l)| l)
-        };
+        let frame_lit: Vec<usize> = plan
+            .frames
+            .iter()
+            .map(|f| {
+                let percent = light_at(level, &config.light_steps, f.t_ns as f64 * 1e-9);
+                lits.iter()
+                    .position(|(p, _)| *p == percent)
+                    .unwrap_or_else(|| {
+                        let state = LightState::at(percent, config.lighting.mode);
+                        lits.push((percent, base.lit(state, config.lighting.shadows)));
+                        lits.len() - 1
+                    })
+            })
+            .collect();
+        let lit_at = |i: usize| &lits[frame_lit[i]].1;
         let metering: Vec<Metering> = plan
             .frames
             .par_iter()
-            .map(|f| {
-                let cam = PoseTable::new(&plan, f, &extrinsics, 0.0);
-                meter(&arenas[f.layout], &rays, lit_at(f), cam.at(0.0), width)
+            .enumerate()
+            .map(|(i, f)| {
+                let stamp = PoseTable::new(&plan, f, &extrinsics, 0.0);
+                meter(
+                    &arenas[f.layout],
+                    &rays,
+                    lit_at(i),
+                    stamp.at(0.0),
+                    (width, height),
+                )
             })
             .collect();
         let shots = shots(config, &plan, &metering);
@@ -633,25 +644,25 @@ pub fn render_dataset(
                 let mut rng = ChaCha8Rng::seed_from_u64(
                     seed ^ (i as u64).wrapping_mul(0xA24B_AED4_963E_E407),
                 );
-                let blur = if config.motion_blur {
-                    shot.exposure_s
-                } else {
-                    0.0
-                };
-                let poses = PoseTable::new(&plan, f, &extrinsics, blur + config.rolling_shutter_s);
+                let span = blur_time(config, shot) + config.rolling_shutter_s;
+                let poses = PoseTable::new(&plan, f, &extrinsics, span);
                 let setup = FrameSetup {
                     arena: &arenas[f.layout],
                     rays: &rays,
-                    lit: lit_at(f),
+                    lit: lit_at(i),
                     shot: *shot,
                     width,
                     height,
                 };
                 let mut rgb = vec![0u8; width * height * 3];
-                render(&setup, &poses, config, config.seed, &mut rng, &mut rgb);
+                render(&setup, &poses, config, &mut rng, &mut rgb);
                 if let Some(quality) = config.jpeg_quality {
-                    rgb = jpeg_round_trip(&rgb, camera.width, camera.height, quality)
-                        .map_err(|e| SynthError::Config(format!("JPEG compression: {e}")))?;
+                    rgb = jpeg_round_trip(&rgb, camera.width, camera.height, quality).map_err(
+                        |e| SynthError::Jpeg {
+                            frame: i,
+                            message: e.to_string(),
+                        },
+                    )?;
                 }
                 let path = frame_path(&dir, i);
                 save_png(&path, &rgb, camera.width, camera.height).map_err(io(&path))?;

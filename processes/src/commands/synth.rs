@@ -3,7 +3,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
-use gatelight_dataset::synth::exposure::{AutoExposure, Exposure, WhiteBalance};
+use gatelight_dataset::synth::exposure::{self, AutoExposure, Exposure, WhiteBalance};
 use gatelight_dataset::synth::lighting::LightingMode;
 use gatelight_dataset::synth::sensor::SensorModel;
 use gatelight_dataset::synth::{self, Look, SynthConfig};
@@ -165,7 +165,7 @@ impl SynthArgs {
         }
         let fixed_time = match c.exposure {
             Exposure::Fixed { exposure_s, .. } => exposure_s,
-            Exposure::Auto(_) => 0.0025,
+            Exposure::Auto(_) => exposure::FIXED_EXPOSURE_S,
         };
         let auto = match self.exposure {
             Some(mode) => mode == ExposureMode::Auto,

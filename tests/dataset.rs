@@ -198,10 +198,10 @@ fn fixed_exposure_dark_frames_are_darker_and_noisier() {
 fn auto_exposure_brightens_dim_light_with_longer_exposure_and_gain_and_noise() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d");
-    // A sensor five times as sensitive as the default: full light needs a short
-    // exposure, so the controller's whole range shows.
+    // A sensor five times as sensitive as the default in the nominal hall: full light
+    // needs a short exposure, so the controller's whole range shows.
     let ((bright, bright_noise), (dark, dark_noise)) =
-        bright_and_dark(&data, &["--sensitivity", "3e6"]);
+        bright_and_dark(&data, &["--sensitivity", "3e6", "--variety", "none"]);
     assert!(
         dark > 0.6 * bright,
         "auto-exposure lifts 10 % light: {dark} vs {bright}"
@@ -515,6 +515,8 @@ fn every_light_and_camera_effect_can_be_switched() {
         &["--row-noise", "0"],
         &["--hot-pixels", "0"],
         &["--blur-samples", "2"],
+        &["--variety", "none"],
+        &["--max-race-speed", "3"],
     ]
     .iter()
     .enumerate()
@@ -524,5 +526,73 @@ fn every_light_and_camera_effect_can_be_switched() {
             render(&format!("v{i}"), switch),
             "{switch:?} changed nothing"
         );
+    }
+}
+
+#[test]
+fn each_variety_part_changes_the_frames_and_leaves_the_flights() {
+    let dir = tempfile::tempdir().unwrap();
+    let render = |name: &str, variety: &str| {
+        let out = dir.path().join(name);
+        ok(&[
+            "synth",
+            "--out",
+            path_str(&out),
+            "--samples",
+            "4",
+            "--levels",
+            "40",
+            "--seed",
+            "3",
+            "--width",
+            "160",
+            "--height",
+            "120",
+            "--variety",
+            variety,
+        ]);
+        out.join("light-040")
+    };
+    let read = |seq: &Path, rel: &str| std::fs::read(seq.join(rel)).unwrap();
+    let frames = |seq: &Path| {
+        (0..4)
+            .map(|f| read(seq, &format!("frames/{f:06}.png")))
+            .collect::<Vec<_>>()
+    };
+    let none = render("none", "none");
+    for part in ["hall", "lamps", "distractors", "gates", "camera", "sensor"] {
+        let seq = render(part, part);
+        assert_ne!(
+            frames(&seq),
+            frames(&none),
+            "variety {part} changed no frame"
+        );
+        assert_eq!(
+            read(&seq, "poses.csv"),
+            read(&none, "poses.csv"),
+            "{part} moved the flight"
+        );
+        assert_eq!(
+            read(&seq, "gates.csv"),
+            read(&none, "gates.csv"),
+            "{part} moved the gates"
+        );
+        let meta = String::from_utf8(read(&seq, "sequence.toml")).unwrap();
+        let camera_line = |m: &str| m.lines().find(|l| l.starts_with("fx")).unwrap().to_string();
+        let nominal = String::from_utf8(read(&none, "sequence.toml")).unwrap();
+        if part == "camera" {
+            // A calibration of its own, written with the recording; its labels follow it.
+            assert_ne!(camera_line(&meta), camera_line(&nominal));
+            assert_ne!(read(&seq, "labels.jsonl"), read(&none, "labels.jsonl"));
+            ok(&["label", path_str(&seq), "--check"]);
+        } else {
+            assert_eq!(camera_line(&meta), camera_line(&nominal), "{part}");
+            assert_eq!(
+                read(&seq, "labels.jsonl"),
+                read(&none, "labels.jsonl"),
+                "{part}"
+            );
+        }
+        assert!(meta.contains(&format!("variety {part}")), "{meta}");
     }
 }

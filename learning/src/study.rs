@@ -131,8 +131,17 @@ pub fn is_finished<T>(path: &Path, read: fn(&Path) -> Result<T, StudyError>) -> 
     }
 }
 
+/// What a study's data folder was rendered with: the renderer's version and settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DataMarker {
+    renderer_version: u32,
+    synth: SynthConfig,
+}
+
 /// Renders `config`'s dataset into `dir` unless it holds that rendering already
-/// (`DATA_MARKER`); another rendering there is refused. `on_frame` runs per frame.
+/// (`DATA_MARKER`: the same renderer version and settings); another rendering there is
+/// refused. `on_frame` runs per frame.
 pub fn render_once(
     config: &SynthConfig,
     dir: &Path,
@@ -143,16 +152,24 @@ pub fn render_once(
         path: marker.clone(),
         source,
     };
+    let other_renderer = |detail: String| StudyError::RunFile {
+        path: marker.clone(),
+        message: format!(
+            "{detail}: the data was rendered by another gatelight (renderer version {} now); remove the data or use a new study folder",
+            synth::RENDERER_VERSION
+        ),
+    };
     if marker.exists() {
         let text = std::fs::read_to_string(&marker).map_err(io)?;
-        let old: SynthConfig = serde_json::from_str(&text).map_err(|e| StudyError::RunFile {
-            path: marker.clone(),
-            message: format!(
-                "not this renderer's settings ({e}): the data was rendered by another gatelight (renderer version {} now); remove the data or use a new study folder",
-                synth::RENDERER_VERSION
-            ),
-        })?;
-        if &old == config {
+        let old: DataMarker = serde_json::from_str(&text)
+            .map_err(|e| other_renderer(format!("not this renderer's settings ({e})")))?;
+        if old.renderer_version != synth::RENDERER_VERSION {
+            return Err(other_renderer(format!(
+                "renderer version {}",
+                old.renderer_version
+            )));
+        }
+        if &old.synth == config {
             return Ok(());
         }
         return Err(StudyError::OtherData(dir.to_path_buf()));
@@ -163,7 +180,11 @@ pub fn render_once(
     };
     config.validate().map_err(|e| render(e.to_string()))?;
     synth::render_dataset(config, dir, on_frame).map_err(|e| render(e.to_string()))?;
-    let text = serde_json::to_string_pretty(config).map_err(|e| render(e.to_string()))?;
+    let written = DataMarker {
+        renderer_version: synth::RENDERER_VERSION,
+        synth: config.clone(),
+    };
+    let text = serde_json::to_string_pretty(&written).map_err(|e| render(e.to_string()))?;
     std::fs::write(&marker, text).map_err(io)?;
     Ok(())
 }
@@ -769,6 +790,39 @@ pub fn paper_le_fm(order: &str, method: MethodKind) -> Option<([f64; 3], [f64; 3
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn data_of_another_renderer_is_refused_not_reused() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = SynthConfig {
+            samples: 1,
+            levels: vec![100.0],
+            ..SynthConfig::default()
+        };
+        let marker = dir.path().join(DATA_MARKER);
+        let older = DataMarker {
+            renderer_version: synth::RENDERER_VERSION - 1,
+            synth: config.clone(),
+        };
+        std::fs::write(&marker, serde_json::to_string(&older).unwrap()).unwrap();
+        let e = render_once(&config, dir.path(), &|| {})
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("another gatelight") && e.contains(DATA_MARKER),
+            "{e}"
+        );
+        // Renderer version 3's marker: the settings alone.
+        std::fs::write(&marker, serde_json::to_string(&config).unwrap()).unwrap();
+        let e = render_once(&config, dir.path(), &|| {})
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("another gatelight"), "{e}");
+        assert!(
+            !dir.path().join("light-100").exists(),
+            "nothing rendered over it"
+        );
+    }
 
     fn row(train_level: f64, seed: u64, aps: &[f64]) -> crate::protocol::TransferRow {
         crate::protocol::TransferRow {

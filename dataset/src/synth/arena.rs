@@ -18,6 +18,7 @@ use nalgebra::Vector3;
 use rand::Rng;
 
 use super::lighting::{BANKS, LightState};
+use super::variety::{Dressing, GateLook, HallLook, NetPanel, Poster};
 
 pub type V3 = Vector3<f32>;
 
@@ -57,10 +58,13 @@ enum Material {
     Wall,
     Ceiling,
     Diffuse([f32; 3]),
-    /// A strip light of a bank.
+    /// A strip light, by its index.
     Lamp(u8),
-    GateFrame,
+    /// A gate's frame; the index seeds its wear.
+    GateFrame(u8),
     Metal,
+    /// A print on a wall, by its index.
+    Poster(u8),
 }
 
 /// A bounding box around a group of boxes, to skip the group in one test.
@@ -96,12 +100,15 @@ struct Hit {
     uv: (f32, f32),
 }
 
-/// A lamp as a light source: intensity straight down at full output, its bank.
+/// A lamp as a light source: intensity straight down at full output, its bank, its
+/// output relative to a new tube and its colour.
 #[derive(Debug, Clone, Copy)]
 struct PointLight {
     position: V3,
     intensity: f32,
     bank: usize,
+    output: f32,
+    colour: [f32; 3],
 }
 
 /// Intensity straight down of each strip light at full output.
@@ -110,10 +117,16 @@ const LAMP_INTENSITY: f32 = 3.6;
 const VERSION2_LAMP_INTENSITY: f32 = 2.4;
 /// A lit lamp's own radiance at full output.
 const LAMP_RADIANCE: f32 = 40.0;
-/// The floor's mean albedo, for the light it throws back.
+/// The nominal floor's mean albedo, for the light it throws back.
 const FLOOR_ALBEDO: f32 = 0.6;
 /// Half the length of a strip light, metres.
 const LAMP_HALF_LENGTH: f32 = 0.7;
+
+/// The lamp grid: five along x in each of three banks.
+const LAMP_XS: [f32; 5] = [-10.0, -5.0, 0.0, 5.0, 10.0];
+const LAMP_YS: [f32; BANKS] = [-6.0, 0.0, 6.0];
+/// Strip lights in the hall.
+pub const LAMPS: usize = LAMP_XS.len() * BANKS;
 
 /// The hall with its fixed furniture; gates are added per layout.
 #[derive(Debug, Clone)]
@@ -122,18 +135,28 @@ pub struct Arena {
     /// What can shade a point from a lamp (clutter, by wall).
     occluders: Vec<Group>,
     lights: Vec<PointLight>,
-    /// Each bank's colour (linear RGB, green 1).
-    bank_colours: [[f32; 3]; BANKS],
     skylights: Vec<(f32, f32, f32, f32)>,
     windows: Vec<(f32, f32, f32, f32)>,
     gates: Vec<GateShape>,
     /// Each gate's pole and feet.
     stands: Vec<Group>,
+    hall: HallLook,
+    gate_look: GateLook,
+    posters: Vec<Poster>,
+    /// Spare gates lying flat on the floor (not on the track).
+    spare_gates: Vec<GateShape>,
+    /// The cage's four sides, then any nets hanging outside it.
+    nets: Vec<NetPanel>,
 }
 
 impl Arena {
-    /// The hall; `rng` places the clutter (one arrangement per seed).
+    /// Renderer version 3's hall; `rng` places the clutter (one arrangement per seed).
     pub fn new(rng: &mut impl Rng) -> Self {
+        Self::dressed(rng, &Dressing::nominal())
+    }
+
+    /// The hall as `dressing` has it; `rng` places the clutter.
+    pub fn dressed(rng: &mut impl Rng, dressing: &Dressing) -> Self {
         let mut truss = Vec::new();
         // Two trusses along x and four across y: top and bottom chords with posts.
         for &y in &[-4.0f32, 4.0] {
@@ -158,24 +181,32 @@ impl Arena {
         }
         let mut lamps = Vec::new();
         let mut lights = Vec::new();
-        for &x in &[-10.0f32, -5.0, 0.0, 5.0, 10.0] {
-            for (bank, &y) in [-6.0f32, 0.0, 6.0].iter().enumerate() {
+        for &x in &LAMP_XS {
+            for (bank, &y) in LAMP_YS.iter().enumerate() {
+                let i = lights.len();
+                let ((dx, dy), output) = match &dressing.lamps {
+                    Some(l) => (l.offsets[i], l.outputs[i]),
+                    None => ((0.0, 0.0), 1.0),
+                };
+                let (x, y) = (x + dx, y + dy);
                 lamps.push(Boxy {
                     centre: V3::new(x, y, LAMP_Z),
                     half: V3::new(LAMP_HALF_LENGTH, 0.06, 0.03),
                     cos: 1.0,
                     sin: 0.0,
-                    material: Material::Lamp(bank as u8),
+                    material: Material::Lamp(i as u8),
                 });
                 lights.push(PointLight {
                     position: V3::new(x, y, LAMP_Z - 0.05),
-                    intensity: LAMP_INTENSITY,
+                    intensity: LAMP_INTENSITY * output,
                     bank,
+                    output,
+                    colour: [1.0; 3],
                 });
             }
         }
         // Tables, chairs, crates and shelves along the walls, outside the cage.
-        let palette = [
+        let base_palette = [
             [0.55, 0.12, 0.08],
             [0.10, 0.12, 0.30],
             [0.25, 0.22, 0.18],
@@ -183,8 +214,12 @@ impl Arena {
             [0.08, 0.08, 0.09],
             [0.40, 0.30, 0.12],
         ];
+        let palette: Vec<[f32; 3]> = base_palette
+            .into_iter()
+            .chain(dressing.props.palette.iter().copied())
+            .collect();
         let mut clutter: [Vec<Boxy>; 4] = Default::default();
-        for _ in 0..28 {
+        for _ in 0..dressing.props.clutter {
             let side = rng.random_range(0..4);
             let along = rng.random_range(-0.9f32..0.9);
             let depth = rng.random_range(0.4f32..1.8);
@@ -210,19 +245,66 @@ impl Arena {
             .collect();
         let windows = vec![(-12.0, 4.2, -6.0, 5.2), (2.0, 4.2, 8.0, 5.2)];
         // Each bank's tubes: a colour temperature between warm white and daylight.
-        let bank_colours = std::array::from_fn(|_| lamp_colour(rng.random_range(0.0..1.0)));
-        let occluders: Vec<Group> = clutter.into_iter().map(Group::new).collect();
+        let bank_colours: [[f32; 3]; BANKS] = match &dressing.lamps {
+            Some(l) => l
+                .bank_temperatures
+                .map_or([[1.0; 3]; BANKS], |t| t.map(lamp_colour)),
+            None => std::array::from_fn(|_| lamp_colour(rng.random_range(0.0..1.0))),
+        };
+        for l in &mut lights {
+            l.colour = bank_colours[l.bank];
+        }
+        let mut occluders: Vec<Group> = clutter.into_iter().map(Group::new).collect();
+        occluders.extend(dressing.props.people.iter().map(person));
         let mut groups = vec![Group::new(truss), Group::new(lamps)];
         groups.extend(occluders.iter().cloned());
+        groups.extend(
+            dressing
+                .props
+                .posters
+                .iter()
+                .enumerate()
+                .map(|(i, p)| Group::new(vec![poster_box(p, i)])),
+        );
+        let spare_gates = dressing
+            .props
+            .spare_gates
+            .iter()
+            .map(|g| GateShape {
+                centre: V3::new(g.x, g.y, g.z),
+                yaw: g.yaw,
+                inner_half: 0.75,
+                outer_half: 1.05,
+            })
+            .collect();
+        let (transmission, glow) = dressing.props.cage_net;
+        let mut nets = Vec::new();
+        for (axis, lim, span) in [(0usize, CAGE_X, CAGE_Y), (1, CAGE_Y, CAGE_X)] {
+            for side in [-lim, lim] {
+                nets.push(NetPanel {
+                    axis,
+                    at: side,
+                    span: (-span, span),
+                    top: CAGE_Z,
+                    transmission,
+                    glow,
+                });
+            }
+        }
+        nets.extend(dressing.props.nets.iter().copied());
         Self {
             groups,
             occluders,
             lights,
-            bank_colours,
             skylights,
             windows,
             gates: Vec::new(),
             stands: Vec::new(),
+            hall: dressing.hall,
+            gate_look: dressing.gates,
+            posters: dressing.props.posters.clone(),
+            spare_gates,
+            nets,
         }
     }
 
@@ -234,23 +316,25 @@ impl Arena {
             let mut stands = Vec::new();
             let bottom = g.centre.z - g.outer_half;
             let (c, s) = (g.yaw.cos(), g.yaw.sin());
+            let look = &self.gate_look;
+            let material = look.pole.map_or(Material::Metal, Material::Diffuse);
             if bottom > 0.0 {
                 stands.push(Boxy {
                     centre: V3::new(g.centre.x, g.centre.y, bottom / 2.0),
-                    half: V3::new(0.025, 0.025, bottom / 2.0),
+                    half: V3::new(look.pole_half, look.pole_half, bottom / 2.0),
                     cos: c,
                     sin: s,
-                    material: Material::Metal,
+                    material,
                 });
             }
             // Two crossed feet on the floor.
             for (fc, fs) in [(c, s), (-s, c)] {
                 stands.push(Boxy {
                     centre: V3::new(g.centre.x, g.centre.y, 0.02),
-                    half: V3::new(0.45, 0.03, 0.02),
+                    half: V3::new(look.foot_half, 0.03, 0.02),
                     cos: fc,
                     sin: fs,
-                    material: Material::Metal,
+                    material,
                 });
             }
             self.stands.push(Group::new(stands));
@@ -270,8 +354,13 @@ impl Arena {
                 }
             }
         }
-        for g in &self.gates {
-            if let Some(h) = gate_hit(g, o, d, hit.t) {
+        for (i, g) in self.gates.iter().enumerate() {
+            if let Some(h) = gate_hit(g, o, d, hit.t, i as u8) {
+                hit = h;
+            }
+        }
+        for (i, g) in self.spare_gates.iter().enumerate() {
+            if let Some(h) = flat_gate_hit(g, o, d, hit.t, 100 + i as u8) {
                 hit = h;
             }
         }
@@ -345,24 +434,23 @@ impl Arena {
                 [albedo[0] * e[0], albedo[1] * e[1], albedo[2] * e[2]]
             }
         };
-        // The cage's net: each crossing lets 85 % through and adds a little dark thread.
-        for (axis, lim, span) in [(0usize, CAGE_X, CAGE_Y), (1, CAGE_Y, CAGE_X)] {
-            for side in [-lim, lim] {
-                let dd = d[axis];
-                if dd.abs() < 1e-6 {
-                    continue;
-                }
-                let t = (side - o[axis]) / dd;
-                if t <= 0.0 || t >= hit.t {
-                    continue;
-                }
-                let q = o + d * t;
-                let other = q[1 - axis];
-                if q.z < CAGE_Z && other.abs() < span {
-                    let e = self.irradiance_unshadowed(&q, &V3::z(), light);
-                    for (c, e) in rgb.iter_mut().zip(e) {
-                        *c = *c * 0.85 + 0.15 * 0.04 * e;
-                    }
+        // Nets: each crossing lets some light through and adds a little thread.
+        for net in &self.nets {
+            let axis = net.axis;
+            let dd = d[axis];
+            if dd.abs() < 1e-6 {
+                continue;
+            }
+            let t = (net.at - o[axis]) / dd;
+            if t <= 0.0 || t >= hit.t {
+                continue;
+            }
+            let q = o + d * t;
+            let other = q[1 - axis];
+            if q.z < net.top && other > net.span.0 && other < net.span.1 {
+                let e = self.irradiance_unshadowed(&q, &V3::z(), light);
+                for (c, e) in rgb.iter_mut().zip(e) {
+                    *c = *c * net.transmission + net.glow * e;
                 }
             }
         }
@@ -375,14 +463,14 @@ impl Arena {
         let glow = if light.version2_lamps { 0.0 } else { 0.0003 };
         let sky = |day: [f32; 3]| day.map(|c| c * (light.daylight + glow));
         match hit.material {
-            Material::Lamp(bank) => {
-                let bank = bank as usize;
+            Material::Lamp(i) => {
+                let lamp = &self.lights[i as usize];
                 if light.version2_lamps {
-                    return Some([6.0, 6.0, 5.6].map(|c| c * light.banks[bank]));
+                    return Some([6.0, 6.0, 5.6].map(|c| c * light.banks[lamp.bank]));
                 }
                 // A tube that is off still shows its diffuser, dimly.
-                let on = light.banks[bank] * LAMP_RADIANCE;
-                Some(self.bank_colours[bank].map(|c| c * on + 0.02))
+                let on = light.banks[lamp.bank] * LAMP_RADIANCE * lamp.output;
+                Some(lamp.colour.map(|c| c * on + 0.02))
             }
             Material::Ceiling => self
                 .skylights
@@ -410,53 +498,59 @@ impl Arena {
 
     fn albedo(&self, hit: &Hit, p: &V3) -> [f32; 3] {
         let (u, v) = hit.uv;
+        let hall = &self.hall;
         match hit.material {
             Material::Floor => {
-                let stain = 0.82 + 0.18 * fbm(u * 0.35, v * 0.35);
+                let k = hall.stain_scale;
+                let stain = 0.82 + 0.18 * fbm(u * k, v * k);
                 let grain = 0.96 + 0.08 * value_noise(u * 9.0, v * 9.0);
-                let seam = if u.rem_euclid(4.0) < 0.02 || v.rem_euclid(4.0) < 0.02 {
+                let slab = hall.slab_m;
+                let seam = if u.rem_euclid(slab) < 0.02 || v.rem_euclid(slab) < 0.02 {
                     0.6
                 } else {
                     1.0
                 };
                 // Tape lines of an old court.
-                let tape = (u.abs() - 6.0).abs() < 0.04 || (v.abs() - 4.5).abs() < 0.04;
-                if tape {
-                    [0.55, 0.50, 0.20]
-                } else {
-                    let g = 0.62 * stain * grain * seam;
-                    [g, g * 0.98, g * 0.94]
+                let (tx, ty) = hall.tape_at;
+                match hall.tape {
+                    Some(tape) if (u.abs() - tx).abs() < 0.04 || (v.abs() - ty).abs() < 0.04 => {
+                        tape
+                    }
+                    _ => {
+                        let g = hall.floor_grey * stain * grain * seam;
+                        hall.floor_tint.map(|t| g * t)
+                    }
                 }
             }
             Material::Wall => {
                 let a = u.rem_euclid(100.0);
-                if v < 3.2 {
+                if v < hall.cladding_z {
                     // Concrete blocks, staggered rows.
-                    let row = (v / 0.2).floor();
-                    let shift = if row as i32 % 2 == 0 { 0.0 } else { 0.2 };
-                    let joint =
-                        (v.rem_euclid(0.2) < 0.015) || ((a + shift).rem_euclid(0.4) < 0.015);
+                    let (bw, bh) = hall.block_m;
+                    let row = (v / bh).floor();
+                    let shift = if row as i32 % 2 == 0 { 0.0 } else { bw / 2.0 };
+                    let joint = (v.rem_euclid(bh) < 0.015) || ((a + shift).rem_euclid(bw) < 0.015);
                     let g = if joint {
                         0.35
                     } else {
-                        0.55 * (0.9 + 0.1 * value_noise(a * 2.5, v * 5.0))
+                        hall.wall_grey * (0.9 + 0.1 * value_noise(a * 2.5, v * 5.0))
                     };
-                    // Doors every 12 m.
-                    if a.rem_euclid(12.0) < 1.8 && v < 2.4 {
+                    // A door every few metres.
+                    if a.rem_euclid(hall.door_every_m) < 1.8 && v < 2.4 {
                         [0.20, 0.22, 0.25]
                     } else {
-                        [g, g, g * 1.02]
+                        hall.wall_tint.map(|t| g * t)
                     }
                 } else {
                     // Corrugated cladding.
                     let rib = 0.5 + 0.5 * (a * std::f32::consts::TAU / 0.25).sin();
-                    let g = 0.32 + 0.08 * rib;
+                    let g = hall.cladding_grey + 0.08 * rib;
                     [g * 0.95, g, g * 1.05]
                 }
             }
             Material::Ceiling => {
                 let rib = 0.5 + 0.5 * (u * std::f32::consts::TAU / 0.3).sin();
-                let g = 0.45 + 0.1 * rib;
+                let g = hall.ceiling_grey + 0.1 * rib;
                 [g, g, g]
             }
             Material::Diffuse(c) => {
@@ -465,7 +559,8 @@ impl Arena {
             }
             Material::Metal => [0.35, 0.36, 0.38],
             Material::Lamp(_) => [0.9, 0.9, 0.9],
-            Material::GateFrame => gate_albedo(u, v),
+            Material::GateFrame(i) => gate_albedo(u, v, &self.gate_look, i),
+            Material::Poster(i) => poster_albedo(&self.posters[i as usize], u, v),
         }
     }
 
@@ -528,7 +623,7 @@ impl Arena {
             e.iter_mut().for_each(|e| *e += c);
             return;
         }
-        for (e, k) in e.iter_mut().zip(self.bank_colours[l.bank]) {
+        for (e, k) in e.iter_mut().zip(l.colour) {
             *e += c * k;
         }
     }
@@ -568,6 +663,7 @@ impl Arena {
                 state,
                 shadows,
                 floor: Vec::new(),
+                floor_albedo: FLOOR_ALBEDO,
             };
         }
         let mut floor = Vec::with_capacity(nx * ny);
@@ -592,6 +688,8 @@ impl Arena {
             state,
             shadows,
             floor,
+            // x / x is exactly 1: the nominal hall keeps renderer version 3's bounce.
+            floor_albedo: FLOOR_ALBEDO * (self.hall.floor_grey / HallLook::NOMINAL.floor_grey),
         }
     }
 
@@ -601,7 +699,7 @@ impl Arena {
         let t_max = to.norm();
         let d = to / t_max;
         for g in &self.gates {
-            if gate_hit(g, p, &d, t_max).is_some() {
+            if gate_hit(g, p, &d, t_max, 0).is_some() {
                 return true;
             }
         }
@@ -633,6 +731,7 @@ pub struct Lit {
     pub state: LightState,
     pub shadows: bool,
     floor: Vec<[f32; 3]>,
+    floor_albedo: f32,
 }
 
 impl Lit {
@@ -653,7 +752,7 @@ impl Lit {
         let row = FLOOR_CELLS_X + 1;
         let at = |i: usize, j: usize| self.floor[j * row + i];
         let (a, b, c, d) = (at(i, j), at(i + 1, j), at(i, j + 1), at(i + 1, j + 1));
-        let facing = FLOOR_ALBEDO * (0.35 - 0.25 * n.z);
+        let facing = self.floor_albedo * (0.35 - 0.25 * n.z);
         std::array::from_fn(|k| {
             let top = a[k] + ax * (b[k] - a[k]);
             let bottom = c[k] + ax * (d[k] - c[k]);
@@ -670,25 +769,94 @@ fn lamp_colour(t: f32) -> [f32; 3] {
     std::array::from_fn(|c| WARM[c] + t * (COOL[c] - WARM[c]))
 }
 
-/// Black frame with white chequered corners and a white badge on the top bar.
-fn gate_albedo(a: f32, b: f32) -> [f32; 3] {
-    const BLACK: [f32; 3] = [0.035, 0.035, 0.04];
-    const WHITE: [f32; 3] = [0.85, 0.85, 0.85];
+/// Black frame with white chequered corners, a white badge on the top bar and white
+/// rules along the inner edge, as `look` has them; `wear` seeds the scuffs.
+fn gate_albedo(a: f32, b: f32, look: &GateLook, wear: u8) -> [f32; 3] {
     let (aa, ba) = (a.abs(), b.abs());
-    // Corner squares of the 0.3 m border: 4 x 4 checks.
-    if aa > 0.75 && ba > 0.75 {
-        let ci = ((a + 1.05) / 0.075).floor() as i32;
-        let cj = ((b + 1.05) / 0.075).floor() as i32;
-        return if (ci + cj) % 2 == 0 { WHITE } else { BLACK };
+    let white = if aa > 0.75 && ba > 0.75 {
+        // Corner squares of the 0.3 m border, in checks.
+        let check = 0.3 / look.checks as f32;
+        let ci = ((a + 1.05) / check).floor() as i32;
+        let cj = ((b + 1.05) / check).floor() as i32;
+        (ci + cj) % 2 == 0
+    } else {
+        (look.badge && b > 0.82 && b < 0.98 && aa < 0.35)
+            || (aa < 0.75 && (ba - 0.78).abs() < look.rule)
+            || (ba < 0.75 && (aa - 0.78).abs() < look.rule)
+    };
+    let paint = if white { look.white } else { look.black };
+    if look.wear <= 0.0 {
+        return paint;
     }
-    // Badge on the top bar, and thin white rules along the inner edge.
-    if b > 0.82 && b < 0.98 && aa < 0.35 {
-        return WHITE;
+    // Scuffs: blotches that pull the paint towards a dusty grey.
+    let seed = wear as f32 * 17.3;
+    let scuff = value_noise(a * 7.0 + seed, b * 7.0 - seed).powi(3) * look.wear;
+    paint.map(|c| c + scuff * (0.3 - c))
+}
+
+/// A wall print's two colours in its pattern (`u`, `v` about its centre, metres).
+fn poster_albedo(p: &Poster, u: f32, v: f32) -> [f32; 3] {
+    let cell = |x: f32| (x / p.scale).floor() as i32;
+    let first = match p.pattern {
+        0 => cell(u) % 2 == 0,
+        1 => (cell(u) + cell(v)) % 2 == 0,
+        _ => v.abs() < p.half.1 * 0.3,
+    };
+    p.colours[usize::from(!first)]
+}
+
+/// Someone standing: legs, body and head, clothed as drawn.
+fn person(p: &super::variety::Person) -> Group {
+    let (c, s) = (p.yaw.cos(), p.yaw.sin());
+    let part = |z: f32, half: V3, colour: [f32; 3]| Boxy {
+        centre: V3::new(p.x, p.y, z),
+        half,
+        cos: c,
+        sin: s,
+        material: Material::Diffuse(colour),
+    };
+    let legs = p.height * 0.47;
+    let body = p.height * 0.38;
+    let head = p.height - legs - body;
+    Group::new(vec![
+        part(legs / 2.0, V3::new(0.12, 0.18, legs / 2.0), p.trousers),
+        part(legs + body / 2.0, V3::new(0.13, 0.23, body / 2.0), p.shirt),
+        part(
+            legs + body + head / 2.0,
+            V3::new(0.1, 0.09, head / 2.0),
+            [0.45, 0.32, 0.25],
+        ),
+    ])
+}
+
+/// A print as a thin box on its wall.
+fn poster_box(p: &Poster, i: usize) -> Boxy {
+    const THICK: f32 = 0.01;
+    let (centre, half) = match p.wall {
+        0 => (
+            V3::new(p.along, HALL_Y - THICK - 1e-3, p.z),
+            V3::new(p.half.0, THICK, p.half.1),
+        ),
+        1 => (
+            V3::new(p.along, -HALL_Y + THICK + 1e-3, p.z),
+            V3::new(p.half.0, THICK, p.half.1),
+        ),
+        2 => (
+            V3::new(HALL_X - THICK - 1e-3, p.along, p.z),
+            V3::new(THICK, p.half.0, p.half.1),
+        ),
+        _ => (
+            V3::new(-HALL_X + THICK + 1e-3, p.along, p.z),
+            V3::new(THICK, p.half.0, p.half.1),
+        ),
+    };
+    Boxy {
+        centre,
+        half,
+        cos: 1.0,
+        sin: 0.0,
+        material: Material::Poster(i as u8),
     }
-    if (aa < 0.75 && (ba - 0.78).abs() < 0.012) || (ba < 0.75 && (aa - 0.78).abs() < 0.012) {
-        return WHITE;
-    }
-    BLACK
 }
 
 fn beam(centre: V3, half: V3) -> Boxy {
@@ -764,7 +932,7 @@ fn box_hit(b: &Boxy, o: &V3, d: &V3, t_max: f32) -> Option<Hit> {
     })
 }
 
-fn gate_hit(g: &GateShape, o: &V3, d: &V3, t_max: f32) -> Option<Hit> {
+fn gate_hit(g: &GateShape, o: &V3, d: &V3, t_max: f32, wear: u8) -> Option<Hit> {
     let (c, s) = (g.yaw.cos(), g.yaw.sin());
     let n = V3::new(c, s, 0.0);
     let dn = d.dot(&n);
@@ -785,8 +953,33 @@ fn gate_hit(g: &GateShape, o: &V3, d: &V3, t_max: f32) -> Option<Hit> {
     Some(Hit {
         t,
         normal: if dn > 0.0 { -n } else { n },
-        material: Material::GateFrame,
+        material: Material::GateFrame(wear),
         // Seen from behind the pattern is mirrored, as on a real gate.
+        uv: (a * 1.05 / g.outer_half, b * 1.05 / g.outer_half),
+    })
+}
+
+/// A gate lying flat at height `g.centre.z`, its top face up.
+fn flat_gate_hit(g: &GateShape, o: &V3, d: &V3, t_max: f32, wear: u8) -> Option<Hit> {
+    if d.z.abs() < 1e-6 {
+        return None;
+    }
+    let t = (g.centre.z - o.z) / d.z;
+    if t <= 1e-4 || t >= t_max {
+        return None;
+    }
+    let q = o + d * t - g.centre;
+    let (c, s) = (g.yaw.cos(), g.yaw.sin());
+    let a = c * q.x + s * q.y;
+    let b = -s * q.x + c * q.y;
+    let (aa, ba) = (a.abs(), b.abs());
+    if aa > g.outer_half || ba > g.outer_half || (aa < g.inner_half && ba < g.inner_half) {
+        return None;
+    }
+    Some(Hit {
+        t,
+        normal: if d.z < 0.0 { V3::z() } else { -V3::z() },
+        material: Material::GateFrame(wear),
         uv: (a * 1.05 / g.outer_half, b * 1.05 / g.outer_half),
     })
 }
@@ -840,12 +1033,12 @@ mod tests {
         let o = V3::new(0.0, 0.0, 2.0);
         // Through the opening: whatever stands beyond the gate.
         let through = a.trace(&o, &V3::x());
-        assert_ne!(through.material, Material::GateFrame);
+        assert!(!matches!(through.material, Material::GateFrame(_)));
         assert!(through.t > 5.0 && through.t <= HALL_X + 1e-3);
         // At the border (0.9 m to the side).
         let d = V3::new(5.0, 0.9, 0.0).normalize();
         let h = a.trace(&o, &d);
-        assert_eq!(h.material, Material::GateFrame);
+        assert!(matches!(h.material, Material::GateFrame(_)));
         assert!(h.normal.x < 0.0, "normal faces the camera");
     }
 
@@ -863,10 +1056,11 @@ mod tests {
 
     #[test]
     fn gate_is_dark_and_markings_are_bright() {
-        assert!(gate_albedo(0.0, -0.9)[0] < 0.1);
-        assert!(gate_albedo(0.0, 0.9)[0] > 0.8);
+        let look = &GateLook::NOMINAL;
+        assert!(gate_albedo(0.0, -0.9, look, 0)[0] < 0.1);
+        assert!(gate_albedo(0.0, 0.9, look, 0)[0] > 0.8);
         let corner: Vec<f32> = (0..4)
-            .map(|i| gate_albedo(0.8 + 0.075 * i as f32, 0.8)[0])
+            .map(|i| gate_albedo(0.8 + 0.075 * i as f32, 0.8, look, 0)[0])
             .collect();
         assert!(corner.iter().any(|&c| c > 0.8) && corner.iter().any(|&c| c < 0.1));
     }
@@ -901,6 +1095,92 @@ mod tests {
         let open = V3::new(5.0, -2.0, 0.0);
         assert!(floor(shaded, true) < 0.9 * floor(shaded, false));
         assert!((floor(open, true) - floor(open, false)).abs() < 1e-5);
+    }
+
+    #[test]
+    fn distractors_stand_where_drawn_and_dressing_changes_the_materials() {
+        use super::super::variety::{Person, Props, SpareGate};
+        let mut dressing = Dressing::nominal();
+        dressing.props = Props {
+            clutter: 0,
+            posters: vec![Poster {
+                wall: 2,
+                along: 0.0,
+                z: 2.0,
+                half: (1.0, 0.5),
+                colours: [[0.8, 0.1, 0.1], [0.1, 0.1, 0.8]],
+                pattern: 0,
+                scale: 0.2,
+            }],
+            people: vec![Person {
+                x: 12.0,
+                y: 5.0,
+                yaw: 0.0,
+                height: 1.8,
+                shirt: [0.1, 0.6, 0.1],
+                trousers: [0.1, 0.1, 0.1],
+            }],
+            spare_gates: vec![SpareGate {
+                x: -12.0,
+                y: 0.0,
+                z: 0.02,
+                yaw: 0.3,
+            }],
+            ..Props::nominal()
+        };
+        dressing.hall.floor_grey = 0.3;
+        let a = Arena::dressed(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1), &dressing);
+        let o = V3::new(0.0, 0.0, 2.0);
+        assert!(matches!(
+            a.trace(&o, &V3::x()).material,
+            Material::Poster(0)
+        ));
+        let to_person = (V3::new(12.0, 5.0, 1.2) - o).normalize();
+        assert!(matches!(
+            a.trace(&o, &to_person).material,
+            Material::Diffuse(_)
+        ));
+        // On the spare gate's frame (0.9 m from its centre), not through its opening.
+        let frame = (V3::new(-12.0 + 0.9 * 0.3f32.cos(), 0.9 * 0.3f32.sin(), 0.02) - o).normalize();
+        assert!(matches!(
+            a.trace(&o, &frame).material,
+            Material::GateFrame(100)
+        ));
+        let opening = (V3::new(-12.0, 0.0, 0.0) - o).normalize();
+        assert_eq!(a.trace(&o, &opening).material, Material::Floor);
+        // A darker floor reflects less: its albedo and its bounce.
+        let nominal = Arena::new(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
+        let down = -V3::z();
+        let grey = |a: &Arena| a.albedo(&a.trace(&V3::new(1.3, 1.7, 2.0), &down), &V3::zeros())[1];
+        assert!(grey(&a) < 0.6 * grey(&nominal));
+        let up = V3::new(0.0, 0.0, -1.0);
+        let bounce = |a: &Arena| full(a, false).indirect(&V3::new(0.0, 0.0, 1.0), &up)[1];
+        assert!(bounce(&a) < 0.6 * bounce(&nominal));
+    }
+
+    #[test]
+    fn a_dead_lamp_gives_no_light_and_shows_dark() {
+        let mut dressing = Dressing::nominal();
+        let mut outputs = vec![1.0; LAMPS];
+        // The centre bank's middle lamp, at (0, 0).
+        outputs[7] = 0.0;
+        dressing.lamps = Some(super::super::variety::LampLook {
+            offsets: vec![(0.0, 0.0); LAMPS],
+            outputs,
+            bank_temperatures: Some([0.5; 3]),
+        });
+        let dead = Arena::dressed(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1), &dressing);
+        let live = Arena::new(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
+        let below = |a: &Arena| a.irradiance(&V3::zeros(), &V3::z(), &full(a, false), 0.0)[1];
+        assert!(
+            below(&dead) < 0.8 * below(&live),
+            "{} {}",
+            below(&dead),
+            below(&live)
+        );
+        let o = V3::new(0.0, 0.0, 2.0);
+        assert!(dead.radiance(&o, &V3::z(), &full(&dead, false), 0.0)[1] < 0.1);
+        assert!(live.radiance(&o, &V3::z(), &full(&live, false), 0.0)[1] > 10.0);
     }
 
     #[test]

@@ -275,6 +275,9 @@ pub enum Clip {
     },
 }
 
+/// The slowest racing clip, m/s.
+pub const MIN_RACE_SPEED_M_S: f64 = 1.2;
+
 /// A smooth random offset `amplitude * sin(rate * t + phase)`.
 #[derive(Debug, Clone, Copy)]
 pub struct Wobble {
@@ -298,12 +301,12 @@ impl Wobble {
 }
 
 impl Clip {
-    /// Racing with probability `race_share`, else drifting.
-    pub fn random(rng: &mut impl Rng, layout: &Layout, race_share: f64) -> Self {
+    /// Racing with probability `race_share` (at 1.2 m/s to `max_speed`), else drifting.
+    pub fn random(rng: &mut impl Rng, layout: &Layout, race_share: f64, max_speed: f64) -> Self {
         if rng.random_bool(race_share) {
             Clip::Race {
                 start: rng.random_range(0.0..layout.path.length()),
-                speed: rng.random_range(1.2..4.0),
+                speed: rng.random_range(MIN_RACE_SPEED_M_S..max_speed),
                 lateral: Wobble::random(rng, 0.7),
                 vertical: Wobble::random(rng, 0.35),
                 heading: Wobble::random(rng, 0.45),

@@ -9,6 +9,7 @@ pub mod exposure;
 pub mod flight;
 pub mod lighting;
 pub mod sensor;
+pub mod variety;
 
 use std::path::{Path, PathBuf};
 
@@ -30,13 +31,15 @@ use exposure::{Exposure, ExposureControl, Metering, Shot, WhiteBalance};
 use flight::{Clip, Layout};
 use lighting::{LightState, LightingConfig};
 use sensor::{Readout, SensorModel};
+use variety::{Dressing, Variety};
 
 /// Bumped whenever the same settings render different frames, so that caches of renders
 /// (`gatelight run`'s) know theirs are stale. 2: gates at least
 /// [`flight::MIN_GATE_SPACING_M`] apart. 3: the night hall (lamps the only light, banks
 /// dimmed and switched, shadows, bloom) and a camera with auto-exposure, auto white
-/// balance, motion blur over the exposure, row noise and hot pixels.
-pub const RENDERER_VERSION: u32 = 3;
+/// balance, motion blur over the exposure, row noise and hot pixels. 4: variety (each
+/// layout's hall dressing and sensor, each recording's calibration) and faster races.
+pub const RENDERER_VERSION: u32 = 4;
 
 /// Per-frame camera settings written beside a synthetic recording's frames.
 pub const EXPOSURE_FILE: &str = "exposure.csv";
@@ -87,6 +90,21 @@ pub struct SynthConfig {
     /// first step); see [`LightStep`].
     #[serde(default)]
     pub light_steps: Vec<LightStep>,
+    /// What is drawn anew per layout (per recording for the camera's calibration).
+    #[serde(default)]
+    pub variety: Variety,
+    /// The fastest racing clip, m/s.
+    #[serde(default = "default_max_race_speed")]
+    pub max_race_speed_m_s: f64,
+}
+
+/// The night look's fastest race: a racing drone's pace in a hall this size.
+pub const MAX_RACE_SPEED_M_S: f64 = 5.5;
+/// Renderer version 2's fastest race.
+pub const VERSION2_MAX_RACE_SPEED_M_S: f64 = 4.0;
+
+fn default_max_race_speed() -> f64 {
+    MAX_RACE_SPEED_M_S
 }
 
 impl Default for SynthConfig {
@@ -112,6 +130,8 @@ impl Default for SynthConfig {
             label: LabelConfig::default(),
             same_flights: false,
             light_steps: Vec::new(),
+            variety: Variety::ALL,
+            max_race_speed_m_s: MAX_RACE_SPEED_M_S,
         }
     }
 }
@@ -166,9 +186,22 @@ fn level_seed(seed: u64, level: f64) -> u64 {
         ^ ((level * 1000.0).round() as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)
 }
 
+/// The level whose flights (and hall dressing, and camera) a level flies: its own, or
+/// the first's when every level flies the same.
+fn flights_of(config: &SynthConfig, level: f64) -> f64 {
+    if config.same_flights { 100.0 } else { level }
+}
+
+/// The seed of one of a level's variety streams (`stream` 0: the camera, 1 + i: layout
+/// i's dressing and sensor), apart from the flights' stream.
+fn variety_seed(config: &SynthConfig, level: f64, stream: u64) -> u64 {
+    level_seed(config.seed, flights_of(config, level))
+        ^ 0x5851_F42D_4C95_7F2D
+        ^ stream.wrapping_mul(0x2545_F491_4F6C_DD1D)
+}
+
 fn plan(config: &SynthConfig, level: f64, frames: usize) -> Plan {
-    let flights_of = if config.same_flights { 100.0 } else { level };
-    let mut rng = ChaCha8Rng::seed_from_u64(level_seed(config.seed, flights_of));
+    let mut rng = ChaCha8Rng::seed_from_u64(level_seed(config.seed, flights_of(config, level)));
     let dt = 1.0 / config.frame_rate_hz;
     let mut layouts = Vec::new();
     let mut clips = Vec::new();
@@ -180,7 +213,12 @@ fn plan(config: &SynthConfig, level: f64, frames: usize) -> Plan {
         }
         let layout_index = layouts.len() - 1;
         let layout = &layouts[layout_index];
-        let clip = Clip::random(&mut rng, layout, config.race_share);
+        let clip = Clip::random(
+            &mut rng,
+            layout,
+            config.race_share,
+            config.max_race_speed_m_s,
+        );
         for k in 0..config.clip_frames.min(frames - out.len()) {
             let t = k as f64 * dt;
             out.push(PlannedFrame {
@@ -276,6 +314,7 @@ struct FrameSetup<'a> {
     arena: &'a Arena,
     rays: &'a RayTable,
     lit: &'a Lit,
+    sensor: &'a SensorModel,
     shot: Shot,
     width: usize,
     height: usize,
@@ -328,12 +367,13 @@ fn render(
         arena,
         rays,
         lit,
+        sensor,
         shot,
         width,
         height,
     } = *setup;
     // The seed is the camera's identity (its hot pixels).
-    let readout = Readout::new(&config.sensor, shot, config.seed);
+    let readout = Readout::new(sensor, shot, config.seed);
     let n = config.blur_samples;
     let exposure = blur_time(config, &shot);
     let mut signal = vec![0.0f32; width * height * 3];
@@ -375,8 +415,14 @@ fn render(
 }
 
 /// The settings of every frame: the meter's readings run through the camera's
-/// controller, which starts settled at each clip (a separate recording).
-fn shots(config: &SynthConfig, plan: &Plan, metering: &[Metering]) -> Vec<Shot> {
+/// controller, which starts settled at each clip (a separate recording). `sensors` are
+/// each layout's.
+fn shots(
+    config: &SynthConfig,
+    plan: &Plan,
+    metering: &[Metering],
+    sensors: &[SensorModel],
+) -> Vec<Shot> {
     let dt = 1.0 / config.frame_rate_hz;
     let mut control = None;
     plan.frames
@@ -389,11 +435,12 @@ fn shots(config: &SynthConfig, plan: &Plan, metering: &[Metering]) -> Vec<Shot> 
             }
             control
                 .get_or_insert_with(|| {
+                    let sensor = &sensors[f.layout];
                     ExposureControl::new(
                         config.exposure,
                         config.white_balance,
-                        config.sensor.electrons_per_unit_s,
-                        config.sensor.full_well,
+                        sensor.electrons_per_unit_s,
+                        sensor.full_well,
                         dt,
                     )
                 })
@@ -445,6 +492,8 @@ impl SynthConfig {
                 white_balance: WhiteBalance::default(),
                 motion_blur: true,
                 sensor: SensorModel::default(),
+                variety: Variety::ALL,
+                max_race_speed_m_s: MAX_RACE_SPEED_M_S,
                 ..self
             },
             Look::Daylight => Self {
@@ -464,6 +513,8 @@ impl SynthConfig {
                     hot_pixel_share: 0.0,
                     ..SensorModel::default()
                 },
+                variety: Variety::NONE,
+                max_race_speed_m_s: VERSION2_MAX_RACE_SPEED_M_S,
                 ..self
             },
         }
@@ -541,6 +592,11 @@ impl SynthConfig {
         {
             return bad("frame_rate_hz must be positive and race_share in [0, 1]");
         }
+        if !(self.max_race_speed_m_s > flight::MIN_RACE_SPEED_M_S
+            && self.max_race_speed_m_s <= 15.0)
+        {
+            return bad("max_race_speed_m_s: above 1.2 (the slowest race) and at most 15 m/s");
+        }
         if !self.light_steps.is_empty() && self.levels.len() != 1 {
             return bad("light steps need exactly one level (the light before the first step)");
         }
@@ -558,8 +614,35 @@ impl SynthConfig {
         Ok(())
     }
 
+    /// The lab camera's calibration at the stored resolution.
     pub fn camera(&self) -> KannalaBrandt {
         KannalaBrandt::LAB_1440X1080.scaled(self.width, self.height)
+    }
+
+    /// The calibration a level's recording is made with: the lab's, or with camera
+    /// variety one drawn around it (the same for levels that fly the same flights).
+    pub fn calibration(&self, level: f64) -> (KannalaBrandt, Extrinsics) {
+        let (camera, extrinsics) = (self.camera(), Extrinsics::lab_default());
+        if !self.variety.camera {
+            return (camera, extrinsics);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(variety_seed(self, level, 0));
+        variety::draw_calibration(&mut rng, &camera, &extrinsics)
+    }
+
+    /// Layout `i`'s hall dressing and sensor at `level`.
+    fn dressing(&self, level: f64, layout: usize, lamps: usize) -> (Dressing, SensorModel) {
+        let mut rng = ChaCha8Rng::seed_from_u64(variety_seed(self, level, 1 + layout as u64));
+        let dressing = Dressing::draw(&mut rng, &self.variety, lamps);
+        let sensor = variety::draw_sensor(&mut rng, &self.sensor);
+        (
+            dressing,
+            if self.variety.sensor {
+                sensor
+            } else {
+                self.sensor
+            },
+        )
     }
 
     /// Frames of level `i`: an even split, the remainder to the first levels.
@@ -577,9 +660,6 @@ pub fn render_dataset(
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<SequenceSummary>, SynthError> {
     config.validate()?;
-    let camera = config.camera();
-    let extrinsics = Extrinsics::lab_default();
-    let rays = RayTable::new(&camera);
     let gate = GateGeometry::default();
     let mut summaries = Vec::new();
     for (li, &level) in config.levels.iter().enumerate() {
@@ -591,35 +671,48 @@ pub fn render_dataset(
         };
         std::fs::create_dir_all(dir.join(FRAMES_DIR)).map_err(io(&dir))?;
         let plan = plan(config, level, config.frames_of_level(li));
-        // The hall's clutter is the same in every level: the same room, other lights.
-        let mut base = Arena::new(&mut ChaCha8Rng::seed_from_u64(config.seed));
-        let arenas: Vec<Arena> = plan
+        let (camera, extrinsics) = config.calibration(level);
+        let rays = RayTable::new(&camera);
+        // Without variety the hall's clutter is the same in every layout and level: the
+        // same room, other lights. With it each layout is dressed (and its clutter
+        // placed) anew.
+        let (arenas, sensors): (Vec<Arena>, Vec<SensorModel>) = plan
             .layouts
             .iter()
-            .map(|l| {
-                base.set_gates(&gate_shapes(l, &gate));
-                base.clone()
+            .enumerate()
+            .map(|(i, l)| {
+                let (dressing, sensor) = config.dressing(level, i, arena::LAMPS);
+                let clutter_seed = if config.variety.distractors {
+                    variety_seed(config, level, 1 + i as u64)
+                } else {
+                    config.seed
+                };
+                let mut a = Arena::dressed(&mut ChaCha8Rng::seed_from_u64(clutter_seed), &dressing);
+                a.set_gates(&gate_shapes(l, &gate));
+                (a, sensor)
             })
-            .collect();
+            .unzip();
         let seed = level_seed(config.seed, level);
         let (width, height) = (camera.width as usize, camera.height as usize);
-        // One light per distinct level of the recording (the level and its steps).
-        let mut lits: Vec<(f64, Lit)> = Vec::new();
+        // One light per layout and distinct level of the recording (the level and its
+        // steps): each layout's lamps are its own.
+        let mut lits: Vec<(usize, f64, Lit)> = Vec::new();
         let frame_lit: Vec<usize> = plan
             .frames
             .iter()
             .map(|f| {
                 let percent = light_at(level, &config.light_steps, f.t_ns as f64 * 1e-9);
                 lits.iter()
-                    .position(|(p, _)| *p == percent)
+                    .position(|(l, p, _)| *l == f.layout && *p == percent)
                     .unwrap_or_else(|| {
                         let state = LightState::at(percent, config.lighting.mode);
-                        lits.push((percent, base.lit(state, config.lighting.shadows)));
+                        let lit = arenas[f.layout].lit(state, config.lighting.shadows);
+                        lits.push((f.layout, percent, lit));
                         lits.len() - 1
                     })
             })
             .collect();
-        let lit_at = |i: usize| &lits[frame_lit[i]].1;
+        let lit_at = |i: usize| &lits[frame_lit[i]].2;
         let metering: Vec<Metering> = plan
             .frames
             .par_iter()
@@ -635,7 +728,7 @@ pub fn render_dataset(
                 )
             })
             .collect();
-        let shots = shots(config, &plan, &metering);
+        let shots = shots(config, &plan, &metering, &sensors);
         plan.frames
             .par_iter()
             .zip(&shots)
@@ -650,6 +743,7 @@ pub fn render_dataset(
                     arena: &arenas[f.layout],
                     rays: &rays,
                     lit: lit_at(i),
+                    sensor: &sensors[f.layout],
                     shot: *shot,
                     width,
                     height,
@@ -711,16 +805,18 @@ pub fn render_dataset(
                 ),
                 seed: Some(config.seed),
                 notes: Some(format!(
-                    "{} layouts, {} frames per clip, {:.0}% racing clips, {:?} lighting, {} exposure, {} rays per pixel",
+                    "{} layouts, {} frames per clip, {:.0}% racing clips up to {} m/s, {:?} lighting, {} exposure, {} rays per pixel, variety {}",
                     plan.layouts.len(),
                     config.clip_frames,
                     config.race_share * 100.0,
+                    config.max_race_speed_m_s,
                     config.lighting.mode,
                     match config.exposure {
                         Exposure::Auto(_) => "auto",
                         Exposure::Fixed { .. } => "fixed",
                     },
-                    config.blur_samples
+                    config.blur_samples,
+                    config.variety
                 )),
             },
         };

@@ -6,6 +6,7 @@ use clap::{Args, ValueEnum};
 use gatelight_dataset::synth::exposure::{self, AutoExposure, Exposure, WhiteBalance};
 use gatelight_dataset::synth::lighting::LightingMode;
 use gatelight_dataset::synth::sensor::SensorModel;
+use gatelight_dataset::synth::variety::Variety;
 use gatelight_dataset::synth::{self, Look, SynthConfig};
 
 use crate::progress;
@@ -126,6 +127,16 @@ pub struct SynthArgs {
     /// Fly the same layouts and poses at every level (paired comparisons, figures).
     #[arg(long)]
     pub same_flights: bool,
+    /// What is drawn anew for each layout (domain randomisation; docs/DATA.md states
+    /// the ranges): `all`, `none`, or a list of hall, lamps, distractors, gates, camera
+    /// (each recording's calibration), sensor [default: all at night, none in the
+    /// daylight look].
+    #[arg(long, value_parser = Variety::parse, value_name = "PARTS")]
+    pub variety: Option<Variety>,
+    /// The fastest racing clip, m/s (from 1.2) [default: 5.5 at night, 4 in the
+    /// daylight look].
+    #[arg(long, value_name = "M_PER_S")]
+    pub max_race_speed: Option<f64>,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -199,6 +210,12 @@ impl SynthArgs {
         }
         if let Some(v) = self.hot_pixels {
             c.sensor.hot_pixel_share = v;
+        }
+        if let Some(v) = self.variety {
+            c.variety = v;
+        }
+        if let Some(v) = self.max_race_speed {
+            c.max_race_speed_m_s = v;
         }
         c
     }

@@ -216,12 +216,25 @@ fn the_night_weights_run_and_their_provenance_matches_the_docs() {
         &std::fs::read_to_string(root.join("models/pencilnet-synth-night.json")).unwrap(),
     )
     .unwrap();
-    assert_eq!(provenance["train_samples"], 4735);
-    assert_eq!(provenance["best_epoch"], 16);
-    let ap = provenance["final_validation"]["AP"].as_f64().unwrap();
+    assert_eq!(provenance["train_samples"], 14195);
+    assert_eq!(provenance["best_epoch"], 26);
     let readme = std::fs::read_to_string(root.join("models/README.md")).unwrap();
-    assert!(
-        readme.contains(&format!("validation AP {ap:.3}")),
-        "models/README.md quotes another validation AP than {ap:.3}"
-    );
+    let quoted = |provenance: &serde_json::Value| {
+        let ap = provenance["final_validation"]["AP"].as_f64().unwrap();
+        assert!(
+            readme.contains(&format!("validation AP {ap:.3}")),
+            "models/README.md quotes another validation AP than {ap:.3}"
+        );
+    };
+    quoted(&provenance);
+    let full_light: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root.join("models/pencilnet-synth-night-100.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(full_light["levels"], serde_json::json!([100.0]));
+    // The hash covers the levels trained on; the folder is the same.
+    assert_eq!(full_light["data"], provenance["data"], "the same data");
+    quoted(&full_light);
+    let bytes = std::fs::read(root.join("models/pencilnet-synth-night-100.safetensors")).unwrap();
+    gatelight_network::inference::InferenceNet::from_safetensors(&bytes, &config).unwrap();
 }

@@ -945,6 +945,28 @@ mod tests {
     }
 
     #[test]
+    fn each_recording_has_its_calibration_and_paired_levels_share_it() {
+        let c = SynthConfig::default();
+        let (a, ea) = c.calibration(100.0);
+        let (b, _) = c.calibration(10.0);
+        assert_ne!(a, b, "each level's recording is made with its own camera");
+        assert_eq!((a, ea), c.calibration(100.0));
+        assert_ne!(a, c.camera());
+        let paired = SynthConfig {
+            same_flights: true,
+            ..SynthConfig::default()
+        };
+        assert_eq!(paired.calibration(100.0), paired.calibration(10.0));
+        let lab = SynthConfig {
+            variety: Variety::NONE,
+            ..SynthConfig::default()
+        };
+        let (camera, extrinsics) = lab.calibration(40.0);
+        assert_eq!(camera, lab.camera());
+        assert_eq!(extrinsics, Extrinsics::lab_default());
+    }
+
+    #[test]
     fn plans_are_deterministic_and_levels_differ() {
         let c = SynthConfig::default();
         let a = plan(&c, 100.0, 60);

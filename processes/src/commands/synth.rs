@@ -124,6 +124,10 @@ pub struct SynthArgs {
     /// Frames per continuous flight (clip); a recording for the stack is one long clip.
     #[arg(long, default_value_t = SynthConfig::default().clip_frames)]
     pub clip_frames: usize,
+    /// Share of clips that race along the track (the rest drift and turn in place);
+    /// 1 makes a recording one racing flight, as the scenarios fly.
+    #[arg(long, default_value_t = SynthConfig::default().race_share)]
+    pub race_share: f64,
     /// Fly the same layouts and poses at every level (paired comparisons, figures).
     #[arg(long)]
     pub same_flights: bool,
@@ -153,6 +157,7 @@ impl SynthArgs {
             same_flights: self.same_flights,
             frame_rate_hz: self.frame_rate,
             clip_frames: self.clip_frames,
+            race_share: self.race_share,
             blur_samples: self.blur_samples,
             rolling_shutter_s: self.rolling_shutter,
             jpeg_quality: self.jpeg_quality,

@@ -560,7 +560,7 @@ fn each_variety_part_changes_the_frames_and_leaves_the_flights() {
             .collect::<Vec<_>>()
     };
     let none = render("none", "none");
-    for part in ["hall", "lamps", "distractors", "gates", "camera", "sensor"] {
+    for part in gatelight_dataset::synth::variety::VARIETY_PARTS {
         let seq = render(part, part);
         assert_ne!(
             frames(&seq),

@@ -19,6 +19,7 @@ use rand::Rng;
 
 use super::lighting::{BANKS, LightState};
 use super::variety::{Dressing, GateLook, HallLook, NetPanel, Poster};
+use crate::sequence::GateGeometry;
 
 pub type V3 = Vector3<f32>;
 
@@ -40,6 +41,18 @@ pub struct GateShape {
     pub yaw: f32,
     pub inner_half: f32,
     pub outer_half: f32,
+}
+
+impl GateShape {
+    /// A gate of `geometry` at `centre`, its opening facing `yaw`.
+    pub fn new(geometry: &GateGeometry, centre: V3, yaw: f32) -> Self {
+        Self {
+            centre,
+            yaw,
+            inner_half: (geometry.inner_size_m / 2.0) as f32,
+            outer_half: (geometry.outer_size_m / 2.0) as f32,
+        }
+    }
 }
 
 /// An axis-aligned box (after an optional yaw about its centre).
@@ -245,10 +258,9 @@ impl Arena {
             .collect();
         let windows = vec![(-12.0, 4.2, -6.0, 5.2), (2.0, 4.2, 8.0, 5.2)];
         // Each bank's tubes: a colour temperature between warm white and daylight.
+        // Without a lamp look they are drawn after the clutter, as version 3 did.
         let bank_colours: [[f32; 3]; BANKS] = match &dressing.lamps {
-            Some(l) => l
-                .bank_temperatures
-                .map_or([[1.0; 3]; BANKS], |t| t.map(lamp_colour)),
+            Some(l) => l.bank_temperatures.map(lamp_colour),
             None => std::array::from_fn(|_| lamp_colour(rng.random_range(0.0..1.0))),
         };
         for l in &mut lights {
@@ -266,16 +278,12 @@ impl Arena {
                 .enumerate()
                 .map(|(i, p)| Group::new(vec![poster_box(p, i)])),
         );
+        // The team's spare gates are its track gates' kind.
         let spare_gates = dressing
             .props
             .spare_gates
             .iter()
-            .map(|g| GateShape {
-                centre: V3::new(g.x, g.y, g.z),
-                yaw: g.yaw,
-                inner_half: 0.75,
-                outer_half: 1.05,
-            })
+            .map(|g| GateShape::new(&GateGeometry::default(), V3::new(g.x, g.y, g.z), g.yaw))
             .collect();
         let (transmission, glow) = dressing.props.cage_net;
         let mut nets = Vec::new();
@@ -1167,7 +1175,7 @@ mod tests {
         dressing.lamps = Some(super::super::variety::LampLook {
             offsets: vec![(0.0, 0.0); LAMPS],
             outputs,
-            bank_temperatures: Some([0.5; 3]),
+            bank_temperatures: [0.5; 3],
         });
         let dead = Arena::dressed(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1), &dressing);
         let live = Arena::new(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1));

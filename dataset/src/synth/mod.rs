@@ -630,13 +630,22 @@ impl SynthConfig {
         variety::draw_calibration(&mut rng, &camera, &extrinsics)
     }
 
-    /// Layout `i`'s hall dressing and sensor at `level`.
-    fn dressing(&self, level: f64, layout: usize, lamps: usize) -> (Dressing, SensorModel) {
-        let mut rng = ChaCha8Rng::seed_from_u64(variety_seed(self, level, 1 + layout as u64));
-        let dressing = Dressing::draw(&mut rng, &self.variety, lamps);
+    /// Layout `layout`'s hall at `level` (without its gates) and its camera's sensor.
+    /// Without variety the clutter is the same in every layout and level: the same room,
+    /// other lights; with distractors each layout places its own.
+    fn hall(&self, level: f64, layout: usize) -> (Arena, SensorModel) {
+        let stream = variety_seed(self, level, 1 + layout as u64);
+        let mut rng = ChaCha8Rng::seed_from_u64(stream);
+        let dressing = Dressing::draw(&mut rng, &self.variety);
         let sensor = variety::draw_sensor(&mut rng, &self.sensor);
+        let clutter_seed = if self.variety.distractors {
+            stream
+        } else {
+            self.seed
+        };
+        let arena = Arena::dressed(&mut ChaCha8Rng::seed_from_u64(clutter_seed), &dressing);
         (
-            dressing,
+            arena,
             if self.variety.sensor {
                 sensor
             } else {
@@ -673,23 +682,14 @@ pub fn render_dataset(
         let plan = plan(config, level, config.frames_of_level(li));
         let (camera, extrinsics) = config.calibration(level);
         let rays = RayTable::new(&camera);
-        // Without variety the hall's clutter is the same in every layout and level: the
-        // same room, other lights. With it each layout is dressed (and its clutter
-        // placed) anew.
         let (arenas, sensors): (Vec<Arena>, Vec<SensorModel>) = plan
             .layouts
             .iter()
             .enumerate()
             .map(|(i, l)| {
-                let (dressing, sensor) = config.dressing(level, i, arena::LAMPS);
-                let clutter_seed = if config.variety.distractors {
-                    variety_seed(config, level, 1 + i as u64)
-                } else {
-                    config.seed
-                };
-                let mut a = Arena::dressed(&mut ChaCha8Rng::seed_from_u64(clutter_seed), &dressing);
-                a.set_gates(&gate_shapes(l, &gate));
-                (a, sensor)
+                let (mut arena, sensor) = config.hall(level, i);
+                arena.set_gates(&gate_shapes(l, &gate));
+                (arena, sensor)
             })
             .unzip();
         let seed = level_seed(config.seed, level);
@@ -864,12 +864,7 @@ fn gate_shapes(layout: &Layout, gate: &GateGeometry) -> Vec<GateShape> {
     layout
         .gates
         .iter()
-        .map(|g| GateShape {
-            centre: g.position.cast::<f32>(),
-            yaw: g.yaw as f32,
-            inner_half: (gate.inner_size_m / 2.0) as f32,
-            outer_half: (gate.outer_size_m / 2.0) as f32,
-        })
+        .map(|g| GateShape::new(gate, g.position.cast::<f32>(), g.yaw as f32))
         .collect()
 }
 

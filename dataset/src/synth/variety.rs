@@ -14,7 +14,8 @@ use nalgebra::{UnitQuaternion, Vector3};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::arena::{CAGE_X, CAGE_Y, HALL_X, HALL_Y};
+use super::arena::{CAGE_X, CAGE_Y, HALL_X, HALL_Y, LAMPS};
+use super::lighting::BANKS;
 use super::sensor::SensorModel;
 
 /// Which parts of the world are drawn anew per layout (per recording for the camera).
@@ -66,27 +67,30 @@ impl Variety {
         }
         let mut v = Self::NONE;
         for part in list.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-            let flag = match part {
-                "hall" => &mut v.hall,
-                "lamps" => &mut v.lamps,
-                "distractors" => &mut v.distractors,
-                "gates" => &mut v.gates,
-                "camera" => &mut v.camera,
-                "sensor" => &mut v.sensor,
-                other => {
-                    return Err(format!(
-                        "unknown variety part `{other}` (all, none, or a list of {})",
+            let i = VARIETY_PARTS
+                .iter()
+                .position(|p| *p == part)
+                .ok_or_else(|| {
+                    format!(
+                        "unknown variety part `{part}` (all, none, or a list of {})",
                         VARIETY_PARTS.join(", ")
-                    ));
-                }
-            };
-            *flag = true;
+                    )
+                })?;
+            *v.flags_mut()[i] = true;
         }
         Ok(v)
     }
 
-    pub fn is_none(&self) -> bool {
-        *self == Self::NONE
+    /// Each part's switch, in [`VARIETY_PARTS`]' order.
+    fn flags_mut(&mut self) -> [&mut bool; VARIETY_PARTS.len()] {
+        [
+            &mut self.hall,
+            &mut self.lamps,
+            &mut self.distractors,
+            &mut self.gates,
+            &mut self.camera,
+            &mut self.sensor,
+        ]
     }
 }
 
@@ -98,22 +102,15 @@ impl Default for Variety {
 
 impl std::fmt::Display for Variety {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let on = [
-            self.hall,
-            self.lamps,
-            self.distractors,
-            self.gates,
-            self.camera,
-            self.sensor,
-        ];
+        let mut copy = *self;
         let parts: Vec<&str> = VARIETY_PARTS
             .iter()
-            .zip(on)
+            .zip(copy.flags_mut())
             .filter_map(|(p, on)| on.then_some(*p))
             .collect();
         match parts.len() {
             0 => f.write_str("none"),
-            6 => f.write_str("all"),
+            n if n == VARIETY_PARTS.len() => f.write_str("all"),
             _ => f.write_str(&parts.join(",")),
         }
     }
@@ -206,18 +203,17 @@ pub struct LampLook {
     pub offsets: Vec<(f32, f32)>,
     /// Each lamp's output relative to a new tube (0: dead).
     pub outputs: Vec<f32>,
-    /// Each bank's colour temperature in [0, 1] (warm to daylight); `None` draws them
-    /// with the hall's clutter as renderer version 3 did.
-    pub bank_temperatures: Option<[f32; 3]>,
+    /// Each bank's colour temperature in [0, 1] (warm to daylight).
+    pub bank_temperatures: [f32; BANKS],
 }
 
 impl LampLook {
-    fn draw(rng: &mut impl Rng, lamps: usize) -> Self {
+    fn draw(rng: &mut impl Rng) -> Self {
         Self {
-            offsets: (0..lamps)
+            offsets: (0..LAMPS)
                 .map(|_| (rng.random_range(-0.8..0.8), rng.random_range(-0.6..0.6)))
                 .collect(),
-            outputs: (0..lamps)
+            outputs: (0..LAMPS)
                 .map(|_| {
                     if rng.random_bool(0.07) {
                         0.0
@@ -226,7 +222,7 @@ impl LampLook {
                     }
                 })
                 .collect(),
-            bank_temperatures: Some(std::array::from_fn(|_| rng.random_range(0.0..1.0))),
+            bank_temperatures: std::array::from_fn(|_| rng.random_range(0.0..1.0)),
         }
     }
 }
@@ -489,9 +485,9 @@ impl Dressing {
 
     /// The parts of `variety` drawn from `rng`, the rest nominal. Every part is drawn
     /// whether on or not, so that one part's switch leaves the others' draws alone.
-    pub fn draw(rng: &mut impl Rng, variety: &Variety, lamps: usize) -> Self {
+    pub fn draw(rng: &mut impl Rng, variety: &Variety) -> Self {
         let hall = HallLook::draw(rng);
-        let lamp_look = LampLook::draw(rng, lamps);
+        let lamp_look = LampLook::draw(rng);
         let gates = GateLook::draw(rng);
         let props = Props::draw(rng);
         Self {
@@ -589,7 +585,7 @@ mod tests {
 
     #[test]
     fn one_part_switched_leaves_the_others_draws() {
-        let draw = |v: &Variety| Dressing::draw(&mut ChaCha8Rng::seed_from_u64(3), v, 15);
+        let draw = |v: &Variety| Dressing::draw(&mut ChaCha8Rng::seed_from_u64(3), v);
         let all = draw(&Variety::ALL);
         let no_hall = draw(&Variety {
             hall: false,
@@ -604,11 +600,11 @@ mod tests {
 
     #[test]
     fn draws_differ_between_seeds_and_repeat_for_one() {
-        let d = |s| Dressing::draw(&mut ChaCha8Rng::seed_from_u64(s), &Variety::ALL, 15);
+        let d = |s| Dressing::draw(&mut ChaCha8Rng::seed_from_u64(s), &Variety::ALL);
         assert_eq!(d(5), d(5));
         assert_ne!(d(5), d(6));
         let lamps = d(5).lamps.unwrap();
-        assert_eq!(lamps.offsets.len(), 15);
+        assert_eq!(lamps.offsets.len(), LAMPS);
         assert!(lamps.outputs.iter().all(|o| (0.0..=1.1).contains(o)));
     }
 

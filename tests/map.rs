@@ -69,8 +69,10 @@ fn the_shipped_weights_map_the_default_flight() {
     );
 
     // The table names every gate and the error; the plot and the history show each
-    // confirmed gate converge, and the history ends where the report does.
-    let (png, csv) = (dir.path().join("map.png"), dir.path().join("history.csv"));
+    // confirmed gate converge, and the history ends where the report does; their folder
+    // is made for them.
+    let out = dir.path().join("plots");
+    let (png, csv) = (out.join("map.png"), out.join("history.csv"));
     let text = ok(&[
         "map",
         "--recording",

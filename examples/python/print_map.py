@@ -13,7 +13,7 @@ import sys
 import iceoryx2 as iox2
 
 MAX_GATES = 16
-LAYOUT_VERSION = 5
+LAYOUT_VERSION = 6
 
 
 class Stamps(ctypes.Structure):

@@ -9,7 +9,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// The layout version every message carries; a reader refuses another.
-pub const LAYOUT_VERSION: u32 = 5;
+pub const LAYOUT_VERSION: u32 = 6;
 /// Grid cells of PencilNet's output (3 x 4): at most one detection per cell.
 pub const MAX_DETECTIONS: usize = 12;
 /// Gates in a map or a recording's truth.
@@ -136,6 +136,10 @@ pub struct GatePose {
     pub confidence: f32,
     /// Distance from the camera, metres.
     pub range_m: f32,
+    /// 1: the distance is the gate outline's fitted to the image (free of the network's
+    /// bias to this gate); 0: the network's.
+    pub fitted: u32,
+    pub _reserved: u32,
 }
 
 #[repr(C)]
@@ -335,8 +339,9 @@ mod tests {
         assert_eq!(size_of::<Detection>(), 32);
         assert_eq!(size_of::<Detections>(), 80 + 12 * 32);
         assert_eq!(offset_of!(Detections, items), 80);
-        assert_eq!(size_of::<GatePose>(), 40);
-        assert_eq!(size_of::<GatePoses>(), 128 + 12 * 40);
+        assert_eq!(size_of::<GatePose>(), 48);
+        assert_eq!(offset_of!(GatePose, fitted), 40);
+        assert_eq!(size_of::<GatePoses>(), 128 + 12 * 48);
         assert_eq!(offset_of!(GatePoses, camera_position), 72);
         assert_eq!(offset_of!(GatePoses, camera_orientation), 96);
         assert_eq!(offset_of!(GatePoses, items), 128);

@@ -2,7 +2,9 @@
 //! of the labelling in [`crate::labels`]) and a gate map that associates observations
 //! with gates and filters them over time.
 
-use nalgebra::{Matrix3, Point2, Vector3};
+use std::ops::AddAssign;
+
+use nalgebra::{Matrix3, Matrix4, Point2, Vector3, Vector4};
 
 use crate::camera::{Extrinsics, KannalaBrandt};
 use crate::grid::Detection;
@@ -21,6 +23,9 @@ pub struct Observation {
     /// Where the camera was: with `position` it gives the ray, along which the network's
     /// distance is far less certain than its bearing across it.
     pub camera: Vector3<f64>,
+    /// Its distance is the gate outline's fitted to the image (`crate::gate_fit`), not the
+    /// network's: free of the network's bias to this gate.
+    pub fitted: bool,
 }
 
 impl Observation {
@@ -62,6 +67,7 @@ pub fn back_project(
         confidence: detection.confidence,
         range: distance,
         camera: cam.position,
+        fitted: false,
     })
 }
 
@@ -84,10 +90,12 @@ pub struct View {
     /// Of detections beyond `max_range_m`: a bearing only (their distance is too poor to
     /// use), so no distance bias either.
     pub far: bool,
+    /// Of fitted distances (`Observation::fitted`): no network bias.
+    pub fitted: bool,
 }
 
 impl View {
-    fn new(o: &Observation, far: bool) -> Self {
+    fn new(o: &Observation, far: bool, fitted: bool) -> Self {
         let (s, c) = (2.0 * o.yaw).sin_cos();
         Self {
             anchor: o.camera,
@@ -97,6 +105,7 @@ impl View {
             count: 1,
             weight: 1.0,
             far,
+            fitted,
         }
     }
 
@@ -156,6 +165,9 @@ pub struct MappedGate {
     pub fit_covariance: Matrix3<f64>,
     /// Variance of the yaw, rad².
     pub yaw_variance: f64,
+    /// The network's distance to this gate less the true one, metres, as the fitted
+    /// views measure it (0 where none are, or `bias_from_fits` is off).
+    pub range_bias: f64,
     pub observations: u32,
     /// The map update (frame) that last observed it.
     pub last_seen: u64,
@@ -209,24 +221,26 @@ impl MappedGate {
         [c[(0, 0)], c[(1, 1)], c[(2, 2)], self.yaw_variance]
     }
 
-    /// Adds an observation to the newest view, or starts a view once the camera has
-    /// moved `view_spacing_m` from where the newest began (or the observation is of the
-    /// other kind, near or far). A far one either only counts (towards confirmation, and
+    /// Adds an observation to the newest view of its kind (near or far, fitted or the
+    /// network's distance), or starts a view once the camera has moved `view_spacing_m`
+    /// from where that began. A far one either only counts (towards confirmation, and
     /// keeping a tentative gate) or only adds its bearing (to a confirmed gate).
     fn add_observation(&mut self, o: &Observation, frame: u64, far: Far, config: &MapConfig) {
         let kind = far != Far::Near;
+        let fitted = config.bias_from_fits && o.fitted && !kind && o.range <= FIT_TRUSTED_RANGE_M;
         if far != Far::Counted {
-            match self.views.last_mut() {
-                Some(v)
-                    if v.far == kind && (o.camera - v.anchor).norm() < config.view_spacing_m =>
-                {
-                    v.add(o)
-                }
+            let newest = self
+                .views
+                .iter_mut()
+                .rev()
+                .find(|v| v.far == kind && v.fitted == fitted);
+            match newest {
+                Some(v) if (o.camera - v.anchor).norm() < config.view_spacing_m => v.add(o),
                 _ => {
                     if self.views.len() >= config.max_views {
                         self.views.remove(0);
                     }
-                    self.views.push(View::new(o, kind));
+                    self.views.push(View::new(o, kind, fitted));
                 }
             }
         }
@@ -276,59 +290,107 @@ impl MappedGate {
             self.fit_covariance = relearnt.fit_covariance;
             self.yaw = relearnt.yaw;
             self.yaw_variance = relearnt.yaw_variance;
+            self.range_bias = relearnt.range_bias;
         }
     }
 
     /// The position that best fits every view (iteratively reweighted least squares with
     /// Huber weights, so that a view far from the others, such as a false detection
-    /// that fell near the gate, pulls little), its covariance, and the yaw.
+    /// that fell near the gate, pulls little), its covariance, and the yaw. Where some
+    /// views have fitted distances (`View::fitted`, free of the network's bias to this
+    /// gate) and `bias_from_fits` is on, the bias of the network's distance is a fourth
+    /// unknown, with `sigma_range_bias_m` as its prior: the fitted views measure it
+    /// along the very rays that cannot separate it from the position.
     fn estimate(&mut self, config: &MapConfig) {
+        let anchored = config.bias_from_fits
+            && config.sigma_range_bias_m > 0.0
+            && self.views.iter().any(|v| v.fitted && !v.far);
         // Least squares first (every weight 1), the ranges from the views' own positions,
         // then Huber's weights from each estimate in turn.
         let mut x = self.views.iter().map(|v| v.position).sum::<Vector3<f64>>()
             / self.views.len().max(1) as f64;
+        let mut bias = 0.0;
         let mut fit = None;
         for iteration in 0..ROBUST_ITERATIONS {
             let before = x;
-            let (mut n, mut rhs, mut towards_bias) =
-                (Matrix3::zeros(), Vector3::zeros(), Vector3::zeros());
+            let (mut n, mut rhs) = (Matrix4::zeros(), Vector4::zeros());
+            let mut towards_bias = Vector3::zeros();
             for v in &mut self.views {
                 let a = v.information(&x, config);
-                let e = x - v.position;
+                let d = v.ray();
+                let biased = !v.far && !v.fitted;
+                let e = if anchored && biased {
+                    x + d * bias - v.position
+                } else {
+                    x - v.position
+                };
                 let r = (e.transpose() * a * e)[(0, 0)].max(0.0).sqrt();
                 v.weight = if iteration == 0 || r <= HUBER_K {
                     1.0
                 } else {
                     HUBER_K / r
                 };
-                n += a * v.weight;
-                rhs += a * v.weight * v.position;
+                let aw = a * v.weight;
+                n.fixed_view_mut::<3, 3>(0, 0).add_assign(&aw);
+                rhs.fixed_rows_mut::<3>(0).add_assign(&(aw * v.position));
                 if !v.far {
-                    towards_bias += a * v.weight * v.ray();
+                    towards_bias += aw * d;
+                }
+                if anchored && biased {
+                    let ad = aw * d;
+                    n.fixed_view_mut::<3, 1>(0, 3).add_assign(&ad);
+                    n.fixed_view_mut::<1, 3>(3, 0).add_assign(&ad.transpose());
+                    n[(3, 3)] += d.dot(&ad);
+                    rhs[3] += ad.dot(&v.position);
                 }
             }
-            let Some(p) = n.try_inverse() else {
+            let solved = if anchored {
+                n[(3, 3)] += config.sigma_range_bias_m.powi(-2);
+                n.try_inverse().map(|p| {
+                    let theta = p * rhs;
+                    (
+                        theta.fixed_rows::<3>(0).into_owned(),
+                        theta[3],
+                        p.fixed_view::<3, 3>(0, 0).into_owned(),
+                    )
+                })
+            } else {
+                let n3: Matrix3<f64> = n.fixed_view::<3, 3>(0, 0).into_owned();
+                n3.try_inverse()
+                    .map(|p| (p * rhs.fixed_rows::<3>(0), 0.0, p))
+            };
+            let Some((xn, b, p)) = solved else {
                 break;
             };
-            x = p * rhs;
+            x = xn;
+            bias = b;
             fit = Some((p, towards_bias));
             if iteration > 0 && (x - before).norm() < 1e-4 {
                 break;
             }
         }
-        let Some((p, towards_bias)) = fit.filter(|_| x.iter().all(|v| v.is_finite())) else {
+        let Some((p, towards_bias)) =
+            fit.filter(|_| x.iter().all(|v| v.is_finite()) && bias.is_finite())
+        else {
             return;
         };
         self.position = x;
+        self.range_bias = bias;
         self.fit_covariance = (p + p.transpose()) * 0.5;
-        // The network's distance to one gate is off by much the same in every frame (it
-        // sees the same gate), which no number of views from one direction averages out:
-        // the bias is not estimated (from one direction of approach an estimate is the
-        // bearings' noise magnified) but considered (Schmidt): P + S sigma_b^2 S^T, with
-        // S = P sum(A d) the position's sensitivity to a bias along every near ray.
-        let sensitivity = p * towards_bias;
-        let c = p + sensitivity * sensitivity.transpose() * config.sigma_range_bias_m.powi(2);
-        self.covariance = (c + c.transpose()) * 0.5;
+        if anchored {
+            // The bias estimated: its uncertainty is in the marginal already.
+            self.covariance = self.fit_covariance;
+        } else {
+            // The network's distance to one gate is off by much the same in every frame
+            // (it sees the same gate), which no number of views from one direction
+            // averages out: without fitted views the bias is not estimated (from one
+            // direction of approach an estimate is the bearings' noise magnified) but
+            // considered (Schmidt): P + S sigma_b^2 S^T, with S = P sum(A d) the
+            // position's sensitivity to a bias along every near ray.
+            let sensitivity = p * towards_bias;
+            let c = p + sensitivity * sensitivity.transpose() * config.sigma_range_bias_m.powi(2);
+            self.covariance = (c + c.transpose()) * 0.5;
+        }
         let (mut c, mut s, mut w) = (0.0, 0.0, 0.0);
         for v in &self.views {
             let n = v.yaw_sum[0].hypot(v.yaw_sum[1]);
@@ -352,6 +414,11 @@ const ROBUST_ITERATIONS: usize = 10;
 /// Along the ray of a far detection, metres: its bearing is as good as a near one's, its
 /// distance is not (docs/MAP.md).
 const FAR_SIGMA_RANGE_M: f64 = 3.0;
+
+/// Fitted distances count as free of the network's bias up to this range, metres: within
+/// 3 m the fit's error is 0.14 to 0.36 m, beyond it no better than the network's
+/// (docs/MAP.md, "The gate's size as a range cue").
+const FIT_TRUSTED_RANGE_M: f64 = 3.0;
 
 /// How an observation serves a gate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -399,6 +466,9 @@ pub struct MapConfig {
     /// Standard deviation of the bias of the network's distance to one gate, metres: the
     /// part of a detection's distance error that every frame of that gate shares.
     pub sigma_range_bias_m: f64,
+    /// Estimate that bias where the gate has views with fitted distances (which do not
+    /// share it), rather than only considering it in the covariance.
+    pub bias_from_fits: bool,
     /// Standard deviation of the bearing, radians.
     pub sigma_bearing_rad: f64,
     pub sigma_yaw_rad: f64,
@@ -470,6 +540,7 @@ impl Default for MapConfig {
             sigma_range_m: 0.5,
             sigma_range_per_m: 0.0,
             sigma_range_bias_m: 0.5,
+            bias_from_fits: true,
             sigma_bearing_rad: 0.12,
             sigma_yaw_rad: 0.3,
             min_confidence: 0.5,
@@ -728,6 +799,7 @@ impl GateMap {
                 covariance,
                 fit_covariance: covariance,
                 yaw_variance: config.sigma_yaw_rad.powi(2),
+                range_bias: 0.0,
                 observations: 0,
                 last_seen: 0,
                 recent: 0,
@@ -971,6 +1043,7 @@ mod tests {
             confidence: 0.9,
             range: 3.0,
             camera: Vector3::new(x - 3.0, y, 1.5),
+            fitted: false,
         }
     }
 
@@ -1049,6 +1122,7 @@ mod tests {
             confidence: 0.9,
             range: (position - camera).norm(),
             camera,
+            fitted: false,
         }
     }
 
@@ -1224,6 +1298,7 @@ mod tests {
             confidence: 0.9,
             range,
             camera: camera.position,
+            fitted: false,
         }
     }
 
@@ -1278,6 +1353,61 @@ mod tests {
             "{}",
             g.covariance
         );
+    }
+
+    /// One approach to `gate` along -x, 3.0 m down to 1.2 m, the network's distance
+    /// `bias` off in every frame (and a little noise); every third frame's distance is
+    /// fitted (true, with noise of its own) where `fits`.
+    fn one_approach(gate: Vector3<f64>, bias: f64, fits: bool, config: MapConfig) -> GateMap {
+        let mut map = GateMap::new(config);
+        for k in 0..60 {
+            let start = gate - Vector3::new(3.0 - 0.03 * k as f64, 0.3 * wobble(k, 2.0), 0.0);
+            let camera = look_at(start, gate);
+            let fitted = fits && k % 3 == 0;
+            let error = if fitted {
+                0.1 * wobble(k, 4.0)
+            } else {
+                bias + 0.2 * wobble(k, 0.0)
+            };
+            let o = Observation {
+                fitted,
+                ..observe(&camera, gate, error, 0.02 * wobble(k, 1.0))
+            };
+            map.update(Some(&camera), &[o]);
+        }
+        map
+    }
+
+    #[test]
+    fn fitted_distances_measure_the_networks_bias_along_one_approach() {
+        // From one direction nothing in the rays separates a bias of the network's
+        // distance from the gate's position: the map is off by about the bias, and says
+        // so in its covariance. A third of the frames fitted to the outline pin it down.
+        let gate = Vector3::new(4.0, 1.0, 1.8);
+        let bias = 0.6;
+        let alone = one_approach(gate, bias, false, MapConfig::default());
+        let g = alone.confirmed().next().expect("confirmed without fits");
+        let e_alone = (g.position - gate).norm();
+        assert!(e_alone > 0.4, "error without fits {e_alone}");
+        assert!(g.covariance.symmetric_eigenvalues().max().sqrt() > 0.4);
+        assert_eq!(g.range_bias, 0.0);
+
+        let fitted = one_approach(gate, bias, true, MapConfig::default());
+        let g = fitted.confirmed().next().expect("confirmed with fits");
+        let e = (g.position - gate).norm();
+        assert!(e < 0.15, "error with fits {e}: {:?}", g.position);
+        assert!((g.range_bias - bias).abs() < 0.15, "bias {}", g.range_bias);
+        assert!(g.views.iter().any(|v| v.fitted));
+
+        // Off, the fitted frames are frames like the others: the bias only halves.
+        let off = MapConfig {
+            bias_from_fits: false,
+            ..MapConfig::default()
+        };
+        let g = one_approach(gate, bias, true, off);
+        let g = g.confirmed().next().expect("confirmed, option off");
+        assert!((g.position - gate).norm() > e + 0.1);
+        assert!(g.views.iter().all(|v| !v.fitted));
     }
 
     #[test]

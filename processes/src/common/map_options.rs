@@ -54,6 +54,10 @@ pub struct MapOptions {
     /// of the error its frames share), metres.
     #[arg(long, default_value_t = MapConfig::default().sigma_range_bias_m)]
     pub sigma_range_bias_m: f64,
+    /// Estimate that bias where a gate has detections whose distance the range fit set
+    /// (they do not share it), rather than only widening the gate's covariance by it.
+    #[arg(long, action = clap::ArgAction::Set, default_value_t = MapConfig::default().bias_from_fits)]
+    pub bias_from_fits: bool,
     /// Standard deviation of a detection's bearing, radians.
     #[arg(long, default_value_t = MapConfig::default().sigma_bearing_rad)]
     pub sigma_bearing_rad: f64,
@@ -113,6 +117,7 @@ impl MapOptions {
             sigma_range_m: self.sigma_range_m,
             sigma_range_per_m: self.sigma_range_per_m,
             sigma_range_bias_m: self.sigma_range_bias_m,
+            bias_from_fits: self.bias_from_fits,
             sigma_bearing_rad: self.sigma_bearing_rad,
             merge_m: self.merge_m,
             gate_count: self.gate_count,

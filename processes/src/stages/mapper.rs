@@ -45,16 +45,7 @@ pub fn run(args: &MapperArgs) -> anyhow::Result<()> {
         let started = now_ns();
         let g = *g.payload();
         stage.frame_in(g.seq);
-        obs.clear();
-        for p in g.filled() {
-            obs.push(Observation {
-                position: Vector3::from(p.position),
-                yaw: p.yaw,
-                confidence: p.confidence,
-                range: p.range_m as f64,
-                camera: Vector3::from(g.camera_position),
-            });
-        }
+        observations_of(&g, &mut obs);
         let q = g.camera_orientation;
         let camera = Quaternion::new(q[0], q[1], q[2], q[3]);
         // A peer's quaternion of no length gives no view (nothing ages for it).
@@ -86,4 +77,52 @@ pub fn run(args: &MapperArgs) -> anyhow::Result<()> {
         stage.frame_out(started, g.stamps.capture_ns);
         Ok(())
     })
+}
+
+/// The observations of one frame's gate poses: a fitted distance is `fitted` = 1, any
+/// other value the network's.
+fn observations_of(g: &GatePoses, out: &mut Vec<Observation>) {
+    out.clear();
+    out.extend(g.filled().iter().map(|p| Observation {
+        position: Vector3::from(p.position),
+        yaw: p.yaw,
+        confidence: p.confidence,
+        range: p.range_m as f64,
+        camera: Vector3::from(g.camera_position),
+        fitted: p.fitted == 1,
+    }));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gatelight_ipc::messages::GatePose;
+
+    #[test]
+    fn gate_poses_become_observations_with_their_kind_of_distance() {
+        let mut g = GatePoses {
+            count: 3,
+            camera_position: [1.0, 2.0, 1.5],
+            ..GatePoses::default()
+        };
+        for (k, fitted) in [1, 0, 7].into_iter().enumerate() {
+            g.items[k] = GatePose {
+                position: [3.0 + k as f64, 2.0, 1.5],
+                yaw: 0.2,
+                confidence: 0.9,
+                range_m: 2.0 + k as f32,
+                fitted,
+                _reserved: 0,
+            };
+        }
+        let mut obs = vec![];
+        observations_of(&g, &mut obs);
+        assert_eq!(
+            obs.iter().map(|o| o.fitted).collect::<Vec<_>>(),
+            [true, false, false]
+        );
+        assert_eq!(obs[1].position, Vector3::new(4.0, 2.0, 1.5));
+        assert_eq!(obs[2].range, 4.0);
+        assert_eq!(obs[0].camera, Vector3::new(1.0, 2.0, 1.5));
+    }
 }

@@ -139,12 +139,13 @@ impl Projector {
                 distance: det.distance_m,
                 orientation: det.orientation_rad,
             };
-            let cell = match fit {
+            let (cell, fitted) = match fit {
                 Some(config) => {
-                    fit_detection(edges, &self.camera, &camera, drone.heading(), &cell, config)
-                        .detection
+                    let fit =
+                        fit_detection(edges, &self.camera, &camera, drone.heading(), &cell, config);
+                    (fit.detection, fit.refined)
                 }
-                None => cell,
+                None => (cell, false),
             };
             if let Some(o) = back_project(&cell, &self.camera, &self.extrinsics, &drone) {
                 out.items[n] = GatePose {
@@ -152,6 +153,8 @@ impl Projector {
                     yaw: o.yaw,
                     confidence: o.confidence,
                     range_m: o.range as f32,
+                    fitted: u32::from(fitted),
+                    _reserved: 0,
                 };
                 n += 1;
             }

@@ -98,8 +98,13 @@ pub struct MapGateReport {
     #[serde(flatten)]
     pub gate: MapGateSummary,
     pub confirmed: bool,
-    /// Views the gate's estimate rests on (docs/MAP.md).
+    /// Views the gate's estimate rests on (docs/MAP.md) ...
     pub views: usize,
+    /// ... of them with fitted distances (counted with `--bias-from-fits`).
+    pub fitted_views: usize,
+    /// The network's distance to the gate less the true one, as its fitted views measure
+    /// it, metres (0 without them).
+    pub range_bias_m: f64,
     /// Distance to the nearest true gate, metres.
     pub error_m: Option<f64>,
 }
@@ -183,6 +188,16 @@ fn write_csv<T: Serialize>(path: &std::path::Path, rows: &[T]) -> anyhow::Result
 }
 
 pub fn run(args: &MapArgs) -> anyhow::Result<ExitCode> {
+    // The folders of the outputs first, so that a replay of minutes is not lost to one.
+    for path in [&args.observations, &args.history, &args.plot]
+        .into_iter()
+        .flatten()
+    {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("creating {} for {}", dir.display(), path.display()))?;
+        }
+    }
     let (report, observations, history) = replay_traced(args)?;
     if let Some(p) = &args.observations {
         write_csv(p, &observations)?;
@@ -386,7 +401,7 @@ pub fn replay_traced(
             };
             refined += usize::from(moved);
             if let Some(o) = back_project(&c, &camera, &seq.extrinsics, &pose.pose) {
-                obs.push(o);
+                obs.push(Observation { fitted: moved, ..o });
                 obs_moved.push(moved);
             }
         }
@@ -467,6 +482,8 @@ pub fn replay_traced(
             ),
             confirmed: map.is_confirmed(g),
             views: g.views.len(),
+            fitted_views: g.views.iter().filter(|v| v.fitted).count(),
+            range_bias_m: g.range_bias,
             error_m: nearest(&g.position),
         })
         .collect();

@@ -48,6 +48,15 @@ fn short_scenario(dir: &std::path::Path) -> std::path::PathBuf {
 fn a_short_lights_down_flight_is_scored_frozen_with_der_plus_plus_and_on_vio() {
     let tmp = tempfile::tempdir().unwrap();
     let scenario = short_scenario(tmp.path());
+    // The runs and the start weights from the command line, not the file.
+    let text = std::fs::read_to_string(&scenario).unwrap();
+    let text = text.replace(
+        "runs = [\"frozen\", \"derpp\", \"derpp-map\"]",
+        "runs = [\"naive\"]",
+    );
+    assert!(text.contains("runs = [\"naive\"]"));
+    std::fs::write(&scenario, text).unwrap();
+    let weights = workspace().join("models/pencilnet-synth-night-100.safetensors");
     let (out, cache, json) = (
         tmp.path().join("out"),
         tmp.path().join("cache"),
@@ -60,6 +69,10 @@ fn a_short_lights_down_flight_is_scored_frozen_with_der_plus_plus_and_on_vio() {
             path_str(&scenario),
             "--out",
             path_str(&out),
+            "--runs",
+            "frozen,derpp,derpp-map",
+            "--weights",
+            path_str(&weights),
         ])
         .args([
             "--cache",
@@ -82,6 +95,10 @@ fn a_short_lights_down_flight_is_scored_frozen_with_der_plus_plus_and_on_vio() {
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let runs = s["runs"].as_array().unwrap();
     assert_eq!(runs.len(), 3);
+    assert!(
+        !out.join("start-weights.safetensors").exists(),
+        "the built-in start weights were used"
+    );
     for run in runs {
         let windows = run["windows"].as_array().unwrap();
         assert_eq!(windows.len(), 2, "{run}");
@@ -159,6 +176,19 @@ fn a_bad_scenario_stops_before_anything_starts() {
         err.contains("short.toml") && err.contains("dreaming"),
         "{err}"
     );
+    assert!(!out.exists(), "something was written");
+    // Start weights that are not there stop it too, naming them.
+    let o = run(&[
+        "run",
+        "--scenario",
+        "lights-down",
+        "--weights",
+        "no-such.safetensors",
+        "--out",
+        path_str(&out),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("no-such.safetensors"), "{}", stderr(&o));
     assert!(!out.exists(), "something was written");
     let o = run(&["run", "--scenario", "lights-up"]);
     assert!(!o.status.success());

@@ -26,7 +26,9 @@ pub struct RunArgs {
     /// the cache folder].
     #[arg(long)]
     pub recording: Option<PathBuf>,
-    /// PencilNet weights [default: the shipped models/pencilnet-synth-night.safetensors].
+    /// PencilNet weights [default: the shipped models/pencilnet-synth-night.safetensors];
+    /// with `--scenario`, the weights every run starts from [default: the scenario's
+    /// `weights`, or models/pencilnet-synth-night-100.safetensors].
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// The iceoryx2 domain [default: one of its own for this run].
@@ -57,8 +59,12 @@ pub struct RunArgs {
     /// Fly a scenario instead (a built-in name such as `lights-down`, or a TOML file like
     /// config/scenarios/lights-down.toml): the stack once per run the scenario names,
     /// scored per time window on the live frames and on a held-out set, with a plot.
-    #[arg(long, conflicts_with_all = ["pipeline", "recording", "weights"])]
+    #[arg(long, conflicts_with_all = ["pipeline", "recording"])]
     pub scenario: Option<String>,
+    /// The scenario's runs to fly, in this order, instead of those it names (comma
+    /// separated).
+    #[arg(long, requires = "scenario", value_delimiter = ',')]
+    pub runs: Vec<scenario::Variant>,
     /// Where a scenario's traces, published weights, per-run summaries and plot go
     /// [default: ./scenario-NAME].
     #[arg(long, requires = "scenario")]
@@ -148,9 +154,28 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     })
 }
 
+/// A scenario with the command line's start weights and runs in place of its own. A
+/// weights file from the command line is the caller's path, not the scenario file's.
+fn with_overrides(
+    mut scenario: Scenario,
+    base: Option<PathBuf>,
+    args: &RunArgs,
+) -> anyhow::Result<(Scenario, Option<PathBuf>)> {
+    if let Some(w) = &args.weights {
+        anyhow::ensure!(w.is_file(), "--weights {}: no such file", w.display());
+        let w = std::path::absolute(w).with_context(|| format!("--weights {}", w.display()))?;
+        scenario.weights = Some(w);
+    }
+    if !args.runs.is_empty() {
+        scenario.runs = args.runs.clone();
+    }
+    Ok((scenario, base))
+}
+
 fn run_scenario(args: &RunArgs, name: &str) -> anyhow::Result<ExitCode> {
     // A bad scenario stops before anything is rendered or started.
     let (scenario, base) = Scenario::load(name)?;
+    let (scenario, base) = with_overrides(scenario, base, args)?;
     let out = args
         .out
         .clone()

@@ -56,6 +56,13 @@ pub enum Command {
     Experiment(commands::experiment::ExperimentArgs),
     /// Pencil-filter image files (PNG or JPEG).
     Filter(commands::filter::FilterArgs),
+    /// Run the pencil filter and the detector on pictures, folders of them or recordings:
+    /// each frame drawn with its detections beside its pencil image (and the truth, on a
+    /// recording with labels), and a line (or `--json`, an object) per frame. Examples:
+    ///   gatelight detect photos/ --out seen/
+    ///   gatelight detect recordings/hall-1 --out seen/ --json > detections.jsonl
+    #[command(verbatim_doc_comment)]
+    Detect(commands::detect::DetectArgs),
     /// Import data from other layouts.
     #[command(subcommand)]
     Import(ImportCommand),
@@ -165,6 +172,7 @@ pub fn main() -> ExitCode {
         Command::Label(a) => commands::label::run(&a),
         Command::Check(a) => commands::check::run(&a),
         Command::Filter(a) => commands::filter::run(&a),
+        Command::Detect(a) => commands::detect::run(&a),
         Command::Train(a) => commands::train::run(&a),
         Command::Eval(a) => commands::eval::run(&a),
         Command::Map(a) => commands::map::run(&a),
@@ -197,6 +205,7 @@ fn prints_a_report(command: &Command) -> bool {
     matches!(
         command,
         Command::Eval(_)
+            | Command::Detect(_)
             | Command::Map(_)
             | Command::Check(_)
             | Command::Calib(_)

@@ -51,7 +51,7 @@ pub fn run(args: &FilterArgs) -> anyhow::Result<ExitCode> {
 }
 
 /// Each input as given, a folder replaced by the images in it.
-fn images_of(inputs: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
+pub(crate) fn images_of(inputs: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
     let is_image = |p: &Path| {
         p.extension()
             .and_then(|e| e.to_str())

@@ -7,6 +7,7 @@ pub mod bench_live;
 pub mod bench_model;
 pub mod calib;
 pub mod check;
+pub mod detect;
 pub mod eval;
 pub mod experiment;
 pub mod filter;

@@ -100,6 +100,22 @@ fn a_recording_is_drawn_with_its_detections_beside_the_truth() {
         "{text}"
     );
     assert!(text.contains("1 frames"), "{text}");
+
+    // Pictures and recordings together, in the order given.
+    let both = lines(&ok(&[
+        "detect",
+        path_str(&photos.join("a-colour.png")),
+        path_str(&rec),
+        "--json",
+    ]));
+    assert_eq!(both.len(), 13);
+    assert!(
+        both[0]["image"].as_str().unwrap().ends_with("a-colour.png"),
+        "{}",
+        both[0]
+    );
+    assert_eq!(both[1]["frame"], 0);
+    assert_eq!(both[0]["detections"], seen[0]["detections"]);
 }
 
 #[test]

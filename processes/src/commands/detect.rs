@@ -103,30 +103,35 @@ pub fn run(args: &DetectArgs) -> anyhow::Result<ExitCode> {
                     .map_or("(shipped)".into(), |w| w.display().to_string())
             )
         })?;
-    // Recordings opened first, so that a bad one stops before any frame is looked at.
-    let mut recordings = Vec::new();
-    let mut pictures = Vec::new();
-    for input in &args.inputs {
-        if input.join(META_FILE).is_file() {
-            recordings.push(
-                Sequence::open(input).with_context(|| format!("opening {}", input.display()))?,
-            );
-        } else {
-            pictures.push(input.clone());
-        }
-    }
+    // Every input opened first (a bad recording or folder stops before any frame is
+    // looked at), then looked at in the order given.
+    let recordings: Vec<Option<Sequence>> = args
+        .inputs
+        .iter()
+        .map(|input| {
+            input
+                .join(META_FILE)
+                .is_file()
+                .then(|| {
+                    Sequence::open(input).with_context(|| format!("opening {}", input.display()))
+                })
+                .transpose()
+        })
+        .collect::<anyhow::Result<_>>()?;
     let mut inputs: Vec<Input> = Vec::new();
-    if !pictures.is_empty() {
-        inputs.extend(images_of(&pictures)?.into_iter().map(|path| Input {
-            path,
-            recording: None,
-        }));
-    }
-    for seq in &recordings {
-        inputs.extend((0..seq.frame_count).map(|frame| Input {
-            path: seq.frame_path(frame),
-            recording: Some((seq, frame)),
-        }));
+    for (input, seq) in args.inputs.iter().zip(&recordings) {
+        match seq {
+            Some(seq) => inputs.extend((0..seq.frame_count).map(|frame| Input {
+                path: seq.frame_path(frame),
+                recording: Some((seq, frame)),
+            })),
+            None => inputs.extend(images_of(std::slice::from_ref(input))?.into_iter().map(
+                |path| Input {
+                    path,
+                    recording: None,
+                },
+            )),
+        }
     }
     if let Some(out) = &args.out {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;

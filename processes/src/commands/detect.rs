@@ -13,11 +13,11 @@ use gatelight_ipc::messages::MAX_DETECTIONS;
 use gatelight_network::detector::Detector;
 use gatelight_network::spec::{PencilNetConfig, normalise_input};
 use gatelight_vision::grid::{Detection, GridSpec};
-use gatelight_vision::pencil::{FrameView, PencilPipeline, PixelFormat};
+use gatelight_vision::pencil::{FrameView, PencilPipeline};
 use plotters::prelude::*;
 use serde::Serialize;
 
-use super::filter::images_of;
+use super::filter::{images_of, pixels_of};
 use crate::common::plots::register_font;
 
 #[derive(Debug, Args)]
@@ -237,16 +237,8 @@ impl Looker {
     ) -> anyhow::Result<FrameReport> {
         let img = image::open(&input.path).context("cannot read as an image")?;
         let rgb = img.to_rgb8();
-        let (w, h) = rgb.dimensions();
-        let frame = if img.color().has_color() {
-            FrameView::new(rgb.as_raw(), w as usize, h as usize, PixelFormat::Rgb8)?
-        } else {
-            let gray = img.as_luma8().map(|g| g.as_raw().as_slice());
-            match gray {
-                Some(g) => FrameView::new(g, w as usize, h as usize, PixelFormat::Mono8)?,
-                None => FrameView::new(rgb.as_raw(), w as usize, h as usize, PixelFormat::Rgb8)?,
-            }
-        };
+        let (data, format, w, h) = pixels_of(img);
+        let frame = FrameView::new(&data, w as usize, h as usize, format)?;
         let mut pipeline = PencilPipeline::new(self.spec.width, self.spec.height);
         pipeline.process(&frame, &mut self.pencil)?;
         normalise_input(&self.pencil, &mut self.input);

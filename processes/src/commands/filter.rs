@@ -85,14 +85,10 @@ pub(crate) fn images_of(inputs: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
     Ok(images)
 }
 
-fn filter_file(
-    input: &Path,
-    out_dir: &Path,
-    resize: Option<Size>,
-    used: &mut std::collections::HashSet<PathBuf>,
-) -> anyhow::Result<PathBuf> {
-    let img = image::open(input).context("cannot read as an image")?;
-    let (data, format, w, h) = if img.color().has_color() {
+/// A picture's pixels as the pencil filter takes them: 8-bit RGB, or gray where it has
+/// no colour; with the width and height.
+pub(crate) fn pixels_of(img: image::DynamicImage) -> (Vec<u8>, PixelFormat, u32, u32) {
+    if img.color().has_color() {
         let rgb = img.into_rgb8();
         let (w, h) = rgb.dimensions();
         (rgb.into_raw(), PixelFormat::Rgb8, w, h)
@@ -100,7 +96,17 @@ fn filter_file(
         let gray = img.into_luma8();
         let (w, h) = gray.dimensions();
         (gray.into_raw(), PixelFormat::Mono8, w, h)
-    };
+    }
+}
+
+fn filter_file(
+    input: &Path,
+    out_dir: &Path,
+    resize: Option<Size>,
+    used: &mut std::collections::HashSet<PathBuf>,
+) -> anyhow::Result<PathBuf> {
+    let img = image::open(input).context("cannot read as an image")?;
+    let (data, format, w, h) = pixels_of(img);
     let frame = FrameView::new(&data, w as usize, h as usize, format)?;
     let size = resize.unwrap_or(Size {
         width: w,

@@ -651,6 +651,14 @@ fn read_poses(path: &Path, issues: &mut Vec<Issue>) -> Result<Vec<TimedPose>, Op
 const GATE_HEADER: [&str; 5] = ["id", "x", "y", "z", "yaw"];
 const TIMED_GATE_HEADER: [&str; 6] = ["t_ns", "id", "x", "y", "z", "yaw"];
 
+/// A gates.csv read on its own (as `import` and `record` copy one in), with the problems
+/// its rows have (each naming the file and line).
+pub fn read_gates_file(path: &Path) -> Result<(GateTrack, Vec<Issue>), OpenError> {
+    let mut issues = Vec::new();
+    let track = read_gates(path, &mut issues)?;
+    Ok((track, issues))
+}
+
 fn read_gates(path: &Path, issues: &mut Vec<Issue>) -> Result<GateTrack, OpenError> {
     let CsvRows {
         header: which,

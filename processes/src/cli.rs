@@ -95,6 +95,14 @@ pub enum Command {
 pub enum ImportCommand {
     /// The PencilNet dataset layout: images/ and annotations.json.
     Pencilnet(commands::import::PencilnetArgs),
+    /// A rosbag2 flight (MCAP): a camera topic and a pose topic become a recorded
+    /// sequence that check, label, train, eval, map and run --recording take; `--list`
+    /// shows the bag's topics (docs/ROS2.md). Examples:
+    ///   gatelight import mcap flight.mcap --list
+    ///   gatelight import mcap flight.mcap --image-topic /camera/image_raw \
+    ///       --pose-topic /vicon/drone/drone --out flights/a --camera lab.toml --gates hall.csv
+    #[command(verbatim_doc_comment)]
+    Mcap(commands::import::McapArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -182,6 +190,7 @@ pub fn main() -> ExitCode {
         Command::Weights(w) => commands::weights::run(&w),
         Command::Monitor(a) => commands::monitor::run(&a),
         Command::Import(ImportCommand::Pencilnet(a)) => commands::import::run(&a),
+        Command::Import(ImportCommand::Mcap(a)) => commands::import::run_mcap(&a),
         Command::Calib(a) => commands::calib::run(&a),
         Command::Bench(BenchCommand::Filter(a)) => commands::bench::run_filter(&a),
         Command::Bench(BenchCommand::Peers(a)) => commands::bench::run_setup(&a),

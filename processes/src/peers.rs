@@ -9,14 +9,16 @@ use thiserror::Error;
 /// Packages of the OpenCV peer.
 pub const OPENCV_PACKAGES: &[&str] = &["opencv-python-headless", "numpy"];
 /// The OpenCV peer plus matplotlib, whose sample photos the cross-checks filter,
-/// safetensors, which reads our weights files from Python, and iceoryx2 of the stack's
-/// version, for docs/IPC.md's Python client.
+/// safetensors, which reads our weights files from Python, iceoryx2 of the stack's
+/// version, for docs/IPC.md's Python client, and mcap-ros2-support, which writes the
+/// rosbag2 flights that `gatelight import mcap` is tested on.
 pub const CROSSCHECK_PACKAGES: &[&str] = &[
     "opencv-python-headless",
     "numpy",
     "matplotlib",
     "safetensors",
     "iceoryx2==0.10.*",
+    "mcap-ros2-support",
 ];
 
 #[derive(Debug, Error)]
@@ -86,7 +88,14 @@ pub fn opencv_python() -> Result<PathBuf, PeerError> {
 pub fn crosscheck_python() -> Result<PathBuf, PeerError> {
     python_with(
         CROSSCHECK_PACKAGES,
-        &["cv2", "numpy", "matplotlib", "safetensors", "iceoryx2"],
+        &[
+            "cv2",
+            "numpy",
+            "matplotlib",
+            "safetensors",
+            "iceoryx2",
+            "mcap_ros2",
+        ],
     )
 }
 

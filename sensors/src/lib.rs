@@ -10,6 +10,7 @@ pub mod camera;
 pub mod clock;
 pub mod conventions;
 pub mod mavlink_pose;
+pub mod ros_msgs;
 pub mod track;
 pub mod vio_drift;
 

@@ -824,3 +824,213 @@ fn a_learner_with_a_bad_loss_file_stops_naming_it() {
         assert!(err.contains(&file.display().to_string()), "{err}");
     }
 }
+
+/// Joins the running stack's domain once frames flow and, until `stop`, sends on every
+/// service the stages read what a buggy or hostile peer would: wrong layouts, counts and
+/// dimensions, NaN, stamps from the future, sequence numbers that jump and go back, and
+/// well-formed messages of gates that are not there. Returns how many it sent.
+fn hostile_peer(domain: &str, stop: &std::sync::atomic::AtomicBool) -> u64 {
+    use gatelight_ipc::messages::*;
+    use gatelight_ipc::{Domain, Receiver, Sender, SliceSender, Stream};
+    use std::sync::atomic::Ordering;
+
+    let d = Domain::new(domain).unwrap();
+    let node = d.node("peer").unwrap();
+    // Frames flow once the mapper has had one: every stage's upstream has published.
+    let stats = Receiver::<StageStats>::open(&node, Stream::Stats).unwrap();
+    let started = Instant::now();
+    'wait: while !stop.load(Ordering::Relaxed) {
+        while let Some(s) = stats.next().unwrap() {
+            if s.payload().stage_name() == "mapper" && s.payload().frames_in > 0 {
+                break 'wait;
+            }
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "no frame reached the mapper"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let detections = Sender::<Detections>::open(&node, Stream::Detections).unwrap();
+    let gate_poses = Sender::<GatePoses>::open(&node, Stream::GatePoses).unwrap();
+    let drone = Sender::<DronePose>::open(&node, Stream::DronePose).unwrap();
+    let map = Sender::<GateMap>::open(&node, Stream::Map).unwrap();
+    let truth = Sender::<Truth>::open(&node, Stream::Truth).unwrap();
+    let frames = SliceSender::<FrameHeader>::open(&node, Stream::Frames, 64).unwrap();
+    let pencil = SliceSender::<FrameHeader>::open(&node, Stream::Pencil, 64).unwrap();
+    let mut sent = 0u64;
+    let mut k = 0u64;
+    while !stop.load(Ordering::Relaxed) {
+        k += 1;
+        let now = now_ns();
+        // Jumps far ahead, then back.
+        let seq = if k % 2 == 0 { u64::MAX - k } else { k };
+        let stamps = Stamps {
+            capture_ns: if k % 3 == 0 {
+                now + 3_600_000_000_000
+            } else {
+                now
+            },
+            ..Stamps::default()
+        };
+        let mut det = Detections {
+            version: if k % 5 == 0 { 999 } else { LAYOUT_VERSION },
+            count: if k % 7 == 0 { 10_000 } else { 1 },
+            seq,
+            stamps,
+            ..Detections::default()
+        };
+        det.items[0] = Detection {
+            row: 2,
+            col: 3,
+            confidence: if k % 4 == 0 { f32::NAN } else { 0.99 },
+            u_px: 80.0,
+            v_px: 60.0,
+            distance_m: 2.0,
+            ..Detection::default()
+        };
+        detections.send(&det).unwrap();
+        let mut gp = GatePoses {
+            version: if k % 5 == 0 { 1 } else { LAYOUT_VERSION },
+            count: if k % 7 == 0 { u32::MAX } else { 1 },
+            seq,
+            stamps,
+            camera_position: [100.0, 100.0, 1.5],
+            camera_orientation: [1.0, 0.0, 0.0, 0.0],
+            ..GatePoses::default()
+        };
+        gp.items[0] = GatePose {
+            position: [101.0, 100.0, if k % 4 == 0 { f64::NAN } else { 1.5 }],
+            confidence: 0.99,
+            range_m: 1.0,
+            ..GatePose::default()
+        };
+        gate_poses.send(&gp).unwrap();
+        drone
+            .send(&DronePose {
+                version: if k % 5 == 0 { 0 } else { LAYOUT_VERSION },
+                seq,
+                stamps,
+                position: [50.0, if k % 4 == 0 { f64::INFINITY } else { 50.0 }, 1.0],
+                orientation: if k % 3 == 1 {
+                    [2.0, 0.0, 0.0, 0.0]
+                } else {
+                    [1.0, 0.0, 0.0, 0.0]
+                },
+                ..DronePose::default()
+            })
+            .unwrap();
+        let mut m = GateMap {
+            version: LAYOUT_VERSION,
+            count: 1,
+            seq,
+            ..GateMap::default()
+        };
+        m.items[0].position = [100.0, 100.0, 1.5];
+        map.send(&m).unwrap();
+        let mut t = Truth {
+            version: LAYOUT_VERSION,
+            count: 1,
+            seq,
+            ..Truth::default()
+        };
+        t.items[0].position = [100.0, 100.0, 1.5];
+        truth.send(&t).unwrap();
+        // Absurd sizes for the bytes that come, and a pixel format of 7 channels.
+        let header = FrameHeader {
+            version: if k % 5 == 0 { 3 } else { LAYOUT_VERSION },
+            seq,
+            width: if k % 2 == 0 { 1_000_000 } else { 8 },
+            height: 8,
+            channels: if k % 3 == 0 { 7 } else { 1 },
+            stamps,
+            ..FrameHeader::default()
+        };
+        frames.send_copy(header, &[7; 64]).unwrap();
+        pencil.send_copy(header, &[7; 64]).unwrap();
+        sent += 7;
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    sent
+}
+
+/// A peer on the domain sending malformed and foreign messages on every service the
+/// stages read, at about a thousand a second each, while a perfect detector flies: the
+/// map is the one without it, every stage counts what it skipped, and no counter holds
+/// more than the flight's frames (a peer's sequence number once made the drop counts
+/// wrap to 10^19).
+#[test]
+fn a_hostile_peer_on_the_domain_changes_neither_the_map_nor_the_counts() {
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("hostile");
+    let p = oracle_pipeline(tmp.path(), "");
+    let sum = tmp.path().join("summary.json");
+    let child = start(&d, &p, &sum, &[]);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let peer = {
+        let (d, stop) = (d.clone(), stop.clone());
+        std::thread::spawn(move || hostile_peer(&d, &stop))
+    };
+    let out = finish(child);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let sent = peer.join().expect("the peer ran");
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(sent > 1_000, "the peer sent only {sent} messages");
+    let s = summary(&sum);
+    let mean = s["map_error_m"]["mean"].as_f64().unwrap();
+    // The same flight without the peer.
+    let clean_sum = tmp.path().join("clean.json");
+    let clean = finish(start(&domain("hostile-clean"), &p, &clean_sum, &[]));
+    assert!(clean.status.success(), "{}", stderr(&clean));
+    let c = summary(&clean_sum);
+    let clean_mean = c["map_error_m"]["mean"].as_f64().unwrap();
+    assert_eq!(
+        s["map"].as_array().unwrap().len(),
+        c["map"].as_array().unwrap().len(),
+        "with the peer: {}\nwithout: {}",
+        s["map"],
+        c["map"]
+    );
+    assert!(
+        (mean - clean_mean).abs() <= 0.005,
+        "map error {mean} m with the peer, {clean_mean} m without: {}",
+        s["map"]
+    );
+    for g in s["map"].as_array().unwrap() {
+        let (x, y) = (g["x"].as_f64().unwrap(), g["y"].as_f64().unwrap());
+        assert!(
+            x.abs() < 20.0 && y.abs() < 20.0,
+            "a peer's gate in the map: {g}"
+        );
+    }
+    let frames = s["frames_captured"].as_u64().unwrap();
+    assert_eq!(frames, 150);
+    for stage in ["pencil", "infer", "pose", "mapper"] {
+        let st = &s["stages"][stage];
+        for key in ["frames_in", "frames_out", "dropped"] {
+            let n = st[key].as_u64().unwrap();
+            assert!(n <= frames, "{stage} {key} = {n} for {frames} frames: {st}");
+        }
+        assert!(
+            st["frames_out"].as_u64().unwrap() > 100,
+            "{stage} stopped serving: {st}"
+        );
+        assert!(
+            st["bad"].as_u64().unwrap() > 100,
+            "{stage} did not count the peer's messages: {st}"
+        );
+        assert_eq!(st["restarts"], 0, "{stage}");
+    }
+    eprintln!(
+        "the peer sent {sent} messages; map error {mean:.4} m ({clean_mean:.4} m without it); \
+         skipped as bad: {}",
+        ["pencil", "infer", "pose", "mapper"]
+            .map(|st| format!("{st} {}", s["stages"][st]["bad"]))
+            .join(", ")
+    );
+    // The peer outlived the supervisor, whose last act (removing the domain's node
+    // counter) waits for no node to be alive: the peer's side does it.
+    gatelight_ipc::Domain::new(&d).unwrap().tear_down().unwrap();
+    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+}

@@ -18,4 +18,4 @@ pub mod ports;
 
 pub use catalogue::{Qos, Stream};
 pub use domain::{Domain, DomainError};
-pub use ports::{FilledLoan, PortError, Receiver, Sender, SliceReceiver, SliceSender};
+pub use ports::{FilledLoan, Follow, PortError, Receiver, Sender, SliceReceiver, SliceSender};

@@ -4,6 +4,7 @@
 
 use std::fmt::Debug;
 
+use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -12,6 +13,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut::SampleMut;
+use iceoryx2::service::header::payload_header::PayloadHeader;
 
 use crate::catalogue::Stream;
 
@@ -298,6 +300,8 @@ impl<H: Debug + ZeroCopySend + Copy + Default + 'static> FilledLoan<'_, H> {
 /// Subscribes to fixed-size messages; attach it to a WaitSet, then [`Self::drain`].
 pub struct Receiver<T: Debug + ZeroCopySend + Copy + 'static> {
     stream: Stream,
+    config: iceoryx2::config::Config,
+    service: PubSubFactory<T, ()>,
     subscriber: Subscriber<ipc::Service, T, ()>,
     listener: Listener<ipc::Service>,
 }
@@ -305,9 +309,14 @@ pub struct Receiver<T: Debug + ZeroCopySend + Copy + 'static> {
 /// Subscribes to byte slices with a user header.
 pub struct SliceReceiver<H: Debug + ZeroCopySend + Copy + 'static> {
     stream: Stream,
+    config: iceoryx2::config::Config,
+    service: PubSubFactory<[u8], H>,
     subscriber: Subscriber<ipc::Service, [u8], H>,
     listener: Listener<ipc::Service>,
 }
+
+type PubSubFactory<P, H> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, P, H>;
 
 macro_rules! receiver_common {
     ($name:ident, $bound:ident, $payload:ty, $header:ty) => {
@@ -324,6 +333,8 @@ macro_rules! receiver_common {
                     .map_err(|e| open_err(stream, e))?;
                 Ok(Self {
                     stream,
+                    config: node.config().clone(),
+                    service,
                     subscriber,
                     listener,
                 })
@@ -399,3 +410,186 @@ macro_rules! receiver_common {
 
 receiver_common!(Receiver, T, T, ());
 receiver_common!(SliceReceiver, H, [u8], H);
+
+/// Which publisher of a stream a stage follows. A stream has one upstream stage; a second
+/// publisher on the domain (a buggy or hostile peer, a forgotten test tool) must neither
+/// feed the chain nor, by sending after it, make the upstream's samples drop. The first
+/// publisher heard is followed; another is taken on once the followed one has left the
+/// service (a restarted upstream stage is a new publisher, and the supervisor removes the
+/// dead one's before it starts the new one), or at once when the stage
+/// [`Follow::refuse`]s the followed one's sample (so a peer that sends garbage never
+/// holds the stream). With [`Follow::upstream`], only a publisher of a node of one of the
+/// given names (the stages that publish the stream) is taken on: a peer that joins as the
+/// upstream ends, or before it starts, is not. Samples of the others are counted
+/// ([`Follow::take_foreign`]) and dropped.
+#[derive(Debug, Clone, Default)]
+pub struct Follow {
+    publisher: Option<u128>,
+    switched: bool,
+    foreign: u64,
+    upstream: &'static [&'static str],
+    /// Publishers already looked up: whether their node is an upstream one.
+    vetted: Vec<(u128, bool)>,
+}
+
+/// How many publishers a [`Follow`] remembers having looked up.
+const VETTED_KEPT: usize = 32;
+
+impl Follow {
+    /// Follows whichever publisher is heard first.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Follows only publishers of nodes named one of `names` (a stage's node is named
+    /// after the stage).
+    pub fn upstream(names: &'static [&'static str]) -> Self {
+        Self {
+            upstream: names,
+            ..Self::default()
+        }
+    }
+
+    /// Whether a sample of `publisher` is the followed stream's, taking `publisher` on
+    /// when none is followed or the followed one is no longer `connected`, and its node's
+    /// name (`node_name`, looked up once per publisher) is an upstream one.
+    fn admit(
+        &mut self,
+        publisher: u128,
+        connected: impl FnOnce(u128) -> bool,
+        node_name: impl FnOnce() -> Option<String>,
+    ) -> bool {
+        if self.publisher == Some(publisher) {
+            return true;
+        }
+        if self.publisher.is_some_and(connected) {
+            return false;
+        }
+        let upstream = match self.vetted.iter().find(|(p, _)| *p == publisher) {
+            Some(&(_, ok)) => ok,
+            None => {
+                let ok = self.upstream.is_empty()
+                    || node_name().is_some_and(|n| self.upstream.contains(&n.as_str()));
+                if self.vetted.len() == VETTED_KEPT {
+                    self.vetted.clear();
+                }
+                self.vetted.push((publisher, ok));
+                ok
+            }
+        };
+        if upstream {
+            self.publisher = Some(publisher);
+            self.switched = true;
+        }
+        upstream
+    }
+
+    /// The last sample taken was bad: its publisher is no longer followed.
+    pub fn refuse(&mut self) {
+        self.publisher = None;
+    }
+
+    /// Whether the followed publisher changed since the last call (its sequence numbers
+    /// start anew).
+    pub fn take_switched(&mut self) -> bool {
+        std::mem::take(&mut self.switched)
+    }
+
+    /// Samples of publishers not followed, since the last call.
+    pub fn take_foreign(&mut self) -> u64 {
+        std::mem::take(&mut self.foreign)
+    }
+}
+
+macro_rules! receiver_followed {
+    ($name:ident, $bound:ident, $payload:ty, $header:ty) => {
+        impl<$bound: Debug + ZeroCopySend + Copy + 'static> $name<$bound> {
+            /// After a wake-up: the newest pending sample of the followed publisher (older
+            /// ones of it are dropped: a consumer counts them from `seq` gaps); every other
+            /// publisher's samples are counted in `follow` and dropped.
+            #[allow(clippy::type_complexity)]
+            pub fn newest_followed(
+                &self,
+                follow: &mut Follow,
+            ) -> Result<Option<Sample<ipc::Service, $payload, $header>>, PortError> {
+                self.clear_events()?;
+                let mut newest = None;
+                while let Some(s) = self
+                    .subscriber
+                    .receive()
+                    .map_err(|e| receive_err(self.stream, e))?
+                {
+                    if follow.admit(
+                        s.header().publisher_id().value(),
+                        |p| self.has_publisher(p),
+                        || self.node_name(s.header().node_id()),
+                    ) {
+                        newest = Some(s);
+                    } else {
+                        follow.foreign += 1;
+                    }
+                }
+                Ok(newest)
+            }
+
+            /// The next pending sample of the followed publisher, oldest first (others'
+            /// are counted in `follow` and dropped).
+            #[allow(clippy::type_complexity)]
+            pub fn next_followed(
+                &self,
+                follow: &mut Follow,
+            ) -> Result<Option<Sample<ipc::Service, $payload, $header>>, PortError> {
+                while let Some(s) = self
+                    .subscriber
+                    .receive()
+                    .map_err(|e| receive_err(self.stream, e))?
+                {
+                    if follow.admit(
+                        s.header().publisher_id().value(),
+                        |p| self.has_publisher(p),
+                        || self.node_name(s.header().node_id()),
+                    ) {
+                        return Ok(Some(s));
+                    }
+                    follow.foreign += 1;
+                }
+                Ok(None)
+            }
+
+            /// The name of the live node `id`.
+            fn node_name(&self, id: iceoryx2::identifiers::UniqueNodeId) -> Option<String> {
+                let mut name = None;
+                let _ = Node::<ipc::Service>::list(&self.config, |state| {
+                    if let NodeState::Alive(view) = state
+                        && *view.id() == id
+                    {
+                        name = view
+                            .details()
+                            .as_ref()
+                            .map(|d| d.name().as_str().to_string());
+                        return CallbackProgression::Stop;
+                    }
+                    CallbackProgression::Continue
+                });
+                name
+            }
+
+            /// Whether the publisher of id `publisher` is still on the service.
+            fn has_publisher(&self, publisher: u128) -> bool {
+                let mut found = false;
+                self.service.dynamic_config().list_publishers(|p| {
+                    found = p.publisher_id.value() == publisher;
+                    if found {
+                        CallbackProgression::Stop
+                    } else {
+                        CallbackProgression::Continue
+                    }
+                });
+                found
+            }
+        }
+    };
+}
+
+receiver_followed!(Receiver, T, T, ());
+receiver_followed!(SliceReceiver, H, [u8], H);

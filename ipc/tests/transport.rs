@@ -8,7 +8,7 @@ use std::process::{Child, ExitCode};
 use std::time::{Duration, Instant};
 
 use gatelight_ipc::messages::{FrameHeader, LAYOUT_VERSION, Stamps, now_ns};
-use gatelight_ipc::{Domain, SliceReceiver, SliceSender, Stream};
+use gatelight_ipc::{Domain, Follow, SliceReceiver, SliceSender, Stream};
 use iceoryx2::prelude::*;
 use libtest_mimic::{Arguments, Trial};
 
@@ -38,7 +38,11 @@ fn main() -> ExitCode {
         play(&domain);
         return ExitCode::SUCCESS;
     }
-    let tests: [(&str, fn()); 6] = [
+    let tests: [(&str, fn()); 7] = [
+        (
+            "a_second_publisher_neither_feeds_the_stream_nor_makes_it_drop",
+            a_second_publisher_neither_feeds_the_stream_nor_makes_it_drop,
+        ),
         (
             "frames_cross_processes_through_a_waitset_with_their_headers",
             frames_cross_processes_through_a_waitset_with_their_headers,
@@ -311,6 +315,75 @@ fn a_killed_process_is_found_as_a_dead_node_by_name_and_pid_then_cleaned() {
 /// `loan_copy` writes the bytes straight into the loan, every one of them (no stale byte
 /// of an earlier frame in a recycled chunk); nothing arrives until the filled loan is sent,
 /// with the header stamped then; a loan dropped unsent goes back to the publisher.
+fn a_second_publisher_neither_feeds_the_stream_nor_makes_it_drop() {
+    let d = domain("follow");
+    let upstream = d.node("pencil").unwrap();
+    let peer = d.node("peer").unwrap();
+    let me = d.node("infer").unwrap();
+    let rx = SliceReceiver::<FrameHeader>::open(&me, Stream::Frames).unwrap();
+    let tx = SliceSender::<FrameHeader>::open(&upstream, Stream::Frames, 8).unwrap();
+    let bad = SliceSender::<FrameHeader>::open(&peer, Stream::Frames, 8).unwrap();
+    let header = |seq| FrameHeader {
+        version: LAYOUT_VERSION,
+        seq,
+        ..FrameHeader::default()
+    };
+    let mut follow = Follow::new();
+    for seq in 0..5u64 {
+        tx.send_copy(header(seq), &[1; 8]).unwrap();
+        // The peer sends after the upstream, every time: latest-wins must not let it
+        // replace the upstream's sample.
+        bad.send_copy(header(u64::MAX - seq), &[2; 8]).unwrap();
+        let s = rx
+            .newest_followed(&mut follow)
+            .unwrap()
+            .expect("the upstream's frame");
+        assert_eq!((s.user_header().seq, s.payload()), (seq, &[1u8; 8][..]));
+        assert_eq!(follow.take_foreign(), 1, "frame {seq}");
+    }
+    assert!(follow.take_switched(), "the first publisher is taken on");
+    assert!(!follow.take_switched());
+    // Silent is not gone (a stream may pause): the peer is still not followed.
+    std::thread::sleep(Duration::from_millis(50));
+    bad.send_copy(header(6), &[2; 8]).unwrap();
+    assert!(rx.newest_followed(&mut follow).unwrap().is_none());
+    assert_eq!(follow.take_foreign(), 1);
+    // A refused sample gives up its publisher at once: the next one heard is followed.
+    follow.refuse();
+    bad.send_copy(header(7), &[2; 8]).unwrap();
+    assert_eq!(
+        rx.newest_followed(&mut follow).unwrap().unwrap().payload(),
+        &[2; 8]
+    );
+    assert!(follow.take_switched());
+    tx.send_copy(header(8), &[1; 8]).unwrap();
+    assert!(rx.newest_followed(&mut follow).unwrap().is_none());
+    assert_eq!(follow.take_foreign(), 1);
+    // The followed publisher leaves the service (a stage that ends, or a dead one the
+    // supervisor cleaned): the other is taken on.
+    drop(bad);
+    tx.send_copy(header(9), &[1; 8]).unwrap();
+    let s = rx.newest_followed(&mut follow).unwrap().unwrap();
+    assert_eq!((s.user_header().seq, s.payload()), (9, &[1u8; 8][..]));
+    assert!(follow.take_switched());
+
+    // Following the pencil stage's node only: the peer is never taken on, not even once
+    // the upstream has left.
+    let bad = SliceSender::<FrameHeader>::open(&peer, Stream::Frames, 8).unwrap();
+    let mut follow = Follow::upstream(&["pencil"]);
+    bad.send_copy(header(1), &[2; 8]).unwrap();
+    assert!(rx.newest_followed(&mut follow).unwrap().is_none());
+    tx.send_copy(header(2), &[1; 8]).unwrap();
+    assert_eq!(
+        rx.newest_followed(&mut follow).unwrap().unwrap().payload(),
+        &[1; 8]
+    );
+    drop(tx);
+    bad.send_copy(header(3), &[2; 8]).unwrap();
+    assert!(rx.newest_followed(&mut follow).unwrap().is_none());
+    assert_eq!(follow.take_foreign(), 2);
+}
+
 fn a_filled_loan_arrives_whole_when_sent_with_its_header() {
     let d = domain("copy");
     {

@@ -13,7 +13,7 @@ use gatelight_ipc::messages::{
     Detection, Detections, FrameHeader, LAYOUT_VERSION, MAX_DETECTIONS, WeightsHeader, fnv1a64,
     now_ns,
 };
-use gatelight_ipc::{Sender, SliceReceiver, Stream};
+use gatelight_ipc::{Follow, Sender, SliceReceiver, Stream};
 use gatelight_network::detector::Detector;
 use gatelight_network::spec::PencilNetConfig;
 use gatelight_vision::grid::GridSpec;
@@ -131,6 +131,7 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
     // last frame: the frames of those moments are the swap split of the latency.
     let mut building = 0usize;
     let mut swapped = false;
+    let mut follow = Follow::upstream(&["pencil"]);
     let result = event_loop(&mut stage, &ws, |stage, id| {
         // A model built since the last frame goes in now, between two frames.
         while let Some((new, built)) = builder.poll() {
@@ -181,16 +182,18 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         if !id.has_event_from(&input) {
             return Ok(());
         }
-        let Some(frame) = rx.newest()? else {
+        let frame = rx.newest_followed(&mut follow)?;
+        stage.foreign_input(&mut follow);
+        let Some(frame) = frame else {
             return Ok(());
         };
         let started = now_ns();
         let during_swap = swapped || building > 0;
         swapped = false;
         let h = *frame.user_header();
-        stage.frame_in(h.seq);
+        stage.frame_in_followed(&mut follow, h.seq);
         if let Err(why) = check_pencil_frame(&h, frame.payload().len(), &spec) {
-            stage.bad_input(format_args!("{why}"));
+            stage.refuse(&mut follow, format_args!("{why}"));
             return Ok(());
         }
         normalise_input(frame.payload(), &mut x);

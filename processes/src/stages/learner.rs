@@ -14,7 +14,7 @@ use gatelight_dataset::sequence::write_atomic;
 use gatelight_ipc::messages::{
     DronePose, FrameHeader, GateMap, LAYOUT_VERSION, Truth, WeightsHeader, fnv1a64, now_ns,
 };
-use gatelight_ipc::{Receiver, SliceReceiver, SliceSender, Stream};
+use gatelight_ipc::{Follow, Receiver, SliceReceiver, SliceSender, Stream};
 use gatelight_learning::config::read_loss_weights;
 use gatelight_learning::methods::MethodKind;
 use gatelight_learning::online::{
@@ -191,20 +191,34 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     let _poses_in = ws
         .attach_notification(&pose_rx)
         .map_err(|e| anyhow!("attaching the drone poses: {e:?}"))?;
+    let mut follow = Follow::upstream(&["pencil"]);
+    let mut follow_gates = Follow::upstream(match args.labels {
+        LabelSource::Truth => &["camera"],
+        LabelSource::Map => &["mapper"],
+    });
     event_loop(&mut stage, &ws, |stage, id| {
         // A restarted infer gets the current weights (history 1) at the next frame.
         weights_tx.update_connections()?;
         poses.drain(&pose_rx, stage)?;
-        update_gates(args.labels, &truth_rx, &map_rx, &mut gates)?;
+        update_gates(
+            args.labels,
+            &truth_rx,
+            &map_rx,
+            &mut follow_gates,
+            &mut gates,
+        )?;
+        stage.foreign_input(&mut follow_gates);
         if !id.has_event_from(&frames) {
             return Ok(());
         }
-        let Some(frame) = pencil_rx.newest()? else {
+        let frame = pencil_rx.newest_followed(&mut follow)?;
+        stage.foreign_input(&mut follow);
+        let Some(frame) = frame else {
             return Ok(());
         };
         let started = now_ns();
         let h = *frame.user_header();
-        stage.frame_in(h.seq);
+        stage.frame_in_followed(&mut follow, h.seq);
         // In flight, frames before the map's first gate have no labels worth the name
         // (every cell would say "no gate"): they are left out until it has one.
         if args.labels == LabelSource::Map && gates.is_empty() {
@@ -402,6 +416,7 @@ fn update_gates(
     source: LabelSource,
     truth_rx: &Receiver<Truth>,
     map_rx: &Receiver<GateMap>,
+    follow: &mut Follow,
     gates: &mut Vec<GatePose>,
 ) -> anyhow::Result<()> {
     let as_label = |(id, position, yaw): (u32, [f64; 3], f64)| GatePose {
@@ -410,11 +425,11 @@ fn update_gates(
         yaw,
     };
     let latest: Option<Vec<GatePose>> = match source {
-        LabelSource::Truth => truth_rx.latest()?.0.map(|t| {
+        LabelSource::Truth => truth_rx.newest_followed(follow)?.map(|t| {
             let gates = t.payload().filled().iter();
             gates.map(|g| as_label((g.id, g.position, g.yaw))).collect()
         }),
-        LabelSource::Map => map_rx.latest()?.0.map(|m| {
+        LabelSource::Map => map_rx.newest_followed(follow)?.map(|m| {
             let gates = m.payload().filled().iter();
             gates.map(|g| as_label((g.id, g.position, g.yaw))).collect()
         }),

@@ -7,7 +7,7 @@ use clap::Args;
 use gatelight_ipc::messages::{
     GateMap, GatePoses, LAYOUT_VERSION, MAX_DETECTIONS, MapGate, now_ns,
 };
-use gatelight_ipc::{Receiver, Sender, Stream};
+use gatelight_ipc::{Follow, Receiver, Sender, Stream};
 use gatelight_vision::labels::Pose;
 use gatelight_vision::map::{GateMap as Map, Observation};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
@@ -35,16 +35,26 @@ pub fn run(args: &MapperArgs) -> anyhow::Result<()> {
     let input = ws
         .attach_notification(&rx)
         .map_err(|e| anyhow!("attaching the gate poses: {e:?}"))?;
+    let mut follow = Follow::upstream(&["pose"]);
     event_loop(&mut stage, &ws, |stage, id| {
         if !id.has_event_from(&input) {
             return Ok(());
         }
-        let Some(g) = rx.newest()? else {
+        let g = rx.newest_followed(&mut follow)?;
+        stage.foreign_input(&mut follow);
+        let Some(g) = g else {
             return Ok(());
         };
         let started = now_ns();
         let g = *g.payload();
-        stage.frame_in(g.seq);
+        stage.frame_in_followed(&mut follow, g.seq);
+        if g.version != LAYOUT_VERSION {
+            stage.refuse(
+                &mut follow,
+                format_args!("gate poses {} have layout version {}", g.seq, g.version),
+            );
+            return Ok(());
+        }
         observations_of(&g, &mut obs);
         let q = g.camera_orientation;
         let camera = Quaternion::new(q[0], q[1], q[2], q[3]);

@@ -25,7 +25,7 @@ use clap::{Args, Subcommand};
 use gatelight_dataset::sequence::{META_FILE, Sequence};
 use gatelight_ipc::histogram::Histogram;
 use gatelight_ipc::messages::{DronePose, FrameHeader, LAYOUT_VERSION, StageStats, now_ns};
-use gatelight_ipc::{Domain, Sender, Stream};
+use gatelight_ipc::{Domain, Follow, Sender, Stream};
 use gatelight_sensors::track::{Lookup, NoPose, PoseSample, PoseTrack};
 use gatelight_vision::camera::{Calibration, Extrinsics, KannalaBrandt};
 use gatelight_vision::gate_fit::GateShape;
@@ -158,7 +158,15 @@ pub struct Stage {
     swap: Histogram,
     since_capture: Histogram,
     last_seq: Option<u64>,
+    foreign: u64,
 }
+
+/// The widest sequence gap counted as frames dropped: 5.5 minutes at 30 Hz, longer than
+/// the supervisor lets a stage hang.
+pub const MAX_DROP_GAP: u64 = 10_000;
+
+/// How many foreign samples pass between two warnings of them.
+pub const FOREIGN_WARN_EVERY: u64 = 1_000;
 
 impl Stage {
     pub fn open(name: &'static str, common: &StageCommon) -> anyhow::Result<Self> {
@@ -183,19 +191,64 @@ impl Stage {
             swap: Histogram::new(),
             since_capture: Histogram::new(),
             last_seq: None,
+            foreign: 0,
         })
     }
 
     /// A frame came in: counts it, and the frames skipped since the last one (a
-    /// latest-wins input overwrote them).
+    /// latest-wins input overwrote them). A step back, or a jump wider than
+    /// [`MAX_DROP_GAP`], is a sequence numbered anew (or a peer's garbage), not drops.
     pub fn frame_in(&mut self, seq: u64) {
         self.stats.frames_in += 1;
         if let Some(last) = self.last_seq
-            && seq > last + 1
+            && seq > last
         {
-            self.stats.dropped += seq - last - 1;
+            let gap = seq - last - 1;
+            if gap <= MAX_DROP_GAP {
+                self.stats.dropped += gap;
+            } else {
+                tracing::debug!("{}: sequence jumps from {last} to {seq}", self.name);
+            }
         }
         self.last_seq = Some(seq);
+    }
+
+    /// A sample of a followed input came in (see [`Follow`]): as [`Stage::frame_in`], its
+    /// sequence taken anew when the followed publisher changed, and the samples of other
+    /// publishers counted as bad input.
+    pub fn frame_in_followed(&mut self, follow: &mut Follow, seq: u64) {
+        self.foreign_input(follow);
+        if follow.take_switched() {
+            self.last_seq = None;
+        }
+        self.frame_in(seq);
+    }
+
+    /// A followed input's sample is bad: counted, and its publisher no longer followed (a
+    /// peer that sends garbage never holds the stream).
+    pub fn refuse(&mut self, follow: &mut Follow, what: impl std::fmt::Display) {
+        follow.refuse();
+        self.bad_input(what);
+    }
+
+    /// Counts the samples of publishers `follow` does not follow as bad input, saying so
+    /// the first time and every [`FOREIGN_WARN_EVERY`] after.
+    pub fn foreign_input(&mut self, follow: &mut Follow) {
+        let n = follow.take_foreign();
+        if n == 0 {
+            return;
+        }
+        let before = self.foreign;
+        self.foreign += n;
+        self.stats.bad += n;
+        if before == 0 || before / FOREIGN_WARN_EVERY != self.foreign / FOREIGN_WARN_EVERY {
+            tracing::warn!(
+                "{}: skipped {} sample(s) in all from a publisher other than its upstream \
+                 (another process on the domain)",
+                self.name,
+                self.foreign
+            );
+        }
     }
 
     /// A frame went out: its processing started at `started_ns` and it was captured at
@@ -309,6 +362,7 @@ pub fn event_loop(
 /// capture for the file camera, a flight controller's samples on the local clock).
 pub struct DronePoses {
     track: PoseTrack,
+    follow: Follow,
 }
 
 impl DronePoses {
@@ -318,6 +372,9 @@ impl DronePoses {
     pub fn new() -> Self {
         Self {
             track: PoseTrack::new(Self::KEPT),
+            // The file camera publishes a recording's poses; a flight controller's come
+            // from the odometry stage.
+            follow: Follow::upstream(&["camera", "odometry"]),
         }
     }
 
@@ -329,13 +386,13 @@ impl DronePoses {
     ) -> anyhow::Result<()> {
         use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
         rx.clear_events()?;
-        while let Some(p) = rx.next()? {
+        while let Some(p) = rx.next_followed(&mut self.follow)? {
             let p = *p.payload();
             if p.version != LAYOUT_VERSION {
-                stage.bad_input(format_args!(
-                    "drone pose {} has layout version {}",
-                    p.seq, p.version
-                ));
+                stage.refuse(
+                    &mut self.follow,
+                    format_args!("drone pose {} has layout version {}", p.seq, p.version),
+                );
                 continue;
             }
             let [w, x, y, z] = p.orientation;
@@ -349,9 +406,10 @@ impl DronePoses {
                 variance: p.variance,
             };
             if let Err(e) = self.track.push(sample) {
-                stage.bad_input(format_args!("drone pose {}: {e}", p.seq));
+                stage.refuse(&mut self.follow, format_args!("drone pose {}: {e}", p.seq));
             }
         }
+        stage.foreign_input(&mut self.follow);
         Ok(())
     }
 

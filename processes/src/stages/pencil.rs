@@ -4,7 +4,7 @@
 use anyhow::anyhow;
 use clap::Args;
 use gatelight_ipc::messages::{FrameHeader, LAYOUT_VERSION, now_ns};
-use gatelight_ipc::{SliceReceiver, SliceSender, Stream};
+use gatelight_ipc::{Follow, SliceReceiver, SliceSender, Stream};
 use gatelight_vision::grid::GridSpec;
 use gatelight_vision::pencil::{FrameView, PencilPipeline, PixelFormat};
 
@@ -27,36 +27,42 @@ pub fn run(args: &PencilArgs) -> anyhow::Result<()> {
     let input = ws
         .attach_notification(&rx)
         .map_err(|e| anyhow!("attaching the frames: {e:?}"))?;
+    let mut follow = Follow::upstream(&["camera"]);
     event_loop(&mut stage, &ws, |stage, id| {
         if !id.has_event_from(&input) {
             return Ok(());
         }
-        let Some(frame) = rx.newest()? else {
+        let frame = rx.newest_followed(&mut follow)?;
+        stage.foreign_input(&mut follow);
+        let Some(frame) = frame else {
             return Ok(());
         };
         let started = now_ns();
         let h = *frame.user_header();
-        stage.frame_in(h.seq);
+        stage.frame_in_followed(&mut follow, h.seq);
         let format = match h.channels {
             1 => PixelFormat::Mono8,
             3 => PixelFormat::Rgb8,
             c => {
-                stage.bad_input(format_args!("frame {} has {c} channels", h.seq));
+                stage.refuse(
+                    &mut follow,
+                    format_args!("frame {} has {c} channels", h.seq),
+                );
                 return Ok(());
             }
         };
         if h.version != LAYOUT_VERSION {
-            stage.bad_input(format_args!(
-                "frame {} has layout version {}",
-                h.seq, h.version
-            ));
+            stage.refuse(
+                &mut follow,
+                format_args!("frame {} has layout version {}", h.seq, h.version),
+            );
             return Ok(());
         }
         let view =
             match FrameView::new(frame.payload(), h.width as usize, h.height as usize, format) {
                 Ok(v) => v,
                 Err(e) => {
-                    stage.bad_input(format_args!("frame {}: {e}", h.seq));
+                    stage.refuse(&mut follow, format_args!("frame {}: {e}", h.seq));
                     return Ok(());
                 }
             };
@@ -70,7 +76,7 @@ pub fn run(args: &PencilArgs) -> anyhow::Result<()> {
             header.stamps.pencil_ns = now_ns();
         })?;
         if let Some(e) = failed {
-            stage.bad_input(format_args!("frame {}: {e}", h.seq));
+            stage.refuse(&mut follow, format_args!("frame {}: {e}", h.seq));
             return Ok(());
         }
         stage.frame_out(started, h.stamps.capture_ns);

@@ -12,9 +12,9 @@ use std::time::Duration;
 use anyhow::{Context, anyhow};
 use clap::Args;
 use gatelight_ipc::messages::{
-    Detections, DronePose, FrameHeader, GatePose, GatePoses, LAYOUT_VERSION, now_ns,
+    Detections, DronePose, FrameHeader, GatePose, GatePoses, LAYOUT_VERSION, MAX_DETECTIONS, now_ns,
 };
-use gatelight_ipc::{Receiver, Sender, SliceReceiver, Stream};
+use gatelight_ipc::{Follow, Receiver, Sender, SliceReceiver, Stream};
 use gatelight_vision::camera::{Extrinsics, KannalaBrandt};
 use gatelight_vision::gate_fit::{EdgeImage, FitConfig, GateShape, fit_detection};
 use gatelight_vision::grid::{Detection, GridSpec};
@@ -211,25 +211,38 @@ pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
     let _waiting_tick = ws
         .attach_interval(WAITING_TICK)
         .map_err(|e| anyhow!("attaching the waiting tick: {e:?}"))?;
+    let (mut follow, mut follow_pencil) =
+        (Follow::upstream(&["infer"]), Follow::upstream(&["pencil"]));
     event_loop(&mut stage, &ws, |stage, id| {
         // Poses first, so that a detection finds the pose of its frame; the pencil image
         // too (it is published before the frame's detections).
         poses.drain(&pose_rx, stage)?;
         if let Some(rx) = &pencil_rx {
-            if let Some(frame) = rx.newest()? {
+            let frame = rx.newest_followed(&mut follow_pencil)?;
+            stage.foreign_input(&mut follow_pencil);
+            if let Some(frame) = frame {
                 let h = *frame.user_header();
                 match check_pencil_frame(&h, frame.payload().len(), &spec) {
                     Ok(()) if pencils.get(h.seq).is_none() => pencils.keep(h.seq, frame.payload()),
                     Ok(()) => {}
-                    Err(why) => stage.bad_input(format_args!("{why}")),
+                    Err(why) => stage.refuse(&mut follow_pencil, format_args!("{why}")),
                 }
             }
         }
-        if id.has_event_from(&detections)
-            && let Some(d) = det_rx.newest()?
-        {
+        let d = if id.has_event_from(&detections) {
+            let d = det_rx.newest_followed(&mut follow)?;
+            stage.foreign_input(&mut follow);
+            d
+        } else {
+            None
+        };
+        if let Some(d) = d {
             let d = *d.payload();
-            stage.frame_in(d.seq);
+            stage.frame_in_followed(&mut follow, d.seq);
+            if let Err(why) = check_detections(&d, now_ns()) {
+                stage.refuse(&mut follow, format_args!("detections {}: {why}", d.seq));
+                return Ok(());
+            }
             if waiting.len() == WAITING {
                 // The oldest has waited longest: it would be the next to miss.
                 let (old, _) = waiting.pop_front().expect("full");
@@ -259,4 +272,70 @@ pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
         }
         Ok(())
     })
+}
+
+/// How far ahead of the local clock a frame's capture stamp may be (clocks of one board
+/// agree far better): a stamp beyond is a peer's garbage.
+const FUTURE_SLACK_NS: u64 = 1_000_000_000;
+
+/// Why a detections message cannot be a frame's (its layout, its count, a stamp from the
+/// future, a value that is not a number).
+fn check_detections(d: &Detections, now_ns: u64) -> Result<(), String> {
+    if d.version != LAYOUT_VERSION {
+        return Err(format!("layout version {}", d.version));
+    }
+    if d.count as usize > MAX_DETECTIONS {
+        return Err(format!(
+            "{} detections, at most {MAX_DETECTIONS} fit",
+            d.count
+        ));
+    }
+    if d.stamps.capture_ns > now_ns.saturating_add(FUTURE_SLACK_NS) {
+        return Err(format!(
+            "captured {} ms in the future",
+            (d.stamps.capture_ns - now_ns) / 1_000_000
+        ));
+    }
+    for (i, x) in d.filled().iter().enumerate() {
+        let values = [
+            x.confidence,
+            x.u_px,
+            x.v_px,
+            x.distance_m,
+            x.orientation_rad,
+        ];
+        if !values.iter().all(|v| v.is_finite()) {
+            return Err(format!("detection {i} is not finite"));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn detections_a_peer_could_not_have_had_from_infer_are_refused() {
+        let now = 50_000_000_000;
+        let good = Detections {
+            version: LAYOUT_VERSION,
+            count: 1,
+            ..Detections::default()
+        };
+        assert_eq!(check_detections(&good, now), Ok(()));
+        let e = |d: Detections| check_detections(&d, now).unwrap_err();
+        assert!(e(Detections { version: 1, ..good }).contains("layout version 1"));
+        assert!(e(Detections { count: 99, ..good }).contains("99 detections"));
+        let mut future = good;
+        future.stamps.capture_ns = now + 5_000_000_000;
+        assert!(e(future).contains("5000 ms in the future"));
+        let mut nan = good;
+        nan.items[0].distance_m = f32::NAN;
+        assert!(e(nan).contains("detection 0 is not finite"));
+        // Beyond `count`, whatever is there is not looked at.
+        let mut tail = good;
+        tail.items[1].u_px = f32::INFINITY;
+        assert_eq!(check_detections(&tail, now), Ok(()));
+    }
 }

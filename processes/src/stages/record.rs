@@ -16,7 +16,7 @@ use clap::Args;
 use gatelight_dataset::recorder::{RecordError, SequenceWriter, free_bytes};
 use gatelight_dataset::sequence::{FORMAT, Provenance, Sequence, SequenceMeta, TimedPose};
 use gatelight_ipc::messages::{DronePose, FrameHeader, LAYOUT_VERSION, now_ns};
-use gatelight_ipc::{Receiver, SliceReceiver, Stream};
+use gatelight_ipc::{Follow, Receiver, SliceReceiver, Stream};
 use gatelight_vision::camera::{Calibration, Extrinsics, KannalaBrandt};
 
 use super::{DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset};
@@ -242,25 +242,34 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
     let _tick = ws
         .attach_interval(Duration::from_millis(10))
         .map_err(|e| anyhow!("attaching the waiting tick: {e:?}"))?;
+    let mut follow = Follow::upstream(&["camera"]);
     let result = event_loop(&mut stage, &ws, |stage, id| {
         poses.drain(&pose_rx, stage)?;
-        if id.has_event_from(&frames)
-            && let Some(f) = frames_rx.newest()?
-        {
+        let f = if id.has_event_from(&frames) {
+            let f = frames_rx.newest_followed(&mut follow)?;
+            stage.foreign_input(&mut follow);
+            f
+        } else {
+            None
+        };
+        if let Some(f) = f {
             let h = *f.user_header();
-            stage.frame_in(h.seq);
+            stage.frame_in_followed(&mut follow, h.seq);
             let len = h.width as usize * h.height as usize * h.channels as usize;
             if h.version != LAYOUT_VERSION
                 || !matches!(h.channels, 1 | 3)
                 || f.payload().len() != len
             {
-                stage.bad_input(format_args!(
-                    "frame {}: layout {}, {} channel(s), {} bytes",
-                    h.seq,
-                    h.version,
-                    h.channels,
-                    f.payload().len()
-                ));
+                stage.refuse(
+                    &mut follow,
+                    format_args!(
+                        "frame {}: layout {}, {} channel(s), {} bytes",
+                        h.seq,
+                        h.version,
+                        h.channels,
+                        f.payload().len()
+                    ),
+                );
             } else if stopped {
                 stage.stats.dropped += 1;
             } else {

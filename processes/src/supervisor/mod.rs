@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use gatelight_ipc::messages::{GateMap, StageStats, Truth};
-use gatelight_ipc::{Domain, Receiver, Stream};
+use gatelight_ipc::{Domain, Follow, Receiver, Stream};
 use gatelight_vision::map::map_error;
 use nalgebra::Vector3;
 use serde::Serialize;
@@ -327,6 +327,8 @@ fn supervise(
     let mut last_map: Option<GateMap> = None;
     let mut last_truth: Option<Truth> = None;
     let mut given_up = Vec::new();
+    let follows =
+        std::cell::RefCell::new((Follow::upstream(&["mapper"]), Follow::upstream(&["camera"])));
 
     let poll = |running: &mut Vec<Running>,
                 last_map: &mut Option<GateMap>,
@@ -345,10 +347,13 @@ fn supervise(
                 r.last = Some(s);
             }
         }
-        if let (Some(m), _) = map_rx.latest()? {
+        // The mapper's map and the camera's truth, whatever another process on the
+        // domain publishes there.
+        let mut follow = follows.borrow_mut();
+        if let Some(m) = map_rx.newest_followed(&mut follow.0)? {
             *last_map = Some(*m.payload());
         }
-        if let (Some(t), _) = truth_rx.latest()? {
+        if let Some(t) = truth_rx.newest_followed(&mut follow.1)? {
             *last_truth = Some(*t.payload());
         }
         Ok(())

@@ -351,6 +351,72 @@ fn a_bad_pipeline_stops_before_anything_starts() {
     assert!(!sum.exists());
 }
 
+/// A weights file that is not one, a recording that is not there, a calibration a stage
+/// cannot read: the run stops before any stage starts, naming the stage and the file.
+#[test]
+fn files_a_pipeline_names_are_read_before_anything_starts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let garbage = tmp.path().join("garbage.safetensors");
+    std::fs::write(&garbage, b"not weights at all").unwrap();
+    let p = pipeline(tmp.path(), |t| t);
+    let run_with = |extra: &[&str]| {
+        let d = domain("inputs");
+        let o = bin()
+            .env("RUST_LOG", "info")
+            .args(["run", "--domain", &d, "--pipeline", path_str(&p)])
+            .args(extra)
+            .output()
+            .unwrap();
+        let err = stderr(&o);
+        assert!(!o.status.success(), "{err}");
+        assert!(!err.contains(" ready (pid"), "a stage started: {err}");
+        assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+        err
+    };
+    let rec = recording().to_str().unwrap();
+    let err = run_with(&["--weights", path_str(&garbage), "--recording", rec]);
+    assert!(
+        err.contains("stage infer cannot start") && err.contains("garbage.safetensors"),
+        "{err}"
+    );
+    let err = run_with(&["--recording", "/no/such/recording"]);
+    assert!(
+        err.contains("cannot start") && err.contains("/no/such/recording"),
+        "{err}"
+    );
+    let bad_cal = tmp.path().join("bad.toml");
+    std::fs::write(&bad_cal, "[camera]\nmodel = 3\n").unwrap();
+    let p2 = pipeline(tmp.path(), |t| {
+        t.replace(
+            "args = [\"--recording\", \"{recording}\"]",
+            &format!("args = [\"--calibration\", \"{}\"]", bad_cal.display()),
+        )
+    });
+    assert!(
+        std::fs::read_to_string(&p2).unwrap().contains("bad.toml"),
+        "the pose stage's arguments were not replaced"
+    );
+    let d = domain("inputs-cal");
+    let o = bin()
+        .args([
+            "run",
+            "--domain",
+            &d,
+            "--pipeline",
+            path_str(&p2),
+            "--recording",
+            rec,
+        ])
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("stage pose cannot start") && err.contains("bad.toml"),
+        "{err}"
+    );
+}
+
 /// `gatelight weights publish` into a running stack: bad weights (wrong checksum,
 /// truncated, NaN) are rejected while detections go on; good ones are swapped in.
 #[test]

@@ -241,6 +241,23 @@ struct Decoded {
     rgb: image::RgbImage,
 }
 
+/// The file camera's recording.
+fn open_recording(args: &CameraArgs) -> anyhow::Result<Sequence> {
+    let Some(recording) = &args.recording else {
+        anyhow::bail!("the file camera needs --recording");
+    };
+    Sequence::open(recording)
+        .with_context(|| format!("opening the recording {}", recording.display()))
+}
+
+/// What the stage would read at its start, read now: a file camera's recording.
+pub fn check_inputs(args: &CameraArgs) -> anyhow::Result<()> {
+    if args.source == Source::Recording {
+        open_recording(args)?;
+    }
+    Ok(())
+}
+
 pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
     args.validate().map_err(anyhow::Error::msg)?;
     if let Some(pipeline) = args.live_pipeline() {
@@ -250,11 +267,7 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
         }
         return live::run(args, &pipeline);
     }
-    let Some(recording) = &args.recording else {
-        anyhow::bail!("the file camera needs --recording");
-    };
-    let seq = Sequence::open(recording)
-        .with_context(|| format!("opening the recording {}", recording.display()))?;
+    let seq = open_recording(args)?;
     let mut drift = args.drift.drift()?;
     let mut stage = Stage::open("camera", &args.common)?;
     let (w, h) = (
@@ -300,7 +313,7 @@ pub fn run(args: &CameraArgs) -> anyhow::Result<()> {
     tracing::info!(
         "camera ready (pid {}): {}",
         std::process::id(),
-        recording.display()
+        seq.dir.display()
     );
     // The start as an Instant: the monotonic clock's ns less the time from now.
     let start = match args.start_at_ns {

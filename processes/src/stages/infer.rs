@@ -69,13 +69,41 @@ pub fn pick_device(arg: DeviceArg) -> Device {
     }
 }
 
-pub fn run(args: &InferArgs) -> anyhow::Result<()> {
+/// The weights file as bytes and as the network built from it.
+fn load_weights(
+    args: &InferArgs,
+    config: &PencilNetConfig,
+    device: &Device,
+) -> anyhow::Result<(Vec<u8>, Detector)> {
     let bytes = std::fs::read(&args.weights)
         .with_context(|| format!("reading the weights {}", args.weights.display()))?;
+    let net = Detector::load(&bytes, config, device)
+        .with_context(|| format!("loading the weights {}", args.weights.display()))?;
+    Ok((bytes, net))
+}
+
+fn load_oracle(args: &InferArgs) -> anyhow::Result<Option<Sequence>> {
+    args.oracle
+        .as_ref()
+        .map(|dir| {
+            Sequence::open(dir)
+                .with_context(|| format!("opening the oracle's recording {}", dir.display()))
+        })
+        .transpose()
+}
+
+/// What the stage would read at its start, read now: the weights (on the CPU) and the
+/// oracle's recording.
+pub fn check_inputs(args: &InferArgs) -> anyhow::Result<()> {
+    load_weights(args, &PencilNetConfig::default(), &Device::Cpu)?;
+    load_oracle(args)?;
+    Ok(())
+}
+
+pub fn run(args: &InferArgs) -> anyhow::Result<()> {
     let config = PencilNetConfig::default();
     let device = pick_device(args.device);
-    let mut net = Detector::load(&bytes, &config, &device)
-        .with_context(|| format!("loading the weights {}", args.weights.display()))?;
+    let (bytes, mut net) = load_weights(args, &config, &device)?;
     net.set_threads(args.threads as usize);
     tracing::info!(
         "infer: PencilNet on {}, {} thread(s)",
@@ -87,13 +115,7 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         version: 0,
         generation: fnv1a64(&bytes),
     };
-    let oracle = match &args.oracle {
-        Some(dir) => Some(
-            Sequence::open(dir)
-                .with_context(|| format!("opening the oracle's recording {}", dir.display()))?,
-        ),
-        None => None,
-    };
+    let oracle = load_oracle(args)?;
     // One row, refilled for every frame.
     let mut row = TraceRow {
         seq: 0,

@@ -159,15 +159,8 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let camera_model = args.model.load()?;
-    let bytes = std::fs::read(&args.weights)
-        .with_context(|| format!("reading the weights {}", args.weights.display()))?;
-    let config = PencilNetConfig {
-        bn_momentum: 0.01,
-        ..PencilNetConfig::default()
-    };
+    let (bytes, model, config) = load_weights(args)?;
     let spec: GridSpec = config.grid;
-    let model = TrainedModel::from_safetensors(&bytes, config, &Device::Cpu)
-        .with_context(|| format!("loading the weights {}", args.weights.display()))?;
     let mut learner = OnlineLearner::new(&model, bytes, online_config(args)?, now_ns())?;
     start_learning(&mut learner, args)?;
     let max_len = learner.weights_len() + 4096;
@@ -282,6 +275,35 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
         }
         Ok(())
     })
+}
+
+/// The start weights as bytes and as the model the learner trains.
+fn load_weights(args: &LearnerArgs) -> anyhow::Result<(Vec<u8>, TrainedModel, PencilNetConfig)> {
+    let bytes = std::fs::read(&args.weights)
+        .with_context(|| format!("reading the weights {}", args.weights.display()))?;
+    let config = PencilNetConfig {
+        bn_momentum: 0.01,
+        ..PencilNetConfig::default()
+    };
+    let model = TrainedModel::from_safetensors(&bytes, config, &Device::Cpu)
+        .with_context(|| format!("loading the weights {}", args.weights.display()))?;
+    Ok((bytes, model, config))
+}
+
+/// What the stage would read at its start, read now: the camera model, the weights, the
+/// loss file, and that the memory's folder is there.
+pub fn check_inputs(args: &LearnerArgs) -> anyhow::Result<()> {
+    args.model.load()?;
+    load_weights(args)?;
+    online_config(args)?;
+    if let Some(dir) = &args.memory_from {
+        anyhow::ensure!(
+            dir.exists(),
+            "--memory-from {}: no such folder",
+            dir.display()
+        );
+    }
+    Ok(())
 }
 
 /// The learner's settings from its flags, the loss from `--loss-from` (or the paper's).

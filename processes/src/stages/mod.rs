@@ -132,6 +132,22 @@ pub enum StageCommand {
     Record(record::RecordArgs),
 }
 
+impl StageCommand {
+    /// Reads every file the stage would read at its start (weights, recordings,
+    /// calibrations, gates, loss settings) with the stage's own loaders: the supervisor
+    /// checks a pipeline's inputs this way before it starts any stage.
+    pub fn check_inputs(&self) -> anyhow::Result<()> {
+        match self {
+            StageCommand::Camera(a) => camera::check_inputs(a),
+            StageCommand::Infer(a) => infer::check_inputs(a),
+            StageCommand::Pose(a) => a.model.load().map(|_| ()),
+            StageCommand::Learner(a) => learner::check_inputs(a),
+            StageCommand::Record(a) => record::check_inputs(a),
+            StageCommand::Pencil(_) | StageCommand::Odometry(_) | StageCommand::Mapper(_) => Ok(()),
+        }
+    }
+}
+
 pub fn run(cmd: &StageCommand) -> anyhow::Result<std::process::ExitCode> {
     signals::install();
     match cmd {

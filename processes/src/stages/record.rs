@@ -98,6 +98,19 @@ struct Setup {
     label: gatelight_vision::labels::LabelConfig,
 }
 
+/// What the stage would read at its start, read now: the calibration (or the recording
+/// it is like) and the gates.
+pub fn check_inputs(args: &RecordArgs) -> anyhow::Result<()> {
+    setup(args)?;
+    if let Some(g) = &args.gates {
+        let (_, issues) = gatelight_dataset::sequence::read_gates_file(g)?;
+        if let Some(first) = issues.first() {
+            anyhow::bail!("{first} ({} problem(s) in the gates)", issues.len());
+        }
+    }
+    Ok(())
+}
+
 /// The calibration, read before anything is recorded: a bad file stops the stage at once.
 fn setup(args: &RecordArgs) -> anyhow::Result<Setup> {
     let mut light = 100.0;

@@ -160,10 +160,15 @@ impl Pipeline {
 /// such as `{recording}` stand for paths): a bad argument stops the run before anything
 /// starts, instead of failing one stage after the others started.
 fn check_args(stage: &StageConfig) -> Result<crate::stages::StageCommand, String> {
+    parse_stage(&stage.name, &stage.args)
+}
+
+/// A stage's command line (`gatelight stage NAME ARGS`), parsed as the stage will parse it.
+pub fn parse_stage(name: &str, args: &[String]) -> Result<crate::stages::StageCommand, String> {
     use clap::Parser;
-    let line = ["gatelight", "stage", &stage.name, "--domain", "check"]
+    let line = ["gatelight", "stage", name, "--domain", "check"]
         .into_iter()
-        .chain(stage.args.iter().map(String::as_str));
+        .chain(args.iter().map(String::as_str));
     let cli = crate::cli::Cli::try_parse_from(line).map_err(|e| {
         let text = e.render().to_string();
         text.lines()

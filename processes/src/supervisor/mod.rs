@@ -206,8 +206,10 @@ impl Running {
     }
 }
 
-fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
-    let args: Vec<String> = stage
+/// A stage's arguments with the run's paths in place of `{recording}`, `{weights}`,
+/// `{domain}` and `{state}`.
+fn stage_args(stage: &StageConfig, spec: &RunSpec) -> Vec<String> {
+    stage
         .args
         .iter()
         .map(|a| {
@@ -216,7 +218,23 @@ fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
                 .replace("{domain}", &spec.domain)
                 .replace("{state}", &spec.state.display().to_string())
         })
-        .collect();
+        .collect()
+}
+
+/// Every file the stages will read, read now with their own loaders: a bad weights file
+/// or a missing recording stops the run before any stage starts, naming the stage.
+pub fn check_inputs(pipeline: &Pipeline, spec: &RunSpec) -> anyhow::Result<()> {
+    for stage in &pipeline.stages {
+        let cmd = config::parse_stage(&stage.name, &stage_args(stage, spec))
+            .map_err(|e| anyhow::anyhow!("stage {}: {e}", stage.name))?;
+        cmd.check_inputs()
+            .with_context(|| format!("stage {} cannot start", stage.name))?;
+    }
+    Ok(())
+}
+
+fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
+    let args = stage_args(stage, spec);
     let mut cmd = exec::current_exe_command().context("finding the gatelight executable")?;
     // systemd's notification socket is the supervisor's to use.
     for var in ["NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"] {
@@ -286,6 +304,7 @@ fn signal_group(pid: u32, sig: libc::c_int) {
 /// Runs the pipeline until the camera finishes its recording, a termination request, or
 /// a stage given up; then stops everything and returns what happened.
 pub fn run(pipeline: &Pipeline, spec: &RunSpec) -> anyhow::Result<RunSummary> {
+    check_inputs(pipeline, spec)?;
     signals::install();
     let mut systemd = systemd::Notifier::from_env();
     let domain = Domain::new(&spec.domain)?;

@@ -316,6 +316,48 @@ fn sigterm_to_the_supervisor_stops_everything_and_leaves_no_file() {
     assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
 }
 
+/// kill -9 of the supervisor: every stage follows it down (each dies with its parent),
+/// and the next run on the same domain removes what the dead one left and flies clean.
+#[test]
+fn a_supervisor_killed_with_sigkill_takes_its_stages_down_and_the_next_run_starts_clean() {
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("kill9");
+    let p = pipeline(tmp.path(), |t| t);
+    let sum = tmp.path().join("summary.json");
+    let child = start(&d, &p, &sum, &[]);
+    wait_for_pid(&d, "camera");
+    std::thread::sleep(Duration::from_millis(500));
+    let names = ["camera", "pencil", "infer", "pose", "mapper"];
+    assert_eq!(names.iter().flat_map(|s| stage_pids(&d, s)).count(), 5);
+    kill(child.id() as i32, libc::SIGKILL);
+    let out = finish(child);
+    assert!(!out.status.success());
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let alive: Vec<i32> = names.iter().flat_map(|s| stage_pids(&d, s)).collect();
+        if alive.is_empty() {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "stages {alive:?} outlived their supervisor"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(!sum.exists(), "a killed supervisor wrote a summary");
+    assert!(
+        !leftovers(&d).is_empty(),
+        "nothing was left to clean: the test does not test the cleaning"
+    );
+    let out = finish(start(&d, &p, &sum, &[]));
+    assert!(out.status.success(), "{}", stderr(&out));
+    let s = summary(&sum);
+    assert_eq!(s["frames_captured"], 150);
+    assert_eq!(s["stages"]["mapper"]["restarts"], 0);
+    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+}
+
 #[test]
 fn a_bad_pipeline_stops_before_anything_starts() {
     let _slot = Slot::take();

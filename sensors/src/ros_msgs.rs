@@ -415,14 +415,18 @@ fn raw_pixels(m: Image) -> Result<Pixels, ImageDecodeError> {
     let (w, h) = (m.width as usize, m.height as usize);
     let row = w * cin * depth;
     let step = m.step as usize;
-    let need = if h == 0 { 0 } else { step * (h - 1) + row };
-    if step < row || m.data.len() < need || w == 0 || h == 0 {
+    // Sizes from the message: checked, so that no product of them wraps.
+    let need = h
+        .checked_sub(1)
+        .and_then(|rows| step.checked_mul(rows))
+        .and_then(|b| b.checked_add(row));
+    if step < row || need.is_none_or(|n| m.data.len() < n) || w == 0 || h == 0 {
         return Err(ImageDecodeError::Size {
             width: m.width,
             height: m.height,
             encoding: m.encoding,
             step: m.step,
-            need: need.max(row * h),
+            need: need.unwrap_or(usize::MAX).max(row.saturating_mul(h)),
             have: m.data.len(),
         });
     }

@@ -1,0 +1,436 @@
+//! Every parser of what gatelight reads from outside, fed mutations of a valid input
+//! (bytes flipped, dropped, inserted, the file cut short) and arbitrary bytes: none may
+//! panic, and each error names the file it read. Seeded (proptest's ChaCha stream of a
+//! fixed seed), so a run is the same every time; the seeds are the shipped files and a
+//! small recording rendered for the test.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use common::*;
+use proptest::prelude::*;
+use proptest::test_runner::{Config, RngSeed, TestRunner};
+
+/// Cases per parser: enough to reach past the first bytes of every file, few enough for
+/// CI (the whole file runs in seconds).
+const CASES: u32 = 192;
+
+fn runner() -> TestRunner {
+    TestRunner::new(Config {
+        cases: CASES,
+        rng_seed: RngSeed::Fixed(0x6761_7465),
+        failure_persistence: None,
+        ..Config::default()
+    })
+}
+
+/// A valid input changed by a few edits, the file cut short, or arbitrary bytes.
+fn mutations(seed: Vec<u8>) -> impl Strategy<Value = Vec<u8>> {
+    let edits = prop::collection::vec((any::<prop::sample::Index>(), 0u8..4, any::<u8>()), 1..6);
+    let edited = edits.prop_map(move |edits| {
+        let mut b = seed.clone();
+        for (at, op, byte) in edits {
+            if b.is_empty() {
+                b.push(byte);
+                continue;
+            }
+            let i = at.index(b.len());
+            match op {
+                0 => b[i] ^= byte | 1,
+                1 => {
+                    b.remove(i);
+                }
+                2 => b.insert(i, byte),
+                _ => b.truncate(i),
+            }
+        }
+        b
+    });
+    prop_oneof![4 => edited, 1 => prop::collection::vec(any::<u8>(), 0..256)]
+}
+
+/// Runs `parse` on every mutation of `seed` written to `file`; an error must name the
+/// file.
+fn fuzz_file(seed: &[u8], file: &str, parse: impl Fn(&Path) -> Result<(), String>) {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join(file);
+    let refused = std::cell::Cell::new(0);
+    runner()
+        .run(&mutations(seed.to_vec()), |bytes| {
+            std::fs::write(&path, &bytes).unwrap();
+            if let Err(e) = parse(&path) {
+                refused.set(refused.get() + 1);
+                prop_assert!(e.contains(file), "the error does not name {file}: {e}");
+            }
+            Ok(())
+        })
+        .unwrap();
+    eprintln!("{file}: {CASES} inputs, {} refused", refused.get());
+}
+
+/// A 3-frame recording of 160x120 frames, for the sequence's files.
+fn recording() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("gatelight-fuzz-{}", std::process::id()));
+        ok(&[
+            "synth",
+            "--out",
+            path_str(&dir),
+            "--samples",
+            "3",
+            "--levels",
+            "100",
+            "--seed",
+            "3",
+            "--width",
+            "160",
+            "--height",
+            "120",
+            "--frame-rate",
+            "30",
+            "--clip-frames",
+            "3",
+        ]);
+        ok(&["label", path_str(&dir.join("light-100"))]);
+        dir.join("light-100")
+    })
+}
+
+fn read(path: impl AsRef<Path>) -> Vec<u8> {
+    std::fs::read(path.as_ref()).unwrap_or_else(|e| panic!("{}: {e}", path.as_ref().display()))
+}
+
+#[test]
+fn every_file_of_a_recorded_sequence() {
+    use gatelight_dataset::sequence::Sequence;
+    let rec = recording();
+    for file in ["sequence.toml", "poses.csv", "gates.csv", "labels.jsonl"] {
+        let seed = read(rec.join(file));
+        let dir = tempfile::tempdir().unwrap();
+        let copy = dir.path().join("seq");
+        std::fs::create_dir_all(copy.join("frames")).unwrap();
+        for f in ["sequence.toml", "poses.csv", "gates.csv", "labels.jsonl"] {
+            std::fs::copy(rec.join(f), copy.join(f)).unwrap();
+        }
+        for f in std::fs::read_dir(rec.join("frames")).unwrap().flatten() {
+            std::fs::copy(f.path(), copy.join("frames").join(f.file_name())).unwrap();
+        }
+        runner()
+            .run(&mutations(seed), |bytes| {
+                std::fs::write(copy.join(file), &bytes).unwrap();
+                match Sequence::open(&copy) {
+                    Ok(mut s) => {
+                        s.check_frames();
+                        // Row problems are issues that name their file.
+                        for i in &s.issues {
+                            prop_assert!(i.to_string().contains("seq"), "{i}");
+                        }
+                    }
+                    Err(e) => {
+                        let e = e.to_string();
+                        prop_assert!(e.contains(file) || e.contains("seq"), "{e}");
+                    }
+                }
+                Ok(())
+            })
+            .unwrap();
+    }
+}
+
+#[test]
+fn a_frame_file() {
+    use gatelight_dataset::sequence::Sequence;
+    let rec = recording();
+    let seed = read(rec.join("frames/000001.png"));
+    let dir = tempfile::tempdir().unwrap();
+    let copy = dir.path().join("seq");
+    std::fs::create_dir_all(copy.join("frames")).unwrap();
+    for f in ["sequence.toml", "poses.csv", "gates.csv", "labels.jsonl"] {
+        std::fs::copy(rec.join(f), copy.join(f)).unwrap();
+    }
+    for f in std::fs::read_dir(rec.join("frames")).unwrap().flatten() {
+        std::fs::copy(f.path(), copy.join("frames").join(f.file_name())).unwrap();
+    }
+    runner()
+        .run(&mutations(seed), |bytes| {
+            std::fs::write(copy.join("frames/000001.png"), &bytes).unwrap();
+            let mut s = Sequence::open(&copy).unwrap();
+            s.check_frames();
+            // A damaged frame is that frame's issue; the others stay good.
+            prop_assert!(!s.bad_frames.contains(&0) && !s.bad_frames.contains(&2));
+            Ok(())
+        })
+        .unwrap();
+}
+
+#[test]
+fn calibrations_in_every_format() {
+    use gatelight_vision::camera::Calibration;
+    let load = |p: &Path| Calibration::load(p).map(|_| ()).map_err(|e| e.to_string());
+    fuzz_file(
+        &read(workspace().join("config/cameras/lab-320x240.toml")),
+        "cam.toml",
+        load,
+    );
+    let kalibr = "cam0:\n  camera_model: pinhole\n  distortion_model: equidistant\n  \
+         distortion_coeffs: [0.0082426, -0.0038525, 0.0045159, -0.0014883]\n  \
+         intrinsics: [636.6533, 636.8863, 718.9655, 538.6638]\n  resolution: [1440, 1080]\n";
+    fuzz_file(kalibr.as_bytes(), "camchain.yaml", load);
+    let opencv = "%YAML:1.0\n---\nimage_width: 1440\nimage_height: 1080\nK: !!opencv-matrix\n   \
+         rows: 3\n   cols: 3\n   dt: d\n   data: [636.6533, 0., 718.9655, 0., 636.8863, \
+         538.6638, 0., 0., 1.]\nD: !!opencv-matrix\n   rows: 4\n   cols: 1\n   dt: d\n   \
+         data: [0.0082426, -0.0038525, 0.0045159, -0.0014883]\n";
+    fuzz_file(opencv.as_bytes(), "opencv.yaml", load);
+}
+
+#[test]
+fn configurations() {
+    use gatelight::commands::scenario::config::Scenario;
+    use gatelight::supervisor::config::Pipeline;
+    use gatelight_learning::config::{read_loss_weights, read_train_config};
+    use gatelight_learning::study::Profile;
+    let text = |p: &Path| String::from_utf8_lossy(&read(p)).into_owned();
+    let ws = workspace();
+    fuzz_file(
+        &read(ws.join("config/pipeline.toml")),
+        "pipeline.toml",
+        |p| Pipeline::load(p).map(|_| ()).map_err(|e| e.to_string()),
+    );
+    fuzz_file(
+        &read(ws.join("config/pipeline-live.toml")),
+        "live.toml",
+        |p| Pipeline::load(p).map(|_| ()).map_err(|e| e.to_string()),
+    );
+    fuzz_file(
+        &read(ws.join("config/train/authors.toml")),
+        "train.toml",
+        |p| read_train_config(p).map(|_| ()).map_err(|e| e.to_string()),
+    );
+    fuzz_file(
+        &read(ws.join("config/train/authors.toml")),
+        "loss.toml",
+        |p| read_loss_weights(p).map(|_| ()).map_err(|e| e.to_string()),
+    );
+    fuzz_file(
+        &read(ws.join("config/experiment/ci.toml")),
+        "profile.toml",
+        |p| {
+            Profile::parse(&text(p), &p.display().to_string())
+                .map(|_| ())
+                .map_err(|e| e.to_string())
+        },
+    );
+    fuzz_file(
+        &read(ws.join("config/scenarios/lights-down.toml")),
+        "scenario.toml",
+        |p| {
+            Scenario::parse(&text(p), &p.display().to_string())
+                .map(|_| ())
+                .map_err(|e| e.to_string())
+        },
+    );
+}
+
+#[test]
+fn weights_and_learner_checkpoints() {
+    use gatelight_network::detector::Detector;
+    use gatelight_network::spec::PencilNetConfig;
+    let seed = read(weights());
+    let config = PencilNetConfig::default();
+    runner()
+        .run(&mutations(seed.clone()), |bytes| {
+            // An error or a model; never a panic.
+            let _ = Detector::load(&bytes, &config, &candle_core::Device::Cpu);
+            Ok(())
+        })
+        .unwrap();
+    fuzz_file(&seed, "checkpoint.safetensors", |p| {
+        gatelight_learning::checkpoint::load(p)
+            .map(|_| ())
+            .map_err(|e| e.to_string())
+    });
+}
+
+#[test]
+fn pencilnet_annotations() {
+    use gatelight_dataset::import::import_pencilnet;
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src");
+    std::fs::create_dir_all(src.join("images")).unwrap();
+    write_gray_png(&src.join("images/a.png"), 160, 120, &[90; 160 * 120]);
+    let seed = br#"{"a.png": [{"center_x": 80.5, "center_y": 60.1, "distance": 3.2, "yaw_relative": 0.1}]}"#;
+    let n = std::cell::Cell::new(0);
+    runner()
+        .run(&mutations(seed.to_vec()), |bytes| {
+            std::fs::write(src.join("annotations.json"), &bytes).unwrap();
+            n.set(n.get() + 1);
+            let out = dir.path().join(format!("out-{}", n.get()));
+            if let Err(e) = import_pencilnet(&src, &out, 100.0, None) {
+                let e = e.to_string();
+                prop_assert!(e.contains("annotations.json") || e.contains("src"), "{e}");
+            }
+            Ok(())
+        })
+        .unwrap();
+}
+
+/// A bag of 6 frames and poses, as `tests/rosbag.rs`'s Python writer lays it out.
+fn bag_seed() -> Vec<u8> {
+    use gatelight_sensors::ros_msgs::*;
+    let mut buf = std::io::Cursor::new(Vec::new());
+    {
+        let mut w = mcap::WriteOptions::new()
+            .chunk_size(Some(2048))
+            .create(&mut buf)
+            .unwrap();
+        let img = w.add_schema(Image::TYPE_NAME, "ros2msg", b"").unwrap();
+        let pose = w
+            .add_schema(PoseStamped::TYPE_NAME, "ros2msg", b"")
+            .unwrap();
+        let meta = std::collections::BTreeMap::new();
+        let cam = w.add_channel(img, "/cam", "cdr", &meta).unwrap();
+        let odo = w.add_channel(pose, "/pose", "cdr", &meta).unwrap();
+        for i in 0..6u64 {
+            let t = 1_000_000_000 + i * 33_000_000;
+            let header = Header {
+                stamp: Time::from_ns(t),
+                frame_id: "f".into(),
+            };
+            let p = encode(&PoseStamped {
+                header: header.clone(),
+                pose: Pose {
+                    position: Point {
+                        x: i as f64,
+                        y: 0.0,
+                        z: 1.0,
+                    },
+                    orientation: RosQuaternion {
+                        x: 0.0,
+                        y: 0.0,
+                        z: 0.0,
+                        w: 1.0,
+                    },
+                },
+            })
+            .unwrap();
+            let f = encode(&Image {
+                header,
+                height: 12,
+                width: 16,
+                encoding: "mono8".into(),
+                is_bigendian: 0,
+                step: 16,
+                data: (0..192).map(|v| (v + i) as u8).collect(),
+            })
+            .unwrap();
+            for (channel, data) in [(odo, p), (cam, f)] {
+                w.write_to_known_channel(
+                    &mcap::records::MessageHeader {
+                        channel_id: channel,
+                        sequence: i as u32,
+                        log_time: t,
+                        publish_time: t,
+                    },
+                    &data,
+                )
+                .unwrap();
+            }
+        }
+        w.finish().unwrap();
+    }
+    buf.into_inner()
+}
+
+#[test]
+fn rosbag2_mcap_files() {
+    use gatelight_dataset::rosbag::{Bag, ImportSetup, import};
+    use gatelight_vision::camera::Extrinsics;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("flight.mcap");
+    let setup = ImportSetup {
+        image_topic: "/cam".into(),
+        pose_topic: "/pose".into(),
+        max_gap_ns: 100_000_000,
+        camera: None,
+        extrinsics: Extrinsics::lab_default(),
+        size: None,
+        light_percent: 100.0,
+        gate: Default::default(),
+        label: Default::default(),
+        name: "bag".into(),
+    };
+    let (n, refused) = (std::cell::Cell::new(0), std::cell::Cell::new(0));
+    runner()
+        .run(&mutations(bag_seed()), |bytes| {
+            std::fs::write(&path, &bytes).unwrap();
+            n.set(n.get() + 1);
+            let result = Bag::open(&path).and_then(|bag| {
+                bag.info()?;
+                let out = dir.path().join(format!("out-{}", n.get()));
+                import(&bag, &out, &setup, |_| {})
+            });
+            if let Err(e) = result {
+                refused.set(refused.get() + 1);
+                let e = e.to_string();
+                prop_assert!(e.contains("flight.mcap"), "{e}");
+            }
+            Ok(())
+        })
+        .unwrap();
+    eprintln!("flight.mcap: {CASES} inputs, {} refused", refused.get());
+}
+
+#[test]
+fn ros2_message_payloads() {
+    use gatelight_sensors::ros_msgs::*;
+    let pose = encode(&Odometry {
+        header: Header::default(),
+        child_frame_id: "base_link".into(),
+        pose: PoseWithCovariance {
+            pose: Pose {
+                position: Point::default(),
+                orientation: RosQuaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    w: 1.0,
+                },
+            },
+            covariance: [[0.0; 6]; 6],
+        },
+        twist: TwistWithCovariance {
+            twist: Twist::default(),
+            covariance: [[0.0; 6]; 6],
+        },
+    })
+    .unwrap();
+    let image = encode(&Image {
+        header: Header::default(),
+        height: 4,
+        width: 4,
+        encoding: "rgb16".into(),
+        is_bigendian: 1,
+        step: 24,
+        data: vec![7; 96],
+    })
+    .unwrap();
+    for ty in POSE_TYPES {
+        runner()
+            .run(&mutations(pose.clone()), |b| {
+                let _ = pose_sample(ty, &b);
+                Ok(())
+            })
+            .unwrap();
+    }
+    for ty in IMAGE_TYPES {
+        runner()
+            .run(&mutations(image.clone()), |b| {
+                let _ = image_pixels(ty, &b);
+                Ok(())
+            })
+            .unwrap();
+    }
+}

@@ -317,6 +317,12 @@ fn a_killed_process_is_found_as_a_dead_node_by_name_and_pid_then_cleaned() {
 /// with the header stamped then; a loan dropped unsent goes back to the publisher.
 fn a_second_publisher_neither_feeds_the_stream_nor_makes_it_drop() {
     let d = domain("follow");
+    follow_with_two_publishers(&d);
+    d.tear_down().unwrap();
+    assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
+}
+
+fn follow_with_two_publishers(d: &Domain) {
     let upstream = d.node("pencil").unwrap();
     let peer = d.node("peer").unwrap();
     let me = d.node("infer").unwrap();

@@ -237,3 +237,86 @@ fn the_night_weights_run_and_their_provenance_matches_the_docs() {
     let bytes = std::fs::read(root.join("models/pencilnet-synth-night-100.safetensors")).unwrap();
     gatelight_network::inference::InferenceNet::from_safetensors(&bytes, &config).unwrap();
 }
+
+/// `gatelight train` killed with SIGKILL at seeded random moments, over and over, into
+/// the folder of an earlier run's weights: what is left is always the old weights or the
+/// new ones, each loading, and a weights file never lacks its provenance record (the
+/// record is written first and names the bytes it describes by their SHA-256).
+#[test]
+fn train_killed_at_any_moment_leaves_weights_that_load_with_their_record() {
+    use gatelight_learning::data::bytes_hash;
+    use gatelight_network::detector::Detector;
+    use gatelight_network::spec::PencilNetConfig;
+    use rand::{Rng, SeedableRng};
+
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    synth(&data, 60, "100", 8);
+    let weights = dir.path().join("w.safetensors");
+    let record = weights.with_extension("json");
+    let train = |seed: &str| {
+        let mut c = bin();
+        c.args([
+            "train",
+            "--data",
+            path_str(&data),
+            "--out",
+            path_str(&weights),
+        ])
+        .args(["--epochs", "2", "--batch-size", "16", "--seed", seed])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null());
+        c
+    };
+    let hashes = || {
+        let w = std::fs::read(&weights).expect("the weights are there");
+        Detector::load(&w, &PencilNetConfig::default(), &candle_core::Device::Cpu)
+            .expect("the weights load");
+        let r: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&record).expect("the record is there"))
+                .expect("the record parses");
+        (
+            bytes_hash(&w),
+            r["weights_sha256"].as_str().unwrap().to_string(),
+        )
+    };
+    // The new run's bytes, known from a whole run (training is deterministic).
+    let started = std::time::Instant::now();
+    assert!(train("2").status().unwrap().success());
+    let whole = started.elapsed();
+    let new = hashes();
+    assert_eq!(new.0, new.1);
+    assert!(train("1").status().unwrap().success());
+    let old = hashes();
+    assert_ne!(old.0, new.0);
+
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(19);
+    let (mut olds, mut news, mut between) = (0, 0, 0);
+    for _ in 0..16 {
+        let after = whole.mul_f64(rng.random_range(0.0..1.2));
+        let mut child = train("2").spawn().unwrap();
+        std::thread::sleep(after);
+        kill(child.id() as i32, libc::SIGKILL);
+        let _ = child.wait();
+        let (w, r) = hashes();
+        match (w == old.0, r == old.0) {
+            (true, true) => olds += 1,
+            (false, false) => {
+                assert_eq!((&w, &r), (&new.0, &new.0));
+                news += 1;
+            }
+            // Killed between the record and the weights: the old weights, the new record.
+            (true, false) => {
+                assert_eq!(r, new.0);
+                between += 1;
+            }
+            (false, true) => panic!("new weights with the old record"),
+        }
+        if (&w, &r) != (&old.0, &old.0) {
+            // Back to the old pair for the next kill.
+            assert!(train("1").status().unwrap().success());
+        }
+    }
+    eprintln!("16 kills: {olds} left the old pair, {news} the new, {between} in between");
+    assert_eq!(olds + news + between, 16);
+}

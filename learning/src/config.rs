@@ -64,9 +64,11 @@ pub fn read_loss_weights(path: &Path) -> Result<LossWeights, ConfigError> {
 pub fn write_loss_weights(path: &Path, loss: &LossWeights) -> Result<(), ConfigError> {
     let text =
         toml::to_string(&LossTable { loss: Some(*loss) }).map_err(|e| parse_error(path, e))?;
-    std::fs::write(path, text).map_err(|source| ConfigError::Write {
-        path: path.to_path_buf(),
-        source,
+    gatelight_dataset::sequence::write_atomic(path, text.as_bytes()).map_err(|source| {
+        ConfigError::Write {
+            path: path.to_path_buf(),
+            source,
+        }
     })
 }
 

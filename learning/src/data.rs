@@ -161,6 +161,11 @@ pub fn open_split(
     Ok((ds, split))
 }
 
+/// SHA-256 of `bytes`, as `sha256:HEX`.
+pub fn bytes_hash(bytes: &[u8]) -> String {
+    format!("sha256:{:x}", Sha256::digest(bytes))
+}
+
 /// SHA-256 over every file of the dataset's sequences (names and bytes, sorted), so a
 /// provenance record pins the data exactly.
 pub fn content_hash(dataset: &Dataset) -> std::io::Result<String> {

@@ -103,7 +103,8 @@ impl StudyFolder {
                 origin: given.to_string(),
                 message: e.to_string(),
             })?;
-            std::fs::write(&stored, text).map_err(io(&stored))?;
+            gatelight_dataset::sequence::write_atomic(&stored, text.as_bytes())
+                .map_err(io(&stored))?;
         }
         Ok(Self {
             dir: dir.to_path_buf(),
@@ -185,7 +186,7 @@ pub fn render_once(
         synth: config.clone(),
     };
     let text = serde_json::to_string_pretty(&written).map_err(|e| render(e.to_string()))?;
-    std::fs::write(&marker, text).map_err(io)?;
+    gatelight_dataset::sequence::write_atomic(&marker, text.as_bytes()).map_err(io)?;
     Ok(())
 }
 

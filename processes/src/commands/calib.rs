@@ -34,7 +34,8 @@ pub fn run(args: &CalibArgs) -> anyhow::Result<ExitCode> {
     let text = cal.to_toml();
     match &args.out {
         Some(p) => {
-            std::fs::write(p, &text).with_context(|| format!("writing {}", p.display()))?;
+            gatelight_dataset::sequence::write_atomic(p, text.as_bytes())
+                .with_context(|| format!("writing {}", p.display()))?;
             println!("wrote {}", p.display());
         }
         None => print!("{text}"),

@@ -167,7 +167,8 @@ pub fn run_mcap(args: &McapArgs) -> anyhow::Result<ExitCode> {
         && let Some(g) = &args.gates
     {
         let to = out.join(gatelight_dataset::sequence::GATES_FILE);
-        std::fs::copy(g, &to)
+        std::fs::read(g)
+            .and_then(|b| gatelight_dataset::sequence::write_atomic(&to, &b))
             .with_context(|| format!("copying the gates {} to {}", g.display(), to.display()))?;
     }
     for s in &report.skipped {

@@ -144,8 +144,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let summary = supervisor::run(&pipeline, &spec)?;
     print_table(&summary);
     if let Some(path) = &args.summary_json {
-        std::fs::write(path, serde_json::to_string_pretty(&summary)?)
-            .with_context(|| format!("writing {}", path.display()))?;
+        gatelight_dataset::sequence::write_atomic(
+            path,
+            serde_json::to_string_pretty(&summary)?.as_bytes(),
+        )
+        .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(if summary.given_up.is_empty() {
         ExitCode::SUCCESS

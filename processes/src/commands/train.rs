@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Args;
 use gatelight_dataset::collection::SplitFractions;
-use gatelight_learning::data::{SampleSet, content_hash, open_split};
+use gatelight_learning::data::{SampleSet, bytes_hash, content_hash, open_split};
 use gatelight_learning::optim::Schedule;
 use gatelight_learning::train::{
     EpochReport, Plain, Progress, Selection, TrainConfig, TrainedModel, train,
@@ -74,6 +74,9 @@ pub struct TrainArgs {
 #[derive(Serialize)]
 struct Provenance<'a> {
     weights: String,
+    /// Of the weights file this record describes: a record whose weights were replaced
+    /// later (or a kill between the two writes) is told by it.
+    weights_sha256: String,
     tool: String,
     data: String,
     data_hash: String,
@@ -260,12 +263,11 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<ExitCode> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let bytes = model.to_safetensors()?;
-    gatelight_dataset::sequence::write_atomic(&args.out, &bytes)
-        .with_context(|| format!("writing {}", args.out.display()))?;
     let mut final_validation = serde_json::to_value(val_metrics)?;
     final_validation["loss"] = serde_json::json!(val_loss);
     let provenance = Provenance {
         weights: args.out.display().to_string(),
+        weights_sha256: bytes_hash(&bytes),
         tool: format!("gatelight train {}", env!("CARGO_PKG_VERSION")),
         data: args.data.display().to_string(),
         data_hash: content_hash(&dataset).context("hashing the data")?,
@@ -288,6 +290,10 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<ExitCode> {
         serde_json::to_string_pretty(&provenance)?.as_bytes(),
     )
     .with_context(|| format!("writing {}", prov_path.display()))?;
+    // The weights after their record: weights on disk always have a record, and a kill
+    // between the two leaves the old weights with a record that names other bytes.
+    gatelight_dataset::sequence::write_atomic(&args.out, &bytes)
+        .with_context(|| format!("writing {}", args.out.display()))?;
 
     println!(
         "{:>6} {:>8} {:>12} {:>12} {:>8}",

@@ -16,7 +16,8 @@ pub fn shipped_weights_in(cache: &Path) -> anyhow::Result<PathBuf> {
     std::fs::create_dir_all(cache).with_context(|| format!("creating {}", cache.display()))?;
     let w = cache.join("pencilnet-synth-night.safetensors");
     if std::fs::read(&w).ok().as_deref() != Some(SHIPPED_WEIGHTS) {
-        std::fs::write(&w, SHIPPED_WEIGHTS).with_context(|| format!("writing {}", w.display()))?;
+        gatelight_dataset::sequence::write_atomic(&w, SHIPPED_WEIGHTS)
+            .with_context(|| format!("writing {}", w.display()))?;
     }
     Ok(w)
 }
@@ -59,6 +60,6 @@ pub fn cached_render(cache: &Path, kind: &str, config: &SynthConfig) -> anyhow::
     let _ = std::fs::remove_dir_all(&root);
     synth::render_dataset(config, &root, &|| {})
         .with_context(|| format!("rendering into {}", root.display()))?;
-    std::fs::write(root.join("complete"), b"")?;
+    gatelight_dataset::sequence::write_atomic(&root.join("complete"), b"")?;
     Ok(seq)
 }

@@ -291,9 +291,11 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
                     let w = SequenceWriter::create(&args.out, meta)?;
                     if let Some(g) = &args.gates {
                         let to = args.out.join(gatelight_dataset::sequence::GATES_FILE);
-                        std::fs::copy(g, &to).with_context(|| {
-                            format!("copying the gates {} to {}", g.display(), to.display())
-                        })?;
+                        std::fs::read(g)
+                            .and_then(|b| gatelight_dataset::sequence::write_atomic(&to, &b))
+                            .with_context(|| {
+                                format!("copying the gates {} to {}", g.display(), to.display())
+                            })?;
                     }
                     tracing::info!("record: writing {}", args.out.display());
                     writer = Some(spawn_writer(

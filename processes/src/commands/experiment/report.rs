@@ -35,8 +35,11 @@ pub fn write(dir: &Path) -> anyhow::Result<StudyResults> {
     let orders = orders_of(&runs)?;
     let results = aggregate(&profile.name, &orders, &runs);
     let json = dir.join("results.json");
-    std::fs::write(&json, serde_json::to_string_pretty(&results)?)
-        .with_context(|| format!("writing {}", json.display()))?;
+    gatelight_dataset::sequence::write_atomic(
+        &json,
+        serde_json::to_string_pretty(&results)?.as_bytes(),
+    )
+    .with_context(|| format!("writing {}", json.display()))?;
     let mut plot_files = Vec::new();
     for o in &results.orders {
         for (key, name) in PLOTTED {
@@ -52,7 +55,8 @@ pub fn write(dir: &Path) -> anyhow::Result<StudyResults> {
     }
     let md = markdown(&profile, &results, &runs, &plot_files);
     let path = dir.join("report.md");
-    std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
+    gatelight_dataset::sequence::write_atomic(&path, md.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))?;
     Ok(results)
 }
 

@@ -210,7 +210,7 @@ fn table(m: &TransferMatrix) -> String {
 /// `NAME.json`, `NAME.md` and `plots/NAME.png` in the study folder.
 fn write_report(dir: &Path, name: &str, flights: &str, m: &TransferMatrix) -> anyhow::Result<()> {
     let json = dir.join(format!("{name}.json"));
-    std::fs::write(&json, serde_json::to_string_pretty(m)?)
+    gatelight_dataset::sequence::write_atomic(&json, serde_json::to_string_pretty(m)?.as_bytes())
         .with_context(|| format!("writing {}", json.display()))?;
     let md = dir.join(format!("{name}.md"));
     let text = format!(
@@ -219,7 +219,8 @@ fn write_report(dir: &Path, name: &str, flights: &str, m: &TransferMatrix) -> an
         m.seeds,
         table(m)
     );
-    std::fs::write(&md, text).with_context(|| format!("writing {}", md.display()))?;
+    gatelight_dataset::sequence::write_atomic(&md, text.as_bytes())
+        .with_context(|| format!("writing {}", md.display()))?;
     heatmaps(&dir.join("plots").join(format!("{name}.png")), m)
 }
 

@@ -146,7 +146,7 @@ impl ScenarioRun<'_> {
             Some(w) => self.base.map_or_else(|| w.clone(), |b| b.join(w)),
             None => {
                 let w = self.out.join("start-weights.safetensors");
-                std::fs::write(&w, WEIGHTS_100)
+                gatelight_dataset::sequence::write_atomic(&w, WEIGHTS_100)
                     .with_context(|| format!("writing {}", w.display()))?;
                 w
             }

@@ -99,6 +99,19 @@ fn recording() -> &'static Path {
     })
 }
 
+/// A copy of the recording `rec` in `dir/seq`.
+fn copy_of(rec: &Path, dir: &Path) -> PathBuf {
+    let copy = dir.join("seq");
+    std::fs::create_dir_all(copy.join("frames")).unwrap();
+    for f in ["sequence.toml", "poses.csv", "gates.csv", "labels.jsonl"] {
+        std::fs::copy(rec.join(f), copy.join(f)).unwrap();
+    }
+    for f in std::fs::read_dir(rec.join("frames")).unwrap().flatten() {
+        std::fs::copy(f.path(), copy.join("frames").join(f.file_name())).unwrap();
+    }
+    copy
+}
+
 fn read(path: impl AsRef<Path>) -> Vec<u8> {
     std::fs::read(path.as_ref()).unwrap_or_else(|e| panic!("{}: {e}", path.as_ref().display()))
 }
@@ -110,14 +123,7 @@ fn every_file_of_a_recorded_sequence() {
     for file in ["sequence.toml", "poses.csv", "gates.csv", "labels.jsonl"] {
         let seed = read(rec.join(file));
         let dir = tempfile::tempdir().unwrap();
-        let copy = dir.path().join("seq");
-        std::fs::create_dir_all(copy.join("frames")).unwrap();
-        for f in ["sequence.toml", "poses.csv", "gates.csv", "labels.jsonl"] {
-            std::fs::copy(rec.join(f), copy.join(f)).unwrap();
-        }
-        for f in std::fs::read_dir(rec.join("frames")).unwrap().flatten() {
-            std::fs::copy(f.path(), copy.join("frames").join(f.file_name())).unwrap();
-        }
+        let copy = copy_of(rec, dir.path());
         runner()
             .run(&mutations(seed), |bytes| {
                 std::fs::write(copy.join(file), &bytes).unwrap();
@@ -146,14 +152,7 @@ fn a_frame_file() {
     let rec = recording();
     let seed = read(rec.join("frames/000001.png"));
     let dir = tempfile::tempdir().unwrap();
-    let copy = dir.path().join("seq");
-    std::fs::create_dir_all(copy.join("frames")).unwrap();
-    for f in ["sequence.toml", "poses.csv", "gates.csv", "labels.jsonl"] {
-        std::fs::copy(rec.join(f), copy.join(f)).unwrap();
-    }
-    for f in std::fs::read_dir(rec.join("frames")).unwrap().flatten() {
-        std::fs::copy(f.path(), copy.join("frames").join(f.file_name())).unwrap();
-    }
+    let copy = copy_of(rec, dir.path());
     runner()
         .run(&mutations(seed), |bytes| {
             std::fs::write(copy.join("frames/000001.png"), &bytes).unwrap();

@@ -661,6 +661,18 @@ pub fn read_gates_file(path: &Path) -> Result<(GateTrack, Vec<Issue>), OpenError
     Ok((track, issues))
 }
 
+/// [`read_gates_file`], any problem an error: its first, and how many there are.
+pub fn check_gates_file(path: &Path) -> Result<GateTrack, String> {
+    let (track, issues) = read_gates_file(path).map_err(|e| e.to_string())?;
+    match issues.first() {
+        Some(first) => Err(format!(
+            "{first} ({} problem(s) in the gates)",
+            issues.len()
+        )),
+        None => Ok(track),
+    }
+}
+
 fn read_gates(path: &Path, issues: &mut Vec<Issue>) -> Result<GateTrack, OpenError> {
     let CsvRows {
         header: which,

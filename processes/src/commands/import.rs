@@ -112,10 +112,7 @@ pub fn run_mcap(args: &McapArgs) -> anyhow::Result<ExitCode> {
     }
     if let Some(g) = &args.gates {
         // Checked before anything is written.
-        let (_, issues) = gatelight_dataset::sequence::read_gates_file(g)?;
-        if let Some(first) = issues.first() {
-            anyhow::bail!("{first} ({} problem(s) in the gates)", issues.len());
-        }
+        gatelight_dataset::sequence::check_gates_file(g).map_err(anyhow::Error::msg)?;
     }
     let mut setup = ImportSetup {
         image_topic: image_topic.clone(),

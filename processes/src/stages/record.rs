@@ -103,10 +103,7 @@ struct Setup {
 pub fn check_inputs(args: &RecordArgs) -> anyhow::Result<()> {
     setup(args)?;
     if let Some(g) = &args.gates {
-        let (_, issues) = gatelight_dataset::sequence::read_gates_file(g)?;
-        if let Some(first) = issues.first() {
-            anyhow::bail!("{first} ({} problem(s) in the gates)", issues.len());
-        }
+        gatelight_dataset::sequence::check_gates_file(g).map_err(anyhow::Error::msg)?;
     }
     Ok(())
 }

@@ -220,3 +220,50 @@ fn live_cameras_without_gstreamer_say_how_to_get_it() {
         assert!(err.contains("`gstreamer` feature"), "{args:?}: {err}");
     }
 }
+
+/// The stack's stamps, pose lookups, heartbeats and timeouts read `CLOCK_MONOTONIC` (and
+/// the autopilot's boot clock through TIMESYNC), never the wall clock: a board whose
+/// clock GPS or NTP sets mid-flight changes nothing. This keeps it so: no source file of
+/// the workspace may read the wall clock.
+#[test]
+fn no_source_reads_the_wall_clock() {
+    fn walk(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+        for e in std::fs::read_dir(dir).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, out);
+            } else if p.extension().is_some_and(|x| x == "rs") {
+                out.push(p);
+            }
+        }
+    }
+    let mut files = Vec::new();
+    for krate in [
+        "ipc",
+        "vision",
+        "network",
+        "learning",
+        "dataset",
+        "sensors",
+        "processes",
+    ] {
+        walk(&workspace().join(krate).join("src"), &mut files);
+    }
+    assert!(files.len() > 50, "{} source files found", files.len());
+    // Spelt in pieces so that this file does not name them.
+    let wall = [
+        ["System", "Time"].concat(),
+        ["CLOCK_", "REALTIME"].concat(),
+        ["UNIX_", "EPOCH"].concat(),
+    ];
+    for f in files {
+        let text = std::fs::read_to_string(&f).unwrap();
+        for w in &wall {
+            assert!(
+                !text.contains(w.as_str()),
+                "{} reads the wall clock ({w})",
+                f.display()
+            );
+        }
+    }
+}

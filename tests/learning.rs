@@ -320,3 +320,62 @@ fn train_killed_at_any_moment_leaves_weights_that_load_with_their_record() {
     eprintln!("16 kills: {olds} left the old pair, {news} the new, {between} in between");
     assert_eq!(olds + news + between, 16);
 }
+
+/// `gatelight train` onto a disk with room for one weights file, where an earlier run's
+/// weights already are: the run fails naming the weights' path and the full disk, and
+/// the earlier weights are as they were, no temporary file beside them.
+#[test]
+fn train_on_a_full_disk_fails_naming_the_path_and_keeps_the_old_weights() {
+    let tmp = tempfile::tempdir().unwrap();
+    let Some(disk) = SmallDisk::mount(&tmp.path().join("disk"), 256) else {
+        eprintln!("cannot mount a tmpfs here (not root?): the full-disk test needs one");
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI runs as root and must run this test"
+        );
+        return;
+    };
+    let data = tmp.path().join("d");
+    synth(&data, 60, "100", 8);
+    let weights = disk.0.join("w.safetensors");
+    let train = |seed: &str| {
+        run(&[
+            "train",
+            "--data",
+            path_str(&data),
+            "--out",
+            path_str(&weights),
+            "--epochs",
+            "1",
+            "--batch-size",
+            "16",
+            "--seed",
+            seed,
+        ])
+    };
+    let first = train("1");
+    assert!(first.status.success(), "{}", stderr(&first));
+    let old = std::fs::read(&weights).unwrap();
+    let again = train("2");
+    let err = stderr(&again);
+    assert!(
+        !again.status.success(),
+        "a full disk took a second weights file"
+    );
+    assert!(
+        err.contains("No space left on device") && err.contains(path_str(&weights)),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(&weights).unwrap(),
+        old,
+        "the old weights changed"
+    );
+    let left: Vec<_> = std::fs::read_dir(&disk.0)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".tmp"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}

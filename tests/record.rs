@@ -129,26 +129,6 @@ fn a_recorded_flight_is_checked_labelled_and_evaluated_as_the_recording_is() {
 
 /// A small tmpfs stands for a full disk (the test runs as root in CI; elsewhere the
 /// mount is refused and the test says so).
-struct SmallDisk(PathBuf);
-
-impl SmallDisk {
-    fn mount(dir: &Path, kb: u64) -> Option<Self> {
-        std::fs::create_dir_all(dir).unwrap();
-        let ok = std::process::Command::new("mount")
-            .args(["-t", "tmpfs", "-o", &format!("size={kb}k"), "tmpfs"])
-            .arg(dir)
-            .status()
-            .is_ok_and(|s| s.success());
-        ok.then(|| Self(dir.to_path_buf()))
-    }
-}
-
-impl Drop for SmallDisk {
-    fn drop(&mut self) {
-        let _ = std::process::Command::new("umount").arg(&self.0).status();
-    }
-}
-
 #[test]
 fn on_a_full_disk_recording_stops_naming_the_path_and_keeps_what_it_wrote() {
     let tmp = tempfile::tempdir().unwrap();

@@ -358,6 +358,88 @@ fn a_supervisor_killed_with_sigkill_takes_its_stages_down_and_the_next_run_start
     assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
 }
 
+/// Under systemd (NOTIFY_SOCKET, WATCHDOG_USEC), the supervisor pets the watchdog from
+/// its loop, so a loop that sticks stops the pets and systemd kills and restarts it (the
+/// unit's `WatchdogSec` and `Restart=`, which tests/deploy.rs verifies with
+/// systemd-analyze). Here the loop is stuck on purpose: the pets stop.
+#[test]
+fn a_stuck_supervisor_stops_petting_the_watchdog() {
+    use std::os::unix::net::UnixDatagram;
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("watchdog");
+    let p = pipeline(tmp.path(), |t| t);
+    let socket_path = tmp.path().join("notify.sock");
+    let socket = UnixDatagram::bind(&socket_path).unwrap();
+    socket
+        .set_read_timeout(Some(Duration::from_millis(20)))
+        .unwrap();
+    let mut child = bin()
+        .args([
+            "run",
+            "--domain",
+            &d,
+            "--pipeline",
+            path_str(&p),
+            "--recording",
+        ])
+        .arg(recording())
+        .arg("--weights")
+        .arg(weights())
+        .env("NOTIFY_SOCKET", &socket_path)
+        .env("WATCHDOG_USEC", "200000")
+        .env("GATELIGHT_FAULT", "supervisor:hang:1500")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // (when, message) of every datagram until 4 s after READY=1.
+    let mut got: Vec<(Instant, String)> = Vec::new();
+    let mut buf = [0u8; 4096];
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut ready: Option<Instant> = None;
+    while ready.is_none_or(|r| r.elapsed() < Duration::from_secs(4)) {
+        assert!(Instant::now() < deadline, "no READY=1: {got:?}");
+        if let Ok(n) = socket.recv(&mut buf) {
+            for m in String::from_utf8_lossy(&buf[..n]).lines() {
+                if m == "READY=1" && ready.is_none() {
+                    ready = Some(Instant::now());
+                }
+                got.push((Instant::now(), m.to_string()));
+            }
+        }
+    }
+    kill(child.id() as i32, libc::SIGKILL);
+    let _ = child.wait();
+    let pets: Vec<Instant> = got
+        .iter()
+        .filter(|(_, m)| m == "WATCHDOG=1")
+        .map(|(t, _)| *t)
+        .collect();
+    let last = *pets.last().expect("the watchdog was petted");
+    // Petted at half the 200 ms period while the loop ran, then never again.
+    assert!(pets.len() >= 4, "{} pets before the hang", pets.len());
+    let silent = last.elapsed();
+    assert!(
+        silent >= Duration::from_millis(1500),
+        "the last pet came {silent:?} before the end: the stuck loop kept petting"
+    );
+    // Its stages follow the killed supervisor down, as after any kill -9.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while !stage_pids(&d, "camera").is_empty() {
+        assert!(
+            Instant::now() < deadline,
+            "the camera outlived its supervisor"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // What the dead run left goes, as the next run on the domain would remove it.
+    let domain = gatelight_ipc::Domain::new(&d).unwrap();
+    domain.scan().unwrap();
+    domain.tear_down().unwrap();
+    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+}
+
 #[test]
 fn a_bad_pipeline_stops_before_anything_starts() {
     let _slot = Slot::take();

@@ -4,7 +4,7 @@
 
 pub mod camera;
 #[cfg(feature = "fault-injection")]
-mod fault;
+pub(crate) mod fault;
 pub mod infer;
 pub mod learner;
 pub mod mapper;

@@ -429,7 +429,14 @@ fn supervise(
     let mut camera_done: Option<Instant> = None;
     let mut last_scan = Instant::now();
     let running_since = Instant::now();
+    // `GATELIGHT_FAULT=supervisor:hang:MS` sticks the loop, for the watchdog's test.
+    #[cfg(feature = "fault-injection")]
+    let fault = crate::stages::fault::Fault::from_env("supervisor");
     while !signals::terminated() {
+        #[cfg(feature = "fault-injection")]
+        if let Some(f) = fault {
+            f.strike(running_since);
+        }
         if spec.duration.is_some_and(|d| running_since.elapsed() >= d) {
             tracing::info!("the run's duration is over");
             break;

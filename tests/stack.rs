@@ -440,6 +440,69 @@ fn a_stuck_supervisor_stops_petting_the_watchdog() {
     assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
 }
 
+/// Another local user can neither read any file of a running stack's domain nor join
+/// it: the test (as root, as in CI) drops to `nobody` for a monitor and for reading each
+/// of the domain's files.
+#[test]
+fn another_user_can_neither_read_nor_join_a_running_domain() {
+    use std::os::unix::fs::PermissionsExt;
+    use std::os::unix::process::CommandExt;
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI runs as root and must run this test"
+        );
+        eprintln!("not root: cannot drop to another user, the test needs to");
+        return;
+    }
+    const NOBODY: u32 = 65534;
+    // A copy of the binary that `nobody` may run (the build folder may be closed to it).
+    let bin_dir = std::env::temp_dir().join(format!("gatelight-nobody-{}", std::process::id()));
+    std::fs::create_dir_all(&bin_dir).unwrap();
+    std::fs::set_permissions(&bin_dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let exe = bin_dir.join("gatelight");
+    std::fs::copy(env!("CARGO_BIN_EXE_gatelight"), &exe).unwrap();
+    std::fs::set_permissions(&exe, std::fs::Permissions::from_mode(0o755)).unwrap();
+
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("owner");
+    let p = pipeline(tmp.path(), |t| t);
+    let sum = tmp.path().join("summary.json");
+    let child = start(&d, &p, &sum, &[]);
+    wait_for_pid(&d, "camera");
+    std::thread::sleep(Duration::from_millis(500));
+    let as_nobody = |program: &Path, args: &[&str]| {
+        std::process::Command::new(program)
+            .args(args)
+            .uid(NOBODY)
+            .gid(NOBODY)
+            .env("HOME", "/")
+            .output()
+            .unwrap()
+    };
+    let monitor = as_nobody(&exe, &["monitor", "--domain", &d]);
+    assert!(
+        !monitor.status.success() && stderr(&monitor).contains("creating node"),
+        "nobody joined the domain: {}",
+        stderr(&monitor)
+    );
+    let files = leftovers(&d);
+    assert!(files.len() > 10, "{files:?}");
+    for f in &files {
+        if f.is_dir() {
+            continue;
+        }
+        let o = as_nobody(Path::new("/bin/cat"), &[f.to_str().unwrap()]);
+        assert!(!o.status.success(), "nobody read {}", f.display());
+    }
+    let out = finish(child);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+    let _ = std::fs::remove_dir_all(&bin_dir);
+}
+
 #[test]
 fn a_bad_pipeline_stops_before_anything_starts() {
     let _slot = Slot::take();

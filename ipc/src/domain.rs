@@ -74,13 +74,42 @@ impl Domain {
         };
         let node_name =
             NodeName::new(name).map_err(|e| err(format!("node name `{name}`: {e:?}")))?;
-        NodeBuilder::new()
+        let node = NodeBuilder::new()
             .name(&node_name)
             .config(&self.config)
             // Signals are the stage's to handle (a termination request ends its loop).
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
-            .map_err(|e| err(format!("creating node `{name}`: {e:?}")))
+            .map_err(|e| err(format!("creating node `{name}`: {e:?}")))?;
+        self.own_node_counter();
+        Ok(node)
+    }
+
+    /// iceoryx2 creates every segment of a domain for its user alone but the domain's
+    /// node counter (16 bytes in /dev/shm) for everyone to write (0666): made the user's
+    /// alone too, so that no other local user can touch anything of the domain. Only a
+    /// file this user owns is changed; one it cannot change stays as it is.
+    fn own_node_counter(&self) {
+        use std::os::unix::fs::{MetadataExt, PermissionsExt};
+        let prefix = format!("gl_{}_", self.name);
+        // SAFETY: geteuid has no preconditions.
+        let me = unsafe { libc::geteuid() };
+        let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+            return;
+        };
+        for e in entries.flatten() {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            if !(name.starts_with(&prefix) && name.ends_with(".global_mgmt")) {
+                continue;
+            }
+            if let Ok(m) = e.metadata()
+                && m.uid() == me
+                && m.mode() & 0o077 != 0
+            {
+                let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(0o600));
+            }
+        }
     }
 
     /// Names of the domain's nodes whose processes are alive, and removes the resources

@@ -367,9 +367,9 @@ fn rosbag2_mcap_files() {
             std::fs::write(&path, &bytes).unwrap();
             n.set(n.get() + 1);
             let result = Bag::open(&path).and_then(|bag| {
-                bag.info()?;
+                let info = bag.info()?;
                 let out = dir.path().join(format!("out-{}", n.get()));
-                import(&bag, &out, &setup, |_| {})
+                import(&bag, &info, &out, &setup, |_| {})
             });
             if let Err(e) = result {
                 refused.set(refused.get() + 1);

@@ -13,9 +13,12 @@ use std::time::{Duration, Instant};
 use image::{DynamicImage, GrayImage, RgbImage, imageops::FilterType};
 use thiserror::Error;
 
+use gatelight_vision::camera::{Extrinsics, KannalaBrandt};
+use gatelight_vision::labels::LabelConfig;
+
 use crate::sequence::{
-    FRAMES_DIR, META_FILE, POSES_FILE, POSES_HEADER, SequenceMeta, TimedPose, frame_path, pose_row,
-    write_atomic, write_meta,
+    FORMAT, FRAMES_DIR, GateGeometry, META_FILE, POSES_FILE, POSES_HEADER, Provenance,
+    SequenceMeta, TimedPose, frame_path, pose_row, write_atomic, write_meta,
 };
 
 #[derive(Debug, Error)]
@@ -42,6 +45,65 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RecordError + '_ {
     move |source| RecordError::Io {
         path: path.to_path_buf(),
         source,
+    }
+}
+
+/// What a recording of live or imported frames is, besides its frames and poses.
+#[derive(Debug, Clone)]
+pub struct RecordingSpec {
+    pub name: String,
+    pub light_percent: f64,
+    /// The camera's calibration at any size of the frames' aspect ratio.
+    pub camera: KannalaBrandt,
+    pub extrinsics: Extrinsics,
+    pub gate: GateGeometry,
+    pub label: LabelConfig,
+    pub provenance: Provenance,
+}
+
+/// The calibration cannot describe the frames: another aspect ratio.
+#[derive(Debug, Error)]
+#[error(
+    "the {width}x{height} calibration cannot describe the {frame_w}x{frame_h} frames (another aspect ratio)"
+)]
+pub struct AspectMismatch {
+    pub width: u32,
+    pub height: u32,
+    pub frame_w: u32,
+    pub frame_h: u32,
+}
+
+impl RecordingSpec {
+    /// The sequence.toml of frames of size `frame` stored at `stored` (default: as they
+    /// come): the calibration scaled to the stored size, the frame rate until
+    /// [`SequenceWriter::finish`] measures it.
+    pub fn meta(
+        &self,
+        frame: (u32, u32),
+        stored: Option<(u32, u32)>,
+    ) -> Result<SequenceMeta, AspectMismatch> {
+        let camera = self.camera;
+        if !camera.fits(frame.0, frame.1) {
+            return Err(AspectMismatch {
+                width: camera.width,
+                height: camera.height,
+                frame_w: frame.0,
+                frame_h: frame.1,
+            });
+        }
+        let (w, h) = stored.unwrap_or(frame);
+        Ok(SequenceMeta {
+            format: FORMAT.into(),
+            name: self.name.clone(),
+            light_percent: self.light_percent,
+            light_steps: Vec::new(),
+            frame_rate_hz: 30.0,
+            camera: camera.scaled(w, h),
+            extrinsics: self.extrinsics.to_file(),
+            gate: self.gate,
+            label: self.label,
+            provenance: self.provenance.clone(),
+        })
     }
 }
 

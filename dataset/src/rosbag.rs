@@ -18,8 +18,8 @@ use gatelight_vision::camera::{Extrinsics, KannalaBrandt};
 use gatelight_vision::labels::{LabelConfig, Pose};
 use thiserror::Error;
 
-use crate::recorder::{RecordError, SequenceWriter};
-use crate::sequence::{FORMAT, GateGeometry, Provenance, SequenceMeta, TimedPose};
+use crate::recorder::{AspectMismatch, RecordError, RecordingSpec, SequenceWriter};
+use crate::sequence::{GateGeometry, Provenance, SequenceMeta, TimedPose};
 
 /// The message encoding of ROS 2 in MCAP.
 pub const CDR: &str = "cdr";
@@ -67,15 +67,8 @@ pub enum BagError {
     },
     #[error(transparent)]
     Write(#[from] RecordError),
-    #[error(
-        "the {width}x{height} calibration cannot describe the bag's {frame_w}x{frame_h} frames (another aspect ratio)"
-    )]
-    Calibration {
-        width: u32,
-        height: u32,
-        frame_w: u32,
-        frame_h: u32,
-    },
+    #[error("the bag's frames: {0}")]
+    Calibration(#[from] AspectMismatch),
 }
 
 /// One topic of a bag.
@@ -317,16 +310,17 @@ impl ImportReport {
 }
 
 /// Imports `setup.image_topic` with the poses of `setup.pose_topic` into a new recorded
-/// sequence at `out`; `on_frame` is called after each image message (for progress).
+/// sequence at `out`; `info` is the bag's ([`Bag::info`], read once by the caller too, for
+/// its progress bar); `on_frame` is called after each image message.
 pub fn import(
     bag: &Bag,
+    info: &BagInfo,
     out: &Path,
     setup: &ImportSetup,
     mut on_frame: impl FnMut(u64),
 ) -> Result<ImportReport, BagError> {
-    let info = bag.info()?;
-    let image_type = bag.check_topic(&info, &setup.image_topic, IMAGE_TYPES)?;
-    let pose_type = bag.check_topic(&info, &setup.pose_topic, POSE_TYPES)?;
+    let image_type = bag.check_topic(info, &setup.image_topic, IMAGE_TYPES)?;
+    let pose_type = bag.check_topic(info, &setup.pose_topic, POSE_TYPES)?;
     let mut report = ImportReport {
         frames: 0,
         poses: 0,
@@ -439,28 +433,16 @@ pub fn import(
     Ok(report)
 }
 
-/// The sequence.toml of an import: the calibration scaled to the stored size.
+/// The sequence.toml of an import: the calibration (the lab's lens scaled to the frames
+/// without one) scaled to the stored size.
 fn sequence_meta(setup: &ImportSetup, width: u32, height: u32) -> Result<SequenceMeta, BagError> {
-    let camera = setup
-        .camera
-        .unwrap_or_else(|| KannalaBrandt::LAB_1440X1080.scaled(width, height));
-    if !camera.fits(width, height) {
-        return Err(BagError::Calibration {
-            width: camera.width,
-            height: camera.height,
-            frame_w: width,
-            frame_h: height,
-        });
-    }
-    let (w, h) = setup.size.unwrap_or((width, height));
-    Ok(SequenceMeta {
-        format: FORMAT.into(),
+    let spec = RecordingSpec {
         name: setup.name.clone(),
         light_percent: setup.light_percent,
-        light_steps: Vec::new(),
-        frame_rate_hz: 30.0,
-        camera: camera.scaled(w, h),
-        extrinsics: setup.extrinsics.to_file(),
+        camera: setup
+            .camera
+            .unwrap_or_else(|| KannalaBrandt::LAB_1440X1080.scaled(width, height)),
+        extrinsics: setup.extrinsics,
         gate: setup.gate,
         label: setup.label,
         provenance: Provenance {
@@ -472,7 +454,8 @@ fn sequence_meta(setup: &ImportSetup, width: u32, height: u32) -> Result<Sequenc
                 setup.image_topic, setup.pose_topic
             )),
         },
-    })
+    };
+    Ok(spec.meta((width, height), setup.size)?)
 }
 
 #[cfg(test)]
@@ -638,7 +621,7 @@ mod tests {
         );
         let out = tmp.path().join("seq");
         let mut seen = 0;
-        let r = import(&bag, &out, &setup(), |n| seen = n).unwrap();
+        let r = import(&bag, &info, &out, &setup(), |n| seen = n).unwrap();
         assert_eq!((r.frames, r.poses, r.no_pose, seen), (2, 4, 2, 5));
         assert_eq!(r.skipped_count, 1);
         assert!(
@@ -686,7 +669,7 @@ mod tests {
             "{info:?}"
         );
         let out = tmp.path().join("seq");
-        let r = import(&bag, &out, &setup(), |_| {}).unwrap();
+        let r = import(&bag, &info, &out, &setup(), |_| {}).unwrap();
         assert!(r.stopped.is_some());
         assert!(r.frames > 0 && r.frames < 40, "{}", r.frames);
         let mut seq = Sequence::open(&out).unwrap();
@@ -709,7 +692,8 @@ mod tests {
         }
         write_bag(&path, &messages);
         let out = tmp.path().join("seq");
-        let r = import(&Bag::open(&path).unwrap(), &out, &setup(), |_| {}).unwrap();
+        let bag = Bag::open(&path).unwrap();
+        let r = import(&bag, &bag.info().unwrap(), &out, &setup(), |_| {}).unwrap();
         assert_eq!(r.frames, 3);
         let stopped = r.stopped.unwrap();
         assert!(
@@ -731,17 +715,22 @@ mod tests {
             ],
         );
         let bag = Bag::open(&path).unwrap();
+        let info = bag.info().unwrap();
         let out = tmp.path().join("seq");
         let mut s = setup();
         s.image_topic = "/nope".into();
-        let e = import(&bag, &out, &s, |_| {}).unwrap_err().to_string();
+        let e = import(&bag, &info, &out, &s, |_| {})
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("no topic `/nope`") && e.contains("/cam (sensor_msgs/msg/Image)"),
             "{e}"
         );
         let mut s = setup();
         s.pose_topic = "/cam".into();
-        let e = import(&bag, &out, &s, |_| {}).unwrap_err().to_string();
+        let e = import(&bag, &info, &out, &s, |_| {})
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("carries `sensor_msgs/msg/Image`"), "{e}");
         let not = tmp.path().join("not.mcap");
         std::fs::write(&not, b"hello").unwrap();

@@ -514,20 +514,8 @@ macro_rules! receiver_followed {
             ) -> Result<Option<Sample<ipc::Service, $payload, $header>>, PortError> {
                 self.clear_events()?;
                 let mut newest = None;
-                while let Some(s) = self
-                    .subscriber
-                    .receive()
-                    .map_err(|e| receive_err(self.stream, e))?
-                {
-                    if follow.admit(
-                        s.header().publisher_id().value(),
-                        |p| self.has_publisher(p),
-                        || self.node_name(s.header().node_id()),
-                    ) {
-                        newest = Some(s);
-                    } else {
-                        follow.foreign += 1;
-                    }
+                while let Some(s) = self.next_followed(follow)? {
+                    newest = Some(s);
                 }
                 Ok(newest)
             }

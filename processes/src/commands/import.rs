@@ -150,15 +150,16 @@ pub fn run_mcap(args: &McapArgs) -> anyhow::Result<ExitCode> {
         );
         setup.light_percent = l;
     }
-    let total = bag
-        .info()?
+    let info = bag.info()?;
+    let total = info
         .topics
         .iter()
         .find(|t| &t.topic == image_topic)
         .map_or(0, |t| t.count);
     let bar = crate::progress::bar(total, "import");
-    let report = gatelight_dataset::rosbag::import(&bag, out, &setup, |n| bar.set_position(n))
-        .with_context(|| format!("importing {}", args.bag.display()))?;
+    let report =
+        gatelight_dataset::rosbag::import(&bag, &info, out, &setup, |n| bar.set_position(n))
+            .with_context(|| format!("importing {}", args.bag.display()))?;
     bar.finish_and_clear();
     if report.frames > 0
         && let Some(g) = &args.gates

@@ -230,10 +230,9 @@ impl Stage {
     }
 
     /// A sample of a followed input came in (see [`Follow`]): as [`Stage::frame_in`], its
-    /// sequence taken anew when the followed publisher changed, and the samples of other
-    /// publishers counted as bad input.
+    /// sequence taken anew when the followed publisher changed. (The caller counts the
+    /// other publishers' samples with [`Stage::foreign_input`] after every receive.)
     pub fn frame_in_followed(&mut self, follow: &mut Follow, seq: u64) {
-        self.foreign_input(follow);
         if follow.take_switched() {
             self.last_seq = None;
         }

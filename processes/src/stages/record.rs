@@ -13,8 +13,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow};
 use clap::Args;
-use gatelight_dataset::recorder::{RecordError, SequenceWriter, free_bytes};
-use gatelight_dataset::sequence::{FORMAT, Provenance, Sequence, SequenceMeta, TimedPose};
+use gatelight_dataset::recorder::{RecordError, RecordingSpec, SequenceWriter, free_bytes};
+use gatelight_dataset::sequence::{Provenance, Sequence, SequenceMeta, TimedPose};
 use gatelight_ipc::messages::{DronePose, FrameHeader, LAYOUT_VERSION, now_ns};
 use gatelight_ipc::{Follow, Receiver, SliceReceiver, Stream};
 use gatelight_vision::camera::{Calibration, Extrinsics, KannalaBrandt};
@@ -146,28 +146,15 @@ fn recording_meta(
     setup: &Setup,
     frame: (u32, u32),
 ) -> anyhow::Result<SequenceMeta> {
-    let camera = setup.camera;
-    let (w, h) = args.size.map_or(frame, |s| (s.width, s.height));
-    anyhow::ensure!(
-        camera.fits(frame.0, frame.1),
-        "the {}x{} calibration cannot describe the camera's {}x{} frames (another aspect ratio)",
-        camera.width,
-        camera.height,
-        frame.0,
-        frame.1
-    );
-    Ok(SequenceMeta {
-        format: FORMAT.into(),
+    let spec = RecordingSpec {
         name: args
             .out
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| "flight".into()),
         light_percent: setup.light_percent,
-        light_steps: Vec::new(),
-        frame_rate_hz: 30.0,
-        camera: camera.scaled(w, h),
-        extrinsics: setup.extrinsics.to_file(),
+        camera: setup.camera,
+        extrinsics: setup.extrinsics,
         gate: setup.gate,
         label: setup.label,
         provenance: Provenance {
@@ -176,7 +163,8 @@ fn recording_meta(
             seed: None,
             notes: None,
         },
-    })
+    };
+    Ok(spec.meta(frame, args.size.map(|s| (s.width, s.height)))?)
 }
 
 fn spawn_writer(mut writer: SequenceWriter, max_bytes: u64, min_free: u64) -> Writer {

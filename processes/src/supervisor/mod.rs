@@ -346,12 +346,14 @@ fn supervise(
     let mut last_map: Option<GateMap> = None;
     let mut last_truth: Option<Truth> = None;
     let mut given_up = Vec::new();
-    let follows =
-        std::cell::RefCell::new((Follow::upstream(&["mapper"]), Follow::upstream(&["camera"])));
+    // The mapper's map and the camera's truth, whatever another process on the domain
+    // publishes there.
+    let mut follows = (Follow::upstream(&["mapper"]), Follow::upstream(&["camera"]));
 
     let poll = |running: &mut Vec<Running>,
                 last_map: &mut Option<GateMap>,
-                last_truth: &mut Option<Truth>|
+                last_truth: &mut Option<Truth>,
+                follow: &mut (Follow, Follow)|
      -> anyhow::Result<()> {
         while let Some(s) = stats_rx.next()? {
             let s = *s.payload();
@@ -366,9 +368,6 @@ fn supervise(
                 r.last = Some(s);
             }
         }
-        // The mapper's map and the camera's truth, whatever another process on the
-        // domain publishes there.
-        let mut follow = follows.borrow_mut();
         if let Some(m) = map_rx.newest_followed(&mut follow.0)? {
             *last_map = Some(*m.payload());
         }
@@ -400,7 +399,7 @@ fn supervise(
         let deadline = Instant::now() + Duration::from_millis(sup.ready_timeout_ms);
         loop {
             systemd.tick();
-            poll(running, &mut last_map, &mut last_truth)?;
+            poll(running, &mut last_map, &mut last_truth, &mut follows)?;
             let r = running.last_mut().expect("just pushed");
             if r.last_beat.is_some() {
                 tracing::info!("stage {} ready (pid {pid})", stage.name);
@@ -443,7 +442,7 @@ fn supervise(
         }
         std::thread::sleep(Duration::from_millis(20));
         systemd.tick();
-        poll(running, &mut last_map, &mut last_truth)?;
+        poll(running, &mut last_map, &mut last_truth, &mut follows)?;
         // iceoryx2's dead nodes, a heartbeat period apart: a stage that died while the
         // process started for it lives on (a wrapper that forked it) is seen here.
         let dead = if last_scan.elapsed() >= Duration::from_millis(250) {
@@ -572,7 +571,7 @@ fn supervise(
             break;
         }
     }
-    poll(running, &mut last_map, &mut last_truth)?;
+    poll(running, &mut last_map, &mut last_truth, &mut follows)?;
     Ok(summarise(running, last_map, last_truth, given_up))
 }
 

@@ -254,6 +254,32 @@ fn a_hung_stage_is_found_by_its_heartbeat_and_restarted() {
     assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
 }
 
+/// A restarted stage that takes longer than the heartbeat timeout to open (a learner
+/// resuming from a large checkpoint) has the ready timeout for its first beat, as at the
+/// start, and is not killed as hung before it could beat.
+#[test]
+fn a_restarted_stage_slow_to_open_is_given_the_ready_timeout() {
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("slowstart");
+    let p = pipeline(tmp.path(), |t| {
+        t.replace("heartbeat_timeout_ms = 2000", "heartbeat_timeout_ms = 1000")
+    });
+    let sum = tmp.path().join("summary.json");
+    let child = start(&d, &p, &sum, &[("GATELIGHT_FAULT", "pose:slow-start:1800")]);
+    wait_for_pid(&d, "camera");
+    std::thread::sleep(Duration::from_millis(500));
+    kill(wait_for_pid(&d, "pose"), libc::SIGKILL);
+    let out = finish(child);
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(!err.contains("missed its heartbeat"), "{err}");
+    let s = summary(&sum);
+    assert_eq!(s["stages"]["pose"]["restarts"], 1, "{}", s["stages"]);
+    // The restarted pose served the rest of the flight.
+    assert!(s["stages"]["pose"]["frames_out"].as_u64().unwrap() > 50, "{}", s["stages"]["pose"]);
+}
+
 #[test]
 fn a_stage_that_keeps_crashing_is_given_up() {
     let _slot = Slot::take();
@@ -1286,4 +1312,232 @@ fn a_hostile_peer_on_the_domain_changes_neither_the_map_nor_the_counts() {
     // counter) waits for no node to be alive: the peer's side does it.
     gatelight_ipc::Domain::new(&d).unwrap().tear_down().unwrap();
     assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+}
+
+/// The learner checkpointing at every step, killed with SIGKILL at seeded random moments
+/// over and over while the stack flies a looped recording: after every kill the
+/// checkpoint on disk loads whole, and each restarted learner resumes from it.
+#[test]
+fn a_learner_killed_at_any_moment_leaves_a_checkpoint_that_loads() {
+    use rand::{Rng, SeedableRng};
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("ckptkill");
+    let ckpt = tmp.path().join("learner.ckpt");
+    let ck = path_str(&ckpt).to_string();
+    let p = pipeline(tmp.path(), |t| {
+        let t = with_learner(t)
+            .replace(
+                "\"--steps-per-s\", \"4\", \"--publish-every\", \"2\"]\nrestart = \"on-failure\"",
+                &format!("\"--steps-per-s\", \"8\", \"--publish-every\", \"2\", \"--checkpoint-every\", \"1\", \"--checkpoint\", \"{ck}\"]\nrestart = \"on-failure\"\nmax_restarts = 20\nbackoff_ms = 20"),
+            )
+            .replace("\"--rate\", \"realtime\"]", "\"--rate\", \"realtime\", \"--loop\"]");
+        assert!(t.contains("--checkpoint-every") && t.contains("--loop"), "{t}");
+        t
+    });
+    let sum = tmp.path().join("summary.json");
+    let mut c = bin();
+    c.env("RUST_LOG", "info")
+        .args(["run", "--domain", &d, "--duration", "30", "--recording"])
+        .arg(recording())
+        .arg("--weights")
+        .arg(weights())
+        .arg("--pipeline")
+        .arg(&p)
+        .arg("--summary-json")
+        .arg(&sum)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    let child = c.spawn().unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(23);
+    let mut learner = wait_for_pid(&d, "learner");
+    let mut steps = Vec::new();
+    let kills = 8;
+    for _ in 0..kills {
+        // The first checkpoint of this incarnation (or of the run), then a random moment.
+        let deadline = Instant::now() + Duration::from_secs(15);
+        while !ckpt.exists() {
+            assert!(Instant::now() < deadline, "no checkpoint was written");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        std::thread::sleep(Duration::from_millis(rng.random_range(200..1500)));
+        kill(learner, libc::SIGKILL);
+        let loaded = gatelight_learning::checkpoint::load(&ckpt)
+            .unwrap_or_else(|e| panic!("the checkpoint left by the kill does not load: {e}"));
+        steps.push(loaded.meta.step);
+        let deadline = Instant::now() + Duration::from_secs(15);
+        learner = loop {
+            if let Some(&p) = stage_pids(&d, "learner").iter().find(|&&p| p != learner) {
+                break p;
+            }
+            assert!(Instant::now() < deadline, "the learner was not restarted");
+            std::thread::sleep(Duration::from_millis(20));
+        };
+    }
+    let out = finish(child);
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    eprintln!("{kills} kills; the checkpoints they left were at steps {steps:?}");
+    assert!(!err.contains("checkpoint not used"), "{err}");
+    assert_eq!(err.matches("learner: resumed from").count(), kills, "{err}");
+    // Training went on across the kills.
+    assert!(steps.windows(2).all(|w| w[0] <= w[1]), "{steps:?}");
+    assert!(steps.last() > steps.first(), "{steps:?}");
+    let s = summary(&sum);
+    assert_eq!(s["stages"]["learner"]["restarts"], kills, "{}", s["stages"]);
+    assert_eq!(s["stages"]["infer"]["restarts"], 0, "{}", s["stages"]);
+    // A kill mid-write leaves a temporary folder; the next learner removes it at its start,
+    // so at most the last incarnation's (stopped by SIGTERM between writes: none) is left.
+    let tmp_files: Vec<_> = std::fs::read_dir(tmp.path())
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+        .map(|e| e.file_name())
+        .collect();
+    assert!(tmp_files.is_empty(), "{tmp_files:?}");
+    eprintln!(
+        "unfinished writes removed at restarts: {}",
+        err.matches("unfinished checkpoint write").count()
+    );
+}
+
+/// The learner's checkpoint on a full disk (a tmpfs holding an earlier run's checkpoint
+/// and a file that fills the rest): the learner resumes from the old checkpoint, says
+/// that it cannot write one naming the path and the full disk, learns on without
+/// publishing (a publication waits for a checkpoint), the onboard stages fly every frame,
+/// and the old checkpoint is as it was, nothing temporary beside it.
+#[test]
+fn the_learner_on_a_full_disk_names_it_and_the_stack_flies_on() {
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let Some(disk) = SmallDisk::mount(&tmp.path().join("disk"), 8 * 1024) else {
+        eprintln!("cannot mount a tmpfs here (not root?): the full-disk test needs one");
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI runs as root and must run this test"
+        );
+        return;
+    };
+    let ckpt = disk.0.join("learner.ckpt");
+    let ck = path_str(&ckpt).to_string();
+    let p = pipeline(tmp.path(), |t| {
+        with_learner(t).replace(
+            "\"--publish-every\", \"2\"]",
+            &format!("\"--publish-every\", \"2\", \"--checkpoint\", \"{ck}\"]"),
+        )
+    });
+    // An earlier flight leaves its checkpoint on the disk.
+    let sum = tmp.path().join("first.json");
+    let out = finish(start(&domain("fullckpt1"), &p, &sum, &[]));
+    assert!(out.status.success(), "{}", stderr(&out));
+    let old = std::fs::read(&ckpt).expect("the first flight checkpointed");
+    // Then the disk fills up.
+    {
+        use std::io::Write;
+        let mut filler = std::fs::File::create(disk.0.join("filler")).unwrap();
+        let block = vec![0u8; 64 * 1024];
+        while filler.write_all(&block).is_ok() {}
+    }
+    let sum = tmp.path().join("summary.json");
+    let out = finish(start(&domain("fullckpt2"), &p, &sum, &[]));
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("learner: resumed from"), "{err}");
+    let line = err
+        .lines()
+        .find(|l| l.contains("checkpoint not written"))
+        .unwrap_or_else(|| panic!("the learner did not say so:\n{err}"));
+    println!("{line}");
+    assert!(line.contains(&ck) && line.contains("No space left on device"), "{line}");
+    let s = summary(&sum);
+    assert_eq!(s["stages"]["learner"]["restarts"], 0, "{}", s["stages"]);
+    assert!(s["given_up"].as_array().unwrap().is_empty(), "{}", s["given_up"]);
+    assert_eq!(s["weights"]["published"], 0, "{}", s["weights"]);
+    // Every stage served the flight to its end (a loaded machine drops a frame now and
+    // then, latest-wins, and counts it), none restarted.
+    assert_eq!(s["stages"]["camera"]["frames_out"], 150, "{}", s["stages"]["camera"]);
+    for stage in ["pencil", "infer", "pose", "mapper"] {
+        let st = &s["stages"][stage];
+        assert!(st["frames_out"].as_u64().unwrap() >= 140, "{stage}: {st}");
+        assert_eq!(st["restarts"], 0, "{stage}: {st}");
+    }
+    assert_eq!(std::fs::read(&ckpt).unwrap(), old, "the old checkpoint changed");
+    let left: Vec<_> = std::fs::read_dir(&disk.0)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".tmp"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
+
+/// `gatelight soak` as a user runs it, shortened: the stack with the DER++ learner
+/// checkpointing on a looped recording, every process sampled each second.
+fn soak(name: &str, duration: &str, warmup: &str, env: &[(&str, &str)]) -> (Output, serde_json::Value) {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("soak");
+    let mut c = bin();
+    c.env("RUST_LOG", "warn")
+        .args(["soak", "--duration", duration, "--warmup", warmup])
+        .args(["--domain", &domain(name), "--recording"])
+        .arg(recording())
+        .arg("--weights")
+        .arg(weights())
+        .arg("--out")
+        .arg(&out)
+        .envs(env.iter().copied());
+    let o = c.output().unwrap();
+    let report = std::fs::read_to_string(out.join("soak.json"))
+        .unwrap_or_else(|e| panic!("no soak.json ({e})\n{}\n{}", stdout(&o), stderr(&o)));
+    assert!(
+        std::fs::metadata(out.join("resources.png")).unwrap().len() > 10_000,
+        "the plot is missing"
+    );
+    assert!(out.join("state/learner.safetensors").is_file(), "no checkpoint");
+    (o, serde_json::from_str(&report).unwrap())
+}
+
+/// Four minutes of the stack with the learner: after a warm-up of three (the learner's
+/// allocator settles in about 160 s; docs/RELIABILITY.md) no process's resident memory
+/// floor rises by more than the tolerance, no descriptor, thread or shared-memory file is
+/// added, nothing restarts (the hour's figures: docs/RELIABILITY.md).
+#[test]
+fn a_soak_with_the_learner_grows_nothing_after_its_warmup() {
+    let _slot = Slot::take();
+    let (o, r) = soak("soak", "240s", "180s", &[]);
+    let text = stdout(&o);
+    assert!(o.status.success(), "{text}\n{}", stderr(&o));
+    assert!(text.contains("nothing grew after the warm-up"), "{text}");
+    assert_eq!(r["passed"], true, "{}", r["grew"]);
+    let processes = r["trends"]["processes"].as_array().unwrap();
+    let names: Vec<&str> = processes.iter().map(|p| p["process"].as_str().unwrap()).collect();
+    for stage in ["supervisor", "mapper", "pose", "infer", "pencil", "learner", "camera"] {
+        assert!(names.contains(&stage), "{stage} not sampled: {names:?}");
+    }
+    for p in processes {
+        // Once a second over the 60 s after the warm-up.
+        let n = p["samples"].as_u64().unwrap();
+        assert!((50..=62).contains(&n), "{p}");
+        assert_eq!(p["pids"].as_array().unwrap().len(), 1, "{p}");
+    }
+    assert!(r["trends"]["domain_files"]["start"].as_f64().unwrap() > 0.0);
+    // The camera looped the 150 frames: more than 6,000 frames in 240 s at 30 Hz.
+    assert!(r["stack"]["frames_captured"].as_u64().unwrap() > 6000, "{}", r["stack"]);
+    assert!(r["stack"]["weights"]["published"].as_u64().unwrap() >= 1, "{}", r["stack"]);
+}
+
+/// The same soak with pencil keeping 32 KiB for good at each wake-up (about 1 MiB a
+/// second): the soak fails and names pencil's memory.
+#[test]
+fn a_soak_finds_a_stage_that_leaks() {
+    let _slot = Slot::take();
+    let (o, r) = soak("leak", "60s", "20s", &[("GATELIGHT_FAULT", "pencil:leak:32")]);
+    assert!(!o.status.success(), "{}", stdout(&o));
+    assert_eq!(r["passed"], false);
+    let grew: Vec<&str> = r["grew"].as_array().unwrap().iter().map(|g| g.as_str().unwrap()).collect();
+    assert!(
+        grew.iter().any(|g| g.starts_with("pencil: resident memory")),
+        "{grew:?}"
+    );
+    assert!(stdout(&o).contains("grew: pencil: resident memory"), "{}", stdout(&o));
 }

@@ -482,10 +482,7 @@ pub fn write_meta(dir: &Path, meta: &SequenceMeta) -> std::io::Result<()> {
 /// directory, which is synced, renamed over `path`, and the directory synced so that the
 /// rename itself survives.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
+    let dir = folder_of(path);
     let name = path.file_name().map_or_else(
         || std::ffi::OsString::from("file"),
         std::ffi::OsStr::to_os_string,
@@ -503,6 +500,59 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     tmp.as_file().sync_all()?;
     tmp.persist(path).map_err(|e| e.error)?;
     std::fs::File::open(dir)?.sync_all()
+}
+
+fn folder_of(path: &Path) -> &Path {
+    match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    }
+}
+
+/// A name in `path`'s folder for a file that a writer streams into and
+/// [`persist_synced`] then renames over `path`: `.NAME.PID.N.tmp`, never the real name,
+/// so that a kill mid-write leaves the old file whole.
+pub fn temporary_beside(path: &Path) -> std::path::PathBuf {
+    static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let name = path
+        .file_name()
+        .map_or_else(|| "file".into(), |n| n.to_string_lossy());
+    folder_of(path).join(format!(".{name}.{}.{n}.tmp", std::process::id()))
+}
+
+/// Removes what writes of `path` killed midway left beside it (`.NAME.*.tmp` files and
+/// folders, from [`write_atomic`] and [`temporary_beside`]); returns how many. For a
+/// writer that owns `path` alone, at its start.
+pub fn remove_stale_temporaries(path: &Path) -> std::io::Result<usize> {
+    let Some(name) = path.file_name() else {
+        return Ok(0);
+    };
+    let prefix = format!(".{}.", name.to_string_lossy());
+    let mut removed = 0;
+    for entry in std::fs::read_dir(folder_of(path))? {
+        let entry = entry?;
+        let file = entry.file_name();
+        let file = file.to_string_lossy();
+        if !(file.starts_with(&prefix) && file.ends_with(".tmp")) {
+            continue;
+        }
+        if entry.file_type()?.is_dir() {
+            std::fs::remove_dir_all(entry.path())?;
+        } else {
+            std::fs::remove_file(entry.path())?;
+        }
+        removed += 1;
+    }
+    Ok(removed)
+}
+
+/// [`write_atomic`]'s last steps for a file streamed into `tmp`: synced, renamed over
+/// `path`, and the folder synced so that the rename survives a power cut.
+pub fn persist_synced(tmp: &Path, path: &Path) -> std::io::Result<()> {
+    std::fs::File::open(tmp)?.sync_all()?;
+    std::fs::rename(tmp, path)?;
+    std::fs::File::open(folder_of(path))?.sync_all()
 }
 
 /// The rows of a CSV file: which of the accepted headers it has, each record with its
@@ -865,6 +915,29 @@ pub(crate) fn test_meta() -> SequenceMeta {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn unfinished_writes_of_a_file_are_removed_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("learner.ckpt");
+        std::fs::write(dir.path().join(".learner.ckpt.77.0.tmp"), b"half").unwrap();
+        std::fs::create_dir(dir.path().join(".learner.ckpt.77.1.tmp")).unwrap();
+        std::fs::write(dir.path().join(".learner.ckpt.77.1.tmp/inner"), b"x").unwrap();
+        for keep in [".other.ckpt.1.tmp", "learner.ckpt", ".learner.ckpt.bad"] {
+            std::fs::write(dir.path().join(keep), b"keep").unwrap();
+        }
+        assert_eq!(remove_stale_temporaries(&path).unwrap(), 2);
+        let mut left: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        left.sort();
+        assert_eq!(left, [".learner.ckpt.bad", ".other.ckpt.1.tmp", "learner.ckpt"]);
+        // A temporary name is one that this removes.
+        let t = temporary_beside(&path);
+        std::fs::write(&t, b"x").unwrap();
+        assert_eq!(remove_stale_temporaries(&path).unwrap(), 1);
+    }
 
     fn meta() -> SequenceMeta {
         test_meta()

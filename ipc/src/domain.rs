@@ -178,9 +178,9 @@ impl Domain {
             })
     }
 
-    /// Files of this domain left in shared memory and iceoryx2's folder (a clean stop
-    /// leaves none).
-    pub fn leftover_files(&self) -> Vec<std::path::PathBuf> {
+    /// This domain's files in shared memory and iceoryx2's folder: a running stack's,
+    /// or what a stop left (a clean stop leaves none).
+    pub fn files(&self) -> Vec<std::path::PathBuf> {
         let prefix = format!("gl_{}_", self.name);
         let mut out = Vec::new();
         for dir in [

@@ -266,9 +266,9 @@ fn domains_do_not_see_each_other_and_leave_nothing_behind() {
         assert!(domain.alive_nodes().unwrap().is_empty());
         domain.tear_down().unwrap();
         assert!(
-            domain.leftover_files().is_empty(),
+            domain.files().is_empty(),
             "{:?}",
-            domain.leftover_files()
+            domain.files()
         );
     }
 }
@@ -309,7 +309,7 @@ fn a_killed_process_is_found_as_a_dead_node_by_name_and_pid_then_cleaned() {
     // Its resources went with the first scan.
     assert!(d.scan().unwrap().dead.is_empty());
     d.tear_down().unwrap();
-    assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
+    assert!(d.files().is_empty(), "{:?}", d.files());
 }
 
 /// `loan_copy` writes the bytes straight into the loan, every one of them (no stale byte
@@ -319,7 +319,7 @@ fn a_second_publisher_neither_feeds_the_stream_nor_makes_it_drop() {
     let d = domain("follow");
     follow_with_two_publishers(&d);
     d.tear_down().unwrap();
-    assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
+    assert!(d.files().is_empty(), "{:?}", d.files());
 }
 
 fn follow_with_two_publishers(d: &Domain) {
@@ -432,7 +432,7 @@ fn a_filled_loan_arrives_whole_when_sent_with_its_header() {
         assert!(rx.next().unwrap().is_none(), "a dropped loan was sent");
     }
     d.tear_down().unwrap();
-    assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
+    assert!(d.files().is_empty(), "{:?}", d.files());
 }
 
 fn padded_rows_arrive_packed_in_one_copy() {
@@ -466,5 +466,5 @@ fn padded_rows_arrive_packed_in_one_copy() {
         assert!(tx.loan_rows(&src, 9, 8, 2).is_err());
     }
     d.tear_down().unwrap();
-    assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
+    assert!(d.files().is_empty(), "{:?}", d.files());
 }

@@ -66,11 +66,63 @@ pub struct Checkpoint {
     pub memories: BTreeMap<String, MemoryBuffer>,
 }
 
-fn flat(v: &[f32]) -> candle_core::Result<Tensor> {
-    Tensor::from_slice(v, v.len(), &Device::Cpu)
+/// A tensor of the checkpoint, its bytes made only when the writer asks for them: a
+/// memory's samples are gathered one part at a time as the file is written, never all
+/// of them at once (a 200-frame replay memory is 15 MB of images).
+enum Part<'a> {
+    Tensor(Tensor),
+    Floats {
+        values: &'a [f32],
+        shape: [usize; 1],
+    },
+    Gathered {
+        items: &'a [Memory],
+        pick: fn(&Memory) -> &Vec<f32>,
+        shape: [usize; 2],
+    },
 }
 
-/// Writes the checkpoint to `path` (whole, then renamed).
+fn le_bytes<'v>(values: impl Iterator<Item = &'v f32>) -> Vec<u8> {
+    values.flat_map(|v| v.to_le_bytes()).collect()
+}
+
+impl safetensors::View for Part<'_> {
+    fn dtype(&self) -> safetensors::Dtype {
+        match self {
+            Part::Tensor(t) => safetensors::View::dtype(t),
+            Part::Floats { .. } | Part::Gathered { .. } => safetensors::Dtype::F32,
+        }
+    }
+
+    fn shape(&self) -> &[usize] {
+        match self {
+            Part::Tensor(t) => t.dims(),
+            Part::Floats { shape, .. } => shape,
+            Part::Gathered { shape, .. } => shape,
+        }
+    }
+
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        match self {
+            Part::Tensor(t) => safetensors::View::data(t),
+            Part::Floats { values, .. } => le_bytes(values.iter()).into(),
+            Part::Gathered { items, pick, .. } => {
+                le_bytes(items.iter().flat_map(|m| pick(m).iter())).into()
+            }
+        }
+    }
+
+    fn data_len(&self) -> usize {
+        match self {
+            Part::Tensor(t) => safetensors::View::data_len(t),
+            Part::Floats { values, .. } => values.len() * 4,
+            Part::Gathered { shape, .. } => shape[0] * shape[1] * 4,
+        }
+    }
+}
+
+/// Writes the checkpoint to `path` (streamed into a temporary file beside it, synced,
+/// then renamed over it).
 pub fn save(
     path: &Path,
     meta: &CheckpointMeta,
@@ -83,37 +135,48 @@ pub fn save(
         message,
     };
     let tensor_err = |e: candle_core::Error| invalid(e.to_string());
-    let mut tensors: Vec<(String, Tensor)> = weights
+    let mut parts: Vec<(String, Part)> = weights
         .iter()
-        .map(|(n, t)| Ok((format!("{WEIGHTS}{n}"), t.to_device(&Device::Cpu)?)))
+        .map(|(n, t)| Ok((format!("{WEIGHTS}{n}"), Part::Tensor(t.to_device(&Device::Cpu)?))))
         .collect::<candle_core::Result<_>>()
         .map_err(tensor_err)?;
-    tensors.push((
-        "optimiser/m".into(),
-        flat(&optimiser.m).map_err(tensor_err)?,
-    ));
-    tensors.push((
-        "optimiser/v".into(),
-        flat(&optimiser.v).map_err(tensor_err)?,
-    ));
+    for (name, values) in [("optimiser/m", &optimiser.m), ("optimiser/v", &optimiser.v)] {
+        parts.push((
+            name.into(),
+            Part::Floats {
+                values,
+                shape: [values.len()],
+            },
+        ));
+    }
     let mut meta = meta.clone();
     meta.memories.clear();
     for (key, mem) in memories {
         let (seen, items, rng) = mem.reservoir().parts();
-        let cat = |f: fn(&Memory) -> &Vec<f32>| -> Vec<f32> {
-            items.iter().flat_map(|m| f(m).iter().copied()).collect()
-        };
-        let n = items.len();
-        if !items.is_empty() {
-            for (part, values) in [
-                ("images", cat(|m| &m.image)),
-                ("labels", cat(|m| &m.labels)),
-                // Stored under `logits`, the name checkpoints have always used.
-                ("logits", cat(|m| &m.outputs)),
-            ] {
-                let per = values.len().checked_div(n).unwrap_or(0);
-                let t = Tensor::from_vec(values, (n, per), &Device::Cpu).map_err(tensor_err)?;
-                tensors.push((format!("{key}/{part}"), t));
+        if let Some(first) = items.first() {
+            type Pick = fn(&Memory) -> &Vec<f32>;
+            // Stored under `logits`, the name checkpoints have always used.
+            let picks: [(&str, Pick); 3] = [
+                ("images", |m| &m.image),
+                ("labels", |m| &m.labels),
+                ("logits", |m| &m.outputs),
+            ];
+            for (part, pick) in picks {
+                let per = pick(first).len();
+                if let Some(m) = items.iter().find(|m| pick(m).len() != per) {
+                    return Err(invalid(format!(
+                        "memory `{key}`: samples of {} and {per} {part} values",
+                        pick(m).len()
+                    )));
+                }
+                parts.push((
+                    format!("{key}/{part}"),
+                    Part::Gathered {
+                        items,
+                        pick,
+                        shape: [items.len(), per],
+                    },
+                ));
             }
         }
         meta.memories.insert(
@@ -131,12 +194,24 @@ pub fn save(
         serde_json::to_string(&meta).map_err(|e| invalid(e.to_string()))?,
     );
     info.insert("optimiser_step".into(), optimiser.step.to_string());
-    let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), Some(info))
-        .map_err(|e| invalid(e.to_string()))?;
-    gatelight_dataset::sequence::write_atomic(path, &bytes).map_err(|source| CheckpointError::Io {
+    let io = |source| CheckpointError::Io {
         path: path.to_path_buf(),
         source,
-    })
+    };
+    // Streamed by safetensors into a temporary folder of ours beside the checkpoint (its
+    // own temporary file goes there too, so a kill leaves nothing that
+    // `remove_stale_temporaries` does not know), then synced and renamed into place.
+    let tmp_dir = gatelight_dataset::sequence::temporary_beside(path);
+    std::fs::create_dir(&tmp_dir).map_err(io)?;
+    let tmp = tmp_dir.join("checkpoint.safetensors");
+    let written = safetensors::serialize_to_file(parts, Some(info), &tmp).map_err(|e| match e {
+        safetensors::SafeTensorError::IoError(source) => io(source),
+        other => invalid(other.to_string()),
+    });
+    let persisted =
+        written.and_then(|()| gatelight_dataset::sequence::persist_synced(&tmp, path).map_err(io));
+    let _ = std::fs::remove_dir_all(&tmp_dir);
+    persisted
 }
 
 /// Reads a checkpoint written by [`save`], checking its format and its parts.

@@ -170,6 +170,11 @@ pub struct StepReport {
     /// `(loss, AP)`.
     pub withheld: Option<((f64, f64), (f64, f64))>,
     pub checkpointed: bool,
+    /// The checkpoint due could not be written (a full disk): the learner goes on, the
+    /// old checkpoint stays as it was, and a publication of this step waits for a
+    /// checkpoint that holds (a learner resumed from the older one would publish its
+    /// version again).
+    pub checkpoint_failed: Option<CheckpointError>,
 }
 
 /// Frames kept between two steps without a window, the batch is spread over.
@@ -411,6 +416,13 @@ impl<'m> OnlineLearner<'m> {
 
     /// One step on the current batch; judges, publishes and checkpoints when due.
     pub fn step(&mut self) -> Result<StepReport, OnlineError> {
+        self.step_with(&mut || {})
+    }
+
+    /// [`step`](Self::step), calling `between` after each of its parts (the update, each
+    /// judgement, the checkpoint): a stage beats its heartbeat there, so that its
+    /// supervisor tells a step slowed by a loaded machine from a hung one part by part.
+    pub fn step_with(&mut self, between: &mut dyn FnMut()) -> Result<StepReport, OnlineError> {
         let spec = self.net.grid;
         self.images.clear();
         self.grids.clear();
@@ -434,6 +446,7 @@ impl<'m> OnlineLearner<'m> {
         let terms = self.method.terms(&batch)?;
         let groups = step_groups(&self.images, &self.grids, &terms, &mut self.joined)?;
         self.stepper.step(&groups, self.config.lr)?;
+        between();
         self.method
             .after_step(&batch, &self.stepper.outputs()[..self.grids.len()])?;
         self.progress.step += 1;
@@ -453,13 +466,17 @@ impl<'m> OnlineLearner<'m> {
             return Ok(report);
         }
         let snapshot = self.stepper.snapshot()?;
+        let before = (self.progress.weights_version, self.progress.published_loss);
         if publish_due {
             let bytes = to_safetensors(&snapshot)?;
             let candidate = self.validate(&bytes)?;
+            between();
             let running = match self.config.publish {
                 PublishRule::Every => None,
                 PublishRule::Improved | PublishRule::ImprovedAp => {
-                    Some(self.validate(&self.deployed)?)
+                    let running = self.validate(&self.deployed)?;
+                    between();
+                    Some(running)
                 }
             };
             if self.config.publish.publishes(candidate, running) {
@@ -480,8 +497,18 @@ impl<'m> OnlineLearner<'m> {
             }
         }
         if checkpoint_due || report.publication.is_some() {
-            self.save_checkpoint(&snapshot)?;
-            report.checkpointed = self.config.checkpoint.is_some();
+            let saved = self.save_checkpoint(&snapshot);
+            between();
+            match saved {
+                Ok(()) => report.checkpointed = self.config.checkpoint.is_some(),
+                Err(OnlineError::Checkpoint(e)) => {
+                    if report.publication.take().is_some() {
+                        (self.progress.weights_version, self.progress.published_loss) = before;
+                    }
+                    report.checkpoint_failed = Some(e);
+                }
+                Err(e) => return Err(e),
+            }
         }
         if let Some(p) = &report.publication {
             self.deployed.clone_from(&p.bytes);
@@ -692,6 +719,33 @@ mod tests {
         assert_eq!(l.progress().frames, 6);
         let e = l.offer(vec![0.0; 3], vec![0.0; 60]).unwrap_err();
         assert!(e.to_string().contains("image of 3 values"), "{e}");
+    }
+
+    /// A checkpoint that cannot be written (here: its folder is a file) fails no step;
+    /// the publication due waits, its version unused, until a checkpoint holds again.
+    #[test]
+    fn a_checkpoint_that_cannot_be_written_holds_back_the_publication_not_the_learning() {
+        let tmp = tempfile::tempdir().unwrap();
+        let m = model();
+        let blocked = tmp.path().join("not-a-folder");
+        std::fs::write(&blocked, b"a file").unwrap();
+        let mut l = learner(&m, MethodKind::DerPp, &blocked, 11);
+        let reports = fly(&mut l, frames(6, 2));
+        assert_eq!(reports.len(), 2, "4 training frames, batch 2");
+        let failed = reports[1].checkpoint_failed.as_ref().expect("the checkpoint failed");
+        assert!(
+            failed.to_string().contains("not-a-folder/learner.ckpt"),
+            "{failed}"
+        );
+        assert!(reports.iter().all(|r| r.publication.is_none() && !r.checkpointed));
+        assert_eq!((l.progress().step, l.progress().weights_version), (2, 0));
+        // The disk has room again: the next publication is version 1.
+        std::fs::remove_file(&blocked).unwrap();
+        std::fs::create_dir(&blocked).unwrap();
+        let reports = fly(&mut l, frames(5, 3));
+        let p = reports.last().unwrap();
+        assert!(p.checkpointed && p.checkpoint_failed.is_none());
+        assert_eq!(p.publication.as_ref().map(|p| p.weights_version), Some(1));
     }
 
     #[test]

@@ -30,6 +30,13 @@ pub enum Command {
     /// Under systemd (Type=notify) it reports READY=1 once every stage is ready and pets
     /// the watchdog (WatchdogSec); deploy/jetson/gatelight.service, docs/DEPLOY.md.
     Run(commands::run::RunArgs),
+    /// The stack with the learner on a looped recording for a long time (an hour by
+    /// default), each process's resident memory, open descriptors and threads and the
+    /// domain's shared-memory files sampled every second; fails if any of them grew
+    /// after the warm-up. Writes OUT/resources.csv, resources.png and soak.json. Example:
+    ///   gatelight soak --duration 1h --out soak-2026-12-22
+    #[command(verbatim_doc_comment)]
+    Soak(commands::soak::SoakArgs),
     /// Render a synthetic dataset: one recorded sequence per light level.
     Synth(commands::synth::SynthArgs),
     /// (Re)write a recording's labels.jsonl from its poses and gates.
@@ -161,6 +168,25 @@ impl std::str::FromStr for Size {
     }
 }
 
+/// A duration in seconds (`90`, `2.5`) or with a unit (`90s`, `10m`, `1h`).
+pub fn parse_duration(s: &str) -> Result<std::time::Duration, String> {
+    let t = s.trim();
+    let (number, unit_s) = match t.char_indices().last() {
+        Some((i, 's')) => (&t[..i], 1.0),
+        Some((i, 'm')) => (&t[..i], 60.0),
+        Some((i, 'h')) => (&t[..i], 3600.0),
+        _ => (t, 1.0),
+    };
+    let v: f64 = number
+        .parse()
+        .map_err(|_| format!("`{s}` is not a duration: seconds, or a number with s, m or h"))?;
+    let secs = v * unit_s;
+    if !(secs.is_finite() && secs > 0.0 && secs < 1e9) {
+        return Err(format!("`{s}`: the duration must be above 0 s"));
+    }
+    Ok(std::time::Duration::from_secs_f64(secs))
+}
+
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logging();
@@ -176,6 +202,7 @@ pub fn main() -> ExitCode {
     }
     let result = match cli.command {
         Command::Run(a) => commands::run::run(&a),
+        Command::Soak(a) => commands::soak::run(&a),
         Command::Synth(a) => commands::synth::run(&a),
         Command::Label(a) => commands::label::run(&a),
         Command::Check(a) => commands::check::run(&a),
@@ -246,4 +273,22 @@ fn init_logging() {
         .with_writer(std::io::stderr)
         .with_target(false)
         .try_init();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn durations_take_seconds_or_a_unit() {
+        let secs = |s| parse_duration(s).map(|d| d.as_secs_f64());
+        assert_eq!(secs("90"), Ok(90.0));
+        assert_eq!(secs("2.5"), Ok(2.5));
+        assert_eq!(secs("90s"), Ok(90.0));
+        assert_eq!(secs("10m"), Ok(600.0));
+        assert_eq!(secs("1.5h"), Ok(5400.0));
+        for bad in ["", "0", "-3", "h", "1d", "nan", "inf", "1e30h"] {
+            assert!(parse_duration(bad).is_err(), "{bad}");
+        }
+    }
 }

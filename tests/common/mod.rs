@@ -176,7 +176,7 @@ pub fn wait_for_pid(domain: &str, name: &str) -> i32 {
 }
 
 pub fn leftovers(domain: &str) -> Vec<PathBuf> {
-    gatelight_ipc::Domain::new(domain).unwrap().leftover_files()
+    gatelight_ipc::Domain::new(domain).unwrap().files()
 }
 
 pub fn kill(pid: i32, sig: i32) {

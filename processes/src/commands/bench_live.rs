@@ -137,6 +137,7 @@ mod live {
                     weights: weights.clone(),
                     state: state.path().to_path_buf(),
                     duration: None,
+                    resources: None,
                 };
                 let summary = if live {
                     fly_live(&spec, &recording, &poses, args.rate_hz)?

@@ -17,6 +17,7 @@ pub mod map;
 pub mod monitor;
 pub mod run;
 pub mod scenario;
+pub mod soak;
 pub mod synth;
 pub mod train;
 pub mod weights;

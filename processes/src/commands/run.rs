@@ -48,10 +48,16 @@ pub struct RunArgs {
     /// exit without starting anything.
     #[arg(long, conflicts_with = "scenario")]
     pub check: bool,
-    /// End the run after this many seconds, cleanly (a live camera has no end of
-    /// recording; without it a live run goes on until SIGINT or SIGTERM).
-    #[arg(long, value_parser = parse_seconds)]
+    /// End the run after this long, cleanly (seconds, or with a unit: 90s, 10m, 1h; a
+    /// live camera has no end of recording; without it a live run goes on until SIGINT
+    /// or SIGTERM).
+    #[arg(long, value_parser = crate::cli::parse_duration)]
     pub duration: Option<std::time::Duration>,
+    /// Sample each process's resident memory, open descriptors and threads, and the
+    /// domain's shared-memory files, once a second into this CSV (`gatelight soak` reads
+    /// it back).
+    #[arg(long)]
+    pub resources: Option<PathBuf>,
     /// Where stages keep what outlives a run ({state} in the pipeline's arguments: the
     /// learner's checkpoint on the drone) [default: the cache folder's `state`].
     #[arg(long)]
@@ -71,22 +77,13 @@ pub struct RunArgs {
     pub out: Option<PathBuf>,
 }
 
-fn parse_seconds(s: &str) -> Result<std::time::Duration, String> {
-    let v: f64 = s
-        .parse()
-        .map_err(|e| format!("`{s}` is not a number of seconds: {e}"))?;
-    if !(v.is_finite() && v > 0.0) {
-        return Err(format!("`{s}`: the duration must be above 0 s"));
-    }
-    Ok(std::time::Duration::from_secs_f64(v))
-}
 
 fn cache_dir(args: &RunArgs) -> PathBuf {
     cache_dir_or(args.cache.as_deref())
 }
 
 /// The default recording: one continuous flight at full light in the night lab, 30 Hz.
-fn default_recording(cache: &Path, frames: usize) -> anyhow::Result<PathBuf> {
+pub(crate) fn default_recording(cache: &Path, frames: usize) -> anyhow::Result<PathBuf> {
     let config = SynthConfig {
         samples: frames,
         levels: vec![100.0],
@@ -140,6 +137,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         recording,
         weights,
         duration: args.duration,
+        resources: args.resources.clone().map(|path| supervisor::resources::Sampling {
+            path,
+            every: std::time::Duration::from_secs(1),
+        }),
     };
     let summary = supervisor::run(&pipeline, &spec)?;
     print_table(&summary);

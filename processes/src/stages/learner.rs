@@ -177,6 +177,7 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
     let mut grid = vec![0f32; spec.len()];
     let period = Duration::from_secs_f64(1.0 / args.steps_per_s.max(1e-3));
     let mut next_step = Instant::now();
+    let mut failed_checkpoints = 0u64;
     let ws = waitset()?;
     let frames = ws
         .attach_notification(&pencil_rx)
@@ -264,7 +265,35 @@ pub fn run(args: &LearnerArgs) -> anyhow::Result<()> {
             return Ok(());
         }
         next_step = Instant::now() + period;
-        let report = learner.step()?;
+        // Beats between the step's parts: a step slowed by a loaded machine is not a hang.
+        let mut beat_failed = None;
+        let report = learner.step_with(&mut || {
+            if let Err(e) = stage.beat() {
+                beat_failed.get_or_insert(e);
+            }
+        })?;
+        if let Some(e) = beat_failed {
+            return Err(e);
+        }
+        match &report.checkpoint_failed {
+            Some(e) => {
+                failed_checkpoints += 1;
+                // The first failure and then one in ten: a full disk fails every time.
+                if failed_checkpoints % 10 == 1 {
+                    tracing::warn!(
+                        "learner: checkpoint not written ({failed_checkpoints} so far): \
+                         writing {e}; learning goes on, publications wait for a checkpoint"
+                    );
+                }
+            }
+            None if report.checkpointed && failed_checkpoints > 0 => {
+                tracing::info!(
+                    "learner: checkpoints written again after {failed_checkpoints} failed"
+                );
+                failed_checkpoints = 0;
+            }
+            None => {}
+        }
         if let Some(((loss, ap), (running_loss, running_ap))) = report.withheld {
             tracing::debug!(
                 "learner: held-out loss {loss:.4}, AP {ap:.3} not better than the running weights' {running_loss:.4}, {running_ap:.3}; not published"
@@ -349,6 +378,20 @@ fn online_config(args: &LearnerArgs) -> anyhow::Result<OnlineConfig> {
 
 /// Resumes from the checkpoint, or seeds the replay memory (`--memory-from`), and says which.
 fn start_learning(learner: &mut OnlineLearner<'_>, args: &LearnerArgs) -> anyhow::Result<()> {
+    // What a learner killed while writing its checkpoint left beside it.
+    if let Some(path) = &args.checkpoint {
+        match gatelight_dataset::sequence::remove_stale_temporaries(path) {
+            Ok(0) => {}
+            Ok(n) => tracing::info!(
+                "learner: removed {n} unfinished checkpoint write(s) beside {}",
+                path.display()
+            ),
+            Err(e) => tracing::warn!(
+                "learner: looking for unfinished writes beside {}: {e}",
+                path.display()
+            ),
+        }
+    }
     let resumed = match learner.resume()? {
         Resumed::Fresh => false,
         Resumed::From {

@@ -150,6 +150,7 @@ impl StageCommand {
 
 pub fn run(cmd: &StageCommand) -> anyhow::Result<std::process::ExitCode> {
     signals::install();
+    return_large_buffers();
     match cmd {
         StageCommand::Camera(a) => camera::run(a),
         StageCommand::Pencil(a) => pencil::run(a),
@@ -186,6 +187,10 @@ pub const FOREIGN_WARN_EVERY: u64 = 1_000;
 
 impl Stage {
     pub fn open(name: &'static str, common: &StageCommon) -> anyhow::Result<Self> {
+        #[cfg(feature = "fault-injection")]
+        if let Some(f) = fault::Fault::from_env(name) {
+            f.delay_start();
+        }
         let domain = Domain::new(&common.domain)?;
         let node = domain
             .node(name)
@@ -315,6 +320,26 @@ impl Stage {
         s.since_capture_max_ns = self.since_capture.max_ns();
         self.stats_tx.send(s)?;
         Ok(())
+    }
+}
+
+/// Keeps every buffer of 1 MiB or more mapped on its own, so that freeing it gives the
+/// memory back. glibc otherwise raises its mmap threshold to the size of each large
+/// buffer freed (up to 32 MiB), after which buffers of that size come from the heap and
+/// stay resident once freed: in a 6-minute soak the learner's checkpoints (38 MB every
+/// 10 s) left its resident memory at 136 MiB, against 78 MiB with the threshold held at
+/// 1 MiB (docs/RELIABILITY.md). A stage's large buffers are few per frame, so mapping
+/// them costs little.
+/// glibc's own `MALLOC_MMAP_THRESHOLD_`, where set, wins.
+fn return_large_buffers() {
+    if std::env::var_os("MALLOC_MMAP_THRESHOLD_").is_some() {
+        return;
+    }
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets an allocator parameter; called before the stage's
+    // threads start.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 20);
     }
 }
 

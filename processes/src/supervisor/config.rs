@@ -41,6 +41,10 @@ pub struct StageConfig {
     /// chain on the drone; needs CAP_SYS_NICE or an RLIMIT_RTPRIO (docs/DEPLOY.md).
     #[serde(default)]
     pub realtime_priority: Option<i32>,
+    /// This stage's own heartbeat timeout [default: the supervisor's]: a stage whose
+    /// work comes in long pieces (the learner's training steps) may beat less often.
+    #[serde(default)]
+    pub heartbeat_timeout_ms: Option<u64>,
 }
 
 fn default_max_restarts() -> u32 {
@@ -129,6 +133,12 @@ impl Pipeline {
                     s.name
                 )));
             }
+        }
+        if let Some(st) = p.stages.iter().find(|s| s.heartbeat_timeout_ms == Some(0)) {
+            return Err(err(format!(
+                "stage `{}`: `heartbeat_timeout_ms` must be positive",
+                st.name
+            )));
         }
         if p.supervisor.heartbeat_timeout_ms == 0 {
             return Err(err(
@@ -269,6 +279,13 @@ mod tests {
             (
                 shipped.replace("name = \"infer\"", "name = \"infer\"\ncpus = 3"),
                 "cpus",
+            ),
+            (
+                shipped.replace(
+                    "name = \"infer\"",
+                    "name = \"infer\"\nheartbeat_timeout_ms = 0",
+                ),
+                "stage `infer`: `heartbeat_timeout_ms` must be positive",
             ),
             (
                 shipped.replace("\"{weights}\"]", "\"{weights}\", \"--treshold\", \"0.5\"]"),

@@ -6,6 +6,7 @@
 
 pub mod config;
 pub mod exec;
+pub mod resources;
 pub mod systemd;
 
 use std::collections::BTreeMap;
@@ -33,6 +34,9 @@ pub struct RunSpec {
     pub state: std::path::PathBuf,
     /// End the run after this long (a live camera has no end of recording).
     pub duration: Option<Duration>,
+    /// Sample every process's memory, descriptors and threads, and the domain's files,
+    /// into a CSV (`gatelight soak`).
+    pub resources: Option<resources::Sampling>,
 }
 
 #[derive(Debug, Clone, Copy, Default, Serialize)]
@@ -324,7 +328,7 @@ pub fn run(pipeline: &Pipeline, spec: &RunSpec) -> anyhow::Result<RunSummary> {
     if let Err(e) = domain.tear_down() {
         tracing::warn!("{e}");
     }
-    let left = domain.leftover_files();
+    let left = domain.files();
     if !left.is_empty() {
         tracing::warn!("files of domain {} left behind: {left:?}", spec.domain);
     }
@@ -424,10 +428,15 @@ fn supervise(
         running.len(),
         spec.domain
     ));
-    let heartbeat = Duration::from_millis(sup.heartbeat_timeout_ms);
+    let ready = Duration::from_millis(sup.ready_timeout_ms);
     let mut camera_done: Option<Instant> = None;
     let mut last_scan = Instant::now();
     let running_since = Instant::now();
+    let mut resource_log = spec
+        .resources
+        .as_ref()
+        .map(resources::ResourceLog::create)
+        .transpose()?;
     // `GATELIGHT_FAULT=supervisor:hang:MS` sticks the loop, for the watchdog's test.
     #[cfg(feature = "fault-injection")]
     let fault = crate::stages::fault::Fault::from_env("supervisor");
@@ -443,6 +452,16 @@ fn supervise(
         std::thread::sleep(Duration::from_millis(20));
         systemd.tick();
         poll(running, &mut last_map, &mut last_truth, &mut follows)?;
+        if let Some(log) = resource_log.as_mut().filter(|l| l.due()) {
+            let mut processes = vec![("supervisor", std::process::id())];
+            processes.extend(
+                running
+                    .iter()
+                    .filter(|r| r.child.is_some())
+                    .map(|r| (r.config.name.as_str(), r.stage_pid.unwrap_or(r.pid))),
+            );
+            log.write(&processes, domain.files().len())?;
+        }
         // iceoryx2's dead nodes, a heartbeat period apart: a stage that died while the
         // process started for it lives on (a wrapper that forked it) is seen here.
         let dead = if last_scan.elapsed() >= Duration::from_millis(250) {
@@ -486,9 +505,18 @@ fn supervise(
                 && dead
                     .iter()
                     .any(|d| d.name == r.config.name && d.pid == r.stage_pid);
+            // A restarted stage has the ready timeout for its first beat, as at the start
+            // (a learner resuming from a large checkpoint), then the heartbeat's.
+            let heartbeat_ms = r
+                .config
+                .heartbeat_timeout_ms
+                .unwrap_or(sup.heartbeat_timeout_ms);
             let hung = exited.is_none()
                 && !node_dead
-                && r.last_beat.unwrap_or(r.started).elapsed() > heartbeat;
+                && match r.last_beat {
+                    Some(beat) => beat.elapsed() > Duration::from_millis(heartbeat_ms),
+                    None => r.started.elapsed() > ready,
+                };
             if node_dead {
                 tracing::warn!(
                     "stage {} (pid {:?}) is dead by its iceoryx2 node, the process started \
@@ -503,7 +531,11 @@ fn supervise(
                     "stage {} (pid {}) missed its heartbeat for {} ms: killing it",
                     r.config.name,
                     r.pid,
-                    sup.heartbeat_timeout_ms
+                    if r.last_beat.is_some() {
+                        heartbeat_ms
+                    } else {
+                        sup.ready_timeout_ms
+                    }
                 );
             }
             let failed = hung || node_dead;

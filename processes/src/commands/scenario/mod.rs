@@ -117,6 +117,8 @@ pub fn pipeline_for(
         backoff_max_ms: 5000,
         cpus: Vec::new(),
         realtime_priority: None,
+        // Training steps are long pieces of work (the soak pipeline's reason).
+        heartbeat_timeout_ms: Some(10_000),
     };
     // Before the camera, so that its first frame finds the learner subscribed.
     let at = p
@@ -194,6 +196,7 @@ impl ScenarioRun<'_> {
                     weights: weights.clone(),
                     state: dir.clone(),
                     duration: None,
+                    resources: None,
                 },
             )?;
             if crate::common::signals::terminated() {

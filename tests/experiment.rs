@@ -359,3 +359,127 @@ fn the_transfer_matrix_trains_one_detector_per_level_and_resumes() {
         stderr(&o)
     );
 }
+
+/// A run file's figures, its timings (`seconds`, of the run and of each task) left out:
+/// a resumed study times its runs anew.
+fn figures(files: Vec<(String, String)>) -> Vec<(String, serde_json::Value)> {
+    fn untimed(v: &mut serde_json::Value) {
+        match v {
+            serde_json::Value::Object(m) => {
+                m.remove("seconds");
+                m.values_mut().for_each(untimed);
+            }
+            serde_json::Value::Array(a) => a.iter_mut().for_each(untimed),
+            _ => {}
+        }
+    }
+    files
+        .into_iter()
+        .map(|(name, text)| {
+            let mut v: serde_json::Value = serde_json::from_str(&text)
+                .unwrap_or_else(|e| panic!("{name} does not parse: {e}"));
+            assert!(v["result"].is_object(), "{name} has no result");
+            untimed(&mut v);
+            (name, v)
+        })
+        .collect()
+}
+
+/// The ci study killed with SIGKILL at four seeded random moments and resumed after
+/// each kill: at every kill each run file there parses, and the study ends
+/// with the figures of an uninterrupted run, its report whole.
+#[test]
+fn a_study_killed_at_any_moment_resumes_to_the_same_figures() {
+    use rand::{Rng, SeedableRng};
+    let tmp = tempfile::tempdir().unwrap();
+    let reference = tmp.path().join("reference");
+    let started = std::time::Instant::now();
+    succeed(&["--profile", "ci", "--out", path_str(&reference)]);
+    let whole = started.elapsed();
+    let expected = figures(run_files(&reference));
+
+    let dir = tmp.path().join("killed");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(31);
+    let mut finished_at_kills = Vec::new();
+    for _ in 0..4 {
+        let mut child = bin()
+            .args(["experiment", "--profile", "ci", "--out", path_str(&dir)])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(whole.mul_f64(rng.random_range(0.02..0.3)));
+        kill(child.id() as i32, libc::SIGKILL);
+        let _ = child.wait();
+        let runs = if dir.join("runs").is_dir() {
+            figures(run_files(&dir)).len()
+        } else {
+            0
+        };
+        finished_at_kills.push(runs);
+    }
+    eprintln!("run files at each kill: {finished_at_kills:?}");
+    assert!(
+        finished_at_kills.windows(2).all(|w| w[0] <= w[1]),
+        "{finished_at_kills:?}"
+    );
+    let (out, _) = succeed(&["--profile", "ci", "--out", path_str(&dir)]);
+    assert!(out.contains("DER++"), "{out}");
+    assert_eq!(figures(run_files(&dir)), expected);
+    let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    assert_eq!(
+        report,
+        std::fs::read_to_string(reference.join("report.md")).unwrap()
+    );
+}
+
+/// A study resumed on a full disk (a tmpfs holding a finished study less three of its
+/// runs): it fails naming the run file it could not write and the full disk, and every
+/// run file already there is as it was, nothing temporary beside them.
+#[test]
+fn a_study_on_a_full_disk_names_the_file_and_keeps_what_it_had() {
+    let tmp = tempfile::tempdir().unwrap();
+    let Some(disk) = SmallDisk::mount(&tmp.path().join("disk"), 32 * 1024) else {
+        eprintln!("cannot mount a tmpfs here (not root?): the full-disk test needs one");
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI runs as root and must run this test"
+        );
+        return;
+    };
+    let dir = disk.0.join("study");
+    succeed(&["--profile", "ci", "--out", path_str(&dir)]);
+    for lost in [
+        "b2d-derpp-seed0.json",
+        "d2b-er-seed0.json",
+        "d2b-derpp-seed0.json",
+    ] {
+        std::fs::remove_file(dir.join("runs").join(lost)).unwrap();
+    }
+    let kept = run_files(&dir);
+    {
+        use std::io::Write;
+        let mut filler = std::fs::File::create(disk.0.join("filler")).unwrap();
+        let block = vec![0u8; 64 * 1024];
+        while filler.write_all(&block).is_ok() {}
+        // The last blocks of the disk, a few bytes at a time.
+        while filler.write_all(&[0u8; 512]).is_ok() {}
+    }
+    let o = study(&["--profile", "ci", "--out", path_str(&dir)]);
+    let err = stderr(&o);
+    assert!(!o.status.success(), "{err}");
+    println!("{}", err.lines().last().unwrap_or_default());
+    assert!(err.contains("No space left on device"), "{err}");
+    assert!(
+        err.contains(path_str(&dir)),
+        "the error names no path: {err}"
+    );
+    assert_eq!(run_files(&dir), kept, "a run file already there changed");
+    let tmp_files: Vec<String> = std::fs::read_dir(dir.join("runs"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".tmp"))
+        .collect();
+    assert!(tmp_files.is_empty(), "{tmp_files:?}");
+}

@@ -433,3 +433,160 @@ fn ros2_message_payloads() {
             .unwrap();
     }
 }
+
+/// The MAVLink a flight controller sends, two ways. Datagrams: valid frames of every
+/// message the pose protocol reads, mutated and sent over UDP loopback to the odometry
+/// stage's link, whose parser (the `mavlink` crate's) and pose protocol take them as in
+/// flight. Fields: each of those messages with arbitrary values (NaN, infinities, times
+/// at the ends of their range), framed correctly, straight to the protocol. No panic,
+/// and a pose that comes out is finite.
+#[test]
+fn mavlink_from_the_flight_controller() {
+    use gatelight_sensors::conventions::WorldAlignment;
+    use gatelight_sensors::mavlink::MavHeader;
+    use gatelight_sensors::mavlink::dialects::common::*;
+    use gatelight_sensors::mavlink_pose::{Handled, MavlinkLink, PoseProtocol, Received};
+
+    let header = MavHeader {
+        system_id: 1,
+        component_id: 1,
+        sequence: 0,
+    };
+    let odometry = |t: u64, p: [f32; 3], q: [f32; 4]| {
+        MavMessage::ODOMETRY(ODOMETRY_DATA {
+            time_usec: t,
+            frame_id: MavFrame::MAV_FRAME_LOCAL_NED,
+            child_frame_id: MavFrame::MAV_FRAME_BODY_FRD,
+            x: p[0],
+            y: p[1],
+            z: p[2],
+            q,
+            ..ODOMETRY_DATA::default()
+        })
+    };
+    let position = |t: u32, p: [f32; 3]| {
+        MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+            time_boot_ms: t,
+            x: p[0],
+            y: p[1],
+            z: p[2],
+            ..LOCAL_POSITION_NED_DATA::default()
+        })
+    };
+    let attitude = |t: u32, q: [f32; 4]| {
+        MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+            time_boot_ms: t,
+            q1: q[0],
+            q2: q[1],
+            q3: q[2],
+            q4: q[3],
+            ..ATTITUDE_QUATERNION_DATA::default()
+        })
+    };
+    let timesync = |tc1: i64, ts1: i64| MavMessage::TIMESYNC(TIMESYNC_DATA { tc1, ts1 });
+    let frame = |m: &MavMessage| {
+        let mut b = Vec::new();
+        gatelight_sensors::mavlink::write_v2_msg(&mut b, header, m).unwrap();
+        b
+    };
+    let finite_pose = |h: &Handled| match h {
+        Handled::Pose(s) => {
+            s.pose.translation.vector.iter().all(|v| v.is_finite())
+                && s.pose.rotation.coords.iter().all(|v| v.is_finite())
+        }
+        _ => true,
+    };
+
+    // Datagrams over loopback.
+    let mut seed = Vec::new();
+    for m in [
+        timesync(0, 1_000_000_000),
+        odometry(2_000_000, [1.0, 2.0, -1.5], [1.0, 0.0, 0.0, 0.0]),
+        attitude(2_000, [1.0, 0.0, 0.0, 0.0]),
+        position(2_000, [1.0, 2.0, -1.5]),
+    ] {
+        seed.extend(frame(&m));
+    }
+    let port = std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    // proptest's runner takes an `Fn`: the link, the protocol and the counts are cells.
+    let link =
+        std::cell::RefCell::new(MavlinkLink::open(&format!("udpin:127.0.0.1:{port}")).unwrap());
+    let sender = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let protocol = std::cell::RefCell::new(PoseProtocol::new(WorldAlignment::default()));
+    let (messages, garbage, poses) = (
+        std::cell::Cell::new(0),
+        std::cell::Cell::new(0),
+        std::cell::Cell::new(0),
+    );
+    runner()
+        .run(&mutations(seed), |bytes| {
+            if bytes.is_empty() {
+                return Ok(());
+            }
+            sender.send_to(&bytes, ("127.0.0.1", port)).unwrap();
+            // The datagram is there at once (loopback); then every message it holds,
+            // until the link is quiet.
+            let mut wait = std::time::Duration::from_secs(2);
+            loop {
+                let received = link.borrow_mut().recv(wait).unwrap();
+                match received {
+                    Received::Message(h, m) => {
+                        messages.set(messages.get() + 1);
+                        let handled = protocol.borrow_mut().handle(&h, &m, 5_000_000_000);
+                        poses.set(poses.get() + matches!(handled, Handled::Pose(_)) as u32);
+                        prop_assert!(finite_pose(&handled), "{handled:?}");
+                    }
+                    Received::Garbage(_) => garbage.set(garbage.get() + 1),
+                    Received::Quiet => {
+                        prop_assert!(
+                            wait < std::time::Duration::from_secs(1),
+                            "the datagram never came"
+                        );
+                        break;
+                    }
+                }
+                wait = std::time::Duration::from_millis(1);
+            }
+            Ok(())
+        })
+        .unwrap();
+    let (messages, garbage, poses) = (messages.get(), garbage.get(), poses.get());
+    eprintln!(
+        "MAVLink datagrams: {CASES} inputs, {messages} messages taken, {garbage} datagrams of garbage, {poses} poses"
+    );
+    assert!(messages > 0 && garbage > 0, "{messages} {garbage}");
+
+    // Arbitrary field values, framed correctly.
+    let values = (
+        any::<u64>(),
+        any::<u32>(),
+        any::<[f32; 3]>(),
+        any::<[f32; 4]>(),
+        any::<(i64, i64)>(),
+    );
+    let protocol = std::cell::RefCell::new(PoseProtocol::new(WorldAlignment::default()));
+    runner()
+        .run(&values, |(t_us, t_ms, p, q, (tc1, ts1))| {
+            for m in [
+                timesync(tc1, ts1),
+                odometry(t_us, p, q),
+                attitude(t_ms, q),
+                position(t_ms, p),
+            ] {
+                // Through the crate's parser, as off the wire.
+                let bytes = frame(&m);
+                let mut reader = gatelight_sensors::mavlink::MavlinkReader::new(&bytes[..]);
+                let (h, parsed) = reader
+                    .read_any_message::<MavMessage>()
+                    .map_err(|e| TestCaseError::fail(format!("{e:?}")))?;
+                let handled = protocol.borrow_mut().handle(&h, &parsed, 5_000_000_000);
+                prop_assert!(finite_pose(&handled), "{m:?} gave {handled:?}");
+            }
+            Ok(())
+        })
+        .unwrap();
+}

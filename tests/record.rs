@@ -6,6 +6,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
+use std::time::Duration;
 
 use common::*;
 
@@ -184,4 +185,54 @@ fn walk(dir: &Path) -> Vec<PathBuf> {
         }
     }
     out
+}
+
+/// `gatelight record` killed with SIGKILL at seeded random moments, again and again,
+/// while a stack flies a looped recording: every folder a killed recorder left is a
+/// recorded sequence that `gatelight check` passes whole, its frames those it listed.
+#[test]
+fn a_recorder_killed_at_any_moment_leaves_a_readable_sequence() {
+    use rand::{Rng, SeedableRng};
+    use std::process::Stdio;
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("recordkill");
+    let p = pipeline(tmp.path(), |t| {
+        t.replace(
+            "\"--rate\", \"realtime\"]",
+            "\"--rate\", \"realtime\", \"--loop\"]",
+        )
+    });
+    let mut stack = bin()
+        .args(["run", "--domain", &d, "--duration", "25", "--recording"])
+        .arg(recording())
+        .arg("--weights")
+        .arg(weights())
+        .arg("--pipeline")
+        .arg(&p)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_for_pid(&d, "camera");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(29);
+    let mut listed = Vec::new();
+    for i in 0..8 {
+        let out = tmp.path().join(format!("flight-{i}"));
+        let mut rec = bin()
+            .args(["record", "--domain", &d, "--out", path_str(&out), "--like"])
+            .arg(recording())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(rng.random_range(300..2500)));
+        kill(rec.id() as i32, libc::SIGKILL);
+        let _ = rec.wait();
+        listed.push(checked_frames(&out));
+    }
+    kill(stack.id() as i32, libc::SIGTERM);
+    let _ = stack.wait();
+    eprintln!("frames each killed recorder left, every one checked: {listed:?}");
+    assert!(listed.iter().filter(|&&n| n > 0).count() >= 6, "{listed:?}");
 }

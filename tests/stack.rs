@@ -277,7 +277,11 @@ fn a_restarted_stage_slow_to_open_is_given_the_ready_timeout() {
     let s = summary(&sum);
     assert_eq!(s["stages"]["pose"]["restarts"], 1, "{}", s["stages"]);
     // The restarted pose served the rest of the flight.
-    assert!(s["stages"]["pose"]["frames_out"].as_u64().unwrap() > 50, "{}", s["stages"]["pose"]);
+    assert!(
+        s["stages"]["pose"]["frames_out"].as_u64().unwrap() > 50,
+        "{}",
+        s["stages"]["pose"]
+    );
 }
 
 #[test]
@@ -1332,7 +1336,10 @@ fn a_learner_killed_at_any_moment_leaves_a_checkpoint_that_loads() {
                 &format!("\"--steps-per-s\", \"8\", \"--publish-every\", \"2\", \"--checkpoint-every\", \"1\", \"--checkpoint\", \"{ck}\"]\nrestart = \"on-failure\"\nmax_restarts = 20\nbackoff_ms = 20"),
             )
             .replace("\"--rate\", \"realtime\"]", "\"--rate\", \"realtime\", \"--loop\"]");
-        assert!(t.contains("--checkpoint-every") && t.contains("--loop"), "{t}");
+        assert!(
+            t.contains("--checkpoint-every") && t.contains("--loop"),
+            "{t}"
+        );
         t
     });
     let sum = tmp.path().join("summary.json");
@@ -1448,20 +1455,35 @@ fn the_learner_on_a_full_disk_names_it_and_the_stack_flies_on() {
         .find(|l| l.contains("checkpoint not written"))
         .unwrap_or_else(|| panic!("the learner did not say so:\n{err}"));
     println!("{line}");
-    assert!(line.contains(&ck) && line.contains("No space left on device"), "{line}");
+    assert!(
+        line.contains(&ck) && line.contains("No space left on device"),
+        "{line}"
+    );
     let s = summary(&sum);
     assert_eq!(s["stages"]["learner"]["restarts"], 0, "{}", s["stages"]);
-    assert!(s["given_up"].as_array().unwrap().is_empty(), "{}", s["given_up"]);
+    assert!(
+        s["given_up"].as_array().unwrap().is_empty(),
+        "{}",
+        s["given_up"]
+    );
     assert_eq!(s["weights"]["published"], 0, "{}", s["weights"]);
     // Every stage served the flight to its end (a loaded machine drops a frame now and
     // then, latest-wins, and counts it), none restarted.
-    assert_eq!(s["stages"]["camera"]["frames_out"], 150, "{}", s["stages"]["camera"]);
+    assert_eq!(
+        s["stages"]["camera"]["frames_out"], 150,
+        "{}",
+        s["stages"]["camera"]
+    );
     for stage in ["pencil", "infer", "pose", "mapper"] {
         let st = &s["stages"][stage];
         assert!(st["frames_out"].as_u64().unwrap() >= 140, "{stage}: {st}");
         assert_eq!(st["restarts"], 0, "{stage}: {st}");
     }
-    assert_eq!(std::fs::read(&ckpt).unwrap(), old, "the old checkpoint changed");
+    assert_eq!(
+        std::fs::read(&ckpt).unwrap(),
+        old,
+        "the old checkpoint changed"
+    );
     let left: Vec<_> = std::fs::read_dir(&disk.0)
         .unwrap()
         .flatten()
@@ -1473,12 +1495,28 @@ fn the_learner_on_a_full_disk_names_it_and_the_stack_flies_on() {
 
 /// `gatelight soak` as a user runs it, shortened: the stack with the DER++ learner
 /// checkpointing on a looped recording, every process sampled each second.
-fn soak(name: &str, duration: &str, warmup: &str, env: &[(&str, &str)]) -> (Output, serde_json::Value) {
+/// The learner's window and replay memory are a quarter of the shipped soak's (64 and 50
+/// frames), so that its allocator settles within a CI-sized warm-up.
+fn soak(
+    name: &str,
+    duration: &str,
+    warmup: &str,
+    env: &[(&str, &str)],
+) -> (Output, serde_json::Value) {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("soak");
+    let text = std::fs::read_to_string(workspace().join("config/pipeline-soak.toml")).unwrap();
+    let edited = text
+        .replace("\"--window\", \"256\"", "\"--window\", \"64\"")
+        .replace("\"--buffer\", \"200\"", "\"--buffer\", \"50\"");
+    assert_ne!(edited, text);
+    let pipeline = tmp.path().join("pipeline-soak.toml");
+    std::fs::write(&pipeline, edited).unwrap();
     let mut c = bin();
     c.env("RUST_LOG", "warn")
         .args(["soak", "--duration", duration, "--warmup", warmup])
+        .arg("--pipeline")
+        .arg(&pipeline)
         .args(["--domain", &domain(name), "--recording"])
         .arg(recording())
         .arg("--weights")
@@ -1493,37 +1531,59 @@ fn soak(name: &str, duration: &str, warmup: &str, env: &[(&str, &str)]) -> (Outp
         std::fs::metadata(out.join("resources.png")).unwrap().len() > 10_000,
         "the plot is missing"
     );
-    assert!(out.join("state/learner.safetensors").is_file(), "no checkpoint");
+    assert!(
+        out.join("state/learner.safetensors").is_file(),
+        "no checkpoint"
+    );
     (o, serde_json::from_str(&report).unwrap())
 }
 
-/// Four minutes of the stack with the learner: after a warm-up of three (the learner's
-/// allocator settles in about 160 s; docs/RELIABILITY.md) no process's resident memory
-/// floor rises by more than the tolerance, no descriptor, thread or shared-memory file is
-/// added, nothing restarts (the hour's figures: docs/RELIABILITY.md).
+/// Two and a half minutes of the stack with the learner (its memories a quarter of the
+/// shipped soak's): after a minute of warm-up no process's resident memory floor rises
+/// by more than the tolerance, no descriptor, thread or shared-memory file is added,
+/// nothing restarts (the long run's figures: docs/RELIABILITY.md).
 #[test]
 fn a_soak_with_the_learner_grows_nothing_after_its_warmup() {
     let _slot = Slot::take();
-    let (o, r) = soak("soak", "240s", "180s", &[]);
+    let (o, r) = soak("soak", "150s", "60s", &[]);
     let text = stdout(&o);
     assert!(o.status.success(), "{text}\n{}", stderr(&o));
     assert!(text.contains("nothing grew after the warm-up"), "{text}");
     assert_eq!(r["passed"], true, "{}", r["grew"]);
     let processes = r["trends"]["processes"].as_array().unwrap();
-    let names: Vec<&str> = processes.iter().map(|p| p["process"].as_str().unwrap()).collect();
-    for stage in ["supervisor", "mapper", "pose", "infer", "pencil", "learner", "camera"] {
+    let names: Vec<&str> = processes
+        .iter()
+        .map(|p| p["process"].as_str().unwrap())
+        .collect();
+    for stage in [
+        "supervisor",
+        "mapper",
+        "pose",
+        "infer",
+        "pencil",
+        "learner",
+        "camera",
+    ] {
         assert!(names.contains(&stage), "{stage} not sampled: {names:?}");
     }
     for p in processes {
-        // Once a second over the 60 s after the warm-up.
+        // Once a second over the 90 s after the warm-up.
         let n = p["samples"].as_u64().unwrap();
-        assert!((50..=62).contains(&n), "{p}");
+        assert!((80..=92).contains(&n), "{p}");
         assert_eq!(p["pids"].as_array().unwrap().len(), 1, "{p}");
     }
     assert!(r["trends"]["domain_files"]["start"].as_f64().unwrap() > 0.0);
-    // The camera looped the 150 frames: more than 6,000 frames in 240 s at 30 Hz.
-    assert!(r["stack"]["frames_captured"].as_u64().unwrap() > 6000, "{}", r["stack"]);
-    assert!(r["stack"]["weights"]["published"].as_u64().unwrap() >= 1, "{}", r["stack"]);
+    // The camera looped the 150 frames: more than 3,500 frames in 150 s at 30 Hz.
+    assert!(
+        r["stack"]["frames_captured"].as_u64().unwrap() > 3500,
+        "{}",
+        r["stack"]
+    );
+    assert!(
+        r["stack"]["weights"]["published"].as_u64().unwrap() >= 1,
+        "{}",
+        r["stack"]
+    );
 }
 
 /// The same soak with pencil keeping 32 KiB for good at each wake-up (about 1 MiB a
@@ -1531,13 +1591,28 @@ fn a_soak_with_the_learner_grows_nothing_after_its_warmup() {
 #[test]
 fn a_soak_finds_a_stage_that_leaks() {
     let _slot = Slot::take();
-    let (o, r) = soak("leak", "60s", "20s", &[("GATELIGHT_FAULT", "pencil:leak:32")]);
+    let (o, r) = soak(
+        "leak",
+        "60s",
+        "20s",
+        &[("GATELIGHT_FAULT", "pencil:leak:32")],
+    );
     assert!(!o.status.success(), "{}", stdout(&o));
     assert_eq!(r["passed"], false);
-    let grew: Vec<&str> = r["grew"].as_array().unwrap().iter().map(|g| g.as_str().unwrap()).collect();
+    let grew: Vec<&str> = r["grew"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|g| g.as_str().unwrap())
+        .collect();
     assert!(
-        grew.iter().any(|g| g.starts_with("pencil: resident memory")),
+        grew.iter()
+            .any(|g| g.starts_with("pencil: resident memory")),
         "{grew:?}"
     );
-    assert!(stdout(&o).contains("grew: pencil: resident memory"), "{}", stdout(&o));
+    assert!(
+        stdout(&o).contains("grew: pencil: resident memory"),
+        "{}",
+        stdout(&o)
+    );
 }

@@ -932,7 +932,10 @@ mod tests {
             .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
             .collect();
         left.sort();
-        assert_eq!(left, [".learner.ckpt.bad", ".other.ckpt.1.tmp", "learner.ckpt"]);
+        assert_eq!(
+            left,
+            [".learner.ckpt.bad", ".other.ckpt.1.tmp", "learner.ckpt"]
+        );
         // A temporary name is one that this removes.
         let t = temporary_beside(&path);
         std::fs::write(&t, b"x").unwrap();

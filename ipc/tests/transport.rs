@@ -265,11 +265,7 @@ fn domains_do_not_see_each_other_and_leave_nothing_behind() {
         let domain = Domain::new(&format!("{name}{d}")).unwrap();
         assert!(domain.alive_nodes().unwrap().is_empty());
         domain.tear_down().unwrap();
-        assert!(
-            domain.files().is_empty(),
-            "{:?}",
-            domain.files()
-        );
+        assert!(domain.files().is_empty(), "{:?}", domain.files());
     }
 }
 

@@ -137,7 +137,12 @@ pub fn save(
     let tensor_err = |e: candle_core::Error| invalid(e.to_string());
     let mut parts: Vec<(String, Part)> = weights
         .iter()
-        .map(|(n, t)| Ok((format!("{WEIGHTS}{n}"), Part::Tensor(t.to_device(&Device::Cpu)?))))
+        .map(|(n, t)| {
+            Ok((
+                format!("{WEIGHTS}{n}"),
+                Part::Tensor(t.to_device(&Device::Cpu)?),
+            ))
+        })
         .collect::<candle_core::Result<_>>()
         .map_err(tensor_err)?;
     for (name, values) in [("optimiser/m", &optimiser.m), ("optimiser/v", &optimiser.v)] {

@@ -732,12 +732,19 @@ mod tests {
         let mut l = learner(&m, MethodKind::DerPp, &blocked, 11);
         let reports = fly(&mut l, frames(6, 2));
         assert_eq!(reports.len(), 2, "4 training frames, batch 2");
-        let failed = reports[1].checkpoint_failed.as_ref().expect("the checkpoint failed");
+        let failed = reports[1]
+            .checkpoint_failed
+            .as_ref()
+            .expect("the checkpoint failed");
         assert!(
             failed.to_string().contains("not-a-folder/learner.ckpt"),
             "{failed}"
         );
-        assert!(reports.iter().all(|r| r.publication.is_none() && !r.checkpointed));
+        assert!(
+            reports
+                .iter()
+                .all(|r| r.publication.is_none() && !r.checkpointed)
+        );
         assert_eq!((l.progress().step, l.progress().weights_version), (2, 0));
         // The disk has room again: the next publication is version 1.
         std::fs::remove_file(&blocked).unwrap();

@@ -77,7 +77,6 @@ pub struct RunArgs {
     pub out: Option<PathBuf>,
 }
 
-
 fn cache_dir(args: &RunArgs) -> PathBuf {
     cache_dir_or(args.cache.as_deref())
 }
@@ -137,10 +136,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         recording,
         weights,
         duration: args.duration,
-        resources: args.resources.clone().map(|path| supervisor::resources::Sampling {
-            path,
-            every: std::time::Duration::from_secs(1),
-        }),
+        resources: args
+            .resources
+            .clone()
+            .map(|path| supervisor::resources::Sampling {
+                path,
+                every: std::time::Duration::from_secs(1),
+            }),
     };
     let summary = supervisor::run(&pipeline, &spec)?;
     print_table(&summary);

@@ -415,7 +415,11 @@ fn write_plot(samples: &[Sample], warmup_s: f64, path: &Path) -> anyhow::Result<
         ("resident memory (MiB)", |s| s.rss_kib as f64 / 1024.0, true),
         ("open file descriptors", |s| s.fds as f64, true),
         ("threads", |s| s.threads as f64, true),
-        ("the domain's shared-memory files", |s| s.domain_files as f64, false),
+        (
+            "the domain's shared-memory files",
+            |s| s.domain_files as f64,
+            false,
+        ),
     ];
     write_png(path, (WIDTH * 2, HEIGHT * 2), |root| {
         for (area, (desc, pick, per_process)) in root.split_evenly((2, 2)).iter().zip(panels) {
@@ -493,7 +497,11 @@ mod tests {
 
     #[test]
     fn a_buffer_that_fills_in_the_warmup_and_holds_is_no_growth() {
-        let mut s = rows("supervisor", |t| 50_000 + (t.min(20.0) * 1000.0) as u64, |_| 9);
+        let mut s = rows(
+            "supervisor",
+            |t| 50_000 + (t.min(20.0) * 1000.0) as u64,
+            |_| 9,
+        );
         // A file opened now and then is a spike, not a level.
         s[60].fds = 10;
         s[61].rss_kib += 3000;
@@ -504,10 +512,16 @@ mod tests {
 
     #[test]
     fn a_leak_a_descriptor_a_minute_and_a_restart_are_each_growth() {
-        let mut s = rows("learner", |t| 50_000 + (t * 100.0) as u64, |t| 9 + (t / 60.0) as u64);
+        let mut s = rows(
+            "learner",
+            |t| 50_000 + (t * 100.0) as u64,
+            |t| 9 + (t / 60.0) as u64,
+        );
         for r in &mut s[80..] {
             r.pid = 8;
         }
+        // The supervisor's rows carry the domain's files.
+        s.extend(rows("supervisor", |_| 1, |_| 1));
         let t = trends(&s, 20.0).unwrap();
         let g = growth(&t, 1024.0);
         assert_eq!(g.len(), 3, "{g:?}");
@@ -535,13 +549,24 @@ mod tests {
         let path = dir.path().join("r.csv");
         std::fs::write(&path, format!("{HEADER}\n1.000,infer,12,300,9,4,20\n")).unwrap();
         let s = read_samples(&path).unwrap();
-        assert_eq!((s[0].process.as_str(), s[0].rss_kib, s[0].domain_files), ("infer", 300, 20));
-        std::fs::write(&path, format!("{HEADER}\n1.000,infer,12,300,9,4,20\n2,infer,x,1,1,1,1\n"))
-            .unwrap();
+        assert_eq!(
+            (s[0].process.as_str(), s[0].rss_kib, s[0].domain_files),
+            ("infer", 300, 20)
+        );
+        std::fs::write(
+            &path,
+            format!("{HEADER}\n1.000,infer,12,300,9,4,20\n2,infer,x,1,1,1,1\n"),
+        )
+        .unwrap();
         let e = read_samples(&path).unwrap_err().to_string();
         assert!(e.contains("r.csv line 3: `2,infer,x,1,1,1,1`"), "{e}");
         std::fs::write(&path, "t,process\n").unwrap();
-        assert!(read_samples(&path).unwrap_err().to_string().contains("first line"));
+        assert!(
+            read_samples(&path)
+                .unwrap_err()
+                .to_string()
+                .contains("first line")
+        );
     }
 
     #[test]

@@ -300,79 +300,84 @@ fn the_boards_live_pipeline_needs_the_gstreamer_feature() {
     );
 }
 
-/// The board's live pipeline as install.sh puts it, run here for 4 s as the unit runs it
-/// (real-time priorities, pinned cores, the learner on the installed calibration with its
-/// memory from the recording) with what only the board has swapped for what stands in for
-/// it: the CSI camera for GStreamer's test source at the same size, rate and format, the
-/// UART for a UDP port no flight controller sends to. Every stage runs and stays up; the
-/// frames are detected, counted as having no pose, and not mapped.
+/// What needs the `gstreamer` feature (CI runs these alone with it: `gstreamer::`).
 #[cfg(feature = "gstreamer")]
-#[test]
-fn the_boards_live_pipeline_runs_on_stand_in_sensors() {
-    let _slot = Slot::take();
-    let tmp = tempfile::tempdir().unwrap();
-    let root = tmp.path().join("root");
-    install(&root, &[]);
-    let flight = synth_flight(&tmp.path().join("synth"), 30);
-    let pipeline = root.join("etc/gatelight/pipeline.toml");
-    let shipped = std::fs::read_to_string(&pipeline).unwrap();
-    let out = run(&["run", "--pipeline", path_str(&pipeline), "--check"]);
-    assert!(
-        !out.status.success(),
-        "the board's calibration path is its own"
-    );
-    let staged_text = staged(&shipped, &root);
-    std::fs::write(&pipeline, &staged_text).unwrap();
-    let out = ok(&["run", "--pipeline", path_str(&pipeline), "--check"]);
-    assert!(out.contains("pipeline ok: 7 stages"), "{out}");
-    let mut text = staged_text.clone();
-    for (board, stand_in) in [
-        (
-            r#""--source", "csi", "--sensor-id", "0""#,
-            r#""--source", "test""#,
-        ),
-        ("serial:/dev/ttyTHS0:921600", "udpin:127.0.0.1:0"),
-    ] {
+mod gstreamer {
+    use super::*;
+
+    /// The board's live pipeline as install.sh puts it, run here for 4 s as the unit runs it
+    /// (real-time priorities, pinned cores, the learner on the installed calibration with its
+    /// memory from the recording) with what only the board has swapped for what stands in for
+    /// it: the CSI camera for GStreamer's test source at the same size, rate and format, the
+    /// UART for a UDP port no flight controller sends to. Every stage runs and stays up; the
+    /// frames are detected, counted as having no pose, and not mapped.
+    #[test]
+    fn the_boards_live_pipeline_runs_on_stand_in_sensors() {
+        let _slot = Slot::take();
+        let tmp = tempfile::tempdir().unwrap();
+        let root = tmp.path().join("root");
+        install(&root, &[]);
+        let flight = synth_flight(&tmp.path().join("synth"), 30);
+        let pipeline = root.join("etc/gatelight/pipeline.toml");
+        let shipped = std::fs::read_to_string(&pipeline).unwrap();
+        let out = run(&["run", "--pipeline", path_str(&pipeline), "--check"]);
         assert!(
-            text.contains(board),
-            "the board's pipeline changed: {board}"
+            !out.status.success(),
+            "the board's calibration path is its own"
         );
-        text = text.replace(board, stand_in);
+        let staged_text = staged(&shipped, &root);
+        std::fs::write(&pipeline, &staged_text).unwrap();
+        let out = ok(&["run", "--pipeline", path_str(&pipeline), "--check"]);
+        assert!(out.contains("pipeline ok: 7 stages"), "{out}");
+        let mut text = staged_text.clone();
+        for (board, stand_in) in [
+            (
+                r#""--source", "csi", "--sensor-id", "0""#,
+                r#""--source", "test""#,
+            ),
+            ("serial:/dev/ttyTHS0:921600", "udpin:127.0.0.1:0"),
+        ] {
+            assert!(
+                text.contains(board),
+                "the board's pipeline changed: {board}"
+            );
+            text = text.replace(board, stand_in);
+        }
+        if !realtime_allowed() {
+            text = text.replace("realtime_priority", "# realtime_priority");
+        }
+        std::fs::write(&pipeline, on_these_cores(&text)).unwrap();
+        let d = domain("jetsonlive");
+        let (s, log) = run_stack(
+            &d,
+            &pipeline,
+            tmp.path(),
+            &[
+                "--recording".as_ref(),
+                flight.as_os_str(),
+                "--state-dir".as_ref(),
+                tmp.path().join("state").as_os_str(),
+                "--duration".as_ref(),
+                "4".as_ref(),
+            ],
+        );
+        for stage in [
+            "camera", "pencil", "infer", "pose", "mapper", "learner", "odometry",
+        ] {
+            assert_eq!(s["stages"][stage]["restarts"], 0, "{stage}: {s}\n{log}");
+        }
+        // 1440x1080 GRAY8 at 60 Hz for 4 s, less the start.
+        let frames = s["stages"]["camera"]["frames_out"].as_u64().unwrap();
+        assert!(frames >= 120, "{}", s["stages"]["camera"]);
+        assert!(s["stages"]["infer"]["frames_out"].as_u64().unwrap() > 0);
+        let pose = &s["stages"]["pose"];
+        assert!(pose["no_pose"].as_u64().unwrap() > 0, "{pose}");
+        assert_eq!(pose["frames_out"], 0, "{pose}");
+        assert!(s["map"].as_array().unwrap().is_empty(), "{}", s["map"]);
+        assert!(log.contains("learner:"), "{log}");
+        println!(
+            "{frames} frames captured, {} detected, {} without a pose; learner: {}",
+            s["stages"]["infer"]["frames_out"], pose["no_pose"], s["stages"]["learner"]
+        );
     }
-    if !realtime_allowed() {
-        text = text.replace("realtime_priority", "# realtime_priority");
-    }
-    std::fs::write(&pipeline, on_these_cores(&text)).unwrap();
-    let d = domain("jetsonlive");
-    let (s, log) = run_stack(
-        &d,
-        &pipeline,
-        tmp.path(),
-        &[
-            "--recording".as_ref(),
-            flight.as_os_str(),
-            "--state-dir".as_ref(),
-            tmp.path().join("state").as_os_str(),
-            "--duration".as_ref(),
-            "4".as_ref(),
-        ],
-    );
-    for stage in [
-        "camera", "pencil", "infer", "pose", "mapper", "learner", "odometry",
-    ] {
-        assert_eq!(s["stages"][stage]["restarts"], 0, "{stage}: {s}\n{log}");
-    }
-    // 1440x1080 GRAY8 at 60 Hz for 4 s, less the start.
-    let frames = s["stages"]["camera"]["frames_out"].as_u64().unwrap();
-    assert!(frames >= 120, "{}", s["stages"]["camera"]);
-    assert!(s["stages"]["infer"]["frames_out"].as_u64().unwrap() > 0);
-    let pose = &s["stages"]["pose"];
-    assert!(pose["no_pose"].as_u64().unwrap() > 0, "{pose}");
-    assert_eq!(pose["frames_out"], 0, "{pose}");
-    assert!(s["map"].as_array().unwrap().is_empty(), "{}", s["map"]);
-    assert!(log.contains("learner:"), "{log}");
-    println!(
-        "{frames} frames captured, {} detected, {} without a pose; learner: {}",
-        s["stages"]["infer"]["frames_out"], pose["no_pose"], s["stages"]["learner"]
-    );
 }

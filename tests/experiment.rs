@@ -4,7 +4,8 @@
 
 mod common;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use common::*;
 
@@ -23,6 +24,17 @@ fn succeed(args: &[&str]) -> (String, String) {
         stderr(&o)
     );
     (stdout(&o), stderr(&o))
+}
+
+/// The ci study, run once for the tests that start from a finished one (read only), with
+/// how long it took in `whole_s`.
+fn ci_study() -> PathBuf {
+    shared_output("study-ci", |dir| {
+        let started = std::time::Instant::now();
+        succeed(&["--profile", "ci", "--out", path_str(dir)]);
+        let whole = started.elapsed().as_secs_f64();
+        std::fs::write(dir.join("whole_s"), whole.to_string()).unwrap();
+    })
 }
 
 fn json(path: &Path) -> serde_json::Value {
@@ -392,10 +404,13 @@ fn figures(files: Vec<(String, String)>) -> Vec<(String, serde_json::Value)> {
 fn a_study_killed_at_any_moment_resumes_to_the_same_figures() {
     use rand::{Rng, SeedableRng};
     let tmp = tempfile::tempdir().unwrap();
-    let reference = tmp.path().join("reference");
-    let started = std::time::Instant::now();
-    succeed(&["--profile", "ci", "--out", path_str(&reference)]);
-    let whole = started.elapsed();
+    let reference = ci_study();
+    let whole = Duration::from_secs_f64(
+        std::fs::read_to_string(reference.join("whole_s"))
+            .unwrap()
+            .parse()
+            .unwrap(),
+    );
     let expected = figures(run_files(&reference));
 
     let dir = tmp.path().join("killed");
@@ -439,16 +454,17 @@ fn a_study_killed_at_any_moment_resumes_to_the_same_figures() {
 #[test]
 fn a_study_on_a_full_disk_names_the_file_and_keeps_what_it_had() {
     let tmp = tempfile::tempdir().unwrap();
-    let Some(disk) = SmallDisk::mount(&tmp.path().join("disk"), 32 * 1024) else {
-        eprintln!("cannot mount a tmpfs here (not root?): the full-disk test needs one");
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI runs as root and must run this test"
-        );
+    let Some(disk) = SmallDisk::mount_or_skip(&tmp.path().join("disk"), 32 * 1024) else {
         return;
     };
     let dir = disk.0.join("study");
-    succeed(&["--profile", "ci", "--out", path_str(&dir)]);
+    let copied = std::process::Command::new("cp")
+        .arg("-r")
+        .arg(ci_study())
+        .arg(&dir)
+        .status()
+        .unwrap();
+    assert!(copied.success());
     for lost in [
         "b2d-derpp-seed0.json",
         "d2b-er-seed0.json",
@@ -457,14 +473,7 @@ fn a_study_on_a_full_disk_names_the_file_and_keeps_what_it_had() {
         std::fs::remove_file(dir.join("runs").join(lost)).unwrap();
     }
     let kept = run_files(&dir);
-    {
-        use std::io::Write;
-        let mut filler = std::fs::File::create(disk.0.join("filler")).unwrap();
-        let block = vec![0u8; 64 * 1024];
-        while filler.write_all(&block).is_ok() {}
-        // The last blocks of the disk, a few bytes at a time.
-        while filler.write_all(&[0u8; 512]).is_ok() {}
-    }
+    disk.fill();
     let o = study(&["--profile", "ci", "--out", path_str(&dir)]);
     let err = stderr(&o);
     assert!(!o.status.success(), "{err}");
@@ -475,11 +484,6 @@ fn a_study_on_a_full_disk_names_the_file_and_keeps_what_it_had() {
         "the error names no path: {err}"
     );
     assert_eq!(run_files(&dir), kept, "a run file already there changed");
-    let tmp_files: Vec<String> = std::fs::read_dir(dir.join("runs"))
-        .unwrap()
-        .flatten()
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| n.ends_with(".tmp"))
-        .collect();
+    let tmp_files = temporaries(&dir.join("runs"));
     assert!(tmp_files.is_empty(), "{tmp_files:?}");
 }

@@ -11,16 +11,13 @@ use std::sync::OnceLock;
 
 use common::*;
 use gatelight_ipc::messages::now_ns;
-use gatelight_sensors::autopilot::{Autopilot, AutopilotLog, Flight};
+use gatelight_sensors::autopilot::{Autopilot, AutopilotLog, Disorder, Flight};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
 /// 150 frames, 30 Hz, one continuous flight at full light.
 fn recording() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("gatelight-live-{}", std::process::id()));
-        synth_flight(&dir, 150)
-    })
+    DIR.get_or_init(|| shared_flight(150))
 }
 
 /// The recording's drone poses (poses.csv), as its file camera would give them.
@@ -114,13 +111,14 @@ fn fly(
     quiet: fn(f64) -> bool,
     camera: fn(u64) -> String,
 ) -> (serde_json::Value, AutopilotLog, u64, String) {
-    fly_over(Link::Udp, test, quiet, camera)
+    fly_over(Link::Udp, test, quiet, Disorder::default(), camera)
 }
 
 fn fly_over(
     link: Link,
     test: &str,
     quiet: fn(f64) -> bool,
+    disorder: Disorder,
     camera: fn(u64) -> String,
 ) -> (serde_json::Value, AutopilotLog, u64, String) {
     let _slot = Slot::take();
@@ -135,6 +133,7 @@ fn fly_over(
     let flight = Flight {
         quiet,
         garbage_after_s: (link == Link::Udp).then_some(1.0),
+        disorder,
         ..Flight::px4(poses, start_ns)
     };
     let flying = autopilot.fly(flight, now_ns).unwrap();
@@ -227,7 +226,13 @@ fn poses_over_a_serial_line_map_the_gates() {
     if !socat_found() {
         return;
     }
-    let (s, log, boot_ns, text) = fly_over(Link::Serial, "serial", |_| false, file_camera);
+    let (s, log, boot_ns, text) = fly_over(
+        Link::Serial,
+        "serial",
+        |_| false,
+        Disorder::default(),
+        file_camera,
+    );
     let odo = &s["stages"]["odometry"];
     assert!(log.timesync_answers > 3, "{}\n{text}", log.timesync_answers);
     assert!(
@@ -272,223 +277,266 @@ fn a_silent_flight_controller_is_counted_and_its_frames_are_not_mapped() {
     assert!(text.contains("had no drone pose"), "{text}");
 }
 
-/// The recording's frames through GStreamer (the `files` preset, GRAY8, paced at 30 Hz
-/// from `start_ns`) with the poses from the flight controller.
-#[cfg(feature = "gstreamer")]
-fn gstreamer_files_camera(start_ns: u64) -> String {
-    let location = recording().join("frames/%06d.png");
-    format!(
-        r#""--source", "files", "--location", "{}", "--width", "320", "--height", "240", "--fps", "30", "--format", "gray8", "--start-at-ns", "{start_ns}""#,
-        location.display()
-    )
-}
-
-#[cfg(feature = "gstreamer")]
+/// A link that repeats every pose, swaps every seventh with the next and floods 2,000
+/// copies at once every second: odometry passes each pose on once and in order, counts
+/// every copy and late pose as dropped, and the chain and the map are as on a clean link.
 #[test]
-fn frames_through_gstreamer_and_poses_over_mavlink_map_the_gates() {
-    let (s, _, _, text) = fly("gstfiles", |_| false, gstreamer_files_camera);
-    let camera = &s["stages"]["camera"];
-    let pose = &s["stages"]["pose"];
-    assert!(camera["frames_out"].as_u64().unwrap() >= 140, "{camera}");
-    assert_eq!(camera["bad"], 0, "{camera}");
-    let (pin, pout, nopose) = pose_frames(&s);
-    assert!(nopose <= 2, "{pose}");
-    // A live camera publishes no truth: the map is held against the recording's gates.
-    let truth: Vec<[f64; 3]> = std::fs::read_to_string(recording().join("gates.csv"))
-        .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| {
-            let v: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
-            [v[1], v[2], v[3]]
-        })
-        .collect();
-    let map = s["map"].as_array().unwrap();
-    assert!(!map.is_empty(), "nothing mapped: {s}\n{text}");
-    let errors: Vec<f64> = map
-        .iter()
-        .map(|g| {
-            let p = [&g["x"], &g["y"], &g["z"]].map(|v| v.as_f64().unwrap());
-            truth
-                .iter()
-                .map(|t| {
-                    ((p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + (p[2] - t[2]).powi(2)).sqrt()
-                })
-                .fold(f64::INFINITY, f64::min)
-        })
-        .collect();
-    let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+fn a_flooding_repeating_reordering_link_is_counted_and_maps_as_a_clean_one() {
+    let disorder = Disorder {
+        copies: 2,
+        swap_every: 7,
+        burst: 2000,
+    };
+    let (s, log, _, text) = fly_over(Link::Udp, "disorder", |_| false, disorder, file_camera);
+    let odo = &s["stages"]["odometry"];
+    let (published, dropped) = (
+        odo["frames_out"].as_u64().unwrap(),
+        odo["dropped"].as_u64().unwrap(),
+    );
+    // No pose passed on twice; the 5 s flight's at 100 Hz all passed (the late ones of a
+    // swapped pair left out).
+    assert!(published <= log.poses_sent, "{odo} of {log:?}");
+    assert!(published >= 500 * 6 / 7, "{odo} of {log:?}");
+    // Each copy and each late pose received is counted (loopback can lose datagrams of a
+    // burst when the socket's buffer fills).
+    assert!(
+        published + dropped <= log.odometry_sent && dropped >= published,
+        "{odo} of {log:?}"
+    );
+    assert_eq!(odo["stalls"], 0, "{odo}");
+    assert_eq!(odo["restarts"], 0, "{odo}");
+    for stage in ["camera", "pencil", "infer", "pose", "mapper"] {
+        let st = &s["stages"][stage];
+        assert!(st["frames_out"].as_u64().unwrap() >= 140, "{stage}: {st}");
+    }
+    let (_, _, nopose) = pose_frames(&s);
+    assert!(nopose <= 2, "{}", s["stages"]["pose"]);
+    let mean = s["map_error_m"]["mean"].as_f64().unwrap();
     println!(
-        "gstreamer files: map error {mean:.3} m; pose {pin} in, {pout} out, {nopose} without a pose"
+        "odometry: {published} poses passed on, {dropped} dropped of {} datagrams ({} poses)",
+        log.odometry_sent, log.poses_sent
     );
     assert!(mean <= 0.3, "map error {mean} m: {}\n{text}", s["map"]);
 }
 
-/// The shipped pipeline with a live camera (`camera`: the args' items) and the pose
-/// stage on the lab calibration, run for `seconds`.
+/// What needs the `gstreamer` feature (CI runs these alone with it: `gstreamer::`).
 #[cfg(feature = "gstreamer")]
-fn run_live_camera(test: &str, camera: &str, seconds: f64) -> (serde_json::Value, String) {
-    let _slot = Slot::take();
-    let tmp = tempfile::tempdir().unwrap();
-    let d = domain(test);
-    let cal = workspace().join("config/cameras/lab-1440x1080.toml");
-    let p = pipeline(tmp.path(), |t| {
-        t.replace(
-            r#"args = ["--recording", "{recording}", "--rate", "realtime"]"#,
-            &format!("args = [{camera}]"),
-        )
-        .replace(
-            r#"args = ["--recording", "{recording}"]"#,
-            &format!(r#"args = ["--calibration", "{}"]"#, cal.display()),
-        )
-        .replace(
-            "name = \"camera\"\n",
-            "name = \"camera\"\nmax_restarts = 10\n",
-        )
-    });
-    let seconds = seconds.to_string();
-    run_stack(
-        &d,
-        &p,
-        tmp.path(),
-        &["--duration".as_ref(), seconds.as_ref()],
-    )
-}
+mod gstreamer {
+    use super::*;
 
-#[cfg(feature = "gstreamer")]
-#[test]
-fn a_test_source_gives_its_rate_in_every_format_and_pencil_takes_each() {
-    for (format, width, height) in [("gray8", 1280, 960), ("nv12", 640, 480), ("rgb", 640, 480)] {
-        let camera = format!(
-            r#""--source", "test", "--pattern", "ball", "--width", "{width}", "--height", "{height}", "--fps", "60", "--format", "{format}""#
-        );
-        let (s, text) = run_live_camera(&format!("test-{format}"), &camera, 3.0);
-        let cam = &s["stages"]["camera"];
-        let pencil = &s["stages"]["pencil"];
-        let frames = cam["frames_out"].as_u64().unwrap();
-        // 3 s at 60 Hz, less the pipeline's start.
-        assert!((120..=190).contains(&frames), "{format}: {cam}\n{text}");
-        assert_eq!(cam["restarts"], 0, "{format}: {cam}");
-        assert_eq!(
-            pencil["bad"], 0,
-            "{format}: pencil refused frames: {pencil}"
-        );
-        assert!(
-            pencil["frames_out"].as_u64().unwrap() >= frames * 8 / 10,
-            "{format}: {pencil} of {frames}"
-        );
-        // No flight controller: every detected frame is counted as having no pose.
+    /// The recording's frames through GStreamer (the `files` preset, GRAY8, paced at 30 Hz
+    /// from `start_ns`) with the poses from the flight controller.
+    fn gstreamer_files_camera(start_ns: u64) -> String {
+        let location = recording().join("frames/%06d.png");
+        format!(
+            r#""--source", "files", "--location", "{}", "--width", "320", "--height", "240", "--fps", "30", "--format", "gray8", "--start-at-ns", "{start_ns}""#,
+            location.display()
+        )
+    }
+
+    #[test]
+    fn frames_through_gstreamer_and_poses_over_mavlink_map_the_gates() {
+        let (s, _, _, text) = fly("gstfiles", |_| false, gstreamer_files_camera);
+        let camera = &s["stages"]["camera"];
         let pose = &s["stages"]["pose"];
-        assert_eq!(pose["frames_out"], 0, "{format}: {pose}");
-    }
-}
-
-#[cfg(feature = "gstreamer")]
-#[test]
-fn a_camera_that_errors_is_restarted_with_gstreamers_message() {
-    // identity's error-after stands for a camera unplugged after 30 frames (1 s).
-    let camera = r#""--source", "gst", "--launch", "videotestsrc is-live=true ! video/x-raw,format=GRAY8,width=320,height=240,framerate=30/1 ! identity error-after=30 ! appsink name=sink max-buffers=1 drop=true sync=false", "--width", "320", "--height", "240""#;
-    let (s, text) = run_live_camera("unplugged", camera, 5.0);
-    let cam = &s["stages"]["camera"];
-    assert!(cam["restarts"].as_u64().unwrap() >= 1, "{cam}\n{text}");
-    // Frames flowed again after the restart.
-    assert!(cam["frames_out"].as_u64().unwrap() > 30, "{cam}");
-    assert!(text.contains("GStreamer error"), "{text}");
-    assert!(
-        s["given_up"].as_array().unwrap().is_empty(),
-        "{}",
-        s["given_up"]
-    );
-}
-
-#[cfg(feature = "gstreamer")]
-#[test]
-fn a_stalled_camera_is_counted() {
-    // A source that hangs 0.7 s on every frame: each gap is a stall of a 300 ms deadline.
-    let camera = r#""--source", "gst", "--launch", "videotestsrc is-live=true ! video/x-raw,format=GRAY8,width=320,height=240,framerate=30/1 ! identity sleep-time=700000 ! appsink name=sink max-buffers=1 drop=true sync=false", "--width", "320", "--height", "240", "--stall-ms", "300""#;
-    let (s, text) = run_live_camera("stalled", camera, 3.0);
-    let cam = &s["stages"]["camera"];
-    let frames = cam["frames_out"].as_u64().unwrap();
-    assert!((2..=6).contains(&frames), "{cam}\n{text}");
-    assert!(cam["stalls"].as_u64().unwrap() >= 2, "{cam}\n{text}");
-    assert_eq!(cam["restarts"], 0, "{cam}");
-}
-
-/// config/pipeline-live.toml as shipped passes `gatelight run --check`; with the camera
-/// at another aspect ratio than its calibration it stops, naming the calibration file.
-#[cfg(feature = "gstreamer")]
-#[test]
-fn the_live_pipeline_is_checked_before_anything_starts() {
-    let tmp = tempfile::tempdir().unwrap();
-    let shipped = std::fs::read_to_string(workspace().join("config/pipeline-live.toml"))
-        .unwrap()
-        .replace(
-            "config/cameras/",
-            &format!("{}/", workspace().join("config/cameras").display()),
+        assert!(camera["frames_out"].as_u64().unwrap() >= 140, "{camera}");
+        assert_eq!(camera["bad"], 0, "{camera}");
+        let (pin, pout, nopose) = pose_frames(&s);
+        assert!(nopose <= 2, "{pose}");
+        // A live camera publishes no truth: the map is held against the recording's gates.
+        let truth: Vec<[f64; 3]> = std::fs::read_to_string(recording().join("gates.csv"))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| {
+                let v: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+                [v[1], v[2], v[3]]
+            })
+            .collect();
+        let map = s["map"].as_array().unwrap();
+        assert!(!map.is_empty(), "nothing mapped: {s}\n{text}");
+        let errors: Vec<f64> = map
+            .iter()
+            .map(|g| {
+                let p = [&g["x"], &g["y"], &g["z"]].map(|v| v.as_f64().unwrap());
+                truth
+                    .iter()
+                    .map(|t| {
+                        ((p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + (p[2] - t[2]).powi(2))
+                            .sqrt()
+                    })
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .collect();
+        let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+        println!(
+            "gstreamer files: map error {mean:.3} m; pose {pin} in, {pout} out, {nopose} without a pose"
         );
-    let good = tmp.path().join("live.toml");
-    std::fs::write(&good, &shipped).unwrap();
-    let out = ok(&["run", "--pipeline", path_str(&good), "--check"]);
-    assert!(out.contains("pipeline ok: 6 stages"), "{out}");
-    let bad = tmp.path().join("bad.toml");
-    std::fs::write(&bad, shipped.replace("\"1080\"", "\"800\"")).unwrap();
-    let o = run(&["run", "--pipeline", path_str(&bad), "--check"]);
-    let err = stderr(&o);
-    assert!(!o.status.success());
-    assert!(
-        err.contains("bad.toml") && err.contains("lab-1440x1080.toml") && err.contains("1440x800"),
-        "{err}"
-    );
-}
+        assert!(mean <= 0.3, "map error {mean} m: {}\n{text}", s["map"]);
+    }
 
-#[cfg(feature = "gstreamer")]
-#[test]
-fn bench_camera_times_the_hot_path_against_a_memcpy() {
-    let text = ok(&["bench", "camera", "--frames", "20", "--json"]);
-    let cases: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let cases = cases.as_array().unwrap();
-    assert_eq!(cases.len(), 2, "{text}");
-    assert_eq!(cases[0]["bytes"], 1280 * 800);
-    assert_eq!(cases[1]["bytes"], 1440 * 1080 * 3);
-    for c in cases {
-        for k in ["publish", "memcpy", "delivery"] {
-            assert!(c[k]["p50_us"].as_f64().unwrap() > 0.0, "{k}: {c}");
+    /// The shipped pipeline with a live camera (`camera`: the args' items) and the pose
+    /// stage on the lab calibration, run for `seconds`.
+    fn run_live_camera(test: &str, camera: &str, seconds: f64) -> (serde_json::Value, String) {
+        let _slot = Slot::take();
+        let tmp = tempfile::tempdir().unwrap();
+        let d = domain(test);
+        let cal = workspace().join("config/cameras/lab-1440x1080.toml");
+        let p = pipeline(tmp.path(), |t| {
+            t.replace(
+                r#"args = ["--recording", "{recording}", "--rate", "realtime"]"#,
+                &format!("args = [{camera}]"),
+            )
+            .replace(
+                r#"args = ["--recording", "{recording}"]"#,
+                &format!(r#"args = ["--calibration", "{}"]"#, cal.display()),
+            )
+            .replace(
+                "name = \"camera\"\n",
+                "name = \"camera\"\nmax_restarts = 10\n",
+            )
+        });
+        let seconds = seconds.to_string();
+        run_stack(
+            &d,
+            &p,
+            tmp.path(),
+            &["--duration".as_ref(), seconds.as_ref()],
+        )
+    }
+
+    #[test]
+    fn a_test_source_gives_its_rate_in_every_format_and_pencil_takes_each() {
+        for (format, width, height) in [("gray8", 1280, 960), ("nv12", 640, 480), ("rgb", 640, 480)]
+        {
+            let camera = format!(
+                r#""--source", "test", "--pattern", "ball", "--width", "{width}", "--height", "{height}", "--fps", "60", "--format", "{format}""#
+            );
+            let (s, text) = run_live_camera(&format!("test-{format}"), &camera, 3.0);
+            let cam = &s["stages"]["camera"];
+            let pencil = &s["stages"]["pencil"];
+            let frames = cam["frames_out"].as_u64().unwrap();
+            // 3 s at 60 Hz, less the pipeline's start.
+            assert!((120..=190).contains(&frames), "{format}: {cam}\n{text}");
+            assert_eq!(cam["restarts"], 0, "{format}: {cam}");
+            assert_eq!(
+                pencil["bad"], 0,
+                "{format}: pencil refused frames: {pencil}"
+            );
+            assert!(
+                pencil["frames_out"].as_u64().unwrap() >= frames * 8 / 10,
+                "{format}: {pencil} of {frames}"
+            );
+            // No flight controller: every detected frame is counted as having no pose.
+            let pose = &s["stages"]["pose"];
+            assert_eq!(pose["frames_out"], 0, "{format}: {pose}");
         }
-        assert!(c["p50_ratio"].as_f64().unwrap() > 0.0, "{c}");
     }
-}
 
-#[cfg(feature = "gstreamer")]
-#[test]
-fn bench_live_runs_both_pipelines_on_one_flight() {
-    let _slot = Slot::take();
-    let tmp = tempfile::tempdir().unwrap();
-    let text = ok(&[
-        "bench",
-        "live",
-        "--frames",
-        "120",
-        "--runs",
-        "1",
-        "--json",
-        "--cache",
-        path_str(tmp.path()),
-    ]);
-    let r: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let runs = r["runs"].as_array().unwrap();
-    assert_eq!(runs.len(), 2, "{text}");
-    assert_eq!(runs[0]["pipeline"], "file camera");
-    assert_eq!(runs[1]["pipeline"], "live");
-    for run in runs {
-        let captured = run["frames_captured"].as_u64().unwrap();
-        assert!(captured >= 110, "{run}");
-        // Every frame the live pose stage saw was mapped but those at the flight's edges.
+    #[test]
+    fn a_camera_that_errors_is_restarted_with_gstreamers_message() {
+        // identity's error-after stands for a camera unplugged after 30 frames (1 s).
+        let camera = r#""--source", "gst", "--launch", "videotestsrc is-live=true ! video/x-raw,format=GRAY8,width=320,height=240,framerate=30/1 ! identity error-after=30 ! appsink name=sink max-buffers=1 drop=true sync=false", "--width", "320", "--height", "240""#;
+        let (s, text) = run_live_camera("unplugged", camera, 5.0);
+        let cam = &s["stages"]["camera"];
+        assert!(cam["restarts"].as_u64().unwrap() >= 1, "{cam}\n{text}");
+        // Frames flowed again after the restart.
+        assert!(cam["frames_out"].as_u64().unwrap() > 30, "{cam}");
+        assert!(text.contains("GStreamer error"), "{text}");
         assert!(
-            run["frames_mapped"].as_u64().unwrap() >= captured * 8 / 10,
-            "{run}"
+            s["given_up"].as_array().unwrap().is_empty(),
+            "{}",
+            s["given_up"]
         );
-        assert!(run["end_to_end_us"]["p50"].as_f64().unwrap() > 0.0, "{run}");
-        assert!(run["map_error_mean_m"].as_f64().is_some(), "{run}");
     }
-    assert!(r["p50_ratio"].as_f64().unwrap() > 0.0, "{text}");
+
+    #[test]
+    fn a_stalled_camera_is_counted() {
+        // A source that hangs 0.7 s on every frame: each gap is a stall of a 300 ms deadline.
+        let camera = r#""--source", "gst", "--launch", "videotestsrc is-live=true ! video/x-raw,format=GRAY8,width=320,height=240,framerate=30/1 ! identity sleep-time=700000 ! appsink name=sink max-buffers=1 drop=true sync=false", "--width", "320", "--height", "240", "--stall-ms", "300""#;
+        let (s, text) = run_live_camera("stalled", camera, 3.0);
+        let cam = &s["stages"]["camera"];
+        let frames = cam["frames_out"].as_u64().unwrap();
+        assert!((2..=6).contains(&frames), "{cam}\n{text}");
+        assert!(cam["stalls"].as_u64().unwrap() >= 2, "{cam}\n{text}");
+        assert_eq!(cam["restarts"], 0, "{cam}");
+    }
+
+    /// config/pipeline-live.toml as shipped passes `gatelight run --check`; with the camera
+    /// at another aspect ratio than its calibration it stops, naming the calibration file.
+    #[test]
+    fn the_live_pipeline_is_checked_before_anything_starts() {
+        let tmp = tempfile::tempdir().unwrap();
+        let shipped = std::fs::read_to_string(workspace().join("config/pipeline-live.toml"))
+            .unwrap()
+            .replace(
+                "config/cameras/",
+                &format!("{}/", workspace().join("config/cameras").display()),
+            );
+        let good = tmp.path().join("live.toml");
+        std::fs::write(&good, &shipped).unwrap();
+        let out = ok(&["run", "--pipeline", path_str(&good), "--check"]);
+        assert!(out.contains("pipeline ok: 6 stages"), "{out}");
+        let bad = tmp.path().join("bad.toml");
+        std::fs::write(&bad, shipped.replace("\"1080\"", "\"800\"")).unwrap();
+        let o = run(&["run", "--pipeline", path_str(&bad), "--check"]);
+        let err = stderr(&o);
+        assert!(!o.status.success());
+        assert!(
+            err.contains("bad.toml")
+                && err.contains("lab-1440x1080.toml")
+                && err.contains("1440x800"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn bench_camera_times_the_hot_path_against_a_memcpy() {
+        let text = ok(&["bench", "camera", "--frames", "20", "--json"]);
+        let cases: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let cases = cases.as_array().unwrap();
+        assert_eq!(cases.len(), 2, "{text}");
+        assert_eq!(cases[0]["bytes"], 1280 * 800);
+        assert_eq!(cases[1]["bytes"], 1440 * 1080 * 3);
+        for c in cases {
+            for k in ["publish", "memcpy", "delivery"] {
+                assert!(c[k]["p50_us"].as_f64().unwrap() > 0.0, "{k}: {c}");
+            }
+            assert!(c["p50_ratio"].as_f64().unwrap() > 0.0, "{c}");
+        }
+    }
+
+    #[test]
+    fn bench_live_runs_both_pipelines_on_one_flight() {
+        let _slot = Slot::take();
+        let tmp = tempfile::tempdir().unwrap();
+        let text = ok(&[
+            "bench",
+            "live",
+            "--frames",
+            "120",
+            "--runs",
+            "1",
+            "--json",
+            "--cache",
+            path_str(tmp.path()),
+        ]);
+        let r: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let runs = r["runs"].as_array().unwrap();
+        assert_eq!(runs.len(), 2, "{text}");
+        assert_eq!(runs[0]["pipeline"], "file camera");
+        assert_eq!(runs[1]["pipeline"], "live");
+        for run in runs {
+            let captured = run["frames_captured"].as_u64().unwrap();
+            assert!(captured >= 110, "{run}");
+            // Every frame the live pose stage saw was mapped but those at the flight's edges.
+            assert!(
+                run["frames_mapped"].as_u64().unwrap() >= captured * 8 / 10,
+                "{run}"
+            );
+            assert!(run["end_to_end_us"]["p50"].as_f64().unwrap() > 0.0, "{run}");
+            assert!(run["map_error_mean_m"].as_f64().is_some(), "{run}");
+        }
+        assert!(r["p50_ratio"].as_f64().unwrap() > 0.0, "{text}");
+    }
 }

@@ -12,7 +12,7 @@ use common::*;
 #[test]
 fn the_shipped_weights_map_the_default_flight() {
     let dir = tempfile::tempdir().unwrap();
-    let rec = synth_flight(dir.path(), 150);
+    let rec = shared_flight(150);
     let r: serde_json::Value =
         serde_json::from_str(&ok(&["map", "--recording", path_str(&rec), "--json"])).unwrap();
     assert_eq!(r["frames"], 150);
@@ -183,8 +183,7 @@ fn map_report(rec: &std::path::Path, extra: &[&str]) -> serde_json::Value {
 /// false detections scattered at random are never confirmed as gates.
 #[test]
 fn the_oracle_maps_the_gates_exactly_and_stated_errors_degrade_it() {
-    let dir = tempfile::tempdir().unwrap();
-    let rec = synth_flight(dir.path(), 150);
+    let rec = shared_flight(150);
     let perfect = map_report(&rec, &["--detector", "oracle"]);
     let (mean, max) = (
         perfect["map_error_m"][0].as_f64().unwrap(),
@@ -269,7 +268,7 @@ fn observation_rows(path: &std::path::Path) -> Vec<(f64, f64, bool)> {
 #[test]
 fn the_range_fit_brings_near_detections_to_their_true_range() {
     let dir = tempfile::tempdir().unwrap();
-    let rec = synth_flight(dir.path(), 150);
+    let rec = shared_flight(150);
     let (on, off) = (dir.path().join("on.csv"), dir.path().join("off.csv"));
     let fitted = map_report(&rec, &["--observations", path_str(&on)]);
     let plain = map_report(

@@ -13,10 +13,7 @@ use common::*;
 /// 150 frames, 30 Hz, one continuous flight at full light.
 fn recording() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("gatelight-record-{}", std::process::id()));
-        synth_flight(&dir, 150)
-    })
+    DIR.get_or_init(|| shared_flight(150))
 }
 
 /// The shipped pipeline with a record stage writing into `out` with `extra` args.
@@ -133,12 +130,7 @@ fn a_recorded_flight_is_checked_labelled_and_evaluated_as_the_recording_is() {
 #[test]
 fn on_a_full_disk_recording_stops_naming_the_path_and_keeps_what_it_wrote() {
     let tmp = tempfile::tempdir().unwrap();
-    let Some(disk) = SmallDisk::mount(&tmp.path().join("disk"), 1024) else {
-        eprintln!("cannot mount a tmpfs here (not root?): the full-disk test needs one");
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI runs as root and must run this test"
-        );
+    let Some(disk) = SmallDisk::mount_or_skip(&tmp.path().join("disk"), 1024) else {
         return;
     };
     let out = disk.0.join("flight");
@@ -161,10 +153,7 @@ fn on_a_full_disk_recording_stops_naming_the_path_and_keeps_what_it_wrote() {
         listed >= 1 && listed <= written,
         "{listed} listed, {written} written"
     );
-    let tmp_files: Vec<_> = walk(&out)
-        .into_iter()
-        .filter(|p| p.extension().is_some_and(|e| e == "tmp"))
-        .collect();
+    let tmp_files = temporaries(&out);
     assert!(tmp_files.is_empty(), "{tmp_files:?}");
     // The rest of the stack flew on.
     assert_eq!(
@@ -172,19 +161,6 @@ fn on_a_full_disk_recording_stops_naming_the_path_and_keeps_what_it_wrote() {
         "{}",
         s["stages"]["camera"]
     );
-}
-
-fn walk(dir: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir(dir).unwrap().flatten() {
-        let p = e.path();
-        if p.is_dir() {
-            out.extend(walk(&p));
-        } else {
-            out.push(p);
-        }
-    }
-    out
 }
 
 /// `gatelight record` killed with SIGKILL at seeded random moments, again and again,

@@ -16,10 +16,7 @@ const FRAMES: usize = 60;
 /// 60 frames, 30 Hz, one continuous flight at full light.
 fn recording() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("gatelight-rosbag-{}", std::process::id()));
-        synth_flight(&dir, FRAMES)
-    })
+    DIR.get_or_init(|| shared_flight(FRAMES))
 }
 
 /// The bag of the recording with `--image IMAGE --pose POSE`; `None` without the peers.

@@ -14,10 +14,7 @@ use common::*;
 /// One recording for every test: 150 frames, 30 Hz, one continuous flight at full light.
 fn recording() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("gatelight-stack-{}", std::process::id()));
-        synth_flight(&dir, 150)
-    })
+    DIR.get_or_init(|| shared_flight(150))
 }
 
 fn start(domain: &str, pipeline: &Path, summary: &Path, env: &[(&str, &str)]) -> Child {
@@ -878,7 +875,13 @@ fn the_learner_publishes_weights_that_infer_swaps_in() {
     assert!(out.status.success(), "{err}");
     let s = summary(&sum);
     let learner = &s["stages"]["learner"];
-    assert!(learner["frames_in"].as_u64().unwrap() > 50, "{learner}");
+    // It takes the newest frame after each step, so how many it takes depends on how
+    // long its steps run on this machine; every frame is taken or counted as dropped.
+    let (taken, dropped) = (
+        learner["frames_in"].as_u64().unwrap(),
+        learner["dropped"].as_u64().unwrap(),
+    );
+    assert!(taken >= 16 && taken + dropped >= 140, "{learner}");
     assert!(
         learner["model_version"].as_u64().unwrap() >= 2,
         "{learner}\n{err}"
@@ -1395,12 +1398,7 @@ fn a_learner_killed_at_any_moment_leaves_a_checkpoint_that_loads() {
     assert_eq!(s["stages"]["infer"]["restarts"], 0, "{}", s["stages"]);
     // A kill mid-write leaves a temporary folder; the next learner removes it at its start,
     // so at most the last incarnation's (stopped by SIGTERM between writes: none) is left.
-    let tmp_files: Vec<_> = std::fs::read_dir(tmp.path())
-        .unwrap()
-        .flatten()
-        .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
-        .map(|e| e.file_name())
-        .collect();
+    let tmp_files = temporaries(tmp.path());
     assert!(tmp_files.is_empty(), "{tmp_files:?}");
     eprintln!(
         "unfinished writes removed at restarts: {}",
@@ -1417,12 +1415,7 @@ fn a_learner_killed_at_any_moment_leaves_a_checkpoint_that_loads() {
 fn the_learner_on_a_full_disk_names_it_and_the_stack_flies_on() {
     let _slot = Slot::take();
     let tmp = tempfile::tempdir().unwrap();
-    let Some(disk) = SmallDisk::mount(&tmp.path().join("disk"), 8 * 1024) else {
-        eprintln!("cannot mount a tmpfs here (not root?): the full-disk test needs one");
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI runs as root and must run this test"
-        );
+    let Some(disk) = SmallDisk::mount_or_skip(&tmp.path().join("disk"), 8 * 1024) else {
         return;
     };
     let ckpt = disk.0.join("learner.ckpt");
@@ -1439,12 +1432,7 @@ fn the_learner_on_a_full_disk_names_it_and_the_stack_flies_on() {
     assert!(out.status.success(), "{}", stderr(&out));
     let old = std::fs::read(&ckpt).expect("the first flight checkpointed");
     // Then the disk fills up.
-    {
-        use std::io::Write;
-        let mut filler = std::fs::File::create(disk.0.join("filler")).unwrap();
-        let block = vec![0u8; 64 * 1024];
-        while filler.write_all(&block).is_ok() {}
-    }
+    disk.fill();
     let sum = tmp.path().join("summary.json");
     let out = finish(start(&domain("fullckpt2"), &p, &sum, &[]));
     let err = stderr(&out);
@@ -1484,32 +1472,34 @@ fn the_learner_on_a_full_disk_names_it_and_the_stack_flies_on() {
         old,
         "the old checkpoint changed"
     );
-    let left: Vec<_> = std::fs::read_dir(&disk.0)
-        .unwrap()
-        .flatten()
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| n.ends_with(".tmp"))
-        .collect();
+    let left = temporaries(&disk.0);
     assert!(left.is_empty(), "{left:?}");
 }
 
 /// `gatelight soak` as a user runs it, shortened: the stack with the DER++ learner
-/// checkpointing on a looped recording, every process sampled each second.
-/// The learner's window and replay memory are a quarter of the shipped soak's (64 and 50
-/// frames), so that its allocator settles within a CI-sized warm-up.
+/// checkpointing on a looped recording (without it where `learner` is false), every
+/// process sampled each second. The learner's window and replay memory are a quarter of
+/// the shipped soak's (64 and 50 frames), so that its allocator settles within a
+/// CI-sized warm-up.
 fn soak(
     name: &str,
     duration: &str,
     warmup: &str,
+    learner: bool,
     env: &[(&str, &str)],
 ) -> (Output, serde_json::Value) {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("soak");
     let text = std::fs::read_to_string(workspace().join("config/pipeline-soak.toml")).unwrap();
-    let edited = text
+    let mut edited = text
         .replace("\"--window\", \"256\"", "\"--window\", \"64\"")
         .replace("\"--buffer\", \"200\"", "\"--buffer\", \"50\"");
     assert_ne!(edited, text);
+    if !learner {
+        let at = edited.find("[[stage]]\nname = \"learner\"").unwrap();
+        let end = at + 1 + edited[at + 1..].find("[[stage]]").unwrap();
+        edited.replace_range(at..end, "");
+    }
     let pipeline = tmp.path().join("pipeline-soak.toml");
     std::fs::write(&pipeline, edited).unwrap();
     let mut c = bin();
@@ -1532,7 +1522,7 @@ fn soak(
         "the plot is missing"
     );
     assert!(
-        out.join("state/learner.safetensors").is_file(),
+        !learner || out.join("state/learner.safetensors").is_file(),
         "no checkpoint"
     );
     (o, serde_json::from_str(&report).unwrap())
@@ -1545,7 +1535,7 @@ fn soak(
 #[test]
 fn a_soak_with_the_learner_grows_nothing_after_its_warmup() {
     let _slot = Slot::take();
-    let (o, r) = soak("soak", "150s", "60s", &[]);
+    let (o, r) = soak("soak", "150s", "60s", true, &[]);
     let text = stdout(&o);
     assert!(o.status.success(), "{text}\n{}", stderr(&o));
     assert!(text.contains("nothing grew after the warm-up"), "{text}");
@@ -1586,16 +1576,17 @@ fn a_soak_with_the_learner_grows_nothing_after_its_warmup() {
     );
 }
 
-/// The same soak with pencil keeping 32 KiB for good at each wake-up (about 1 MiB a
-/// second): the soak fails and names pencil's memory.
+/// A shorter soak of the onboard stages (no learner) with pencil keeping 64 KiB for good
+/// at each wake-up (about 2 MiB a second): the soak fails and names pencil's memory.
 #[test]
 fn a_soak_finds_a_stage_that_leaks() {
     let _slot = Slot::take();
     let (o, r) = soak(
         "leak",
-        "60s",
-        "20s",
-        &[("GATELIGHT_FAULT", "pencil:leak:32")],
+        "30s",
+        "10s",
+        false,
+        &[("GATELIGHT_FAULT", "pencil:leak:64")],
     );
     assert!(!o.status.success(), "{}", stdout(&o));
     assert_eq!(r["passed"], false);

@@ -25,7 +25,31 @@ pub struct AutopilotLog {
     /// (message id, interval µs) of each MAV_CMD_SET_MESSAGE_INTERVAL.
     pub interval_requests: Vec<(u32, f32)>,
     pub timesync_answers: u64,
+    /// ODOMETRY datagrams sent, copies included.
     pub odometry_sent: u64,
+    /// Distinct poses sent.
+    pub poses_sent: u64,
+}
+
+/// What a link does to the stream besides losing it (a radio, a router on a loaded
+/// board, a bug upstream): each pose sent `copies` times, every `swap_every`-th pose
+/// (0: none) held back and sent after the next, and once a second a burst of `burst`
+/// copies of the pose just sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Disorder {
+    pub copies: u32,
+    pub swap_every: u64,
+    pub burst: u32,
+}
+
+impl Default for Disorder {
+    fn default() -> Self {
+        Self {
+            copies: 1,
+            swap_every: 0,
+            burst: 0,
+        }
+    }
 }
 
 /// A recorded trajectory to fly, and how.
@@ -43,6 +67,7 @@ pub struct Flight {
     pub quiet: fn(f64) -> bool,
     /// Send one datagram of garbage after this many seconds of flight.
     pub garbage_after_s: Option<f64>,
+    pub disorder: Disorder,
 }
 
 impl Flight {
@@ -55,6 +80,7 @@ impl Flight {
             delay_ns: 2_000_000,
             quiet: |_| false,
             garbage_after_s: None,
+            disorder: Disorder::default(),
         }
     }
 }
@@ -111,6 +137,7 @@ impl Autopilot {
             let period_ns = (1e9 / flight.rate_hz.max(1e-3)) as u64;
             let (mut companion, mut garbage_sent) = (None::<SocketAddr>, false);
             let mut next_pose = 0;
+            let (mut poses_sent, mut late, mut last_burst_s) = (0u64, None, None);
             let mut buf = [0u8; 2048];
             while !stop.load(Ordering::Relaxed) {
                 if let Ok((n, from)) = socket.recv_from(&mut buf) {
@@ -166,8 +193,32 @@ impl Autopilot {
                         velocity_covariance: cov,
                         ..ODOMETRY_DATA::default()
                     });
-                    send(to, &odometry);
-                    log(&|l| l.odometry_sent += 1);
+                    let d = flight.disorder;
+                    poses_sent += 1;
+                    log(&|l| l.poses_sent += 1);
+                    let mut out = Vec::with_capacity(2);
+                    if d.swap_every > 0 && poses_sent % d.swap_every == 0 && late.is_none() {
+                        late = Some(odometry);
+                    } else {
+                        out.push(odometry);
+                        out.extend(late.take());
+                    }
+                    let burst = d.burst > 0 && last_burst_s != Some(t_s.floor());
+                    if burst {
+                        last_burst_s = Some(t_s.floor());
+                    }
+                    for m in &out {
+                        for _ in 0..d.copies.max(1) {
+                            send(to, m);
+                        }
+                        log(&|l| l.odometry_sent += u64::from(d.copies.max(1)));
+                    }
+                    if let (true, Some(m)) = (burst, out.first()) {
+                        for _ in 0..d.burst {
+                            send(to, m);
+                        }
+                        log(&|l| l.odometry_sent += u64::from(d.burst));
+                    }
                 }
                 if let Some(after) = flight.garbage_after_s
                     && !garbage_sent

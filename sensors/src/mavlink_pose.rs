@@ -35,6 +35,10 @@ pub const ATTITUDE_QUATERNION_ID: u32 = 31;
 /// An attitude further than this from a position in time is not paired with it.
 const PAIRING_NS: u64 = 50_000_000;
 
+/// A pose this much older than the newest one is from a restarted autopilot clock, not
+/// a late message: no link holds a message back for a second.
+const CLOCK_RESTART_NS: u64 = 1_000_000_000;
+
 /// What the protocol made of one message.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Handled {
@@ -47,6 +51,12 @@ pub enum Handled {
     Ignored,
     /// Unusable, with the reason (counted as bad input).
     Bad(String),
+    /// A pose no newer than the newest one taken (repeated or reordered on the link, or
+    /// a burst of copies): left out, so that every pose passed on is newer than the last.
+    Stale {
+        remote_ns: u64,
+        newest_ns: u64,
+    },
 }
 
 /// Counts of what came in.
@@ -67,6 +77,8 @@ pub struct PoseProtocol {
     /// The autopilot's system and component, from its first message.
     target: Option<(u8, u8)>,
     streams_odometry: bool,
+    /// The remote time of the newest pose taken.
+    newest_pose_ns: Option<u64>,
     pub counts: ProtocolCounts,
 }
 
@@ -78,6 +90,7 @@ impl PoseProtocol {
             attitudes: VecDeque::new(),
             target: None,
             streams_odometry: false,
+            newest_pose_ns: None,
             counts: ProtocolCounts::default(),
         }
     }
@@ -170,6 +183,21 @@ impl PoseProtocol {
         handled
     }
 
+    /// The newest pose's remote time where a pose of `remote_ns` is no newer; else the
+    /// pose is taken as the newest. One more than [`CLOCK_RESTART_NS`] older is the
+    /// autopilot's clock started again (a reboot), and is taken.
+    fn stale_behind(&mut self, remote_ns: u64) -> Option<u64> {
+        match self.newest_pose_ns {
+            Some(newest) if remote_ns <= newest && newest - remote_ns <= CLOCK_RESTART_NS => {
+                Some(newest)
+            }
+            _ => {
+                self.newest_pose_ns = Some(remote_ns);
+                None
+            }
+        }
+    }
+
     /// The remote time of a message on the local clock (the arrival estimate learns
     /// from every stamped message).
     fn local_time(&mut self, remote_ns: u64, local_ns: u64) -> u64 {
@@ -199,7 +227,14 @@ impl PoseProtocol {
         if !position.iter().all(|v| v.is_finite()) {
             return Handled::Bad(format!("ODOMETRY position {position:?} is not finite"));
         }
-        let t_ns = self.local_time(o.time_usec.saturating_mul(1000), local_ns);
+        let remote_ns = o.time_usec.saturating_mul(1000);
+        if let Some(newest_ns) = self.stale_behind(remote_ns) {
+            return Handled::Stale {
+                remote_ns,
+                newest_ns,
+            };
+        }
+        let t_ns = self.local_time(remote_ns, local_ns);
         Handled::Pose(PoseSample {
             t_ns,
             pose: self.alignment.pose_from_ned(position, q),
@@ -246,6 +281,12 @@ impl PoseProtocol {
             let _ = self.local_time(remote, local_ns);
             return Handled::Used;
         };
+        if let Some(newest_ns) = self.stale_behind(remote) {
+            return Handled::Stale {
+                remote_ns: remote,
+                newest_ns,
+            };
+        }
         let t_ns = self.local_time(remote, local_ns);
         Handled::Pose(PoseSample {
             t_ns,
@@ -588,6 +629,29 @@ mod tests {
             pose_covariance: cov,
             ..ODOMETRY_DATA::default()
         })
+    }
+
+    #[test]
+    fn a_repeated_or_reordered_pose_is_stale_and_a_restarted_clock_is_taken() {
+        let mut p = PoseProtocol::new(WorldAlignment::default());
+        let q = [1.0, 0.0, 0.0, 0.0];
+        let at = |p: &mut PoseProtocol, usec: u64| p.handle(&header(1), &odometry(usec, 1.0, q), 5);
+        assert!(matches!(at(&mut p, 5_000_000), Handled::Pose(_)));
+        assert!(matches!(at(&mut p, 5_020_000), Handled::Pose(_)));
+        // A copy, then one held back behind the next.
+        assert_eq!(
+            at(&mut p, 5_020_000),
+            Handled::Stale {
+                remote_ns: 5_020_000_000,
+                newest_ns: 5_020_000_000
+            }
+        );
+        assert!(matches!(at(&mut p, 5_010_000), Handled::Stale { .. }));
+        assert!(matches!(at(&mut p, 5_030_000), Handled::Pose(_)));
+        // The autopilot rebooted: its clock starts again near zero.
+        assert!(matches!(at(&mut p, 40_000), Handled::Pose(_)));
+        assert!(matches!(at(&mut p, 30_000), Handled::Stale { .. }));
+        assert_eq!(p.counts.bad, 0);
     }
 
     #[test]

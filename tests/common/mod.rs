@@ -87,6 +87,57 @@ pub fn synth_flight(dir: &Path, frames: usize) -> PathBuf {
     dir.join("light-100")
 }
 
+/// What `make` writes into a folder, made once for all the test binaries of one build
+/// and read only after: a render or a study costs tens of CPU seconds, and many tests
+/// read the same one. It lies in target/test-outputs/NAME-STAMP, STAMP the binary's
+/// build (a rebuilt binary makes it anew and the old ones are removed), made in a
+/// temporary folder and renamed into place, so that a test killed while making it
+/// leaves nothing half made.
+pub fn shared_output(name: &str, make: impl FnOnce(&Path)) -> PathBuf {
+    static MADE: std::sync::Mutex<Vec<(String, PathBuf)>> = std::sync::Mutex::new(Vec::new());
+    let mut made = MADE.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some((_, p)) = made.iter().find(|(n, _)| n == name) {
+        return p.clone();
+    }
+    let exe = std::fs::metadata(env!("CARGO_BIN_EXE_gatelight")).unwrap();
+    let built = exe
+        .modified()
+        .unwrap()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos();
+    let stamp = format!("{built:x}-{:x}", exe.len());
+    let root = workspace().join("target").join("test-outputs");
+    let dir = root.join(format!("{name}-{stamp}"));
+    if !dir.is_dir() {
+        std::fs::create_dir_all(&root).unwrap();
+        for old in std::fs::read_dir(&root).unwrap().flatten() {
+            if !old.file_name().to_string_lossy().ends_with(&stamp) {
+                let _ = std::fs::remove_dir_all(old.path());
+            }
+        }
+        let tmp = root.join(format!(".{name}-{}.tmp-{stamp}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        make(&tmp);
+        if let Err(e) = std::fs::rename(&tmp, &dir) {
+            // Another build's tests made it first.
+            assert!(dir.is_dir(), "renaming {} into place: {e}", tmp.display());
+            let _ = std::fs::remove_dir_all(&tmp);
+        }
+    }
+    made.push((name.to_string(), dir.clone()));
+    dir
+}
+
+/// `synth_flight(frames)` made once (`shared_output`), read only: a test that writes
+/// into its recording renders its own.
+pub fn shared_flight(frames: usize) -> PathBuf {
+    shared_output(&format!("flight-{frames}"), |dir| {
+        synth_flight(dir, frames);
+    })
+    .join("light-100")
+}
+
 /// Python with OpenCV, numpy and matplotlib (for its sample photos), in the workspace's
 /// `target/peers-venv`; `None` only when GATELIGHT_SKIP_PEERS is set.
 pub fn peer_python() -> Option<PathBuf> {
@@ -284,15 +335,47 @@ pub fn tool_found(program: &str, arg: &str, package: &str, what: &str) -> bool {
 pub struct SmallDisk(pub PathBuf);
 
 impl SmallDisk {
-    pub fn mount(dir: &Path, kb: u64) -> Option<Self> {
+    /// The disk, or `None` (saying so) where mounting is refused; CI runs as root and
+    /// must mount it.
+    pub fn mount_or_skip(dir: &Path, kb: u64) -> Option<Self> {
         std::fs::create_dir_all(dir).unwrap();
         let ok = std::process::Command::new("mount")
             .args(["-t", "tmpfs", "-o", &format!("size={kb}k"), "tmpfs"])
             .arg(dir)
             .status()
             .is_ok_and(|s| s.success());
+        if !ok {
+            eprintln!("cannot mount a tmpfs here (not root?): the full-disk test needs one");
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "CI runs as root and must run this test"
+            );
+        }
         ok.then(|| Self(dir.to_path_buf()))
     }
+
+    /// Fills what is left of the disk with a file, to its last few bytes.
+    pub fn fill(&self) {
+        use std::io::Write;
+        let mut filler = std::fs::File::create(self.0.join("filler")).unwrap();
+        let block = vec![0u8; 64 * 1024];
+        while filler.write_all(&block).is_ok() {}
+        while filler.write_all(&[0u8; 512]).is_ok() {}
+    }
+}
+
+/// The files under `dir` (at any depth) named `*.tmp`: what an unfinished write leaves.
+pub fn temporaries(dir: &Path) -> Vec<PathBuf> {
+    let mut found = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            found.extend(temporaries(&p));
+        } else if p.extension().is_some_and(|x| x == "tmp") {
+            found.push(p);
+        }
+    }
+    found
 }
 
 impl Drop for SmallDisk {

@@ -82,7 +82,7 @@ fn cache_dir(args: &RunArgs) -> PathBuf {
 }
 
 /// The default recording: one continuous flight at full light in the night lab, 30 Hz.
-pub(crate) fn default_recording(cache: &Path, frames: usize) -> anyhow::Result<PathBuf> {
+fn default_recording(cache: &Path, frames: usize) -> anyhow::Result<PathBuf> {
     let config = SynthConfig {
         samples: frames,
         levels: vec![100.0],
@@ -92,6 +92,31 @@ pub(crate) fn default_recording(cache: &Path, frames: usize) -> anyhow::Result<P
         ..SynthConfig::default()
     };
     cached_render(cache, "recording", &config)
+}
+
+/// The recording and weights a pipeline flies: those given, else the cached defaults. A
+/// pipeline that names no recording (a live camera) has none rendered for it.
+pub(crate) fn flight_inputs(
+    pipeline: &Pipeline,
+    cache: &Path,
+    recording: Option<&Path>,
+    weights: Option<&Path>,
+    frames: usize,
+) -> anyhow::Result<(PathBuf, PathBuf)> {
+    let names_recording = pipeline
+        .stages
+        .iter()
+        .any(|s| s.args.iter().any(|a| a.contains("{recording}")));
+    let recording = match recording {
+        Some(r) => r.to_path_buf(),
+        None if names_recording => default_recording(cache, frames)?,
+        None => PathBuf::new(),
+    };
+    let weights = match weights {
+        Some(w) => w.to_path_buf(),
+        None => shipped_weights_in(cache)?,
+    };
+    Ok((recording, weights))
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
@@ -108,20 +133,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let cache = cache_dir(args);
-    // A live pipeline names no recording: none is rendered for it.
-    let names_recording = pipeline
-        .stages
-        .iter()
-        .any(|s| s.args.iter().any(|a| a.contains("{recording}")));
-    let recording = match &args.recording {
-        Some(r) => r.clone(),
-        None if names_recording => default_recording(&cache, args.frames)?,
-        None => PathBuf::new(),
-    };
-    let weights = match &args.weights {
-        Some(w) => w.clone(),
-        None => shipped_weights_in(&cache)?,
-    };
+    let (recording, weights) = flight_inputs(
+        &pipeline,
+        &cache,
+        args.recording.as_deref(),
+        args.weights.as_deref(),
+        args.frames,
+    )?;
     let state = args
         .state_dir
         .clone()

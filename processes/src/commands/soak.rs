@@ -16,7 +16,7 @@ use serde::Serialize;
 
 use crate::cli::parse_duration;
 use crate::common::plots::{HEIGHT, WIDTH, legend, write_png};
-use crate::common::render_cache::{cache_dir_or, shipped_weights_in};
+use crate::common::render_cache::cache_dir_or;
 use crate::supervisor::resources::{HEADER, Sampling};
 use crate::supervisor::{self, Pipeline, RunSpec, RunSummary};
 
@@ -280,15 +280,13 @@ pub fn run(args: &SoakArgs) -> anyhow::Result<ExitCode> {
         args.interval.as_secs_f64(),
         args.duration.as_secs_f64()
     );
-    let cache = cache_dir_or(args.cache.as_deref());
-    let recording = match &args.recording {
-        Some(r) => r.clone(),
-        None => super::run::default_recording(&cache, args.frames)?,
-    };
-    let weights = match &args.weights {
-        Some(w) => w.clone(),
-        None => shipped_weights_in(&cache)?,
-    };
+    let (recording, weights) = super::run::flight_inputs(
+        &pipeline,
+        &cache_dir_or(args.cache.as_deref()),
+        args.recording.as_deref(),
+        args.weights.as_deref(),
+        args.frames,
+    )?;
     let state = args.out.join("state");
     std::fs::create_dir_all(&state).with_context(|| format!("creating {}", state.display()))?;
     let csv = args.out.join("resources.csv");

@@ -137,6 +137,16 @@ pub fn run(args: &OdometryArgs) -> anyhow::Result<()> {
                     }
                     Handled::Reply(m) => link.send(protocol.header(0), &m)?,
                     Handled::Bad(why) => stage.bad_input(why),
+                    Handled::Stale {
+                        remote_ns,
+                        newest_ns,
+                    } => {
+                        // Repeated or reordered on the link: the pose stream stays ordered.
+                        stage.stats.dropped += 1;
+                        tracing::debug!(
+                            "odometry: a pose of {remote_ns} ns after one of {newest_ns} ns left out"
+                        );
+                    }
                     Handled::Used | Handled::Ignored => {}
                 }
             }

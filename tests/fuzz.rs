@@ -112,6 +112,20 @@ fn copy_of(rec: &Path, dir: &Path) -> PathBuf {
     copy
 }
 
+/// With `GATELIGHT_FUZZ_SEEDS=DIR`, writes `bytes` (after the byte `pick` where the
+/// cargo-fuzz target's first byte picks a case) to DIR/TARGET/NAME: the seed corpora of
+/// fuzz/ are these tests' seeds (`fuzz/seeds/corpus`, docs/RELIABILITY.md).
+fn keep_seed(target: &str, name: &str, pick: Option<u8>, bytes: &[u8]) {
+    let Some(dir) = std::env::var_os("GATELIGHT_FUZZ_SEEDS") else {
+        return;
+    };
+    let dir = Path::new(&dir).join(target);
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut seed: Vec<u8> = pick.into_iter().collect();
+    seed.extend_from_slice(bytes);
+    std::fs::write(dir.join(name), seed).unwrap();
+}
+
 fn read(path: impl AsRef<Path>) -> Vec<u8> {
     std::fs::read(path.as_ref()).unwrap_or_else(|e| panic!("{}: {e}", path.as_ref().display()))
 }
@@ -120,8 +134,12 @@ fn read(path: impl AsRef<Path>) -> Vec<u8> {
 fn every_file_of_a_recorded_sequence() {
     use gatelight_dataset::sequence::Sequence;
     let rec = recording();
-    for file in ["sequence.toml", "poses.csv", "gates.csv", "labels.jsonl"] {
+    for (i, file) in ["sequence.toml", "poses.csv", "gates.csv", "labels.jsonl"]
+        .into_iter()
+        .enumerate()
+    {
         let seed = read(rec.join(file));
+        keep_seed("recorded_sequence", file, Some(i as u8), &seed);
         let dir = tempfile::tempdir().unwrap();
         let copy = copy_of(rec, dir.path());
         runner()
@@ -151,6 +169,7 @@ fn a_frame_file() {
     use gatelight_dataset::sequence::Sequence;
     let rec = recording();
     let seed = read(rec.join("frames/000001.png"));
+    keep_seed("frame_file", "000001.png", None, &seed);
     let dir = tempfile::tempdir().unwrap();
     let copy = copy_of(rec, dir.path());
     runner()
@@ -169,19 +188,19 @@ fn a_frame_file() {
 fn calibrations_in_every_format() {
     use gatelight_vision::camera::Calibration;
     let load = |p: &Path| Calibration::load(p).map(|_| ()).map_err(|e| e.to_string());
-    fuzz_file(
-        &read(workspace().join("config/cameras/lab-320x240.toml")),
-        "cam.toml",
-        load,
-    );
+    let toml = read(workspace().join("config/cameras/lab-320x240.toml"));
+    keep_seed("calibration", "cam.toml", Some(0), &toml);
+    fuzz_file(&toml, "cam.toml", load);
     let kalibr = "cam0:\n  camera_model: pinhole\n  distortion_model: equidistant\n  \
          distortion_coeffs: [0.0082426, -0.0038525, 0.0045159, -0.0014883]\n  \
          intrinsics: [636.6533, 636.8863, 718.9655, 538.6638]\n  resolution: [1440, 1080]\n";
+    keep_seed("calibration", "camchain.yaml", Some(1), kalibr.as_bytes());
     fuzz_file(kalibr.as_bytes(), "camchain.yaml", load);
     let opencv = "%YAML:1.0\n---\nimage_width: 1440\nimage_height: 1080\nK: !!opencv-matrix\n   \
          rows: 3\n   cols: 3\n   dt: d\n   data: [636.6533, 0., 718.9655, 0., 636.8863, \
          538.6638, 0., 0., 1.]\nD: !!opencv-matrix\n   rows: 4\n   cols: 1\n   dt: d\n   \
          data: [0.0082426, -0.0038525, 0.0045159, -0.0014883]\n";
+    keep_seed("calibration", "opencv.yaml", Some(2), opencv.as_bytes());
     fuzz_file(opencv.as_bytes(), "opencv.yaml", load);
 }
 
@@ -193,6 +212,16 @@ fn configurations() {
     use gatelight_learning::study::Profile;
     let text = |p: &Path| String::from_utf8_lossy(&read(p)).into_owned();
     let ws = workspace();
+    for (pick, name, file) in [
+        (0, "pipeline.toml", "config/pipeline.toml"),
+        (0, "pipeline-live.toml", "config/pipeline-live.toml"),
+        (1, "train.toml", "config/train/authors.toml"),
+        (2, "loss.toml", "config/train/authors.toml"),
+        (3, "profile.toml", "config/experiment/ci.toml"),
+        (4, "scenario.toml", "config/scenarios/lights-down.toml"),
+    ] {
+        keep_seed("configuration", name, Some(pick), &read(ws.join(file)));
+    }
     fuzz_file(
         &read(ws.join("config/pipeline.toml")),
         "pipeline.toml",
@@ -238,6 +267,7 @@ fn weights_and_learner_checkpoints() {
     use gatelight_network::detector::Detector;
     use gatelight_network::spec::PencilNetConfig;
     let seed = read(weights());
+    keep_seed("weights", "shipped.safetensors", None, &seed);
     let config = PencilNetConfig::default();
     runner()
         .run(&mutations(seed.clone()), |bytes| {
@@ -261,6 +291,7 @@ fn pencilnet_annotations() {
     std::fs::create_dir_all(src.join("images")).unwrap();
     write_gray_png(&src.join("images/a.png"), 160, 120, &[90; 160 * 120]);
     let seed = br#"{"a.png": [{"center_x": 80.5, "center_y": 60.1, "distance": 3.2, "yaw_relative": 0.1}]}"#;
+    keep_seed("pencilnet_annotations", "annotations.json", None, seed);
     let n = std::cell::Cell::new(0);
     runner()
         .run(&mutations(seed.to_vec()), |bytes| {
@@ -362,24 +393,44 @@ fn rosbag2_mcap_files() {
         name: "bag".into(),
     };
     let (n, refused) = (std::cell::Cell::new(0), std::cell::Cell::new(0));
-    runner()
-        .run(&mutations(bag_seed()), |bytes| {
-            std::fs::write(&path, &bytes).unwrap();
-            n.set(n.get() + 1);
-            let result = Bag::open(&path).and_then(|bag| {
-                let info = bag.info()?;
-                let out = dir.path().join(format!("out-{}", n.get()));
-                import(&bag, &info, &out, &setup, |_| {})
-            });
-            if let Err(e) = result {
+    // The import or an error naming the bag.
+    let import_or_refuse = |bytes: &[u8]| -> Result<(), String> {
+        std::fs::write(&path, bytes).unwrap();
+        n.set(n.get() + 1);
+        let result = Bag::open(&path).and_then(|bag| {
+            let info = bag.info()?;
+            let out = dir.path().join(format!("out-{}", n.get()));
+            import(&bag, &info, &out, &setup, |_| {})
+        });
+        match result {
+            Ok(_) => Ok(()),
+            Err(e) => {
                 refused.set(refused.get() + 1);
                 let e = e.to_string();
-                prop_assert!(e.contains("flight.mcap"), "{e}");
+                if e.contains("flight.mcap") {
+                    Ok(())
+                } else {
+                    Err(e)
+                }
             }
-            Ok(())
+        }
+    };
+    let bag = bag_seed();
+    keep_seed("mcap_bag", "flight.mcap", None, &bag);
+    runner()
+        .run(&mutations(bag), |bytes| {
+            import_or_refuse(&bytes).map_err(TestCaseError::fail)
         })
         .unwrap();
     eprintln!("flight.mcap: {CASES} inputs, {} refused", refused.get());
+    // What fuzz/mcap_bag found, kept as its seeds (a record of 107 TB inside a chunk).
+    let findings = workspace().join("fuzz/seeds/corpus/mcap_bag");
+    for finding in std::fs::read_dir(&findings).unwrap().flatten() {
+        if finding.file_name() != "flight.mcap" {
+            let name = finding.path().display().to_string();
+            import_or_refuse(&read(finding.path())).unwrap_or_else(|e| panic!("{name}: {e}"));
+        }
+    }
 }
 
 #[test]
@@ -416,7 +467,8 @@ fn ros2_message_payloads() {
         data: vec![7; 96],
     })
     .unwrap();
-    for ty in POSE_TYPES {
+    for (i, ty) in POSE_TYPES.iter().enumerate() {
+        keep_seed("ros2_payload", &ty.replace('/', "-"), Some(i as u8), &pose);
         runner()
             .run(&mutations(pose.clone()), |b| {
                 let _ = pose_sample(ty, &b);
@@ -424,7 +476,9 @@ fn ros2_message_payloads() {
             })
             .unwrap();
     }
-    for ty in IMAGE_TYPES {
+    for (i, ty) in IMAGE_TYPES.iter().enumerate() {
+        let pick = (POSE_TYPES.len() + i) as u8;
+        keep_seed("ros2_payload", &ty.replace('/', "-"), Some(pick), &image);
         runner()
             .run(&mutations(image.clone()), |b| {
                 let _ = image_pixels(ty, &b);
@@ -507,6 +561,7 @@ fn mavlink_from_the_flight_controller() {
     ] {
         seed.extend(frame(&m));
     }
+    keep_seed("mavlink", "datagram", None, &seed);
     let port = std::net::UdpSocket::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()

@@ -94,6 +94,12 @@ pub struct BagInfo {
     pub damage: Option<String>,
 }
 
+/// The most a bag's record or a chunk's decompressed records may declare (256 MiB): above
+/// any camera frame (an 8K RGB image of 16 bits is 200 MB), and the bound on what a
+/// damaged length can make the reader allocate (the `mcap` crate zero-fills the space for
+/// a record before decompressing into it).
+pub const RECORD_LIMIT: usize = 256 << 20;
+
 /// A bag mapped into memory.
 pub struct Bag {
     path: PathBuf,
@@ -133,18 +139,25 @@ impl Bag {
         mut each: impl FnMut(&mcap::Message<'_>) -> Result<Flow, BagError>,
     ) -> Result<Option<BagError>, BagError> {
         // A bag cut short has no end magic; its messages up to the cut are still read.
-        let stream = mcap::MessageStream::new_with_options(
-            &self.map,
-            mcap::read::Options::IgnoreEndMagic.into(),
-        )
-        .map_err(|e| BagError::NotMcap {
-            path: self.path.clone(),
-            detail: e.to_string(),
-        })?;
+        // The sans-io reader, fed here, because `mcap::MessageStream` bounds no record
+        // inside a chunk: one declaring 107 TB was allocated whole (fuzz/mcap_bag).
+        let mut reader = mcap::sans_io::MessageReader::new_with_options(
+            mcap::sans_io::LinearReaderOptions::default()
+                .with_skip_end_magic(true)
+                .with_record_length_limit(RECORD_LIMIT),
+        );
+        let mut unread: &[u8] = &self.map;
         let mut index = 0u64;
-        for m in stream {
-            match m {
-                Ok(m) => {
+        while let Some(event) = reader.next_event() {
+            match event {
+                Ok(mcap::sans_io::MessageReadEvent::ReadRequest(want)) => {
+                    // Never more than the file holds, whatever a record declares.
+                    let n = want.min(unread.len());
+                    reader.insert(n).copy_from_slice(&unread[..n]);
+                    reader.notify_read(n);
+                    unread = &unread[n..];
+                }
+                Ok(mcap::sans_io::MessageReadEvent::Message(m)) => {
                     index += 1;
                     if each(&m)? == Flow::Stop {
                         return Ok(None);
@@ -676,6 +689,24 @@ mod tests {
         seq.check_frames();
         assert_eq!(seq.frame_count, r.frames);
         assert!(seq.issues.is_empty(), "{:?}", seq.issues);
+    }
+
+    #[test]
+    fn a_record_declaring_a_huge_length_is_damage_not_an_allocation() {
+        // Found by fuzz/mcap_bag: a six-frame bag whose second zstd chunk, damaged, holds a
+        // record declaring 107 TB; `mcap::MessageStream` reserved it whole (no bound inside
+        // chunks), which aborts the process where the allocation fails.
+        let bag =
+            include_bytes!("../../fuzz/seeds/corpus/mcap_bag/huge-record-in-a-zstd-chunk.mcap");
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("huge.mcap");
+        std::fs::write(&path, bag).unwrap();
+        let bag = Bag::open(&path).unwrap();
+        let info = bag.info().unwrap();
+        let damage = info.damage.clone().unwrap_or_default();
+        assert!(damage.contains("huge.mcap"), "{info:?}");
+        assert!(damage.contains("message 4"), "{info:?}");
+        assert_eq!(info.messages, 4, "{info:?}");
     }
 
     #[test]

@@ -1,24 +1,41 @@
 //! The inference fast path on the CPU: PencilNet with batch norm folded into the
-//! convolutions, each convolution an im2col and one GEMM, bias, ReLU and pool fused in one
-//! pass, every buffer allocated once. The same function as [`crate::reference::PencilNet`]
-//! in eval mode (tested to 1e-4); candle's ops stay the fallback and the training path.
+//! convolutions, each convolution a register-blocked direct convolution on a
+//! channels-last layout with bias, ReLU and pool fused ([`crate::direct`]), every buffer
+//! allocated once. The same function as [`crate::reference::PencilNet`] in eval mode
+//! (tested to 1e-4); candle's ops stay the fallback and the training path.
 
 use candle_core::Tensor;
 
-use crate::kernels::{
-    Mat, band_rows, conv3x3_relu_pool, gemm_to_rows, im2col3x3_rows, max2, pad_plane,
-};
+use crate::direct::{Shape, channels_last_weights, conv3x3_relu_pool_rows, padded_len};
 use crate::spec::{BLOCKS, BN_EPS, PencilNetConfig};
 use crate::weights::{WeightsError, check_shapes, read_tensor};
+use crate::winograd;
 use gatelight_vision::grid::GridSpec;
 
 struct Layer {
-    cin: usize,
     cout: usize,
-    /// Folded kernel `[cout, cin * 9]`, row-major.
-    weight: Vec<f32>,
+    shape: Shape,
+    /// Folded kernel `[3, 3, cin, cout]` (channels last, as [`crate::direct`] reads
+    /// it), or transformed for [`winograd`] (`[16, cin, cout]`) where `winograd`.
+    kernel: Vec<f32>,
+    winograd: bool,
     bias: Vec<f32>,
+    /// The direct convolution's multiply-adds.
+    macs: usize,
     pool: bool,
+    /// Input size.
+    h: usize,
+    w: usize,
+}
+
+impl Layer {
+    fn output_size(&self) -> (usize, usize) {
+        if self.pool {
+            (self.h / 2, self.w / 2)
+        } else {
+            (self.h, self.w)
+        }
+    }
 }
 
 pub struct InferenceNet {
@@ -26,39 +43,22 @@ pub struct InferenceNet {
     dense_w: Vec<f32>,
     dense_b: Vec<f32>,
     grid: GridSpec,
-    /// One per thread of a forward pass: the first layer's output channels and the
-    /// other layers' bands of rows are shared out among them.
-    lanes: Vec<Lane>,
-    /// A layer reads one and writes the other: with the work split over threads, one
-    /// thread's output must not overwrite input that another still reads.
-    act: [Vec<f32>; 2],
-    pad: Vec<f32>,
-    sizes: LaneSizes,
+    /// Padded channels-last activations: the image, then each layer's output. Each has
+    /// its own buffer, so that its zero border is written once.
+    acts: Vec<Vec<f32>>,
+    /// Two conv rows per thread of a forward pass; the output rows of a layer are shared
+    /// out among the threads.
+    scratch: Vec<Vec<f32>>,
+    /// A block's output as `[C, H, W]` for [`Self::forward_features`].
+    features: Vec<f32>,
 }
 
-/// The scratch of one thread of a forward pass.
-struct Lane {
-    /// A band's im2col matrix.
-    cols: Vec<f32>,
-    /// A band's convolution, `[cout, rows * w]`.
-    conv: Vec<f32>,
-    /// The first layer's two convolved rows.
-    rows: Vec<f32>,
-    /// A layer's output as the other lanes write it (not the first lane's, which writes
-    /// the layer's output itself): this lane's bands are copied out of it.
-    out: Vec<f32>,
-}
-
-#[derive(Clone, Copy)]
-struct LaneSizes {
-    cols: usize,
-    conv: usize,
-    rows: usize,
-    out: usize,
-}
-
-/// More threads than the narrowest layer has output channels would leave some idle.
+/// More threads than the first layer has rows of work for would leave some idle.
 const MAX_THREADS: usize = 16;
+
+/// Multiply-adds below which a layer runs on the calling thread alone: waking another
+/// costs more than it saves (the fourth layer on: 0.7 M and less).
+const PARALLEL_MACS: usize = 2_000_000;
 
 impl InferenceNet {
     /// From named tensors as [`crate::weights::named_tensors`] gives them (or the
@@ -69,11 +69,15 @@ impl InferenceNet {
     ) -> Result<Self, WeightsError> {
         check_shapes(tensors, config)?;
         let get = |name: &str, expected: usize| read_tensor(tensors, name, expected);
+        let g = config.grid;
+        let (mut h, mut w) = (g.height, g.width);
         let mut layers = Vec::new();
+        let mut acts = vec![vec![0f32; padded_len(h, w, 1)]];
+        let mut scratch_len = 0;
         for block in &BLOCKS {
             let b = block.name;
             let (stored_cin, cout) = (block.stored_input_channels, block.filters);
-            let w = get(&format!("{b}.conv.weight"), cout * stored_cin * 9)?;
+            let w_stored = get(&format!("{b}.conv.weight"), cout * stored_cin * 9)?;
             let cb = get(&format!("{b}.conv.bias"), cout)?;
             let gamma = get(&format!("{b}.bn.weight"), cout)?;
             let beta = get(&format!("{b}.bn.bias"), cout)?;
@@ -89,52 +93,48 @@ impl InferenceNet {
                 for c in 0..stored_cin {
                     for k in 0..9 {
                         let dst = o * cin * 9 + (if single { 0 } else { c }) * 9 + k;
-                        weight[dst] += w[(o * stored_cin + c) * 9 + k] * scale;
+                        weight[dst] += w_stored[(o * stored_cin + c) * 9 + k] * scale;
                     }
                 }
                 bias[o] = (cb[o] - mean[o]) * scale + beta[o];
             }
-            layers.push(Layer {
-                cin,
+            let shape = Shape::of(cin, cout).ok_or_else(|| WeightsError::Read {
+                name: format!("{b}.conv.weight"),
+                message: format!("no inference kernel for {cin} to {cout} channels"),
+            })?;
+            let winograd = winograd::serves(shape, block.pool);
+            let layer = Layer {
                 cout,
-                weight,
+                shape,
+                kernel: if winograd {
+                    winograd::transformed_weights(&weight, cin, cout)
+                } else {
+                    channels_last_weights(&weight, cin, cout)
+                },
+                winograd,
                 bias,
+                macs: h * w * 9 * cin * cout,
                 pool: block.pool,
-            });
+                h,
+                w,
+            };
+            scratch_len = scratch_len.max(2 * w * cout);
+            (h, w) = layer.output_size();
+            acts.push(vec![0f32; padded_len(h, w, cout)]);
+            layers.push(layer);
         }
-        let g = config.grid;
         let flat = config.flat_features();
         let dense_w = get("dense.weight", g.len() * flat)?;
         let dense_b = get("dense.bias", g.len())?;
-        // Buffer sizes: the largest band's im2col matrix and convolution, the largest
-        // layer output, of any layer after the first.
-        let (mut h, mut w, mut act) = (g.height, g.width, g.height * g.width);
-        let mut sizes = LaneSizes {
-            cols: 0,
-            conv: 0,
-            rows: 2 * g.width,
-            out: 0,
-        };
-        for l in &layers {
-            let (ho, wo) = if l.pool { (h / 2, w / 2) } else { (h, w) };
-            act = act.max(l.cout * ho * wo);
-            if !l.direct() {
-                let n = band_rows(w).min(h) * w;
-                sizes.cols = sizes.cols.max(l.cin * 9 * n);
-                sizes.conv = sizes.conv.max(l.cout * n);
-                sizes.out = sizes.out.max(l.cout * ho * wo);
-            }
-            (h, w) = (ho, wo);
-        }
+        let features = acts.iter().map(Vec::len).max().unwrap_or(0);
         Ok(Self {
             layers,
             dense_w,
             dense_b,
             grid: g,
-            lanes: vec![Lane::new(sizes, false)],
-            act: [vec![0.0; act], vec![0.0; act]],
-            pad: vec![0.0; (g.height + 2) * (g.width + 2)],
-            sizes,
+            acts,
+            scratch: vec![vec![0f32; scratch_len]],
+            features: vec![0f32; features],
         })
     }
 
@@ -142,15 +142,12 @@ impl InferenceNet {
     /// the caller's own). The result is the same, bit for bit, for any number.
     pub fn set_threads(&mut self, threads: usize) {
         let n = threads.clamp(1, MAX_THREADS);
-        let sizes = self.sizes;
-        self.lanes.truncate(n);
-        while self.lanes.len() < n {
-            self.lanes.push(Lane::new(sizes, true));
-        }
+        let len = self.scratch[0].len();
+        self.scratch.resize_with(n, || vec![0f32; len]);
     }
 
     pub fn threads(&self) -> usize {
-        self.lanes.len()
+        self.scratch.len()
     }
 
     /// From safetensors bytes.
@@ -172,18 +169,19 @@ impl InferenceNet {
     /// One image (`height * width` values in [0, 1]) to the output grid
     /// (`rows * cols * 5`).
     pub fn forward(&mut self, image: &[f32], out: &mut [f32]) -> Result<(), WeightsError> {
-        self.forward_features(image, out, &mut |_, _| {})
+        self.forward_features(image, out, &[], &mut |_, _| {})
     }
 
-    /// [`Self::forward`] that hands every block's output (`[C, H, W]`, after its pool) to
-    /// `block` with the block's index, for feature distillation.
+    /// [`Self::forward`] that hands the output of each block of `blocks` (`[C, H, W]`,
+    /// after its pool) to `block` with the block's index, for feature distillation.
     pub fn forward_features(
         &mut self,
         image: &[f32],
         out: &mut [f32],
+        blocks: &[usize],
         block: &mut dyn FnMut(usize, &[f32]),
     ) -> Result<(), WeightsError> {
-        let (mut h, mut w) = (self.grid.height, self.grid.width);
+        let (h, w) = (self.grid.height, self.grid.width);
         if image.len() != h * w {
             return Err(WeightsError::Input {
                 got: image.len(),
@@ -196,98 +194,87 @@ impl InferenceNet {
                 expected: self.grid.len(),
             });
         }
+        let input = &mut self.acts[0];
+        for (dst, src) in input
+            .chunks_exact_mut(w + 2)
+            .skip(1)
+            .zip(image.chunks_exact(w))
+        {
+            dst[1..=w].copy_from_slice(src);
+        }
         for (index, layer) in self.layers.iter().enumerate() {
-            let (ho, wo) = if layer.pool { (h / 2, w / 2) } else { (h, w) };
-            let [src, dst] = &mut self.act;
-            if layer.direct() {
-                pad_plane(image, h, w, &mut self.pad);
-                let pad = &self.pad;
-                let per = layer.cout.div_ceil(self.lanes.len());
-                let planes = dst[..layer.cout * ho * wo].chunks_mut(per * ho * wo);
-                let work = planes.enumerate().map(|(i, out)| (i * per, out));
-                in_lanes(&mut self.lanes, work, |lane, (c0, out)| {
-                    for (o, plane) in (c0..).zip(out.chunks_exact_mut(ho * wo)) {
-                        conv3x3_relu_pool(
-                            pad,
-                            h,
-                            w,
-                            &layer.weight[o * 9..(o + 1) * 9],
-                            layer.bias[o],
-                            &mut lane.rows,
-                            plane,
-                        );
-                    }
-                });
+            let (src, dst) = self.acts.split_at_mut(index + 1);
+            let (input, output) = (&src[index][..], &mut dst[0][..]);
+            let (ho, wo) = layer.output_size();
+            let row = (wo + 2) * layer.cout;
+            let interior = &mut output[row..(ho + 1) * row];
+            let lanes = if layer.macs < PARALLEL_MACS {
+                1
             } else {
-                let (k, band) = (layer.cin * 9, band_rows(w));
-                let src = &src[..layer.cin * h * w];
-                let out_len = layer.cout * ho * wo;
-                let bands = h.div_ceil(band);
-                let used = self.lanes.len().min(bands);
-                let band_rows_of = |j: usize| j * band..((j + 1) * band).min(h);
-                let dst = &mut dst[..out_len];
-                let work =
-                    std::iter::once((0, Some(&mut *dst))).chain((1..used).map(|i| (i, None)));
-                in_lanes(&mut self.lanes, work, |lane, (i, target)| {
-                    let Lane {
-                        cols, conv, out, ..
-                    } = lane;
-                    let target = match target {
-                        Some(dst) => dst,
-                        None => &mut out[..out_len],
-                    };
-                    for j in (i..bands).step_by(used) {
-                        let rows = band_rows_of(j);
-                        let n = rows.len() * w;
-                        im2col3x3_rows(src, layer.cin, h, w, rows.clone(), &mut cols[..k * n]);
-                        gemm_to_rows(
-                            layer.cout,
-                            n,
-                            k,
-                            &mut conv[..layer.cout * n],
-                            n,
-                            Mat::rows(&layer.weight, k),
-                            Mat::rows(&cols[..k * n], n),
-                            false,
-                        );
-                        bias_relu_pool_band(&conv[..layer.cout * n], layer, rows, h, w, target);
-                    }
-                });
-                // The other lanes' bands, out of their buffers.
-                for (i, lane) in self.lanes.iter().enumerate().take(used).skip(1) {
-                    for j in (i..bands).step_by(used) {
-                        let out_rows = output_rows(band_rows_of(j), h, layer.pool);
-                        let plane = ho * wo;
-                        for c in 0..layer.cout {
-                            let span =
-                                c * plane + out_rows.start * wo..c * plane + out_rows.end * wo;
-                            dst[span.clone()].copy_from_slice(&lane.out[span]);
+                self.scratch.len().min(ho.max(1))
+            };
+            let per = ho.div_ceil(lanes).max(1);
+            let work = interior.chunks_mut(per * row).enumerate();
+            let run = |scratch: &mut Vec<f32>, (i, out): (usize, &mut [f32])| {
+                let first = i * per;
+                let rows = first..first + out.len() / row;
+                if layer.winograd {
+                    return winograd::conv3x3_relu_pool_rows(
+                        layer.shape,
+                        input,
+                        layer.h,
+                        layer.w,
+                        &layer.kernel,
+                        &layer.bias,
+                        rows,
+                        out,
+                    );
+                }
+                conv3x3_relu_pool_rows(
+                    layer.shape,
+                    input,
+                    layer.h,
+                    layer.w,
+                    &layer.kernel,
+                    &layer.bias,
+                    layer.pool,
+                    rows,
+                    scratch,
+                    out,
+                );
+            };
+            in_lanes(&mut self.scratch[..lanes], work, run);
+            if blocks.contains(&index) {
+                let c = layer.cout;
+                let plane = ho * wo;
+                for y in 0..ho {
+                    for x in 0..wo {
+                        let px = &output[((y + 1) * (wo + 2) + x + 1) * c..][..c];
+                        for (ch, v) in px.iter().enumerate() {
+                            self.features[ch * plane + y * wo + x] = *v;
                         }
                     }
                 }
+                block(index, &self.features[..c * plane]);
             }
-            // The output is the next layer's input.
-            self.act.swap(0, 1);
-            h = ho;
-            w = wo;
-            block(index, &self.act[0][..layer.cout * h * w]);
         }
-        let act = &self.act[0];
-        // Dense over the H, W, C flattening.
-        let c = BLOCKS[BLOCKS.len() - 1].filters;
-        for (o, (row, b)) in self
+        // Dense over the H, W, C flattening: the channels-last interior, row by row.
+        let last = &self.layers[self.layers.len() - 1];
+        let (h, w) = last.output_size();
+        let c = last.cout;
+        let act = &self.acts[self.acts.len() - 1];
+        let row = (w + 2) * c;
+        for (o, (weights, b)) in self
             .dense_w
             .chunks_exact(c * h * w)
             .zip(&self.dense_b)
             .enumerate()
         {
             let mut acc = *b;
-            for y in 0..h {
-                for x in 0..w {
-                    let base = (y * w + x) * c;
-                    for ch in 0..c {
-                        acc += row[base + ch] * act[ch * h * w + y * w + x];
-                    }
+            for (y, weights) in weights.chunks_exact(w * c).enumerate() {
+                let values = &act[(y + 1) * row + c..(y + 1) * row + (w + 1) * c];
+                for (a, v) in weights.iter().zip(values) {
+                    acc += a * v;
                 }
             }
             out[o] = acc;
@@ -296,33 +283,14 @@ impl InferenceNet {
     }
 }
 
-impl Layer {
-    /// The first layer (one input channel, then a pool): a direct convolution from the
-    /// image, its full-size output never stored.
-    fn direct(&self) -> bool {
-        self.cin == 1 && self.pool
-    }
-}
-
-impl Lane {
-    fn new(sizes: LaneSizes, writes_aside: bool) -> Self {
-        Self {
-            cols: vec![0.0; sizes.cols],
-            conv: vec![0.0; sizes.conv],
-            rows: vec![0.0; sizes.rows],
-            out: vec![0.0; if writes_aside { sizes.out } else { 0 }],
-        }
-    }
-}
-
-/// Runs `f` on each piece of `work` with a lane of its own: the first on the calling
+/// Runs `f` on each piece of `work` with scratch of its own: the first on the calling
 /// thread (no wake-up for it), the others on the rayon pool.
 fn in_lanes<W: Send>(
-    lanes: &mut [Lane],
+    scratch: &mut [Vec<f32>],
     work: impl Iterator<Item = W>,
-    f: impl Fn(&mut Lane, W) + Sync,
+    f: impl Fn(&mut Vec<f32>, W) + Sync,
 ) {
-    let mut pieces = lanes.iter_mut().zip(work).peekable();
+    let mut pieces = scratch.iter_mut().zip(work).peekable();
     let Some((first, first_work)) = pieces.next() else {
         return;
     };
@@ -336,58 +304,6 @@ fn in_lanes<W: Send>(
         }
         f(first, first_work);
     });
-}
-
-/// The output rows that the input rows `rows` (starting at an even row) make.
-fn output_rows(rows: std::ops::Range<usize>, h: usize, pool: bool) -> std::ops::Range<usize> {
-    if pool {
-        rows.start / 2..(rows.end / 2).min(h / 2)
-    } else {
-        rows
-    }
-}
-
-/// `out = pool(relu(conv + bias))` per channel for the band of input rows `rows`, whose
-/// convolution is `conv` (`[cout, rows.len() * w]`), into the layer's output `out`
-/// (`[cout, ho, wo]`); pool is 2x2, stride 2, flooring.
-fn bias_relu_pool_band(
-    conv: &[f32],
-    layer: &Layer,
-    rows: std::ops::Range<usize>,
-    h: usize,
-    w: usize,
-    out: &mut [f32],
-) {
-    let n = rows.len() * w;
-    let out_rows = output_rows(rows.clone(), h, layer.pool);
-    if !layer.pool {
-        let hw = h * w;
-        for (c, b) in layer.bias.iter().enumerate() {
-            let dst = &mut out[c * hw + rows.start * w..c * hw + rows.end * w];
-            for (o, v) in dst.iter_mut().zip(&conv[c * n..(c + 1) * n]) {
-                *o = max2(v + b, 0.0);
-            }
-        }
-        return;
-    }
-    let (ho, wo) = (h / 2, w / 2);
-    for (c, b) in layer.bias.iter().enumerate() {
-        let band = &conv[c * n..(c + 1) * n];
-        let plane = &mut out[c * ho * wo..(c + 1) * ho * wo];
-        for y in out_rows.clone() {
-            let r = 2 * y - rows.start;
-            let r0 = &band[r * w..r * w + 2 * wo];
-            let r1 = &band[(r + 1) * w..(r + 1) * w + 2 * wo];
-            for (x, o) in plane[y * wo..(y + 1) * wo].iter_mut().enumerate() {
-                let m = max2(
-                    max2(r0[2 * x], r0[2 * x + 1]),
-                    max2(r1[2 * x], r1[2 * x + 1]),
-                );
-                // max then ReLU equals ReLU then max (both monotone); the bias is shared.
-                *o = max2(m + b, 0.0);
-            }
-        }
-    }
 }
 
 #[cfg(test)]
@@ -450,8 +366,10 @@ mod tests {
             // Twice: the second pass starts from the first's buffers.
             for _ in 0..2 {
                 features.clear();
-                net.forward_features(&x, &mut out, &mut |_, f| features.push(f.to_vec()))
-                    .unwrap();
+                net.forward_features(&x, &mut out, &[0, 1, 2, 3, 4, 5], &mut |_, f| {
+                    features.push(f.to_vec())
+                })
+                .unwrap();
             }
             (net.threads(), out, features)
         };

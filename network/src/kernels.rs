@@ -1,7 +1,8 @@
-//! The CPU building blocks the fast paths share: im2col and its transpose for a 3x3
-//! 'same' convolution in bands of rows, the GEMM calls on the calling thread, the direct
+//! The CPU trainer's building blocks: im2col and its transpose for a 3x3 'same'
+//! convolution in bands of rows, the GEMM calls on the calling thread, the direct
 //! one-channel 3x3 convolution of the first layer, and the vectorised batch-norm, ReLU
-//! and pool loops.
+//! and pool loops (the inference path has its own convolutions: [`crate::direct`],
+//! [`crate::winograd`]).
 
 use gatelight_vision::simd_kernel;
 
@@ -340,32 +341,6 @@ simd_kernel! {
     }
 }
 
-simd_kernel! {
-    /// The first layer at inference, fused: `out = pool(relu(conv(pad, k) + bias))` for
-    /// one output channel, two conv rows at a time, so the full-size conv output never
-    /// reaches memory. `rows` is scratch of `2 * w`.
-    pub fn conv3x3_relu_pool(
-        pad: &[f32],
-        h: usize,
-        w: usize,
-        k: &[f32],
-        bias: f32,
-        rows: &mut [f32],
-        out: &mut [f32],
-    ) {
-        let (ho, wo) = (h / 2, w / 2);
-        let (r0, r1) = rows[..2 * w].split_at_mut(w);
-        for py in 0..ho {
-            conv3x3_row(pad, w, 2 * py, k, r0);
-            conv3x3_row(pad, w, 2 * py + 1, k, r1);
-            for (x, o) in out[py * wo..(py + 1) * wo].iter_mut().enumerate() {
-                let m = max2(max2(r0[2 * x], r0[2 * x + 1]), max2(r1[2 * x], r1[2 * x + 1]));
-                *o = max2(m + bias, 0.0);
-            }
-        }
-    }
-}
-
 /// `max` as compare-and-select: `f32::max`'s NaN rule stops the vectoriser, and no
 /// NaN reaches these kernels (weights are checked finite).
 #[inline(always)]
@@ -412,7 +387,7 @@ mod tests {
     }
 
     #[test]
-    fn direct_first_layer_equals_im2col_and_gemm() {
+    fn direct_one_channel_convolution_equals_im2col_and_gemm() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
         for (h, w) in [(6, 9), (7, 5), (120, 160)] {
             let x: Vec<f32> = (0..h * w).map(|_| rng.random::<f32>()).collect();
@@ -435,20 +410,6 @@ mod tests {
             conv3x3_plane(&pad, h, w, &k, &mut got);
             for (a, b) in got.iter().zip(&want) {
                 assert!((a - b).abs() < 1e-5, "{h}x{w}: {a} vs {b}");
-            }
-            let (ho, wo) = (h / 2, w / 2);
-            let mut pooled = vec![0f32; ho * wo];
-            let mut rows = vec![0f32; 2 * w];
-            conv3x3_relu_pool(&pad, h, w, &k, 0.1, &mut rows, &mut pooled);
-            for y in 0..ho {
-                for x in 0..wo {
-                    let m = [(0, 0), (0, 1), (1, 0), (1, 1)]
-                        .iter()
-                        .map(|(dy, dx)| want[(2 * y + dy) * w + 2 * x + dx])
-                        .fold(f32::MIN, f32::max);
-                    let e = (m + 0.1).max(0.0);
-                    assert!((pooled[y * wo + x] - e).abs() < 1e-5);
-                }
             }
         }
     }

@@ -7,17 +7,20 @@
 //!   what trains and infers on a GPU;
 //! - [`inference`]: the CPU inference fast path (batch norm folded, fused kernels);
 //! - [`training`]: the CPU training passes, forward and backward written out by hand;
+//! - [`direct`]: the inference path's direct convolution on a channels-last layout;
+//! - [`winograd`]: the same for the widest layers, in Winograd's F(2x2, 3x3), pool fused;
 //! - [`detector`]: what the infer stage runs: the fast path on the CPU, candle on a GPU;
-//! - [`kernels`]: the im2col, GEMM, direct-convolution and vector loops the fast path and
-//!   the trainer share.
+//! - [`kernels`]: the trainer's im2col, GEMM, one-channel convolution and vector loops.
 //!
 //! Everything before the network (the pencil filter, the camera model, the output grid)
 //! is `gatelight-vision`.
 
 pub mod detector;
+pub mod direct;
 pub mod inference;
 pub mod kernels;
 pub mod reference;
 pub mod spec;
 pub mod training;
 pub mod weights;
+pub mod winograd;

@@ -43,11 +43,12 @@ impl Teacher {
             .chunks_exact(self.pixels)
             .zip(out.chunks_exact_mut(self.cells))
         {
-            self.net.forward_features(image, y, &mut |b, values| {
-                for (slot, _) in blocks.iter().enumerate().filter(|(_, k)| **k == b) {
-                    feats[slot].extend_from_slice(values);
-                }
-            })?;
+            self.net
+                .forward_features(image, y, blocks, &mut |b, values| {
+                    for (slot, _) in blocks.iter().enumerate().filter(|(_, k)| **k == b) {
+                        feats[slot].extend_from_slice(values);
+                    }
+                })?;
         }
         Ok((out, feats))
     }

@@ -236,9 +236,14 @@ pub fn run(args: &MapArgs) -> anyhow::Result<ExitCode> {
             g.error_m.map(|e| format!("{e:.2}")).unwrap_or_default()
         );
     }
+    let in_window = report
+        .true_gate_times
+        .iter()
+        .filter(|t| t.in_view_s.is_some())
+        .count();
     match report.map_error_m {
         Some((mean, max)) => println!(
-            "map against the truth: mean {mean:.2} m, max {max:.2} m; {} of {} gates in view found (within 1 m)",
+            "map against the truth: mean {mean:.2} m, max {max:.2} m; {} of the {} gates in view found (within 1 m), {in_window} of them ever within the range window",
             report.true_gates_found, report.true_gates
         ),
         None => println!("map against the truth: no confirmed gate"),
@@ -246,7 +251,7 @@ pub fn run(args: &MapArgs) -> anyhow::Result<ExitCode> {
     for t in &report.true_gate_times {
         let at = |v: Option<f64>| v.map_or("never".to_string(), |s| format!("at {s:.1} s"));
         println!(
-            "true gate {}: in view {}, mapped {}",
+            "true gate {}: within the range window {}, mapped {}",
             t.id,
             at(t.in_view_s),
             at(t.confirmed_s)

@@ -84,7 +84,7 @@ fn calib_converts_kalibr_and_scales() {
 }
 
 #[test]
-fn bench_filter_reports_both_sizes() {
+fn bench_filter_reports_every_size() {
     let text = ok(&[
         "bench",
         "filter",
@@ -95,7 +95,15 @@ fn bench_filter_reports_both_sizes() {
     ]);
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
     let cases = v["cases"].as_array().unwrap();
-    assert_eq!(cases.len(), 2);
+    let inputs: Vec<&str> = cases.iter().map(|c| c["input"].as_str().unwrap()).collect();
+    assert_eq!(
+        inputs,
+        [
+            "RGB8 160x120",
+            "RGB8 320x240 -> 160x120",
+            "RGB8 1440x1080 -> 160x120"
+        ]
+    );
     assert!(
         cases
             .iter()

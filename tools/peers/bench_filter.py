@@ -1,7 +1,8 @@
 """OpenCV peer of `gatelight bench filter`: the pencil filter as OpenCV users write it.
 
-argv: small.png large.png iterations threads
-Prints one JSON object with p50 microseconds per frame for each size.
+argv: small.png medium.png large.png iterations threads
+Prints one JSON object with p50 microseconds per frame for each size (the medium and
+large frames resized to 160x120 first).
 """
 import json
 import sys
@@ -32,16 +33,18 @@ def p50_us(fn, iterations):
 
 
 def main():
-    small_path, large_path, iterations, threads = sys.argv[1:5]
+    small_path, medium_path, large_path, iterations, threads = sys.argv[1:6]
     iterations = int(iterations)
     cv2.setNumThreads(int(threads))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
     small = cv2.imread(small_path, cv2.IMREAD_COLOR)
+    medium = cv2.imread(medium_path, cv2.IMREAD_COLOR)
     large = cv2.imread(large_path, cv2.IMREAD_COLOR)
     out = {
         "opencv_version": cv2.__version__,
         "threads": cv2.getNumThreads(),
         "small_p50_us": p50_us(lambda: pencil(small, kernel), iterations),
+        "medium_p50_us": p50_us(lambda: pencil(medium, kernel, (160, 120)), iterations),
         "large_p50_us": p50_us(lambda: pencil(large, kernel, (160, 120)), iterations),
     }
     print(json.dumps(out))

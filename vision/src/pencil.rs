@@ -133,10 +133,23 @@ fn linear_taps(src: usize, dst: usize, out: &mut [(u32, i32)]) {
 pub struct GrayResizer {
     dst_w: usize,
     dst_h: usize,
-    src_w: usize,
-    src_h: usize,
-    x_taps: Vec<(u32, i32)>,
+    /// The source size and channel count the taps were made for.
+    prepared: (usize, usize, usize),
+    x_taps: Vec<ColumnTap>,
     y_taps: Vec<(u32, i32)>,
+    /// One source row's two rows blended vertically, per channel.
+    blended: Vec<i32>,
+    /// Every column's sample lies halfway between two adjacent pixels.
+    halfway: bool,
+}
+
+/// One output column's two source pixels, as byte offsets in a row (so that no
+/// division by the channel count is left in the loop), and the first one's weight.
+#[derive(Debug, Clone, Copy, Default)]
+struct ColumnTap {
+    x0: u32,
+    x1: u32,
+    w0: i32,
 }
 
 impl GrayResizer {
@@ -144,20 +157,36 @@ impl GrayResizer {
         Self {
             dst_w,
             dst_h,
-            src_w: 0,
-            src_h: 0,
-            x_taps: vec![(0, 0); dst_w],
+            prepared: (0, 0, 0),
+            x_taps: vec![ColumnTap::default(); dst_w],
             y_taps: vec![(0, 0); dst_h],
+            blended: Vec::new(),
+            halfway: false,
         }
     }
 
-    fn prepare(&mut self, src_w: usize, src_h: usize) {
-        if (src_w, src_h) != (self.src_w, self.src_h) {
-            linear_taps(src_w, self.dst_w, &mut self.x_taps);
-            linear_taps(src_h, self.dst_h, &mut self.y_taps);
-            self.src_w = src_w;
-            self.src_h = src_h;
+    fn prepare(&mut self, src_w: usize, src_h: usize, ch: usize) {
+        if (src_w, src_h, ch) == self.prepared {
+            return;
         }
+        let mut x = vec![(0, 0); self.dst_w];
+        linear_taps(src_w, self.dst_w, &mut x);
+        let last_x = src_w - 1;
+        for (tap, &(x0, w0)) in self.x_taps.iter_mut().zip(&x) {
+            let x0 = x0 as usize;
+            *tap = ColumnTap {
+                x0: (x0 * ch) as u32,
+                x1: ((x0 + 1).min(last_x) * ch) as u32,
+                w0,
+            };
+        }
+        linear_taps(src_h, self.dst_h, &mut self.y_taps);
+        self.blended.resize(src_w * ch, 0);
+        self.halfway = self
+            .x_taps
+            .iter()
+            .all(|t| t.w0 == RESIZE_ONE / 2 && t.x1 == t.x0 + ch as u32);
+        self.prepared = (src_w, src_h, ch);
     }
 
     /// Resizes `src` into `gray` (`dst_w * dst_h` bytes). Allocates only when the source
@@ -167,14 +196,35 @@ impl GrayResizer {
         if (src.width, src.height) == (self.dst_w, self.dst_h) {
             return to_gray(src, gray);
         }
-        self.prepare(src.width, src.height);
-        let ch = src.format.channels();
-        let stride = src.width * ch;
-        let last_x = src.width - 1;
+        self.prepare(src.width, src.height, src.format.channels());
+        match src.format {
+            PixelFormat::Mono8 => self.resize_as::<1, false>(src, gray),
+            PixelFormat::Rgb8 => self.resize_as::<3, false>(src, gray),
+            PixelFormat::Bgr8 => self.resize_as::<3, true>(src, gray),
+        }
+        Ok(())
+    }
+
+    /// [`Self::resize`] for `CH` channels (blue first where `BGR`): the channel count a
+    /// constant, so that the loops over it unroll.
+    fn resize_as<const CH: usize, const BGR: bool>(
+        &mut self,
+        src: &FrameView<'_>,
+        gray: &mut [u8],
+    ) {
+        let stride = src.width * CH;
+        let Self {
+            x_taps,
+            y_taps,
+            blended,
+            dst_w,
+            halfway,
+            ..
+        } = self;
         let last_y = src.height - 1;
         let round = 1i32 << (2 * RESIZE_BITS - 1);
-        let format = src.format;
-        for (row_out, &(y0, wy0)) in gray.chunks_exact_mut(self.dst_w).zip(&self.y_taps) {
+        let pixel = |c: &[u8]| pixel_gray::<CH, BGR>(c);
+        for (row_out, &(y0, wy0)) in gray.chunks_exact_mut(*dst_w).zip(y_taps.iter()) {
             let y0 = y0 as usize;
             let y1 = (y0 + 1).min(last_y);
             let r0 = &src.data[y0 * stride..(y0 + 1) * stride];
@@ -182,62 +232,68 @@ impl GrayResizer {
             // Integer scale factors land on pixel centres: zero-weight taps are skipped so
             // that the second row is never read (half the memory traffic of a full frame).
             if wy0 == RESIZE_ONE {
-                for (out, &(x0, wx0)) in row_out.iter_mut().zip(&self.x_taps) {
-                    let x0 = x0 as usize * ch;
-                    let x1 = (x0 / ch + 1).min(last_x) * ch;
-                    *out = if wx0 == RESIZE_ONE {
-                        pixel_gray(format, &r0[x0..x0 + ch])
+                for (out, tap) in row_out.iter_mut().zip(x_taps.iter()) {
+                    let (x0, x1) = (tap.x0 as usize, tap.x1 as usize);
+                    *out = if tap.w0 == RESIZE_ONE {
+                        pixel(&r0[x0..x0 + CH])
                     } else {
-                        let c = lerp_pixel(r0, x0, x1, wx0, ch, |top| {
-                            ((top * RESIZE_ONE + round) >> (2 * RESIZE_BITS)) as u8
-                        });
-                        pixel_gray(format, &c[..ch])
+                        let p0 = &r0[x0..x0 + CH];
+                        let p1 = &r0[x1..x1 + CH];
+                        let mut c = [0u8; CH];
+                        for ((c, a), b) in c.iter_mut().zip(p0).zip(p1) {
+                            let top = *a as i32 * tap.w0 + *b as i32 * (RESIZE_ONE - tap.w0);
+                            *c = ((top * RESIZE_ONE + round) >> (2 * RESIZE_BITS)) as u8;
+                        }
+                        pixel(&c)
                     };
                 }
                 continue;
             }
-            let wy1 = RESIZE_ONE - wy0;
-            for (out, &(x0, wx0)) in row_out.iter_mut().zip(&self.x_taps) {
-                let x0 = x0 as usize * ch;
-                let x1 = (x0 / ch + 1).min(last_x) * ch;
-                let wx1 = RESIZE_ONE - wx0;
-                let mut c = [0u8; 3];
-                for (k, c) in c.iter_mut().enumerate().take(ch) {
-                    let top = r0[x0 + k] as i32 * wx0 + r0[x1 + k] as i32 * wx1;
-                    let bottom = r1[x0 + k] as i32 * wx0 + r1[x1 + k] as i32 * wx1;
-                    *c = ((top * wy0 + bottom * wy1 + round) >> (2 * RESIZE_BITS)) as u8;
+            // Even scale factors: every sample falls halfway between four pixels, and the
+            // interpolation is their mean, `(a + b + c + d + 2) >> 2` (the sums below with
+            // both weights one half, exactly).
+            if wy0 == RESIZE_ONE / 2 && *halfway {
+                for (out, tap) in row_out.iter_mut().zip(x_taps.iter()) {
+                    let x0 = tap.x0 as usize;
+                    let (a, b) = (&r0[x0..x0 + 2 * CH], &r1[x0..x0 + 2 * CH]);
+                    let mut c = [0u8; CH];
+                    for (k, c) in c.iter_mut().enumerate() {
+                        let sum = a[k] as u32 + a[k + CH] as u32 + b[k] as u32 + b[k + CH] as u32;
+                        *c = ((sum + 2) >> 2) as u8;
+                    }
+                    *out = pixel(&c);
                 }
-                *out = pixel_gray(format, &c[..ch]);
+                continue;
+            }
+            // Two rows: blended down each column first (contiguous, so it vectorises), then
+            // across; the same integer sums as blending across first, so the same result.
+            let wy1 = RESIZE_ONE - wy0;
+            let blended = &mut blended[..stride];
+            for ((v, a), b) in blended.iter_mut().zip(r0).zip(r1) {
+                *v = *a as i32 * wy0 + *b as i32 * wy1;
+            }
+            let blended = &*blended;
+            for (out, tap) in row_out.iter_mut().zip(x_taps.iter()) {
+                let (x0, x1) = (tap.x0 as usize, tap.x1 as usize);
+                let (wx0, wx1) = (tap.w0, RESIZE_ONE - tap.w0);
+                let (v0, v1) = (&blended[x0..x0 + CH], &blended[x1..x1 + CH]);
+                let mut c = [0u8; CH];
+                for ((c, a), b) in c.iter_mut().zip(v0).zip(v1) {
+                    *c = ((a * wx0 + b * wx1 + round) >> (2 * RESIZE_BITS)) as u8;
+                }
+                *out = pixel(&c);
             }
         }
-        Ok(())
     }
 }
 
 #[inline(always)]
-fn pixel_gray(format: PixelFormat, c: &[u8]) -> u8 {
-    match format {
-        PixelFormat::Mono8 => c[0],
-        PixelFormat::Rgb8 => gray_of(c[0], c[1], c[2]),
-        PixelFormat::Bgr8 => gray_of(c[2], c[1], c[0]),
+fn pixel_gray<const CH: usize, const BGR: bool>(c: &[u8]) -> u8 {
+    match (CH, BGR) {
+        (1, _) => c[0],
+        (_, false) => gray_of(c[0], c[1], c[2]),
+        (_, true) => gray_of(c[2], c[1], c[0]),
     }
-}
-
-/// Horizontal interpolation of one pixel's channels within a row.
-#[inline(always)]
-fn lerp_pixel(
-    row: &[u8],
-    x0: usize,
-    x1: usize,
-    wx0: i32,
-    ch: usize,
-    finish: impl Fn(i32) -> u8,
-) -> [u8; 3] {
-    let mut c = [0u8; 3];
-    for (k, c) in c.iter_mut().enumerate().take(ch) {
-        *c = finish(row[x0 + k] as i32 * wx0 + row[x1 + k] as i32 * (RESIZE_ONE - wx0));
-    }
-    c
 }
 
 /// The pencil filter on a gray image, with its scratch buffers.
@@ -530,7 +586,73 @@ mod tests {
         assert_eq!(out, [50, 225]);
     }
 
+    /// The bilinear resize by its definition: OpenCV's `INTER_LINEAR` taps, each channel
+    /// blended across then down in 11-bit fixed point, then the gray level.
+    fn resize_by_definition(src: &FrameView<'_>, dst_w: usize, dst_h: usize) -> Vec<u8> {
+        let (mut xt, mut yt) = (vec![(0, 0); dst_w], vec![(0, 0); dst_h]);
+        linear_taps(src.width, dst_w, &mut xt);
+        linear_taps(src.height, dst_h, &mut yt);
+        let ch = src.format.channels();
+        let at = |x: usize, y: usize, k: usize| src.data[(y * src.width + x) * ch + k] as i32;
+        let mut out = Vec::new();
+        for &(y0, wy0) in &yt {
+            let (y0, y1) = (y0 as usize, (y0 as usize + 1).min(src.height - 1));
+            for &(x0, wx0) in &xt {
+                let (x0, x1) = (x0 as usize, (x0 as usize + 1).min(src.width - 1));
+                let mut c = [0u8; 3];
+                for (k, c) in c.iter_mut().enumerate().take(ch) {
+                    let top = at(x0, y0, k) * wx0 + at(x1, y0, k) * (RESIZE_ONE - wx0);
+                    let bottom = at(x0, y1, k) * wx0 + at(x1, y1, k) * (RESIZE_ONE - wx0);
+                    let sum =
+                        top * wy0 + bottom * (RESIZE_ONE - wy0) + (1 << (2 * RESIZE_BITS - 1));
+                    *c = (sum >> (2 * RESIZE_BITS)) as u8;
+                }
+                out.push(match src.format {
+                    PixelFormat::Mono8 => c[0],
+                    PixelFormat::Rgb8 => gray_of(c[0], c[1], c[2]),
+                    PixelFormat::Bgr8 => gray_of(c[2], c[1], c[0]),
+                });
+            }
+        }
+        out
+    }
+
     proptest! {
+        /// Every path of the resize (one row, the halfway mean of even factors, two rows
+        /// blended) is the definition, bit for bit, at any size and factor.
+        #[test]
+        fn resize_equals_its_definition(
+            dst_w in 1usize..12,
+            dst_h in 1usize..10,
+            fx in 1usize..6,
+            fy in 1usize..6,
+            extra_w in 0usize..3,
+            extra_h in 0usize..3,
+            format in 0usize..3,
+            seed in any::<u64>(),
+        ) {
+            let (w, h) = (dst_w * fx + extra_w, dst_h * fy + extra_h);
+            let format = [PixelFormat::Mono8, PixelFormat::Rgb8, PixelFormat::Bgr8][format];
+            let data: Vec<u8> = (0..w * h * format.channels())
+                .map(|i| ((i as u64 ^ seed).wrapping_mul(0x9E3779B97F4A7C15) >> 56) as u8)
+                .collect();
+            let frame = FrameView::new(&data, w, h, format).unwrap();
+            let mut got = vec![0u8; dst_w * dst_h];
+            let mut resizer = GrayResizer::new(dst_w, dst_h);
+            resizer.resize(&frame, &mut got).unwrap();
+            let want = if (w, h) == (dst_w, dst_h) {
+                let mut g = vec![0u8; w * h];
+                to_gray(&frame, &mut g).unwrap();
+                g
+            } else {
+                resize_by_definition(&frame, dst_w, dst_h)
+            };
+            prop_assert_eq!(&got, &want);
+            // Again with the taps already made: the same.
+            resizer.resize(&frame, &mut got).unwrap();
+            prop_assert_eq!(got, want);
+        }
+
         #[test]
         fn separable_equals_definition(w in 1usize..24, h in 1usize..24, seed in any::<u64>()) {
             let g: Vec<u8> = (0..w * h)

@@ -1,5 +1,6 @@
 //! `gatelight bench filter`: the pencil filter on a 160x120 frame and resize + filter of a
-//! full-size 1440x1080 frame, against OpenCV doing the same work in the same run.
+//! 320x240 frame (the size the stack's synthetic recordings have) and of a full-size
+//! 1440x1080 frame, against OpenCV doing the same work in the same run.
 
 use std::process::ExitCode;
 use std::time::Instant;
@@ -96,14 +97,19 @@ pub fn run_filter(args: &FilterBenchArgs) -> anyhow::Result<ExitCode> {
     anyhow::ensure!(args.iterations > 0, "--iterations must be positive");
     let tmp = tempfile::tempdir().context("creating a temporary folder")?;
     let (small_path, small) = render_frame(tmp.path(), 160, 120)?;
+    let (medium_path, medium) = render_frame(tmp.path(), 320, 240)?;
     let (large_path, large) = render_frame(tmp.path(), 1440, 1080)?;
 
     let mut pipeline = PencilPipeline::new(160, 120);
     let mut out = vec![0u8; pipeline.output_len()];
     let small_view = FrameView::new(small.as_raw(), 160, 120, PixelFormat::Rgb8)?;
+    let medium_view = FrameView::new(medium.as_raw(), 320, 240, PixelFormat::Rgb8)?;
     let large_view = FrameView::new(large.as_raw(), 1440, 1080, PixelFormat::Rgb8)?;
     let ours_small = p50_us(args.iterations, || {
         let _ = pipeline.process(&small_view, &mut out);
+    });
+    let ours_medium = p50_us(args.iterations, || {
+        let _ = pipeline.process(&medium_view, &mut out);
     });
     let ours_large = p50_us(args.iterations, || {
         let _ = pipeline.process(&large_view, &mut out);
@@ -111,7 +117,7 @@ pub fn run_filter(args: &FilterBenchArgs) -> anyhow::Result<ExitCode> {
 
     let mut peer_error = None;
     let mut version = None;
-    let mut opencv = [[None; 2]; 2];
+    let mut opencv = [[None; 2]; 3];
     if args.no_peer {
         peer_error = Some("skipped (--no-peer)".to_string());
     } else {
@@ -121,6 +127,7 @@ pub fn run_filter(args: &FilterBenchArgs) -> anyhow::Result<ExitCode> {
                 for (ti, threads) in [1, 2].into_iter().enumerate() {
                     let argv = vec![
                         small_path.display().to_string(),
+                        medium_path.display().to_string(),
                         large_path.display().to_string(),
                         args.iterations.to_string(),
                         threads.to_string(),
@@ -133,7 +140,8 @@ pub fn run_filter(args: &FilterBenchArgs) -> anyhow::Result<ExitCode> {
                         Ok(v) => {
                             version = v["opencv_version"].as_str().map(String::from);
                             opencv[0][ti] = v["small_p50_us"].as_f64();
-                            opencv[1][ti] = v["large_p50_us"].as_f64();
+                            opencv[1][ti] = v["medium_p50_us"].as_f64();
+                            opencv[2][ti] = v["large_p50_us"].as_f64();
                         }
                         Err(e) => peer_error = Some(format!("OpenCV peer failed: {e}")),
                     }
@@ -162,6 +170,12 @@ pub fn run_filter(args: &FilterBenchArgs) -> anyhow::Result<ExitCode> {
             case(0, "filter 160x120", "RGB8 160x120", ours_small),
             case(
                 1,
+                "resize+filter 320x240",
+                "RGB8 320x240 -> 160x120",
+                ours_medium,
+            ),
+            case(
+                2,
                 "resize+filter 1440x1080",
                 "RGB8 1440x1080 -> 160x120",
                 ours_large,

@@ -1,4 +1,5 @@
-//! The commands a new user runs first: `run`, `calib`, `bench filter`, `--help`.
+//! The commands a new user runs first: `run`, `calib`, `bench filter`, `bench stack`,
+//! `--help`.
 
 mod common;
 
@@ -110,6 +111,43 @@ fn bench_filter_reports_every_size() {
             .all(|c| c["gatelight_fps"].as_f64().unwrap() > 0.0)
     );
     assert!(v["peer_error"].as_str().unwrap().contains("--no-peer"));
+}
+
+/// `bench stack`: the default flight through the real stack and the same work warm, one
+/// row per stage with figures from both, the end-to-end latency of every run.
+#[test]
+fn bench_stack_sets_each_stage_in_the_stack_against_its_work_warm() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = ok(&[
+        "bench",
+        "stack",
+        "--runs",
+        "2",
+        "--frames",
+        "30",
+        "--warm-passes",
+        "1",
+        "--cache",
+        path_str(dir.path()),
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let stages: Vec<&str> = v["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["stage"].as_str().unwrap())
+        .collect();
+    assert_eq!(stages, ["pencil", "infer", "pose", "mapper"]);
+    for s in v["stages"].as_array().unwrap() {
+        let in_stack = s["in_stack_p50_us"].as_array().unwrap();
+        assert_eq!(in_stack.len(), 2, "{s}");
+        assert!(in_stack.iter().all(|x| x.as_f64().unwrap() > 0.0), "{s}");
+        assert!(s["warm_p50_us"].as_f64().unwrap() > 0.0, "{s}");
+        assert!(s["ratio"].as_f64().unwrap() > 0.0, "{s}");
+    }
+    assert_eq!(v["end_to_end_p50_us"].as_array().unwrap().len(), 2);
+    assert_eq!(v["frames"], 30);
 }
 
 #[test]

@@ -136,6 +136,9 @@ pub enum BenchCommand {
     /// run: GStreamer frames at 60 Hz and the pose over MAVLink from a stand-in flight
     /// controller on UDP loopback (the `gstreamer` feature).
     Live(commands::bench_live::LiveBenchArgs),
+    /// Each stage's latency in the stack (the default flight through the shipped pipeline
+    /// at 30 Hz) against the same work done warm in one process, in the same run.
+    Stack(commands::bench_stack::StackBenchArgs),
     /// Set up the peers' Python venv ($GATELIGHT_PEERS_VENV or .venv-peers) and print
     /// its python.
     Peers(commands::bench::PeersArgs),
@@ -224,6 +227,7 @@ pub fn main() -> ExitCode {
         Command::Bench(BenchCommand::Ipc(a)) => commands::bench_ipc::run(&a),
         Command::Bench(BenchCommand::Camera(a)) => commands::bench_camera::run(&a),
         Command::Bench(BenchCommand::Live(a)) => commands::bench_live::run(&a),
+        Command::Bench(BenchCommand::Stack(a)) => commands::bench_stack::run(&a),
         Command::Bench(BenchCommand::IpcPart(a)) => commands::bench_ipc::run_part(&a),
         Command::Bench(BenchCommand::Model(a)) => commands::bench_model::run(&a),
         Command::Bench(BenchCommand::ModelPart(a)) => commands::bench_model::run_part(&a),
@@ -245,7 +249,9 @@ fn prints_a_report(command: &Command) -> bool {
             | Command::Map(_)
             | Command::Check(_)
             | Command::Calib(_)
-            | Command::Bench(BenchCommand::Filter(_) | BenchCommand::Model(_))
+            | Command::Bench(
+                BenchCommand::Filter(_) | BenchCommand::Model(_) | BenchCommand::Stack(_)
+            )
     )
 }
 

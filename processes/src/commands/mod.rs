@@ -5,6 +5,7 @@ pub mod bench_camera;
 pub mod bench_ipc;
 pub mod bench_live;
 pub mod bench_model;
+pub mod bench_stack;
 pub mod calib;
 pub mod check;
 pub mod detect;

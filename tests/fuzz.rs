@@ -377,21 +377,9 @@ fn bag_seed() -> Vec<u8> {
 #[test]
 fn rosbag2_mcap_files() {
     use gatelight_dataset::rosbag::{Bag, ImportSetup, import};
-    use gatelight_vision::camera::Extrinsics;
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("flight.mcap");
-    let setup = ImportSetup {
-        image_topic: "/cam".into(),
-        pose_topic: "/pose".into(),
-        max_gap_ns: 100_000_000,
-        camera: None,
-        extrinsics: Extrinsics::lab_default(),
-        size: None,
-        light_percent: 100.0,
-        gate: Default::default(),
-        label: Default::default(),
-        name: "bag".into(),
-    };
+    let setup = ImportSetup::new("/cam", "/pose", "bag");
     let (n, refused) = (std::cell::Cell::new(0), std::cell::Cell::new(0));
     // The import or an error naming the bag.
     let import_or_refuse = |bytes: &[u8]| -> Result<(), String> {

@@ -269,6 +269,26 @@ pub struct ImportSetup {
     pub name: String,
 }
 
+impl ImportSetup {
+    /// Frames on `image_topic`, poses on `pose_topic`, written as the recording `name`:
+    /// poses interpolated across gaps of up to 100 ms, the lab's lens and camera mount,
+    /// the bag's frame size, full light, the paper's gates and labelling.
+    pub fn new(image_topic: &str, pose_topic: &str, name: &str) -> Self {
+        Self {
+            image_topic: image_topic.into(),
+            pose_topic: pose_topic.into(),
+            max_gap_ns: 100_000_000,
+            camera: None,
+            extrinsics: Extrinsics::lab_default(),
+            size: None,
+            light_percent: 100.0,
+            gate: GateGeometry::default(),
+            label: LabelConfig::default(),
+            name: name.into(),
+        }
+    }
+}
+
 /// A message that was skipped, with where it is.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Skipped {
@@ -552,16 +572,8 @@ mod tests {
 
     fn setup() -> ImportSetup {
         ImportSetup {
-            image_topic: "/cam".into(),
-            pose_topic: "/pose".into(),
-            max_gap_ns: 100_000_000,
-            camera: None,
-            extrinsics: Extrinsics::lab_default(),
-            size: None,
             light_percent: 50.0,
-            gate: GateGeometry::default(),
-            label: LabelConfig::default(),
-            name: "bag".into(),
+            ..ImportSetup::new("/cam", "/pose", "bag")
         }
     }
 

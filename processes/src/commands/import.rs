@@ -6,7 +6,7 @@ use clap::Args;
 use gatelight_dataset::import::import_pencilnet;
 use gatelight_dataset::rosbag::{Bag, ImportSetup};
 use gatelight_dataset::sequence::{META_FILE, Sequence};
-use gatelight_vision::camera::{Calibration, Extrinsics};
+use gatelight_vision::camera::Calibration;
 
 #[derive(Debug, Args)]
 pub struct PencilnetArgs {
@@ -114,20 +114,14 @@ pub fn run_mcap(args: &McapArgs) -> anyhow::Result<ExitCode> {
         // Checked before anything is written.
         gatelight_dataset::sequence::check_gates_file(g).map_err(anyhow::Error::msg)?;
     }
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "flight".into());
     let mut setup = ImportSetup {
-        image_topic: image_topic.clone(),
-        pose_topic: pose_topic.clone(),
         max_gap_ns: args.max_gap_ms * 1_000_000,
-        camera: None,
-        extrinsics: Extrinsics::lab_default(),
         size: args.size.map(|s| (s.width, s.height)),
-        light_percent: 100.0,
-        gate: Default::default(),
-        label: Default::default(),
-        name: out
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "flight".into()),
+        ..ImportSetup::new(image_topic, pose_topic, &name)
     };
     if let Some(like) = &args.like {
         let seq = Sequence::open(like)

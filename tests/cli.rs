@@ -150,6 +150,63 @@ fn bench_stack_sets_each_stage_in_the_stack_against_its_work_warm() {
     assert_eq!(v["frames"], 30);
 }
 
+/// `bench stack --pipeline` with the learner beside the chain (the soak's pipeline, its
+/// camera looping the flight) for `--duration`; a pipeline without the measured stages is
+/// refused by name before anything starts.
+#[test]
+fn bench_stack_runs_a_given_pipeline_and_refuses_one_without_the_chain() {
+    let dir = tempfile::tempdir().unwrap();
+    let soak =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/pipeline-soak.toml");
+    let text = ok(&[
+        "bench",
+        "stack",
+        "--pipeline",
+        path_str(&soak),
+        "--duration",
+        "4s",
+        "--runs",
+        "1",
+        "--frames",
+        "30",
+        "--warm-passes",
+        "1",
+        "--cache",
+        path_str(dir.path()),
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert!(
+        v["pipeline"]
+            .as_str()
+            .unwrap()
+            .ends_with("pipeline-soak.toml")
+    );
+    for s in v["stages"].as_array().unwrap() {
+        assert!(s["in_stack_p50_us"][0].as_f64().unwrap() > 0.0, "{s}");
+    }
+    let chainless = dir.path().join("chainless.toml");
+    let pipeline = std::fs::read_to_string(&soak).unwrap();
+    // The soak's pipeline less its pose stage.
+    let pose = "[[stage]]\nname = \"pose\"\nargs = [\"--recording\", \"{recording}\"]\nrestart = \"on-failure\"\n";
+    assert!(
+        pipeline.contains(pose),
+        "the soak pipeline's pose stage moved"
+    );
+    std::fs::write(&chainless, pipeline.replace(pose, "")).unwrap();
+    let o = run(&[
+        "bench",
+        "stack",
+        "--pipeline",
+        path_str(&chainless),
+        "--cache",
+        path_str(dir.path()),
+    ]);
+    let err = stderr(&o);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains("no pose stage"), "{err}");
+}
+
 #[test]
 fn help_explains_every_command() {
     let text = ok(&["--help"]);

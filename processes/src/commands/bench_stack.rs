@@ -1,6 +1,8 @@
 //! `gatelight bench stack`: each stage's latency in the stack against the same work done
 //! warm, in one run. The default flight goes through the shipped pipeline (`gatelight
-//! run` without arguments: five processes at 30 Hz) `--runs` times; then its frames go
+//! run` without arguments: five processes at 30 Hz), or through `--pipeline` (such as
+//! config/pipeline-soak.toml: the learner beside the chain, the flight looped, for
+//! `--duration`), `--runs` times; then its frames go
 //! through the same library calls in this one process, back to back, so that caches and
 //! the CPU stay warm: the pencil filter, the detector on one thread, the range fit and
 //! back-projection of the pose stage, the map update. The ratio of the two is what the
@@ -42,6 +44,14 @@ pub struct StackBenchArgs {
     /// Where the flight and the weights are cached [default: $XDG_CACHE_HOME/gatelight].
     #[arg(long)]
     pub cache: Option<std::path::PathBuf>,
+    /// The stages to run, as `gatelight run --pipeline` [default: the shipped
+    /// config/pipeline.toml]; it must have the pencil, infer, pose and mapper stages.
+    #[arg(long)]
+    pub pipeline: Option<std::path::PathBuf>,
+    /// End each run after this long (seconds, or with a unit: 30s, 2m): for a pipeline
+    /// whose camera loops its recording.
+    #[arg(long, value_parser = crate::cli::parse_duration)]
+    pub duration: Option<std::time::Duration>,
 }
 
 /// The stages whose work is measured warm, in the pipeline's order.
@@ -61,6 +71,8 @@ struct StageRow {
 
 #[derive(Debug, Serialize)]
 struct Report {
+    /// The pipeline file, or `shipped`.
+    pipeline: String,
     recording: String,
     frames: u64,
     stages: Vec<StageRow>,
@@ -73,7 +85,16 @@ struct Report {
 
 pub fn run(args: &StackBenchArgs) -> anyhow::Result<ExitCode> {
     let cache = cache_dir_or(args.cache.as_deref());
-    let pipeline = Pipeline::shipped();
+    let pipeline = match &args.pipeline {
+        Some(p) => Pipeline::load(p)?,
+        None => Pipeline::shipped(),
+    };
+    for stage in STAGES {
+        anyhow::ensure!(
+            pipeline.stages.iter().any(|s| s.name == stage),
+            "the pipeline has no {stage} stage: bench stack measures pencil, infer, pose and mapper"
+        );
+    }
     let (recording, weights) = flight_inputs(&pipeline, &cache, None, None, args.frames as usize)?;
     let state = tempfile::tempdir().context("creating a state folder")?;
     let mut summaries = Vec::new();
@@ -83,7 +104,7 @@ pub fn run(args: &StackBenchArgs) -> anyhow::Result<ExitCode> {
             recording: recording.clone(),
             weights: weights.clone(),
             state: state.path().to_path_buf(),
-            duration: None,
+            duration: args.duration,
             resources: None,
         };
         let summary = supervisor::run(&pipeline, &spec)?;
@@ -123,6 +144,10 @@ pub fn run(args: &StackBenchArgs) -> anyhow::Result<ExitCode> {
         });
     }
     let report = Report {
+        pipeline: args
+            .pipeline
+            .as_ref()
+            .map_or("shipped".into(), |p| p.display().to_string()),
         recording: recording.display().to_string(),
         frames: args.frames,
         warm_sum_us: stages.iter().map(|s| s.warm_p50_us).sum(),
@@ -161,8 +186,8 @@ pub fn run(args: &StackBenchArgs) -> anyhow::Result<ExitCode> {
         report.warm_sum_us
     );
     println!(
-        "{} runs of the shipped pipeline on {} frames at 30 Hz; warm: {} passes in one process, one thread",
-        args.runs, args.frames, args.warm_passes
+        "{} runs of the {} pipeline on {} frames at 30 Hz; warm: {} passes in one process, one thread",
+        args.runs, report.pipeline, args.frames, args.warm_passes
     );
     Ok(ExitCode::SUCCESS)
 }

@@ -113,25 +113,29 @@ fn bench_filter_reports_every_size() {
     assert!(v["peer_error"].as_str().unwrap().contains("--no-peer"));
 }
 
+/// `bench stack` on a 30-frame default flight cached in `cache`, one warm pass, with
+/// `extra` arguments: its JSON report.
+fn bench_stack_json(cache: &std::path::Path, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec![
+        "bench",
+        "stack",
+        "--frames",
+        "30",
+        "--warm-passes",
+        "1",
+        "--json",
+    ];
+    args.extend(["--cache", path_str(cache)]);
+    args.extend(extra);
+    serde_json::from_str(&ok(&args)).unwrap()
+}
+
 /// `bench stack`: the default flight through the real stack and the same work warm, one
 /// row per stage with figures from both, the end-to-end latency of every run.
 #[test]
 fn bench_stack_sets_each_stage_in_the_stack_against_its_work_warm() {
     let dir = tempfile::tempdir().unwrap();
-    let text = ok(&[
-        "bench",
-        "stack",
-        "--runs",
-        "2",
-        "--frames",
-        "30",
-        "--warm-passes",
-        "1",
-        "--cache",
-        path_str(dir.path()),
-        "--json",
-    ]);
-    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let v = bench_stack_json(dir.path(), &["--runs", "2"]);
     let stages: Vec<&str> = v["stages"]
         .as_array()
         .unwrap()
@@ -158,24 +162,17 @@ fn bench_stack_runs_a_given_pipeline_and_refuses_one_without_the_chain() {
     let dir = tempfile::tempdir().unwrap();
     let soak =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/pipeline-soak.toml");
-    let text = ok(&[
-        "bench",
-        "stack",
-        "--pipeline",
-        path_str(&soak),
-        "--duration",
-        "4s",
-        "--runs",
-        "1",
-        "--frames",
-        "30",
-        "--warm-passes",
-        "1",
-        "--cache",
-        path_str(dir.path()),
-        "--json",
-    ]);
-    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let v = bench_stack_json(
+        dir.path(),
+        &[
+            "--pipeline",
+            path_str(&soak),
+            "--duration",
+            "4s",
+            "--runs",
+            "1",
+        ],
+    );
     assert!(
         v["pipeline"]
             .as_str()

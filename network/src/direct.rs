@@ -77,9 +77,9 @@ pub fn conv3x3_relu_pool_rows(
     scratch: &mut [f32],
     out: &mut [f32],
 ) {
+    debug_assert!(rows.end <= if pool { h / 2 } else { h });
     let layer = Layer {
         input,
-        h,
         w,
         weights,
         bias,
@@ -95,7 +95,6 @@ pub fn conv3x3_relu_pool_rows(
 
 struct Layer<'a> {
     input: &'a [f32],
-    h: usize,
     w: usize,
     weights: &'a [f32],
     bias: &'a [f32],
@@ -191,7 +190,6 @@ fn layer_rows<M: MulAdd, const CIN: usize, const NB: usize, const P: usize>(
             }
         }
     }
-    debug_assert!(layer.h >= factor);
 }
 
 /// Conv row `y` (no bias) into `row` (`[w, cout]`): `P` pixels at a time, one at a time

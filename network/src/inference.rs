@@ -12,16 +12,21 @@ use crate::weights::{WeightsError, check_shapes, read_tensor};
 use crate::winograd;
 use gatelight_vision::grid::GridSpec;
 
+/// Which kernel computes a layer.
+#[derive(Clone, Copy)]
+enum Convolution {
+    Direct(Shape),
+    Winograd(winograd::Shape),
+}
+
 struct Layer {
+    conv: Convolution,
+    cin: usize,
     cout: usize,
-    shape: Shape,
-    /// Folded kernel `[3, 3, cin, cout]` (channels last, as [`crate::direct`] reads
-    /// it), or transformed for [`winograd`] (`[16, cin, cout]`) where `winograd`.
+    /// Folded kernel: `[3, 3, cin, cout]` (channels last) for the direct convolution,
+    /// `[16, cin, cout]` transformed for Winograd's.
     kernel: Vec<f32>,
-    winograd: bool,
     bias: Vec<f32>,
-    /// The direct convolution's multiply-adds.
-    macs: usize,
     pool: bool,
     /// Input size.
     h: usize,
@@ -34,6 +39,45 @@ impl Layer {
             (self.h / 2, self.w / 2)
         } else {
             (self.h, self.w)
+        }
+    }
+
+    /// The direct convolution's multiply-adds.
+    fn macs(&self) -> usize {
+        self.h * self.w * 9 * self.cin * self.cout
+    }
+
+    /// Output rows `rows` from `input` into `out` (see [`conv3x3_relu_pool_rows`]).
+    fn rows(
+        &self,
+        input: &[f32],
+        rows: std::ops::Range<usize>,
+        scratch: &mut [f32],
+        out: &mut [f32],
+    ) {
+        match self.conv {
+            Convolution::Winograd(shape) => winograd::conv3x3_relu_pool_rows(
+                shape,
+                input,
+                self.h,
+                self.w,
+                &self.kernel,
+                &self.bias,
+                rows,
+                out,
+            ),
+            Convolution::Direct(shape) => conv3x3_relu_pool_rows(
+                shape,
+                input,
+                self.h,
+                self.w,
+                &self.kernel,
+                &self.bias,
+                self.pool,
+                rows,
+                scratch,
+                out,
+            ),
         }
     }
 }
@@ -49,7 +93,8 @@ pub struct InferenceNet {
     /// Two conv rows per thread of a forward pass; the output rows of a layer are shared
     /// out among the threads.
     scratch: Vec<Vec<f32>>,
-    /// A block's output as `[C, H, W]` for [`Self::forward_features`].
+    /// A block's output as `[C, H, W]` for [`Self::forward_features`] (grown on first
+    /// use: plain inference never needs it).
     features: Vec<f32>,
 }
 
@@ -102,18 +147,22 @@ impl InferenceNet {
                 name: format!("{b}.conv.weight"),
                 message: format!("no inference kernel for {cin} to {cout} channels"),
             })?;
-            let winograd = winograd::serves(shape, block.pool);
+            let (conv, kernel) = match winograd::Shape::of(shape, block.pool) {
+                Some(fast) => (
+                    Convolution::Winograd(fast),
+                    winograd::transformed_weights(&weight, cin, cout),
+                ),
+                None => (
+                    Convolution::Direct(shape),
+                    channels_last_weights(&weight, cin, cout),
+                ),
+            };
             let layer = Layer {
+                conv,
+                cin,
                 cout,
-                shape,
-                kernel: if winograd {
-                    winograd::transformed_weights(&weight, cin, cout)
-                } else {
-                    channels_last_weights(&weight, cin, cout)
-                },
-                winograd,
+                kernel,
                 bias,
-                macs: h * w * 9 * cin * cout,
                 pool: block.pool,
                 h,
                 w,
@@ -126,7 +175,6 @@ impl InferenceNet {
         let flat = config.flat_features();
         let dense_w = get("dense.weight", g.len() * flat)?;
         let dense_b = get("dense.bias", g.len())?;
-        let features = acts.iter().map(Vec::len).max().unwrap_or(0);
         Ok(Self {
             layers,
             dense_w,
@@ -134,7 +182,7 @@ impl InferenceNet {
             grid: g,
             acts,
             scratch: vec![vec![0f32; scratch_len]],
-            features: vec![0f32; features],
+            features: Vec::new(),
         })
     }
 
@@ -208,7 +256,7 @@ impl InferenceNet {
             let (ho, wo) = layer.output_size();
             let row = (wo + 2) * layer.cout;
             let interior = &mut output[row..(ho + 1) * row];
-            let lanes = if layer.macs < PARALLEL_MACS {
+            let lanes = if layer.macs() < PARALLEL_MACS {
                 1
             } else {
                 self.scratch.len().min(ho.max(1))
@@ -217,36 +265,15 @@ impl InferenceNet {
             let work = interior.chunks_mut(per * row).enumerate();
             let run = |scratch: &mut Vec<f32>, (i, out): (usize, &mut [f32])| {
                 let first = i * per;
-                let rows = first..first + out.len() / row;
-                if layer.winograd {
-                    return winograd::conv3x3_relu_pool_rows(
-                        layer.shape,
-                        input,
-                        layer.h,
-                        layer.w,
-                        &layer.kernel,
-                        &layer.bias,
-                        rows,
-                        out,
-                    );
-                }
-                conv3x3_relu_pool_rows(
-                    layer.shape,
-                    input,
-                    layer.h,
-                    layer.w,
-                    &layer.kernel,
-                    &layer.bias,
-                    layer.pool,
-                    rows,
-                    scratch,
-                    out,
-                );
+                layer.rows(input, first..first + out.len() / row, scratch, out);
             };
             in_lanes(&mut self.scratch[..lanes], work, run);
             if blocks.contains(&index) {
                 let c = layer.cout;
                 let plane = ho * wo;
+                if self.features.len() < c * plane {
+                    self.features.resize(c * plane, 0.0);
+                }
                 for y in 0..ho {
                     for x in 0..wo {
                         let px = &output[((y + 1) * (wo + 2) + x + 1) * c..][..c];

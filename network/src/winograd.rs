@@ -14,7 +14,7 @@
 //! Written here for the reason [`crate::direct`] is: no maintained crate has it for
 //! small-channel f32 convolutions.
 
-use crate::direct::{Fused, LANES, MulAdd, Separate, Shape};
+use crate::direct::{self, Fused, LANES, MulAdd, Separate};
 use crate::kernels::max2;
 
 /// Positions in a transformed 4x4 block.
@@ -49,16 +49,27 @@ pub fn transformed_weights(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> 
     out
 }
 
-/// Whether a layer runs here: the shapes with enough channels for the transforms to
-/// pay, followed by a pool.
-pub fn serves(shape: Shape, pool: bool) -> bool {
-    pool && matches!(shape, Shape::C16To32 | Shape::C32To16)
+/// The layers computed here: the shapes with enough channels for the transforms to pay.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Shape {
+    C16To32,
+    C32To16,
+}
+
+impl Shape {
+    /// The Winograd form of a layer of `shape`, if it has one and a pool follows it.
+    pub fn of(shape: direct::Shape, pool: bool) -> Option<Self> {
+        match (shape, pool) {
+            (direct::Shape::C16To32, true) => Some(Self::C16To32),
+            (direct::Shape::C32To16, true) => Some(Self::C32To16),
+            _ => None,
+        }
+    }
 }
 
 /// Pooled output rows `rows` of a `conv 3x3 -> bias -> ReLU -> 2x2 pool` layer, as
 /// [`crate::direct::conv3x3_relu_pool_rows`] writes them; `weights` from
-/// [`transformed_weights`]. A shape that [`serves`] does not take is computed by the
-/// direct kernel's caller instead: here it writes nothing.
+/// [`transformed_weights`].
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3_relu_pool_rows(
     shape: Shape,
@@ -80,7 +91,6 @@ pub fn conv3x3_relu_pool_rows(
     match shape {
         Shape::C16To32 => dispatch::<16, 4, 2>(&layer, rows, out),
         Shape::C32To16 => dispatch::<32, 2, 4>(&layer, rows, out),
-        Shape::C1To16 | Shape::C16To16 => {}
     }
 }
 
@@ -237,8 +247,9 @@ mod tests {
     fn winograd_equals_the_direct_convolution() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
         for (cin, cout, h, w) in [(16, 32, 9, 11), (32, 16, 7, 10), (16, 32, 6, 8)] {
-            let shape = Shape::of(cin, cout).unwrap();
-            assert!(serves(shape, true) && !serves(shape, false));
+            let direct_shape = direct::Shape::of(cin, cout).unwrap();
+            let shape = Shape::of(direct_shape, true).unwrap();
+            assert_eq!(Shape::of(direct_shape, false), None);
             let mut input = vec![0f32; padded_len(h, w, cin)];
             for y in 1..=h {
                 for x in 1..=w {
@@ -255,8 +266,8 @@ mod tests {
             let row = (wo + 2) * cout;
             let mut expected = vec![0f32; padded_len(ho, wo, cout)];
             let mut scratch = vec![0f32; 2 * w * cout];
-            crate::direct::conv3x3_relu_pool_rows(
-                shape,
+            direct::conv3x3_relu_pool_rows(
+                direct_shape,
                 &input,
                 h,
                 w,

@@ -137,8 +137,6 @@ pub struct GrayResizer {
     prepared: (usize, usize, usize),
     x_taps: Vec<ColumnTap>,
     y_taps: Vec<(u32, i32)>,
-    /// One source row's two rows blended vertically, per channel.
-    blended: Vec<i32>,
     /// Every column's sample lies halfway between two adjacent pixels.
     halfway: bool,
 }
@@ -160,7 +158,6 @@ impl GrayResizer {
             prepared: (0, 0, 0),
             x_taps: vec![ColumnTap::default(); dst_w],
             y_taps: vec![(0, 0); dst_h],
-            blended: Vec::new(),
             halfway: false,
         }
     }
@@ -181,7 +178,6 @@ impl GrayResizer {
             };
         }
         linear_taps(src_h, self.dst_h, &mut self.y_taps);
-        self.blended.resize(src_w * ch, 0);
         self.halfway = self
             .x_taps
             .iter()
@@ -207,16 +203,11 @@ impl GrayResizer {
 
     /// [`Self::resize`] for `CH` channels (blue first where `BGR`): the channel count a
     /// constant, so that the loops over it unroll.
-    fn resize_as<const CH: usize, const BGR: bool>(
-        &mut self,
-        src: &FrameView<'_>,
-        gray: &mut [u8],
-    ) {
+    fn resize_as<const CH: usize, const BGR: bool>(&self, src: &FrameView<'_>, gray: &mut [u8]) {
         let stride = src.width * CH;
         let Self {
             x_taps,
             y_taps,
-            blended,
             dst_w,
             halfway,
             ..
@@ -265,21 +256,19 @@ impl GrayResizer {
                 }
                 continue;
             }
-            // Two rows: blended down each column first (contiguous, so it vectorises), then
-            // across; the same integer sums as blending across first, so the same result.
+            // Two rows: only the pixels the samples need, so that a large factor reads
+            // little of each row.
             let wy1 = RESIZE_ONE - wy0;
-            let blended = &mut blended[..stride];
-            for ((v, a), b) in blended.iter_mut().zip(r0).zip(r1) {
-                *v = *a as i32 * wy0 + *b as i32 * wy1;
-            }
-            let blended = &*blended;
             for (out, tap) in row_out.iter_mut().zip(x_taps.iter()) {
                 let (x0, x1) = (tap.x0 as usize, tap.x1 as usize);
                 let (wx0, wx1) = (tap.w0, RESIZE_ONE - tap.w0);
-                let (v0, v1) = (&blended[x0..x0 + CH], &blended[x1..x1 + CH]);
+                let (a0, a1) = (&r0[x0..x0 + CH], &r0[x1..x1 + CH]);
+                let (b0, b1) = (&r1[x0..x0 + CH], &r1[x1..x1 + CH]);
                 let mut c = [0u8; CH];
-                for ((c, a), b) in c.iter_mut().zip(v0).zip(v1) {
-                    *c = ((a * wx0 + b * wx1 + round) >> (2 * RESIZE_BITS)) as u8;
+                for (k, c) in c.iter_mut().enumerate() {
+                    let top = a0[k] as i32 * wx0 + a1[k] as i32 * wx1;
+                    let bottom = b0[k] as i32 * wx0 + b1[k] as i32 * wx1;
+                    *c = ((top * wy0 + bottom * wy1 + round) >> (2 * RESIZE_BITS)) as u8;
                 }
                 *out = pixel(&c);
             }

@@ -307,6 +307,23 @@ fn bench_ipc_measures_both_transports_and_sizes() {
     }
 }
 
+/// A pipeline with the ROS 2 bridge, on a gatelight built without it, stops before
+/// anything starts and says how to get it.
+#[cfg(not(feature = "ros2"))]
+#[test]
+fn a_bridge_without_the_ros2_feature_says_how_to_get_it() {
+    let rec = shared_flight(150);
+    let tmp = tempfile::tempdir().unwrap();
+    let p = pipeline_with_stage(tmp.path(), "ros2", r#""--recording", "{recording}""#, |t| t);
+    let o = check_pipeline(&p, &rec);
+    assert!(!o.status.success());
+    let err = stderr(&o);
+    assert!(
+        err.contains("stage `ros2`") && err.contains("`ros2` feature"),
+        "{err}"
+    );
+}
+
 #[cfg(not(feature = "gstreamer"))]
 #[test]
 fn live_cameras_without_gstreamer_say_how_to_get_it() {
@@ -324,7 +341,9 @@ fn live_cameras_without_gstreamer_say_how_to_get_it() {
 /// The stack's stamps, pose lookups, heartbeats and timeouts read `CLOCK_MONOTONIC` (and
 /// the autopilot's boot clock through TIMESYNC), never the wall clock: a board whose
 /// clock GPS or NTP sets mid-flight changes nothing. This keeps it so: no source file of
-/// the workspace may read the wall clock.
+/// the workspace may read the wall clock, but for the ROS 2 bridge's conversion at its
+/// boundary: ROS time (header stamps, rmw_zenoh's attachment) is the system clock by
+/// definition, and the bridge moves stamps between it and the stack's clock there.
 #[test]
 fn no_source_reads_the_wall_clock() {
     fn walk(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
@@ -356,7 +375,11 @@ fn no_source_reads_the_wall_clock() {
         ["CLOCK_", "REALTIME"].concat(),
         ["UNIX_", "EPOCH"].concat(),
     ];
+    let boundary = workspace().join("processes/src/stages/ros2.rs");
     for f in files {
+        if f == boundary {
+            continue;
+        }
         let text = std::fs::read_to_string(&f).unwrap();
         for w in &wall {
             assert!(

@@ -299,3 +299,35 @@ fn wrong_topics_folders_and_files_are_named_before_anything_is_written() {
     let o = run(&["import", "mcap", "/no/such/bag.mcap", "--list"]);
     assert!(stderr(&o).contains("/no/such/bag.mcap"), "{}", stderr(&o));
 }
+
+/// The bridge's table of ROS 2 type hashes is what rosbags computes from the message
+/// definitions (tools/ros2/type_hashes.py), and that computation gives std_msgs/String
+/// the hash rmw_zenoh's design document quotes.
+#[test]
+fn the_bridges_type_hashes_are_those_rosbags_computes() {
+    let Some(python) = peer_python() else {
+        return;
+    };
+    let o = Command::new(python)
+        .arg(workspace().join("tools/ros2/type_hashes.py"))
+        .output()
+        .expect("python runs");
+    assert!(o.status.success(), "type_hashes.py failed: {}", stderr(&o));
+    let computed: std::collections::BTreeMap<String, String> = stdout(&o)
+        .lines()
+        .filter_map(|l| l.split_once('\t'))
+        .map(|(t, h)| (t.to_string(), h.to_string()))
+        .collect();
+    assert_eq!(
+        computed["std_msgs/msg/String"],
+        "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
+    );
+    for ty in gatelight_sensors::rmw_zenoh::TYPES {
+        assert_eq!(
+            computed.get(ty.name),
+            Some(&ty.rihs01.to_string()),
+            "{}",
+            ty.name
+        );
+    }
+}

@@ -2,7 +2,8 @@
 # Cross-builds gatelight for the Jetson (aarch64-unknown-linux-gnu) on an x86-64 Debian or
 # Ubuntu host, with the live camera (the `gstreamer` feature) linked against Debian's
 # arm64 GStreamer, optionally proves the build under qemu-user, and packs a tarball with
-# the binary, the configs, the shipped weights, the unit and the install script.
+# the binary, the configs, the shipped weights, the unit and the install script. The ROS 2
+# bridge (the `ros2` feature, pure Rust) is built in.
 #
 #   deploy/jetson/build.sh [--install-deps] [--test] [--features cuda] [--no-gstreamer]
 #                          [--out DIR]
@@ -24,15 +25,15 @@ cd "$(dirname "$0")/../.."
 
 TARGET=aarch64-unknown-linux-gnu
 MULTIARCH=/usr/lib/aarch64-linux-gnu
-install_deps=0 test=0 features="" gstreamer=1 out=target/jetson
+install_deps=0 test=0 features="ros2" gstreamer=1 out=target/jetson
 while [ $# -gt 0 ]; do
     case "$1" in
         --install-deps) install_deps=1 ;;
         --test) test=1 ;;
-        --features) features="$2"; shift ;;
+        --features) features="ros2,$2"; shift ;;
         --no-gstreamer) gstreamer=0 ;;
         --out) out="$2"; shift ;;
-        -h|--help) sed -n '2,21p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,22p' "$0"; exit 0 ;;
         *) echo "build.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
     shift
@@ -212,7 +213,7 @@ fi
 
 step "tarball"
 version=$(sed -n 's/^version = "\(.*\)"/\1/p' Cargo.toml | head -1)
-name="gatelight-$version-$TARGET${features:+-$features}"
+name="gatelight-$version-$TARGET${features:+-${features//,/+}}"
 pack="$out/$name"
 rm -rf "$pack"
 mkdir -p "$pack/bin" "$pack/deploy/jetson" "$pack/docs"

@@ -70,6 +70,8 @@ pub enum PoseSource {
     Recording = 0,
     /// A flight controller over MAVLink.
     Mavlink = 1,
+    /// A ROS 2 pose topic through the bridge (`gatelight stage ros2`).
+    Ros2 = 2,
 }
 
 /// The drone's pose (world from body, docs/DATA.md) at `stamps.capture_ns`: a frame's

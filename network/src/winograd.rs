@@ -14,7 +14,9 @@
 //! Written here for the reason [`crate::direct`] is: no maintained crate has it for
 //! small-channel f32 convolutions.
 
-use crate::direct::{self, Fused, LANES, MulAdd, Separate};
+#[cfg(not(target_arch = "aarch64"))]
+use crate::direct::Separate;
+use crate::direct::{self, Fused, LANES, MulAdd};
 use crate::kernels::max2;
 
 /// Positions in a transformed 4x4 block.

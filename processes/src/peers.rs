@@ -10,8 +10,10 @@ use thiserror::Error;
 pub const OPENCV_PACKAGES: &[&str] = &["opencv-python-headless", "numpy"];
 /// The OpenCV peer plus matplotlib, whose sample photos the cross-checks filter,
 /// safetensors, which reads our weights files from Python, iceoryx2 of the stack's
-/// version, for docs/IPC.md's Python client, and mcap-ros2-support, which writes the
-/// rosbag2 flights that `gatelight import mcap` is tested on.
+/// version, for docs/IPC.md's Python client, mcap-ros2-support, which writes the
+/// rosbag2 flights that `gatelight import mcap` is tested on, and eclipse-zenoh of the
+/// bridge's Zenoh version with rosbags (CDR and type hashes in pure Python), the ROS 2
+/// graph's side of `gatelight stage ros2` in its tests.
 pub const CROSSCHECK_PACKAGES: &[&str] = &[
     "opencv-python-headless",
     "numpy",
@@ -19,6 +21,8 @@ pub const CROSSCHECK_PACKAGES: &[&str] = &[
     "safetensors",
     "iceoryx2==0.10.*",
     "mcap-ros2-support",
+    "eclipse-zenoh==1.10.*",
+    "rosbags",
 ];
 
 #[derive(Debug, Error)]
@@ -95,6 +99,8 @@ pub fn crosscheck_python() -> Result<PathBuf, PeerError> {
             "safetensors",
             "iceoryx2",
             "mcap_ros2",
+            "zenoh",
+            "rosbags",
         ],
     )
 }

@@ -238,6 +238,101 @@ impl RosMessage for TransformStamped {
     const TYPE_NAME: &'static str = "geometry_msgs/msg/TransformStamped";
 }
 
+/// geometry_msgs/msg/PoseArray: the gate map as the bridge publishes it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseArray {
+    pub header: Header,
+    pub poses: Vec<Pose>,
+}
+
+impl RosMessage for PoseArray {
+    const TYPE_NAME: &'static str = "geometry_msgs/msg/PoseArray";
+}
+
+/// vision_msgs/msg/Point2D (vision_msgs 4).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Point2D {
+    pub x: f64,
+    pub y: f64,
+}
+
+/// vision_msgs/msg/Pose2D (vision_msgs 4).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Pose2D {
+    pub position: Point2D,
+    pub theta: f64,
+}
+
+/// vision_msgs/msg/BoundingBox2D.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct BoundingBox2D {
+    pub center: Pose2D,
+    pub size_x: f64,
+    pub size_y: f64,
+}
+
+/// vision_msgs/msg/ObjectHypothesis.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObjectHypothesis {
+    pub class_id: String,
+    pub score: f64,
+}
+
+/// vision_msgs/msg/ObjectHypothesisWithPose.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObjectHypothesisWithPose {
+    pub hypothesis: ObjectHypothesis,
+    pub pose: PoseWithCovariance,
+}
+
+/// vision_msgs/msg/Detection2D.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Detection2D {
+    pub header: Header,
+    pub results: Vec<ObjectHypothesisWithPose>,
+    pub bbox: BoundingBox2D,
+    pub id: String,
+}
+
+/// vision_msgs/msg/Detection2DArray: one frame's detections.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Detection2DArray {
+    pub header: Header,
+    pub detections: Vec<Detection2D>,
+}
+
+impl RosMessage for Detection2DArray {
+    const TYPE_NAME: &'static str = "vision_msgs/msg/Detection2DArray";
+}
+
+/// diagnostic_msgs/msg/KeyValue.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KeyValue {
+    pub key: String,
+    pub value: String,
+}
+
+/// diagnostic_msgs/msg/DiagnosticStatus; `level` is OK 0, WARN 1, ERROR 2, STALE 3.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DiagnosticStatus {
+    pub level: u8,
+    pub name: String,
+    pub message: String,
+    pub hardware_id: String,
+    pub values: Vec<KeyValue>,
+}
+
+/// diagnostic_msgs/msg/DiagnosticArray.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DiagnosticArray {
+    pub header: Header,
+    pub status: Vec<DiagnosticStatus>,
+}
+
+impl RosMessage for DiagnosticArray {
+    const TYPE_NAME: &'static str = "diagnostic_msgs/msg/DiagnosticArray";
+}
+
 /// The pose types a pose topic may carry.
 pub const POSE_TYPES: &[&str] = &[
     Odometry::TYPE_NAME,

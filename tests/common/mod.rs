@@ -255,6 +255,36 @@ pub fn pipeline(dir: &Path, edit: impl Fn(String) -> String) -> PathBuf {
     path
 }
 
+/// The shipped pipeline with `edit` applied and stage `name` before the camera, with
+/// `args` (a TOML array's items), restarted on failure.
+pub fn pipeline_with_stage(
+    dir: &Path,
+    name: &str,
+    args: &str,
+    edit: impl Fn(String) -> String,
+) -> PathBuf {
+    pipeline(dir, |t| {
+        edit(t).replace(
+            "[[stage]]\nname = \"camera\"",
+            &format!(
+                "[[stage]]\nname = \"{name}\"\nargs = [{args}]\nrestart = \"on-failure\"\n\n[[stage]]\nname = \"camera\""
+            ),
+        )
+    })
+}
+
+/// `gatelight run --check` of `pipeline` on `recording`.
+pub fn check_pipeline(pipeline: &Path, recording: &Path) -> Output {
+    run(&[
+        "run",
+        "--check",
+        "--pipeline",
+        pipeline.to_str().unwrap(),
+        "--recording",
+        recording.to_str().unwrap(),
+    ])
+}
+
 /// At most three stacks at once: each is six processes with a real-time camera, and on
 /// a 2-core machine more would starve their heartbeats into false hangs.
 pub struct Slot;

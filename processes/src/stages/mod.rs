@@ -12,6 +12,7 @@ pub mod odometry;
 pub mod pencil;
 pub mod pose;
 pub mod record;
+pub mod ros2;
 pub mod weights;
 
 pub use crate::common::signals;
@@ -130,6 +131,9 @@ pub enum StageCommand {
     /// Record what the stack sees (frames with the drone pose at their capture) as a
     /// recorded sequence.
     Record(record::RecordArgs),
+    /// Bridge to ROS 2 over Zenoh (rmw_zenoh's wire format): the map, detections,
+    /// pencil image and stage health out, a pose topic in (the `ros2` feature).
+    Ros2(Box<ros2::Ros2Args>),
 }
 
 impl StageCommand {
@@ -143,6 +147,7 @@ impl StageCommand {
             StageCommand::Pose(a) => a.model.load().map(|_| ()),
             StageCommand::Learner(a) => learner::check_inputs(a),
             StageCommand::Record(a) => record::check_inputs(a),
+            StageCommand::Ros2(a) => ros2::check_inputs(a),
             StageCommand::Pencil(_) | StageCommand::Odometry(_) | StageCommand::Mapper(_) => Ok(()),
         }
     }
@@ -160,6 +165,7 @@ pub fn run(cmd: &StageCommand) -> anyhow::Result<std::process::ExitCode> {
         StageCommand::Mapper(a) => mapper::run(a),
         StageCommand::Learner(a) => learner::run(a),
         StageCommand::Record(a) => record::run(a),
+        StageCommand::Ros2(a) => ros2::run(a),
     }?;
     Ok(std::process::ExitCode::SUCCESS)
 }
@@ -413,8 +419,8 @@ impl DronePoses {
         Self {
             track: PoseTrack::new(Self::KEPT),
             // The file camera publishes a recording's poses; a flight controller's come
-            // from the odometry stage.
-            follow: Follow::upstream(&["camera", "odometry"]),
+            // from the odometry stage, a ROS 2 pose topic's from the bridge's pose node.
+            follow: Follow::upstream(&["camera", "odometry", ros2::POSE_NODE]),
         }
     }
 

@@ -82,8 +82,8 @@ pub struct Pipeline {
 /// The CPUs an affinity mask can name.
 pub const MAX_CPUS: usize = libc::CPU_SETSIZE as usize;
 
-pub const STAGES: [&str; 8] = [
-    "camera", "odometry", "pencil", "infer", "pose", "mapper", "learner", "record",
+pub const STAGES: [&str; 9] = [
+    "camera", "odometry", "pencil", "infer", "pose", "mapper", "learner", "record", "ros2",
 ];
 
 impl Pipeline {
@@ -190,8 +190,10 @@ pub fn parse_stage(name: &str, args: &[String]) -> Result<crate::stages::StageCo
     let crate::cli::Command::Stage(stage) = cli.command else {
         return Err("not a stage's command line".into());
     };
-    if let crate::stages::StageCommand::Camera(a) = &stage {
-        a.validate()?;
+    match &stage {
+        crate::stages::StageCommand::Camera(a) => a.validate()?,
+        crate::stages::StageCommand::Ros2(a) => a.validate()?,
+        _ => {}
     }
     Ok(stage)
 }

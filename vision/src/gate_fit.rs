@@ -12,9 +12,10 @@
 
 use nalgebra::{Point2, Vector3};
 
-use crate::camera::KannalaBrandt;
+use crate::camera::{Extrinsics, KannalaBrandt};
 use crate::grid::Detection;
-use crate::labels::Pose;
+use crate::labels::{Pose, camera_pose};
+use crate::map::{Observation, back_project};
 
 /// The paper's gates: the opening's side and the frame's outer side, metres.
 pub const PAPER_INNER_SIZE_M: f64 = 1.5;
@@ -374,6 +375,77 @@ pub fn fit_detection(
     }
 }
 
+/// The pose stage's work on one frame, shared by the stage, `gatelight map` and
+/// `gatelight bench stack`: each detection refined by fitting the gate's outline to the
+/// frame's pencil image (with a fit configuration, and a pencil image to fit to), then
+/// back-projected into the world from the drone's pose at the frame's capture.
+#[derive(Debug, Clone)]
+pub struct FrameObserver {
+    /// The model input's camera model (the pencil image's size).
+    pub camera: KannalaBrandt,
+    pub extrinsics: Extrinsics,
+    pub fit: Option<FitConfig>,
+    edges: EdgeImage,
+}
+
+impl FrameObserver {
+    pub fn new(camera: KannalaBrandt, extrinsics: Extrinsics, fit: Option<FitConfig>) -> Self {
+        Self {
+            camera,
+            extrinsics,
+            fit,
+            edges: EdgeImage::default(),
+        }
+    }
+
+    /// The observations of one frame's `detections` into `out` (cleared first), in their
+    /// order; a detection whose centre has no ray is left out. `pencil` is the frame's
+    /// pencil image, the camera model's size; without it (or without a fit
+    /// configuration) the detections go as the network gave them. Each observation says
+    /// whether its distance is the fit's (`fitted`).
+    pub fn observe(
+        &mut self,
+        detections: &[Detection],
+        pencil: Option<&[u8]>,
+        drone: &Pose,
+        out: &mut Vec<Observation>,
+    ) {
+        out.clear();
+        let camera_at = camera_pose(drone, &self.extrinsics);
+        // The edges only for a frame with something to fit.
+        let fit = match (&self.fit, pencil) {
+            (Some(config), Some(pixels)) if !detections.is_empty() => {
+                self.edges.update(
+                    pixels,
+                    self.camera.width as usize,
+                    self.camera.height as usize,
+                );
+                Some(config)
+            }
+            _ => None,
+        };
+        for d in detections {
+            let (d, fitted) = match fit {
+                Some(config) => {
+                    let f = fit_detection(
+                        &self.edges,
+                        &self.camera,
+                        &camera_at,
+                        drone.heading(),
+                        d,
+                        config,
+                    );
+                    (f.detection, f.refined)
+                }
+                None => (*d, false),
+            };
+            if let Some(o) = back_project(&d, &self.camera, &self.extrinsics, drone) {
+                out.push(Observation { fitted, ..o });
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -446,6 +518,41 @@ mod tests {
             );
             assert!(fit.score > fit.prior_score + config.min_gain);
         }
+    }
+
+    #[test]
+    fn a_frame_observer_fits_where_it_has_an_image_and_back_projects_every_detection() {
+        let camera = KannalaBrandt::lab_160x120();
+        let config = FitConfig::default();
+        // A level drone at the origin whose camera looks ahead: the camera of `camera_pose`.
+        let extrinsics = Extrinsics {
+            rotation: camera_pose().orientation,
+            translation: Vector3::zeros(),
+        };
+        let drone = Pose {
+            position: Vector3::zeros(),
+            orientation: UnitQuaternion::identity(),
+        };
+        let pencil = pencil_of_gate(&camera, 3.0, &config.shape);
+        let dets = [detection_at(&camera, 3.0, 3.75)];
+        let network = back_project(&dets[0], &camera, &extrinsics, &drone).unwrap();
+        let mut obs = vec![];
+        let mut fitting = FrameObserver::new(camera, extrinsics, Some(config));
+        fitting.observe(&dets, Some(&pencil), &drone, &mut obs);
+        assert_eq!(obs.len(), 1);
+        assert!(
+            obs[0].fitted && (obs[0].range - 3.0).abs() < 0.15,
+            "{obs:?}"
+        );
+        // No image to fit to, or no fit: the network's distance as it came.
+        fitting.observe(&dets, None, &drone, &mut obs);
+        assert_eq!(obs, [network]);
+        let mut plain = FrameObserver::new(camera, extrinsics, None);
+        plain.observe(&dets, Some(&pencil), &drone, &mut obs);
+        assert_eq!(obs, [network]);
+        assert!((network.range - 3.75).abs() < 1e-6 && !network.fitted);
+        plain.observe(&[], Some(&pencil), &drone, &mut obs);
+        assert!(obs.is_empty());
     }
 
     #[test]

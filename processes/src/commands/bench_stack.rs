@@ -17,9 +17,9 @@ use clap::Args;
 use gatelight_dataset::sequence::{Sequence, load_frame};
 use gatelight_network::inference::InferenceNet;
 use gatelight_network::spec::{PencilNetConfig, normalise_input};
-use gatelight_vision::gate_fit::{EdgeImage, FitConfig, fit_detection};
+use gatelight_vision::gate_fit::{FitConfig, FrameObserver};
 use gatelight_vision::labels::camera_pose;
-use gatelight_vision::map::{GateMap, MapConfig, Observation, back_project};
+use gatelight_vision::map::{GateMap, MapConfig, Observation};
 use gatelight_vision::pencil::{FrameView, PencilPipeline, PixelFormat};
 use serde::Serialize;
 
@@ -218,6 +218,7 @@ fn warm_work(recording: &Path, weights: &Path, passes: usize) -> anyhow::Result<
             .with_context(|| format!("{}: [gate]", recording.display()))?,
         ..FitConfig::default()
     };
+    let mut observer = FrameObserver::new(camera, seq.extrinsics, Some(fit_config));
     let frames: Vec<(usize, image::RgbImage)> = (0..seq.frame_count)
         .filter(|f| !seq.bad_frames.contains(f))
         .map(|f| {
@@ -233,7 +234,6 @@ fn warm_work(recording: &Path, weights: &Path, passes: usize) -> anyhow::Result<
         vec![0f32; spec.width * spec.height],
     );
     let (mut y, mut cells) = (vec![0f32; spec.len()], Vec::new());
-    let mut edges = EdgeImage::default();
     let mut obs: Vec<Observation> = Vec::new();
     let mut times: [Vec<f64>; 4] = Default::default();
     let mut lap = |i: usize, started: Instant| times[i].push(started.elapsed().as_secs_f64() * 1e6);
@@ -259,28 +259,8 @@ fn warm_work(recording: &Path, weights: &Path, passes: usize) -> anyhow::Result<
                 continue;
             };
             let t = Instant::now();
-            let camera_at = camera_pose(&pose.pose, &seq.extrinsics);
-            obs.clear();
-            if !cells.is_empty() {
-                edges.update(&pixels, spec.width, spec.height);
-            }
-            for c in &cells {
-                let fit = fit_detection(
-                    &edges,
-                    &camera,
-                    &camera_at,
-                    pose.pose.heading(),
-                    c,
-                    &fit_config,
-                );
-                if let Some(o) = back_project(&fit.detection, &camera, &seq.extrinsics, &pose.pose)
-                {
-                    obs.push(Observation {
-                        fitted: fit.refined,
-                        ..o
-                    });
-                }
-            }
+            observer.observe(&cells, Some(pixels.as_slice()), &pose.pose, &mut obs);
+            let camera_at = camera_pose(&pose.pose, &observer.extrinsics);
             lap(2, t);
             let t = Instant::now();
             map.update(Some(&camera_at), &obs);

@@ -15,11 +15,10 @@ use gatelight_ipc::messages::{
     Detections, DronePose, FrameHeader, GatePose, GatePoses, LAYOUT_VERSION, MAX_DETECTIONS, now_ns,
 };
 use gatelight_ipc::{Follow, Receiver, Sender, SliceReceiver, Stream};
-use gatelight_vision::camera::{Extrinsics, KannalaBrandt};
-use gatelight_vision::gate_fit::{EdgeImage, FitConfig, GateShape, fit_detection};
+use gatelight_vision::gate_fit::{FitConfig, FrameObserver, GateShape};
 use gatelight_vision::grid::{Detection, GridSpec};
 use gatelight_vision::labels::camera_pose;
-use gatelight_vision::map::back_project;
+use gatelight_vision::map::Observation;
 
 use super::{
     CameraModel, CameraModelArgs, DronePoses, Stage, StageCommon, check_pencil_frame, drone_pose,
@@ -86,21 +85,19 @@ impl PencilFrames {
 }
 
 struct Projector {
-    camera: KannalaBrandt,
-    extrinsics: Extrinsics,
+    observer: FrameObserver,
     max_gap_ns: u64,
-    spec: GridSpec,
-    fit: Option<FitConfig>,
+    cells: Vec<Detection>,
+    observations: Vec<Observation>,
 }
 
 impl Projector {
     /// The gate poses of `d` if its frame has a pose; `None` while it may still come.
     /// `pencil` is the frame's pencil image when the range fit has it.
     fn project(
-        &self,
+        &mut self,
         d: &Detections,
         pencil: Option<&[u8]>,
-        edges: &mut EdgeImage,
         poses: &DronePoses,
         now: u64,
     ) -> Option<Result<GatePoses, String>> {
@@ -109,7 +106,7 @@ impl Projector {
             Err(e) => return Some(Err(format!("no drone pose for frame {}: {e}", d.seq))),
         };
         let drone = drone_pose(&sample);
-        let camera = camera_pose(&drone, &self.extrinsics);
+        let camera = camera_pose(&drone, &self.observer.extrinsics);
         let q = camera.orientation.quaternion();
         let mut out = GatePoses {
             version: LAYOUT_VERSION,
@@ -120,46 +117,29 @@ impl Projector {
             camera_orientation: [q.w, q.i, q.j, q.k],
             ..GatePoses::default()
         };
-        // The edges only for a frame with something to fit.
-        let fit = match (&self.fit, pencil) {
-            (Some(config), Some(pixels)) if d.count > 0 => {
-                edges.update(pixels, self.spec.width, self.spec.height);
-                Some(config)
-            }
-            _ => None,
-        };
-        let mut n = 0;
-        for det in d.filled() {
-            let cell = Detection {
-                row: det.row as usize,
-                col: det.col as usize,
-                confidence: det.confidence,
-                u: det.u_px,
-                v: det.v_px,
-                distance: det.distance_m,
-                orientation: det.orientation_rad,
+        self.cells.clear();
+        self.cells.extend(d.filled().iter().map(|det| Detection {
+            row: det.row as usize,
+            col: det.col as usize,
+            confidence: det.confidence,
+            u: det.u_px,
+            v: det.v_px,
+            distance: det.distance_m,
+            orientation: det.orientation_rad,
+        }));
+        self.observer
+            .observe(&self.cells, pencil, &drone, &mut self.observations);
+        for (slot, o) in out.items.iter_mut().zip(&self.observations) {
+            *slot = GatePose {
+                position: [o.position.x, o.position.y, o.position.z],
+                yaw: o.yaw,
+                confidence: o.confidence,
+                range_m: o.range as f32,
+                fitted: u32::from(o.fitted),
+                _reserved: 0,
             };
-            let (cell, fitted) = match fit {
-                Some(config) => {
-                    let fit =
-                        fit_detection(edges, &self.camera, &camera, drone.heading(), &cell, config);
-                    (fit.detection, fit.refined)
-                }
-                None => (cell, false),
-            };
-            if let Some(o) = back_project(&cell, &self.camera, &self.extrinsics, &drone) {
-                out.items[n] = GatePose {
-                    position: [o.position.x, o.position.y, o.position.z],
-                    yaw: o.yaw,
-                    confidence: o.confidence,
-                    range_m: o.range as f32,
-                    fitted: u32::from(fitted),
-                    _reserved: 0,
-                };
-                n += 1;
-            }
+            out.count += 1;
         }
-        out.count = n as u32;
         Some(Ok(out))
     }
 }
@@ -177,15 +157,18 @@ pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
         _ => gate,
     };
     let spec = GridSpec::default();
-    let projector = Projector {
-        camera: camera.scaled(spec.width as u32, spec.height as u32),
-        extrinsics,
+    let mut projector = Projector {
+        observer: FrameObserver::new(
+            camera.scaled(spec.width as u32, spec.height as u32),
+            extrinsics,
+            args.range_fit.then(|| FitConfig {
+                shape,
+                ..FitConfig::default()
+            }),
+        ),
         max_gap_ns: args.max_pose_gap_ms * 1_000_000,
-        spec,
-        fit: args.range_fit.then(|| FitConfig {
-            shape,
-            ..FitConfig::default()
-        }),
+        cells: Vec::with_capacity(MAX_DETECTIONS),
+        observations: Vec::with_capacity(MAX_DETECTIONS),
     };
     let mut stage = Stage::open("pose", &args.common)?;
     let det_rx = Receiver::<Detections>::open(&stage.node, Stream::Detections)?;
@@ -199,7 +182,7 @@ pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
     };
     let tx = Sender::<GatePoses>::open(&stage.node, Stream::GatePoses)?;
     let mut poses = DronePoses::new();
-    let (mut pencils, mut edges) = (PencilFrames::default(), EdgeImage::default());
+    let mut pencils = PencilFrames::default();
     let mut waiting: VecDeque<(Detections, u64)> = VecDeque::new();
     let ws = waitset()?;
     let detections = ws
@@ -254,7 +237,7 @@ pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
         // In order: a frame waits while the one before it does.
         while let Some((d, started)) = waiting.front().copied() {
             let pencil = pencils.get(d.seq);
-            let Some(result) = projector.project(&d, pencil, &mut edges, &poses, now_ns()) else {
+            let Some(result) = projector.project(&d, pencil, &poses, now_ns()) else {
                 break;
             };
             waiting.pop_front();

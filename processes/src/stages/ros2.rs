@@ -234,7 +234,8 @@ const NOT_ESTIMATED: f64 = 1e9;
 /// its confidence as the score of class `gate`, and the centre's position along its ray
 /// at the predicted distance (`camera` is the model input's camera model). The network's
 /// yaw is relative to the drone's heading, not a turn in this frame: the orientation is
-/// identity with its variances at 1e9 (the map's gates carry the yaw).
+/// identity with its variances at 1e9 (the map's gates carry the yaw). A detection whose
+/// pixel is outside the lens model is left out.
 pub fn detection_array(
     d: &Detections,
     camera: &KannalaBrandt,
@@ -248,16 +249,17 @@ pub fn detection_array(
     let detections = d
         .filled()
         .iter()
-        .map(|det| {
+        .filter_map(|det| {
+            // A pixel outside the lens model has no ray to place its gate on.
             let ray = camera
                 .unproject(&Point2::new(det.u_px as f64, det.v_px as f64))
-                .ok();
-            let at = ray.map(|r| r * det.distance_m as f64).unwrap_or_default();
+                .ok()?;
+            let at = ray * det.distance_m as f64;
             let mut covariance = [[0.0; 6]; 6];
             for (k, row) in covariance.iter_mut().enumerate().skip(3) {
                 row[k] = NOT_ESTIMATED;
             }
-            Detection2D {
+            Some(Detection2D {
                 header: header.clone(),
                 results: vec![ObjectHypothesisWithPose {
                     hypothesis: ObjectHypothesis {
@@ -288,7 +290,7 @@ pub fn detection_array(
                     size_y: 0.0,
                 },
                 id: format!("{},{}", det.row, det.col),
-            }
+            })
         })
         .collect();
     Detection2DArray { header, detections }

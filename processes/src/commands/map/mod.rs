@@ -17,9 +17,9 @@ use gatelight_learning::data::{SampleSet, SplitPart, open_split};
 use gatelight_network::detector::Detector;
 use gatelight_network::spec::PencilNetConfig;
 use gatelight_vision::detection_noise::{DetectionNoise, NoiseRates};
-use gatelight_vision::gate_fit::{EdgeImage, FitConfig, fit_detection};
+use gatelight_vision::gate_fit::{FitConfig, FrameObserver};
 use gatelight_vision::labels::{GatePose, camera_pose};
-use gatelight_vision::map::{GateMap, Observation, back_project, map_error};
+use gatelight_vision::map::{GateMap, Observation, map_error};
 use nalgebra::Vector3;
 use serde::Serialize;
 
@@ -331,8 +331,6 @@ pub fn replay_traced(
     let mut cells = Vec::new();
     let mut obs: Vec<Observation> = Vec::new();
     let (mut detections, mut used, mut refined) = (0, 0, 0);
-    let mut edges = EdgeImage::default();
-    let mut obs_moved = Vec::new();
     let range_fit = args.range_fit.unwrap_or(args.detector == DetectorKind::Net);
     anyhow::ensure!(
         args.fit_min_score.is_finite() && args.fit_min_gain.is_finite(),
@@ -348,6 +346,7 @@ pub fn replay_traced(
         min_gain: args.fit_min_gain,
         ..FitConfig::default()
     };
+    let mut observer = FrameObserver::new(camera, seq.extrinsics, range_fit.then_some(fit_config));
     let nearest_gate = |p: &Vector3<f64>| {
         seq.gates
             .at(0)
@@ -384,32 +383,8 @@ pub fn replay_traced(
         noise.apply(&mut cells, &spec);
         detections += cells.len();
         let camera_at = camera_pose(&pose.pose, &seq.extrinsics);
-        let fitting = range_fit && !cells.is_empty();
-        if fitting {
-            edges.update(pencil, spec.width, spec.height);
-        }
-        obs.clear();
-        obs_moved.clear();
-        for c in &cells {
-            let (c, moved) = if fitting {
-                let fit = fit_detection(
-                    &edges,
-                    &camera,
-                    &camera_at,
-                    pose.pose.heading(),
-                    c,
-                    &fit_config,
-                );
-                (fit.detection, fit.refined)
-            } else {
-                (*c, false)
-            };
-            refined += usize::from(moved);
-            if let Some(o) = back_project(&c, &camera, &seq.extrinsics, &pose.pose) {
-                obs.push(Observation { fitted: moved, ..o });
-                obs_moved.push(moved);
-            }
-        }
+        observer.observe(&cells, Some(pencil.as_slice()), &pose.pose, &mut obs);
+        refined += obs.iter().filter(|o| o.fitted).count();
         used += map.update(Some(&camera_at), &obs);
         let t = frame as f64 / frame_rate;
         let labels = seq.frame_labels(frame).unwrap_or(&[]);
@@ -428,7 +403,8 @@ pub fn replay_traced(
             }
         }
         if args.observations.is_some() {
-            for (o, &refined) in obs.iter().zip(&obs_moved) {
+            for o in &obs {
+                let refined = o.fitted;
                 let Some((gate, t, _)) = nearest_gate(&o.position) else {
                     continue;
                 };

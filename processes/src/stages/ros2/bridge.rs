@@ -42,8 +42,9 @@ struct RosPublisher {
     gid: [u8; 16],
     sequence: i64,
     _token: zenoh::liveliness::LivelinessToken,
-    /// Samples Zenoh refused (a closed session); a dropped one under congestion is not
-    /// seen here: Zenoh drops it quietly, as a latest-wins queue does.
+    /// Samples Zenoh refused (a closed session), counted as the stage's `dropped`; one
+    /// dropped under congestion is not seen here: Zenoh drops it quietly, as a
+    /// latest-wins queue does.
     failed: u64,
 }
 
@@ -261,7 +262,10 @@ pub fn run(args: &Ros2Args) -> anyhow::Result<()> {
     let map_rx = Receiver::<GateMap>::open(&stage.node, Stream::Map)?;
     let det_rx = Receiver::<Detections>::open(&stage.node, Stream::Detections)?;
     let stats_rx = Receiver::<StageStats>::open(&stage.node, Stream::Stats)?;
-    let pencil_rx = SliceReceiver::<FrameHeader>::open(&stage.node, Stream::Pencil)?;
+    let pencil_rx = image_pub
+        .is_some()
+        .then(|| SliceReceiver::<FrameHeader>::open(&stage.node, Stream::Pencil))
+        .transpose()?;
     let ws = waitset()?;
     let map_in = ws
         .attach_notification(&map_rx)
@@ -269,8 +273,10 @@ pub fn run(args: &Ros2Args) -> anyhow::Result<()> {
     let det_in = ws
         .attach_notification(&det_rx)
         .map_err(|e| anyhow!("attaching the detections: {e:?}"))?;
-    let pencil_in = ws
-        .attach_notification(&pencil_rx)
+    let pencil_in = pencil_rx
+        .as_ref()
+        .map(|rx| ws.attach_notification(rx))
+        .transpose()
         .map_err(|e| anyhow!("attaching the pencil frames: {e:?}"))?;
     let _diag_tick = ws
         .attach_interval(DIAGNOSTICS_EVERY)
@@ -286,7 +292,7 @@ pub fn run(args: &Ros2Args) -> anyhow::Result<()> {
         Follow::upstream(&["pencil"]),
     );
     let mut offset = system_minus_monotonic_ns();
-    let mut pose_bad_counted = 0;
+    let (mut pose_bad_counted, mut failed_counted) = (0, 0);
     let result = event_loop(&mut stage, &ws, |stage, id| {
         // Every heartbeat the stack sends, kept per stage (the supervisor reads them too).
         while let Some(s) = stats_rx.next()? {
@@ -338,9 +344,13 @@ pub fn run(args: &Ros2Args) -> anyhow::Result<()> {
             }
         }
         stage.foreign_input(&mut follow_det);
-        if id.has_event_from(&pencil_in)
-            && let Some(f) = pencil_rx.newest_followed(&mut follow_pencil)?
-            && let (Some(image), Some(period)) = (image_pub.as_mut(), image_period)
+        if let (Some(rx), Some(guard), Some(image), Some(period)) = (
+            pencil_rx.as_ref(),
+            pencil_in.as_ref(),
+            image_pub.as_mut(),
+            image_period,
+        ) && id.has_event_from(guard)
+            && let Some(f) = rx.newest_followed(&mut follow_pencil)?
             && last_image.is_none_or(|t| t.elapsed() >= period)
         {
             let h = *f.user_header();
@@ -372,11 +382,13 @@ pub fn run(args: &Ros2Args) -> anyhow::Result<()> {
             let pose_bad = counts.bad.load(Ordering::Relaxed);
             stage.stats.bad += pose_bad - pose_bad_counted;
             pose_bad_counted = pose_bad;
-            stage.stats.dropped = [&map_pub, &det_pub, &diag_pub]
+            let failed: u64 = [&map_pub, &det_pub, &diag_pub]
                 .into_iter()
                 .chain(image_pub.as_ref())
                 .map(|p| p.failed)
                 .sum();
+            stage.stats.dropped += failed - failed_counted;
+            failed_counted = failed;
         }
         Ok(())
     });

@@ -307,23 +307,6 @@ fn bench_ipc_measures_both_transports_and_sizes() {
     }
 }
 
-/// A pipeline with the ROS 2 bridge, on a gatelight built without it, stops before
-/// anything starts and says how to get it.
-#[cfg(not(feature = "ros2"))]
-#[test]
-fn a_bridge_without_the_ros2_feature_says_how_to_get_it() {
-    let rec = shared_flight(150);
-    let tmp = tempfile::tempdir().unwrap();
-    let p = pipeline_with_stage(tmp.path(), "ros2", r#""--recording", "{recording}""#, |t| t);
-    let o = check_pipeline(&p, &rec);
-    assert!(!o.status.success());
-    let err = stderr(&o);
-    assert!(
-        err.contains("stage `ros2`") && err.contains("`ros2` feature"),
-        "{err}"
-    );
-}
-
 #[cfg(not(feature = "gstreamer"))]
 #[test]
 fn live_cameras_without_gstreamer_say_how_to_get_it() {

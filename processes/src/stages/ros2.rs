@@ -115,7 +115,12 @@ pub struct Ros2Args {
 impl Ros2Args {
     /// Checks what can be checked before anything starts: the feature, names, rates.
     pub fn validate(&self) -> Result<(), String> {
-        if !cfg!(feature = "ros2") {
+        self.validate_in(cfg!(feature = "ros2"))
+    }
+
+    /// [`Ros2Args::validate`] in a build with the feature or without it.
+    fn validate_in(&self, built_with_ros2: bool) -> Result<(), String> {
+        if !built_with_ros2 {
             return Err(
                 "`gatelight stage ros2` needs a gatelight built with the `ros2` \
                  feature (cargo build --release --features ros2; docs/ROS2.md)"
@@ -408,6 +413,10 @@ mod tests {
     use gatelight_sensors::ros_msgs::{decode, encode};
 
     fn args(extra: &[&str]) -> Result<Ros2Args, String> {
+        parsed(extra).and_then(|a| a.validate_in(true).map(|()| a))
+    }
+
+    fn parsed(extra: &[&str]) -> Result<Ros2Args, String> {
         #[derive(Parser)]
         struct Cli {
             #[command(flatten)]
@@ -416,18 +425,18 @@ mod tests {
         let line = ["ros2", "--calibration", "c.toml"]
             .into_iter()
             .chain(extra.iter().copied());
-        let cli = Cli::try_parse_from(line).map_err(|e| e.to_string())?;
-        cli.a.validate()?;
-        Ok(cli.a)
+        Cli::try_parse_from(line)
+            .map(|c| c.a)
+            .map_err(|e| e.to_string())
     }
 
     #[test]
     fn bad_names_and_rates_are_refused_before_anything_starts() {
-        if !cfg!(feature = "ros2") {
-            let e = args(&[]).unwrap_err();
-            assert!(e.contains("`ros2` feature"), "{e}");
-            return;
-        }
+        let e = parsed(&[]).unwrap().validate_in(false).unwrap_err();
+        assert!(
+            e.contains("`ros2` feature") && e.contains("docs/ROS2.md"),
+            "{e}"
+        );
         let a = args(&[]).unwrap();
         assert_eq!(a.connect, ["tcp/localhost:7447"]);
         assert_eq!(a.map_topic, "/gatelight/gates");

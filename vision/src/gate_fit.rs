@@ -402,14 +402,15 @@ impl FrameObserver {
     /// order; a detection whose centre has no ray is left out. `pencil` is the frame's
     /// pencil image, the camera model's size; without it (or without a fit
     /// configuration) the detections go as the network gave them. Each observation says
-    /// whether its distance is the fit's (`fitted`).
+    /// whether its distance is the fit's (`fitted`). Returns the camera's pose in the
+    /// world, which the map needs beside the observations.
     pub fn observe(
         &mut self,
         detections: &[Detection],
         pencil: Option<&[u8]>,
         drone: &Pose,
         out: &mut Vec<Observation>,
-    ) {
+    ) -> Pose {
         out.clear();
         let camera_at = camera_pose(drone, &self.extrinsics);
         // The edges only for a frame with something to fit.
@@ -443,6 +444,7 @@ impl FrameObserver {
                 out.push(Observation { fitted, ..o });
             }
         }
+        camera_at
     }
 }
 

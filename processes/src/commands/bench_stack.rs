@@ -18,7 +18,6 @@ use gatelight_dataset::sequence::{Sequence, load_frame};
 use gatelight_network::inference::InferenceNet;
 use gatelight_network::spec::{PencilNetConfig, normalise_input};
 use gatelight_vision::gate_fit::{FitConfig, FrameObserver};
-use gatelight_vision::labels::camera_pose;
 use gatelight_vision::map::{GateMap, MapConfig, Observation};
 use gatelight_vision::pencil::{FrameView, PencilPipeline, PixelFormat};
 use serde::Serialize;
@@ -259,8 +258,7 @@ fn warm_work(recording: &Path, weights: &Path, passes: usize) -> anyhow::Result<
                 continue;
             };
             let t = Instant::now();
-            observer.observe(&cells, Some(pixels.as_slice()), &pose.pose, &mut obs);
-            let camera_at = camera_pose(&pose.pose, &observer.extrinsics);
+            let camera_at = observer.observe(&cells, Some(pixels.as_slice()), &pose.pose, &mut obs);
             lap(2, t);
             let t = Instant::now();
             map.update(Some(&camera_at), &obs);

@@ -25,7 +25,9 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 use gatelight_dataset::sequence::{META_FILE, Sequence};
 use gatelight_ipc::histogram::Histogram;
-use gatelight_ipc::messages::{DronePose, FrameHeader, LAYOUT_VERSION, StageStats, now_ns};
+use gatelight_ipc::messages::{
+    Detections, DronePose, FrameHeader, LAYOUT_VERSION, MAX_DETECTIONS, StageStats, now_ns,
+};
 use gatelight_ipc::{Domain, Follow, Sender, Stream};
 use gatelight_sensors::track::{Lookup, NoPose, PoseSample, PoseTrack};
 use gatelight_vision::camera::{Calibration, Extrinsics, KannalaBrandt};
@@ -484,6 +486,43 @@ impl Default for DronePoses {
     fn default() -> Self {
         Self::new()
     }
+}
+
+/// How far ahead of the local clock a frame's capture stamp may be (clocks of one board
+/// agree far better): a stamp beyond is a peer's garbage.
+const FUTURE_SLACK_NS: u64 = 1_000_000_000;
+
+/// Why a detections message cannot be a frame's (its layout, its count, a stamp from the
+/// future, a value that is not a number): the pose stage and the ROS 2 bridge refuse it.
+pub fn check_detections(d: &Detections, now_ns: u64) -> Result<(), String> {
+    if d.version != LAYOUT_VERSION {
+        return Err(format!("layout version {}", d.version));
+    }
+    if d.count as usize > MAX_DETECTIONS {
+        return Err(format!(
+            "{} detections, at most {MAX_DETECTIONS} fit",
+            d.count
+        ));
+    }
+    if d.stamps.capture_ns > now_ns.saturating_add(FUTURE_SLACK_NS) {
+        return Err(format!(
+            "captured {} ms in the future",
+            (d.stamps.capture_ns - now_ns) / 1_000_000
+        ));
+    }
+    for (i, x) in d.filled().iter().enumerate() {
+        let values = [
+            x.confidence,
+            x.u_px,
+            x.v_px,
+            x.distance_m,
+            x.orientation_rad,
+        ];
+        if !values.iter().all(|v| v.is_finite()) {
+            return Err(format!("detection {i} is not finite"));
+        }
+    }
+    Ok(())
 }
 
 /// Whether a pencil frame (its header and payload length) is the model input `spec`

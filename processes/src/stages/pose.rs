@@ -17,12 +17,11 @@ use gatelight_ipc::messages::{
 use gatelight_ipc::{Follow, Receiver, Sender, SliceReceiver, Stream};
 use gatelight_vision::gate_fit::{FitConfig, FrameObserver, GateShape};
 use gatelight_vision::grid::{Detection, GridSpec};
-use gatelight_vision::labels::camera_pose;
 use gatelight_vision::map::Observation;
 
 use super::{
-    CameraModel, CameraModelArgs, DronePoses, Stage, StageCommon, check_pencil_frame, drone_pose,
-    event_loop, waitset,
+    CameraModel, CameraModelArgs, DronePoses, Stage, StageCommon, check_detections,
+    check_pencil_frame, drone_pose, event_loop, waitset,
 };
 
 #[derive(Debug, Args, Clone)]
@@ -106,17 +105,6 @@ impl Projector {
             Err(e) => return Some(Err(format!("no drone pose for frame {}: {e}", d.seq))),
         };
         let drone = drone_pose(&sample);
-        let camera = camera_pose(&drone, &self.observer.extrinsics);
-        let q = camera.orientation.quaternion();
-        let mut out = GatePoses {
-            version: LAYOUT_VERSION,
-            seq: d.seq,
-            stamps: d.stamps,
-            model_version: d.model_version,
-            camera_position: camera.position.into(),
-            camera_orientation: [q.w, q.i, q.j, q.k],
-            ..GatePoses::default()
-        };
         self.cells.clear();
         self.cells.extend(d.filled().iter().map(|det| Detection {
             row: det.row as usize,
@@ -127,8 +115,19 @@ impl Projector {
             distance: det.distance_m,
             orientation: det.orientation_rad,
         }));
-        self.observer
+        let camera = self
+            .observer
             .observe(&self.cells, pencil, &drone, &mut self.observations);
+        let q = camera.orientation.quaternion();
+        let mut out = GatePoses {
+            version: LAYOUT_VERSION,
+            seq: d.seq,
+            stamps: d.stamps,
+            model_version: d.model_version,
+            camera_position: camera.position.into(),
+            camera_orientation: [q.w, q.i, q.j, q.k],
+            ..GatePoses::default()
+        };
         for (slot, o) in out.items.iter_mut().zip(&self.observations) {
             *slot = GatePose {
                 position: [o.position.x, o.position.y, o.position.z],
@@ -255,43 +254,6 @@ pub fn run(args: &PoseArgs) -> anyhow::Result<()> {
         }
         Ok(())
     })
-}
-
-/// How far ahead of the local clock a frame's capture stamp may be (clocks of one board
-/// agree far better): a stamp beyond is a peer's garbage.
-const FUTURE_SLACK_NS: u64 = 1_000_000_000;
-
-/// Why a detections message cannot be a frame's (its layout, its count, a stamp from the
-/// future, a value that is not a number).
-fn check_detections(d: &Detections, now_ns: u64) -> Result<(), String> {
-    if d.version != LAYOUT_VERSION {
-        return Err(format!("layout version {}", d.version));
-    }
-    if d.count as usize > MAX_DETECTIONS {
-        return Err(format!(
-            "{} detections, at most {MAX_DETECTIONS} fit",
-            d.count
-        ));
-    }
-    if d.stamps.capture_ns > now_ns.saturating_add(FUTURE_SLACK_NS) {
-        return Err(format!(
-            "captured {} ms in the future",
-            (d.stamps.capture_ns - now_ns) / 1_000_000
-        ));
-    }
-    for (i, x) in d.filled().iter().enumerate() {
-        let values = [
-            x.confidence,
-            x.u_px,
-            x.v_px,
-            x.distance_m,
-            x.orientation_rad,
-        ];
-        if !values.iter().all(|v| v.is_finite()) {
-            return Err(format!("detection {i} is not finite"));
-        }
-    }
-    Ok(())
 }
 
 #[cfg(test)]

@@ -18,7 +18,7 @@ use gatelight_network::detector::Detector;
 use gatelight_network::spec::PencilNetConfig;
 use gatelight_vision::detection_noise::{DetectionNoise, NoiseRates};
 use gatelight_vision::gate_fit::{FitConfig, FrameObserver};
-use gatelight_vision::labels::{GatePose, camera_pose};
+use gatelight_vision::labels::GatePose;
 use gatelight_vision::map::{GateMap, Observation, map_error};
 use nalgebra::Vector3;
 use serde::Serialize;
@@ -382,8 +382,7 @@ pub fn replay_traced(
         }
         noise.apply(&mut cells, &spec);
         detections += cells.len();
-        let camera_at = camera_pose(&pose.pose, &seq.extrinsics);
-        observer.observe(&cells, Some(pencil.as_slice()), &pose.pose, &mut obs);
+        let camera_at = observer.observe(&cells, Some(pencil.as_slice()), &pose.pose, &mut obs);
         refined += obs.iter().filter(|o| o.fitted).count();
         used += map.update(Some(&camera_at), &obs);
         let t = frame as f64 / frame_rate;

@@ -28,7 +28,7 @@ use super::{
     POSE_NODE, PoseTypeArg, Ros2Args, detection_array, diagnostics, pencil_image, pose_array,
     ros_time, system_minus_monotonic_ns,
 };
-use crate::stages::{Stage, event_loop, signals, waitset};
+use crate::stages::{Stage, check_detections, check_pencil_frame, event_loop, signals, waitset};
 
 /// Poses a pose subscriber holds before the oldest is dropped (a second at 100 Hz is
 /// far more than the stage falls behind).
@@ -329,11 +329,8 @@ pub fn run(args: &Ros2Args) -> anyhow::Result<()> {
             && let Some(d) = det_rx.newest_followed(&mut follow_det)?
         {
             let d = *d.payload();
-            if d.version != LAYOUT_VERSION || d.count as usize > d.items.len() {
-                stage.refuse(
-                    &mut follow_det,
-                    format_args!("detections {}: not detections", d.seq),
-                );
+            if let Err(why) = check_detections(&d, now_ns()) {
+                stage.refuse(&mut follow_det, format_args!("detections {}: {why}", d.seq));
             } else {
                 det_pub.put(&detection_array(
                     &d,
@@ -354,7 +351,7 @@ pub fn run(args: &Ros2Args) -> anyhow::Result<()> {
             && last_image.is_none_or(|t| t.elapsed() >= period)
         {
             let h = *f.user_header();
-            match crate::stages::check_pencil_frame(&h, f.payload().len(), &spec) {
+            match check_pencil_frame(&h, f.payload().len(), &spec) {
                 Ok(()) => {
                     image.put(&pencil_image(
                         &h,

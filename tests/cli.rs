@@ -152,23 +152,38 @@ fn bench_stack_sets_each_stage_in_the_stack_against_its_work_warm() {
     }
     assert_eq!(v["end_to_end_p50_us"].as_array().unwrap().len(), 2);
     assert_eq!(v["frames"], 30);
+    // No learner, no weights of its own: no second warm pass.
+    assert!(v.get("last_weights").is_none(), "{v}");
+    assert!(v["stages"][0].get("warm_last_weights_p50_us").is_none());
 }
 
 /// `bench stack --pipeline` with the learner beside the chain (the soak's pipeline, its
-/// camera looping the flight) for `--duration`; a pipeline without the measured stages is
-/// refused by name before anything starts.
+/// camera looping the flight, publishing every other step) for `--duration`: the warm
+/// work measured again with the weights infer ended with; a pipeline without the
+/// measured stages is refused by name before anything starts.
 #[test]
 fn bench_stack_runs_a_given_pipeline_and_refuses_one_without_the_chain() {
     let dir = tempfile::tempdir().unwrap();
     let soak =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/pipeline-soak.toml");
+    let pipeline = std::fs::read_to_string(&soak).unwrap();
+    let often = "\"--publish-every\", \"2\"";
+    let publishing = pipeline
+        .replace("\"--publish-every\", \"20\"", often)
+        .replace("\"--steps-per-s\", \"2\"", "\"--steps-per-s\", \"8\"");
+    assert!(
+        publishing.contains(often),
+        "the soak's learner arguments moved"
+    );
+    let publishing_path = dir.path().join("soak-publishing.toml");
+    std::fs::write(&publishing_path, publishing).unwrap();
     let v = bench_stack_json(
         dir.path(),
         &[
             "--pipeline",
-            path_str(&soak),
+            path_str(&publishing_path),
             "--duration",
-            "4s",
+            "8s",
             "--runs",
             "1",
         ],
@@ -177,13 +192,18 @@ fn bench_stack_runs_a_given_pipeline_and_refuses_one_without_the_chain() {
         v["pipeline"]
             .as_str()
             .unwrap()
-            .ends_with("pipeline-soak.toml")
+            .ends_with("soak-publishing.toml")
     );
+    let last = v["last_weights"]
+        .as_str()
+        .expect("infer ran learnt weights");
+    assert!(last.ends_with(".safetensors"), "{last}");
     for s in v["stages"].as_array().unwrap() {
         assert!(s["in_stack_p50_us"][0].as_f64().unwrap() > 0.0, "{s}");
+        assert!(s["warm_last_weights_p50_us"].as_f64().unwrap() > 0.0, "{s}");
+        assert!(s["ratio_last_weights"].as_f64().unwrap() > 0.0, "{s}");
     }
     let chainless = dir.path().join("chainless.toml");
-    let pipeline = std::fs::read_to_string(&soak).unwrap();
     // The soak's pipeline less its pose stage.
     let pose = "[[stage]]\nname = \"pose\"\nargs = [\"--recording\", \"{recording}\"]\nrestart = \"on-failure\"\n";
     assert!(

@@ -223,6 +223,9 @@ fn the_units_command_runs_as_systemd_runs_it() {
     assert_eq!(cpus_allowed(camera), (1 % cores).to_string());
     let pose = wait_for_pid(&domain, "pose");
     assert_eq!(stat_field(pose, 41), libc::SCHED_OTHER as i64);
+    assert_eq!(stat_field(pose, 19), 0, "pose's niceness");
+    let learner = wait_for_pid(&domain, "learner");
+    assert_eq!(stat_field(learner, 19), 10, "the learner's niceness");
     assert!(
         log_text().contains("no CUDA device"),
         "infer did not say it fell back to the CPU:\n{}",

@@ -111,6 +111,8 @@ pub struct EdgeImage {
     width: usize,
     height: usize,
     strength: Vec<f32>,
+    /// Scratch: each pixel's darkness.
+    dark: Vec<f32>,
 }
 
 impl EdgeImage {
@@ -126,26 +128,52 @@ impl EdgeImage {
     pub fn update(&mut self, pencil: &[u8], width: usize, height: usize) {
         self.width = width;
         self.height = height;
-        self.strength.clear();
         if pencil.len() != width * height || width < 3 || height < 3 {
             self.width = 0;
             self.height = 0;
+            self.strength.clear();
             return;
         }
+        // Every pixel is written below: only a new size needs the buffer resized.
         self.strength.resize(width * height, 0.0);
-        let dark = |x: usize, y: usize| 1.0 - pencil[y * width + x] as f32 / 255.0;
-        for y in 0..height {
+        // Each pixel's darkness once, then its 3x3 mean (fewer pixels at the border).
+        self.dark.clear();
+        self.dark
+            .extend(pencil.iter().map(|&p| 1.0 - p as f32 / 255.0));
+        let dark = &self.dark;
+        let mean_at = |x: usize, y: usize| {
             let (y0, y1) = (y.saturating_sub(1), (y + 1).min(height - 1));
-            for x in 0..width {
-                let (x0, x1) = (x.saturating_sub(1), (x + 1).min(width - 1));
-                let mut sum = 0.0;
-                for yy in y0..=y1 {
-                    for xx in x0..=x1 {
-                        sum += dark(xx, yy);
-                    }
+            let (x0, x1) = (x.saturating_sub(1), (x + 1).min(width - 1));
+            let mut sum = 0.0;
+            for yy in y0..=y1 {
+                for v in &dark[yy * width + x0..=yy * width + x1] {
+                    sum += v;
                 }
-                let n = ((y1 - y0 + 1) * (x1 - x0 + 1)) as f32;
-                self.strength[y * width + x] = sum / n;
+            }
+            sum / ((y1 - y0 + 1) * (x1 - x0 + 1)) as f32
+        };
+        for y in 0..height {
+            let out = &mut self.strength[y * width..(y + 1) * width];
+            if y == 0 || y == height - 1 {
+                for (x, o) in out.iter_mut().enumerate() {
+                    *o = mean_at(x, y);
+                }
+                continue;
+            }
+            out[0] = mean_at(0, y);
+            out[width - 1] = mean_at(width - 1, y);
+            // Inside, the same sum in the same order as `mean_at`'s, lane by lane: the
+            // compiler vectorises it across x.
+            let rows = [
+                &dark[(y - 1) * width..y * width],
+                &dark[y * width..(y + 1) * width],
+                &dark[(y + 1) * width..(y + 2) * width],
+            ];
+            let [a, b, c] = rows.map(|r| (&r[..width - 2], &r[1..width - 1], &r[2..]));
+            for (i, o) in out[1..width - 1].iter_mut().enumerate() {
+                let sum =
+                    a.0[i] + a.1[i] + a.2[i] + b.0[i] + b.1[i] + b.2[i] + c.0[i] + c.1[i] + c.2[i];
+                *o = sum / 9.0;
             }
         }
     }
@@ -156,7 +184,8 @@ impl EdgeImage {
         if !(x >= 0.0 && y >= 0.0) {
             return None;
         }
-        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        // Truncation is floor for x, y >= 0, without a libm call on baseline x86-64.
+        let (x0, y0) = (x as usize, y as usize);
         if x0 + 1 >= self.width || y0 + 1 >= self.height {
             return None;
         }
@@ -201,6 +230,42 @@ fn probes(shape: &GateShape) -> [Probe; 4 * PROBES_PER_SIDE] {
         let base = if normal.0 == 0.0 { (t, 0.0) } else { (0.0, t) };
         Probe { base, normal }
     })
+}
+
+/// The rays and scores of the centres one climb has tried, by their pixel steps from the
+/// network's centre. A fixed array: a climb tries at most the (2 x 3 + 1)^2 centres within
+/// the default shift; beyond its capacity a centre is simply computed again.
+struct ClimbMemo {
+    len: usize,
+    entries: [Tried; 64],
+}
+
+/// A centre's pixel steps from the network's, its ray and its outline's score.
+type Tried = ((i32, i32), Option<Vector3<f64>>, f64);
+
+impl Default for ClimbMemo {
+    fn default() -> Self {
+        Self {
+            len: 0,
+            entries: [((0, 0), None, 0.0); 64],
+        }
+    }
+}
+
+impl ClimbMemo {
+    fn get(&self, key: (i32, i32)) -> Option<(Option<Vector3<f64>>, f64)> {
+        self.entries[..self.len]
+            .iter()
+            .find(|e| e.0 == key)
+            .map(|e| (e.1, e.2))
+    }
+
+    fn put(&mut self, key: (i32, i32), ray: Option<Vector3<f64>>, score: f64) {
+        if let Some(e) = self.entries.get_mut(self.len) {
+            *e = (key, ray, score);
+            self.len += 1;
+        }
+    }
 }
 
 /// Fits the gate's outline to the edges around one detection. `camera` is the
@@ -299,6 +364,8 @@ pub fn fit_detection(
     // pixel by pixel; later rounds look only near the distance and yaw they start from,
     // and a round that moves nothing ends the fit (at most three).
     let (mut di, mut yi) = (None::<usize>, YAW_STEPS / 2);
+    // The centre in whole pixel steps from the network's.
+    let (mut ku, mut kv) = (0i32, 0i32);
     for round in 0..3 {
         let before = (u, v, d, yaw);
         let (lo, hi) = match (round, di) {
@@ -327,30 +394,45 @@ pub fn fit_detection(
                 (best, yaw, yi) = (sc, yaw_at(i), i);
             }
         }
+        // The climb at a fixed distance and yaw: a move keeps five of the eight
+        // neighbours it had, so their rays and scores are kept (in pixel steps from the
+        // network's centre) rather than computed again.
+        let mut seen = ClimbMemo::default();
         loop {
             let mut step = None;
             for (dx, dy) in [
-                (-1.0, 0.0),
-                (1.0, 0.0),
-                (0.0, -1.0),
-                (0.0, 1.0),
-                (-1.0, -1.0),
-                (1.0, -1.0),
-                (-1.0, 1.0),
-                (1.0, 1.0),
+                (-1, 0),
+                (1, 0),
+                (0, -1),
+                (0, 1),
+                (-1, -1),
+                (1, -1),
+                (-1, 1),
+                (1, 1),
             ] {
-                let (cu, cv) = (u + dx, v + dy);
+                let (cu, cv) = (u + dx as f64, v + dy as f64);
                 if (cu - u0).abs() > shift || (cv - v0).abs() > shift {
                     continue;
                 }
-                let r = ray_at(cu, cv);
-                let sc = score(r, d, yaw);
+                let key = (ku + dx, kv + dy);
+                let (r, sc) = match seen.get(key) {
+                    Some(known) => known,
+                    None => {
+                        let r = ray_at(cu, cv);
+                        let sc = score(r, d, yaw);
+                        seen.put(key, r, sc);
+                        (r, sc)
+                    }
+                };
                 if sc > best {
-                    (best, step) = (sc, Some((cu, cv, r)));
+                    (best, step) = (sc, Some((cu, cv, r, dx, dy)));
                 }
             }
-            let Some((cu, cv, r)) = step else { break };
+            let Some((cu, cv, r, dx, dy)) = step else {
+                break;
+            };
             (u, v, ray) = (cu, cv, r);
+            (ku, kv) = (ku + dx, kv + dy);
         }
         if (u, v, d, yaw) == before {
             break;
@@ -584,6 +666,38 @@ mod tests {
             let e = GateShape::from_sizes(inner, outer).unwrap_err();
             assert!(e.to_string().contains("outer larger"), "{e}");
         }
+    }
+
+    #[test]
+    fn the_edge_image_is_each_pixels_mean_darkness_over_its_neighbours() {
+        // A seeded pencil image with odd sizes, so that the inside and the border differ.
+        let (w, h) = (13, 7);
+        let mut state = 0x9e37_79b9u32;
+        let pencil: Vec<u8> = (0..w * h)
+            .map(|_| {
+                state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (state >> 24) as u8
+            })
+            .collect();
+        let mut edges = EdgeImage::from_pencil(&pencil, w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let (mut sum, mut n) = (0.0f32, 0.0f32);
+                for yy in y.saturating_sub(1)..=(y + 1).min(h - 1) {
+                    for xx in x.saturating_sub(1)..=(x + 1).min(w - 1) {
+                        sum += 1.0 - pencil[yy * w + xx] as f32 / 255.0;
+                        n += 1.0;
+                    }
+                }
+                assert_eq!(edges.strength[y * w + x], sum / n, "pixel ({x}, {y})");
+            }
+        }
+        // Buffers re-used for a frame of another size; a wrong size leaves no image.
+        edges.update(&pencil[..w * 3], w, 3);
+        assert_eq!(edges.strength.len(), w * 3);
+        edges.update(&pencil, w, 3);
+        assert!(edges.strength.is_empty());
+        assert_eq!(edges.at(&Point2::new(2.0, 2.0)), None);
     }
 
     #[test]

@@ -6,7 +6,9 @@
 //! through the same library calls in this one process, back to back, so that caches and
 //! the CPU stay warm: the pencil filter, the detector on one thread, the range fit and
 //! back-projection of the pose stage, the map update. The ratio of the two is what the
-//! stack costs beyond the work.
+//! stack costs beyond the work. A learner in the pipeline changes infer's weights during
+//! a run, and with them the detections the pose stage fits: then the warm work is also
+//! measured with the weights the last run ended with.
 
 use std::path::Path;
 use std::process::ExitCode;
@@ -21,6 +23,8 @@ use gatelight_vision::gate_fit::{FitConfig, FrameObserver};
 use gatelight_vision::map::{GateMap, MapConfig, Observation};
 use gatelight_vision::pencil::{FrameView, PencilPipeline, PixelFormat};
 use serde::Serialize;
+
+use gatelight_learning::online::published_path;
 
 use crate::commands::run::flight_inputs;
 use crate::common::render_cache::cache_dir_or;
@@ -66,6 +70,12 @@ struct StageRow {
     warm_p50_us: f64,
     /// The median run's in-stack p50 over the warm p50.
     ratio: f64,
+    /// With a learner that published: the warm p50 with the weights infer ran at the end
+    /// of the last run, and the ratio against it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    warm_last_weights_p50_us: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    ratio_last_weights: Option<f64>,
 }
 
 #[derive(Debug, Serialize)]
@@ -80,6 +90,9 @@ struct Report {
     end_to_end_p99_us: Vec<f64>,
     /// The warm stages' p50s added up: the end-to-end time the work alone would take.
     warm_sum_us: f64,
+    /// The weights infer ran at the end of the last run, when a learner gave it any.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    last_weights: Option<String>,
 }
 
 pub fn run(args: &StackBenchArgs) -> anyhow::Result<ExitCode> {
@@ -97,7 +110,14 @@ pub fn run(args: &StackBenchArgs) -> anyhow::Result<ExitCode> {
     let (recording, weights) = flight_inputs(&pipeline, &cache, None, None, args.frames as usize)?;
     let state = tempfile::tempdir().context("creating a state folder")?;
     let mut summaries = Vec::new();
+    let mut last_weights = None;
     for run in 0..args.runs {
+        let kept = state.path().join(format!("published-{run}"));
+        let mut pipeline = pipeline.clone();
+        if let Some(learner) = pipeline.stages.iter_mut().find(|s| s.name == "learner") {
+            learner.args.push("--keep-published".into());
+            learner.args.push(kept.display().to_string());
+        }
         let spec = RunSpec {
             domain: format!("bench-stack-{}-{run}", std::process::id()),
             recording: recording.clone(),
@@ -113,15 +133,27 @@ pub fn run(args: &StackBenchArgs) -> anyhow::Result<ExitCode> {
             run + 1,
             summary.given_up.join(", ")
         );
+        // The weights infer ran at the end: the learner's copy of that version.
+        last_weights = summary
+            .stages
+            .get("infer")
+            .map(|s| s.model_version)
+            .filter(|&v| v > 0)
+            .map(|v| published_path(&kept, v))
+            .filter(|p| p.is_file());
         summaries.push(summary);
     }
     let warm = warm_work(&recording, &weights, args.warm_passes as usize)?;
+    let warm_last = match &last_weights {
+        Some(w) => Some(warm_work(&recording, w, args.warm_passes as usize)?),
+        None => None,
+    };
     let median = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
     let mut stages = Vec::new();
-    for (stage, warm_p50_us) in STAGES.into_iter().zip(warm) {
+    for (i, (stage, warm_p50_us)) in STAGES.into_iter().zip(warm).enumerate() {
         let of = |f: fn(&supervisor::StageSummary) -> f64| -> anyhow::Result<Vec<f64>> {
             summaries
                 .iter()
@@ -134,9 +166,12 @@ pub fn run(args: &StackBenchArgs) -> anyhow::Result<ExitCode> {
                 .collect()
         };
         let p50 = of(|s| s.latency_us.p50)?;
+        let last = warm_last.map(|w| w[i]);
         stages.push(StageRow {
             stage,
             ratio: median(p50.clone()) / warm_p50_us.max(f64::MIN_POSITIVE),
+            warm_last_weights_p50_us: last,
+            ratio_last_weights: last.map(|w| median(p50.clone()) / w.max(f64::MIN_POSITIVE)),
             in_stack_p50_us: p50,
             in_stack_p99_us: of(|s| s.latency_us.p99)?,
             warm_p50_us,
@@ -153,6 +188,7 @@ pub fn run(args: &StackBenchArgs) -> anyhow::Result<ExitCode> {
         stages,
         end_to_end_p50_us: summaries.iter().map(|s| s.end_to_end_us.p50).collect(),
         end_to_end_p99_us: summaries.iter().map(|s| s.end_to_end_us.p99).collect(),
+        last_weights: last_weights.map(|w| w.display().to_string()),
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -164,13 +200,29 @@ pub fn run(args: &StackBenchArgs) -> anyhow::Result<ExitCode> {
             .collect::<Vec<_>>()
             .join(" / ")
     };
+    let with_last = report.last_weights.is_some();
+    let (last_head, ratio_head) = if with_last {
+        ("warm, last µs", "stack/last")
+    } else {
+        ("", "")
+    };
     println!(
-        "{:<8} {:>24} {:>24} {:>10} {:>12}",
-        "stage", "in stack p50 µs", "in stack p99 µs", "warm µs", "stack/warm"
+        "{:<8} {:>24} {:>24} {:>10} {:>12} {:>14} {:>11}",
+        "stage",
+        "in stack p50 µs",
+        "in stack p99 µs",
+        "warm µs",
+        "stack/warm",
+        last_head,
+        ratio_head
     );
     for s in &report.stages {
+        let last = match (s.warm_last_weights_p50_us, s.ratio_last_weights) {
+            (Some(w), Some(r)) => format!("{w:>14.1} {r:>10.2}x"),
+            _ => String::new(),
+        };
         println!(
-            "{:<8} {:>24} {:>24} {:>10.1} {:>11.2}x",
+            "{:<8} {:>24} {:>24} {:>10.1} {:>11.2}x {last}",
             s.stage,
             list(&s.in_stack_p50_us),
             list(&s.in_stack_p99_us),
@@ -188,6 +240,9 @@ pub fn run(args: &StackBenchArgs) -> anyhow::Result<ExitCode> {
         "{} runs of the {} pipeline on {} frames at 30 Hz; warm: {} passes in one process, one thread",
         args.runs, report.pipeline, args.frames, args.warm_passes
     );
+    if let Some(w) = &report.last_weights {
+        println!("warm, last: with {w}, the weights infer ran at the end of the last run");
+    }
     Ok(ExitCode::SUCCESS)
 }
 

@@ -41,6 +41,10 @@ pub struct StageConfig {
     /// chain on the drone; needs CAP_SYS_NICE or an RLIMIT_RTPRIO (docs/DEPLOY.md).
     #[serde(default)]
     pub realtime_priority: Option<i32>,
+    /// Run at this niceness (-20 to 19; below 0 needs CAP_SYS_NICE): the learner at 19
+    /// yields the cores to the chain whenever a frame is in flight.
+    #[serde(default)]
+    pub nice: Option<i32>,
     /// This stage's own heartbeat timeout [default: the supervisor's]: a stage whose
     /// work comes in long pieces (the learner's training steps) may beat less often.
     #[serde(default)]
@@ -125,6 +129,21 @@ impl Pipeline {
                     "stage `{}`: `realtime_priority` {prio} is not within 1 to 99",
                     s.name
                 )));
+            }
+            if let Some(nice) = s.nice {
+                if !(-20..=19).contains(&nice) {
+                    return Err(err(format!(
+                        "stage `{}`: `nice` {nice} is not within -20 to 19",
+                        s.name
+                    )));
+                }
+                if s.realtime_priority.is_some() {
+                    return Err(err(format!(
+                        "stage `{}`: `nice` and `realtime_priority` together: SCHED_FIFO \
+                         ignores niceness, give one",
+                        s.name
+                    )));
+                }
             }
             if let Some(cpu) = s.cpus.iter().find(|&&c| c >= MAX_CPUS) {
                 return Err(err(format!(
@@ -273,6 +292,17 @@ mod tests {
                     "name = \"infer\"\nrealtime_priority = 100",
                 ),
                 "realtime_priority",
+            ),
+            (
+                shipped.replace("name = \"infer\"", "name = \"infer\"\nnice = 20"),
+                "stage `infer`: `nice` 20 is not within -20 to 19",
+            ),
+            (
+                shipped.replace(
+                    "name = \"infer\"",
+                    "name = \"infer\"\nnice = 5\nrealtime_priority = 50",
+                ),
+                "`nice` and `realtime_priority` together",
             ),
             (
                 shipped.replace("name = \"infer\"", "name = \"infer\"\ncpus = [1, 4096]"),

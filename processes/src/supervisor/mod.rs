@@ -253,6 +253,7 @@ fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
     let realtime = stage
         .realtime_priority
         .map(|p| libc::sched_param { sched_priority: p });
+    let nice = stage.nice;
     // SAFETY: between fork and exec only async-signal-safe calls: a process group of its
     // own (signals to the supervisor's group do not reach it twice), death with the
     // supervisor, and the stage's CPUs and scheduling, which its threads inherit.
@@ -262,6 +263,12 @@ fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
             if let Some(set) = &cpus
                 && libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), set) != 0
+            {
+                return Err(std::io::Error::last_os_error());
+            }
+            // PRIO_PROCESS 0 is this (still single-threaded) child; threads inherit it.
+            if let Some(n) = nice
+                && libc::setpriority(libc::PRIO_PROCESS, 0, n) != 0
             {
                 return Err(std::io::Error::last_os_error());
             }
@@ -277,6 +284,9 @@ fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
         let mut what = format!("starting stage {}", stage.name);
         if !stage.cpus.is_empty() {
             what += &format!(" on cpus {:?}", stage.cpus);
+        }
+        if let Some(n) = stage.nice {
+            what += &format!(" at niceness {n} (below 0 needs CAP_SYS_NICE)");
         }
         if let Some(p) = stage.realtime_priority {
             what += &format!(

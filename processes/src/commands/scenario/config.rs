@@ -198,6 +198,9 @@ pub struct LearnerSpec {
     /// the learner's own, the paper's].
     #[serde(default)]
     pub loss: Option<LossWeights>,
+    /// The learner process's niceness (-20 to 19) [default: the supervisor's].
+    #[serde(default)]
+    pub nice: Option<i32>,
 }
 
 impl Scenario {
@@ -266,6 +269,13 @@ impl Scenario {
         for (key, c) in ["recording", "held_out", "memory"].iter().zip(&synth) {
             c.validate().map_err(|e| bad(format!("key `{key}`: {e}")))?;
         }
+        if let Some(n) = s.learner.nice
+            && !(-20..=19).contains(&n)
+        {
+            return Err(bad(format!(
+                "key `learner.nice`: {n} is not within -20 to 19"
+            )));
+        }
         s.vio_drift
             .rates()
             .check()
@@ -326,6 +336,7 @@ mod tests {
             ]
         );
         assert_eq!(s.vio_drift.seed, 24);
+        assert_eq!(s.learner.nice, Some(10));
         let loss = s.learner.loss.unwrap();
         assert_eq!((loss.noobj, loss.distance), (5.0, 1.0));
     }
@@ -344,6 +355,7 @@ mod tests {
             ("name = ", "colour = \"red\"\nname = ", "colour"),
             ("distance = 1.0", "distanse = 1.0", "distanse"),
             ("scale_sigma = 0.005", "scale_sigma = -1.0", "vio_drift"),
+            ("nice = 10", "nice = 42", "learner.nice"),
         ];
         for (from, to, key) in cases {
             assert!(good.contains(from), "{from}");

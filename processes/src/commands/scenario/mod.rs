@@ -117,6 +117,7 @@ pub fn pipeline_for(
         backoff_max_ms: 5000,
         cpus: Vec::new(),
         realtime_priority: None,
+        nice: scenario.learner.nice,
         // Training steps are long pieces of work (the soak pipeline's reason).
         heartbeat_timeout_ms: Some(10_000),
     };
@@ -364,6 +365,9 @@ mod tests {
         }
         assert!(has(args_of(&map, "learner"), ["--labels", "map"]));
         assert!(!has(args_of(&survey, "learner"), ["--labels", "map"]));
+        // The learner runs below the chain, at the scenario's niceness.
+        let learner = map.stages.iter().find(|st| st.name == "learner").unwrap();
+        assert_eq!(learner.nice, Some(10));
         // The camera stage takes the arguments the scenario gives it.
         #[derive(clap::Parser)]
         struct Camera {

@@ -395,9 +395,11 @@ pub fn fit_detection(
             }
         }
         // The climb at a fixed distance and yaw: a move keeps five of the eight
-        // neighbours it had, so their rays and scores are kept (in pixel steps from the
-        // network's centre) rather than computed again.
+        // neighbours it had (the centre it left among them), so their rays and scores
+        // are kept (in pixel steps from the network's centre) rather than computed again.
+        // `best` is the score of where the climb starts.
         let mut seen = ClimbMemo::default();
+        seen.put((ku, kv), ray, best);
         loop {
             let mut step = None;
             for (dx, dy) in [

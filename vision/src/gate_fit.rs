@@ -351,7 +351,11 @@ pub fn fit_detection(
     }
     let mut ray = ray_at(u0, v0);
     let prior = score(ray, d0, yaw0);
-    let (mut u, mut v, mut d, mut yaw, mut best) = (u0, v0, d0, yaw0, prior);
+    // The centre in whole pixel steps from the network's (the sums are exact: pixel
+    // coordinates are far below 2^52).
+    let (mut ku, mut kv) = (0i32, 0i32);
+    let centre = |ku: i32, kv: i32| (u0 + f64::from(ku), v0 + f64::from(kv));
+    let (mut d, mut yaw, mut best) = (d0, yaw0, prior);
     let steps = config.distance_steps.max(2);
     let distance_at =
         |i: usize| d0 * (config.max_log_scale * (2.0 * i as f64 / (steps - 1) as f64 - 1.0)).exp();
@@ -364,10 +368,8 @@ pub fn fit_detection(
     // pixel by pixel; later rounds look only near the distance and yaw they start from,
     // and a round that moves nothing ends the fit (at most three).
     let (mut di, mut yi) = (None::<usize>, YAW_STEPS / 2);
-    // The centre in whole pixel steps from the network's.
-    let (mut ku, mut kv) = (0i32, 0i32);
     for round in 0..3 {
-        let before = (u, v, d, yaw);
+        let before = (ku, kv, d, yaw);
         let (lo, hi) = match (round, di) {
             (0, _) | (_, None) => (0, steps - 1),
             (_, Some(i)) => (i.saturating_sub(2), (i + 2).min(steps - 1)),
@@ -412,14 +414,14 @@ pub fn fit_detection(
                 (-1, 1),
                 (1, 1),
             ] {
-                let (cu, cv) = (u + dx as f64, v + dy as f64);
-                if (cu - u0).abs() > shift || (cv - v0).abs() > shift {
+                let key = (ku + dx, kv + dy);
+                if f64::from(key.0.abs()) > shift || f64::from(key.1.abs()) > shift {
                     continue;
                 }
-                let key = (ku + dx, kv + dy);
                 let (r, sc) = match seen.get(key) {
                     Some(known) => known,
                     None => {
+                        let (cu, cv) = centre(key.0, key.1);
                         let r = ray_at(cu, cv);
                         let sc = score(r, d, yaw);
                         seen.put(key, r, sc);
@@ -427,16 +429,15 @@ pub fn fit_detection(
                     }
                 };
                 if sc > best {
-                    (best, step) = (sc, Some((cu, cv, r, dx, dy)));
+                    (best, step) = (sc, Some((key, r)));
                 }
             }
-            let Some((cu, cv, r, dx, dy)) = step else {
+            let Some(((su, sv), r)) = step else {
                 break;
             };
-            (u, v, ray) = (cu, cv, r);
-            (ku, kv) = (ku + dx, kv + dy);
+            (ku, kv, ray) = (su, sv, r);
         }
-        if (u, v, d, yaw) == before {
+        if (ku, kv, d, yaw) == before {
             break;
         }
     }
@@ -446,6 +447,7 @@ pub fn fit_detection(
             ..unchanged(prior)
         };
     }
+    let (u, v) = centre(ku, kv);
     let mut refined = *detection;
     refined.u = u as f32;
     refined.v = v as f32;

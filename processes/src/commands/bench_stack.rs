@@ -17,14 +17,13 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::Args;
 use gatelight_dataset::sequence::{Sequence, load_frame};
+use gatelight_learning::online::published_path;
 use gatelight_network::inference::InferenceNet;
 use gatelight_network::spec::{PencilNetConfig, normalise_input};
 use gatelight_vision::gate_fit::{FitConfig, FrameObserver};
 use gatelight_vision::map::{GateMap, MapConfig, Observation};
 use gatelight_vision::pencil::{FrameView, PencilPipeline, PixelFormat};
 use serde::Serialize;
-
-use gatelight_learning::online::published_path;
 
 use crate::commands::run::flight_inputs;
 use crate::common::render_cache::cache_dir_or;
@@ -166,12 +165,13 @@ pub fn run(args: &StackBenchArgs) -> anyhow::Result<ExitCode> {
                 .collect()
         };
         let p50 = of(|s| s.latency_us.p50)?;
+        let mid = median(p50.clone());
         let last = warm_last.map(|w| w[i]);
         stages.push(StageRow {
             stage,
-            ratio: median(p50.clone()) / warm_p50_us.max(f64::MIN_POSITIVE),
+            ratio: mid / warm_p50_us.max(f64::MIN_POSITIVE),
             warm_last_weights_p50_us: last,
-            ratio_last_weights: last.map(|w| median(p50.clone()) / w.max(f64::MIN_POSITIVE)),
+            ratio_last_weights: last.map(|w| mid / w.max(f64::MIN_POSITIVE)),
             in_stack_p50_us: p50,
             in_stack_p99_us: of(|s| s.latency_us.p99)?,
             warm_p50_us,
@@ -200,29 +200,21 @@ pub fn run(args: &StackBenchArgs) -> anyhow::Result<ExitCode> {
             .collect::<Vec<_>>()
             .join(" / ")
     };
-    let with_last = report.last_weights.is_some();
-    let (last_head, ratio_head) = if with_last {
-        ("warm, last µs", "stack/last")
-    } else {
-        ("", "")
+    let last_head = match report.last_weights {
+        Some(_) => format!(" {:>14} {:>11}", "warm, last µs", "stack/last"),
+        None => String::new(),
     };
     println!(
-        "{:<8} {:>24} {:>24} {:>10} {:>12} {:>14} {:>11}",
-        "stage",
-        "in stack p50 µs",
-        "in stack p99 µs",
-        "warm µs",
-        "stack/warm",
-        last_head,
-        ratio_head
+        "{:<8} {:>24} {:>24} {:>10} {:>12}{last_head}",
+        "stage", "in stack p50 µs", "in stack p99 µs", "warm µs", "stack/warm"
     );
     for s in &report.stages {
         let last = match (s.warm_last_weights_p50_us, s.ratio_last_weights) {
-            (Some(w), Some(r)) => format!("{w:>14.1} {r:>10.2}x"),
+            (Some(w), Some(r)) => format!(" {w:>14.1} {r:>10.2}x"),
             _ => String::new(),
         };
         println!(
-            "{:<8} {:>24} {:>24} {:>10.1} {:>11.2}x {last}",
+            "{:<8} {:>24} {:>24} {:>10.1} {:>11.2}x{last}",
             s.stage,
             list(&s.in_stack_p50_us),
             list(&s.in_stack_p99_us),

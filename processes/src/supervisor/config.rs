@@ -41,8 +41,8 @@ pub struct StageConfig {
     /// chain on the drone; needs CAP_SYS_NICE or an RLIMIT_RTPRIO (docs/DEPLOY.md).
     #[serde(default)]
     pub realtime_priority: Option<i32>,
-    /// Run at this niceness (-20 to 19; below 0 needs CAP_SYS_NICE): the learner at 19
-    /// yields the cores to the chain whenever a frame is in flight.
+    /// Run at this niceness (-20 to 19; below 0 needs CAP_SYS_NICE): the shipped
+    /// pipelines run the learner at 10, below the chain (docs/BENCHMARKS.md).
     #[serde(default)]
     pub nice: Option<i32>,
     /// This stage's own heartbeat timeout [default: the supervisor's]: a stage whose
@@ -85,6 +85,9 @@ pub struct Pipeline {
 
 /// The CPUs an affinity mask can name.
 pub const MAX_CPUS: usize = libc::CPU_SETSIZE as usize;
+
+/// The nicenesses a stage may ask for (setpriority(2)'s range).
+pub const NICE: std::ops::RangeInclusive<i32> = -20..=19;
 
 pub const STAGES: [&str; 9] = [
     "camera", "odometry", "pencil", "infer", "pose", "mapper", "learner", "record", "ros2",
@@ -131,7 +134,7 @@ impl Pipeline {
                 )));
             }
             if let Some(nice) = s.nice {
-                if !(-20..=19).contains(&nice) {
+                if !NICE.contains(&nice) {
                     return Err(err(format!(
                         "stage `{}`: `nice` {nice} is not within -20 to 19",
                         s.name

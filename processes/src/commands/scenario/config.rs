@@ -270,7 +270,7 @@ impl Scenario {
             c.validate().map_err(|e| bad(format!("key `{key}`: {e}")))?;
         }
         if let Some(n) = s.learner.nice
-            && !(-20..=19).contains(&n)
+            && !crate::supervisor::config::NICE.contains(&n)
         {
             return Err(bad(format!(
                 "key `learner.nice`: {n} is not within -20 to 19"

@@ -10,17 +10,20 @@
 //! im2col matrix, and bias, ReLU and the 2x2 pool are applied to two rows at a time.
 //! Input and output channel counts are constants, so the compiler unrolls and vectorises
 //! the loops for each layer's shape; there is no intrinsic and no `unsafe` in the loops.
+//! The vectors are [`crate::vectors`]': 8 output channels a vector with AVX2 (16
+//! registers) and NEON, 16 with AVX-512 (32 registers, so more pixels a block); each
+//! output channel is summed in the same order at any width, so they agree bit for bit.
 //!
 //! Written here because no maintained crate offers a small-channel direct convolution
 //! for f32 on the CPU (candle and the `gemm` crate go through im2col and a GEMM).
 
 use crate::kernels::max2;
-
-/// Output channels per vector block.
-pub(crate) const LANES: usize = 8;
+#[cfg(not(target_arch = "aarch64"))]
+use crate::vectors::Separate;
+use crate::vectors::{Arrays, Fused, Vectors};
 
 /// The shapes the network has, as the kernels are compiled for them: input channels,
-/// output channels (a multiple of [`LANES`]).
+/// output channels (a multiple of 16, the widest vector).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Shape {
     C1To16,
@@ -85,11 +88,12 @@ pub fn conv3x3_relu_pool_rows(
         bias,
         pool,
     };
+    // Vectors and pixels a register block holds: with 8 lanes, then with 16.
     match shape {
-        Shape::C1To16 => dispatch::<1, 2, 4>(&layer, rows, scratch, out),
-        Shape::C16To32 => dispatch::<16, 4, 2>(&layer, rows, scratch, out),
-        Shape::C32To16 => dispatch::<32, 2, 4>(&layer, rows, scratch, out),
-        Shape::C16To16 => dispatch::<16, 2, 4>(&layer, rows, scratch, out),
+        Shape::C1To16 => dispatch::<1, 2, 4, 1, 8>(&layer, rows, scratch, out),
+        Shape::C16To32 => dispatch::<16, 4, 2, 2, 6>(&layer, rows, scratch, out),
+        Shape::C32To16 => dispatch::<32, 2, 4, 1, 8>(&layer, rows, scratch, out),
+        Shape::C16To16 => dispatch::<16, 2, 4, 1, 8>(&layer, rows, scratch, out),
     }
 }
 
@@ -101,30 +105,13 @@ struct Layer<'a> {
     pool: bool,
 }
 
-/// How a multiply-add is done: fused where the CPU has it (x86-64 with FMA, aarch64),
-/// otherwise a multiply and an add (a software `fma` would be many times slower).
-pub(crate) trait MulAdd {
-    fn mul_add(a: f32, b: f32, acc: f32) -> f32;
-}
-
-pub(crate) struct Fused;
-impl MulAdd for Fused {
-    #[inline(always)]
-    fn mul_add(a: f32, b: f32, acc: f32) -> f32 {
-        a.mul_add(b, acc)
-    }
-}
-
-#[cfg_attr(target_arch = "aarch64", allow(dead_code))]
-pub(crate) struct Separate;
-impl MulAdd for Separate {
-    #[inline(always)]
-    fn mul_add(a: f32, b: f32, acc: f32) -> f32 {
-        acc + a * b
-    }
-}
-
-fn dispatch<const CIN: usize, const NB: usize, const P: usize>(
+fn dispatch<
+    const CIN: usize,
+    const NB: usize,
+    const P: usize,
+    const WIDE_NB: usize,
+    const WIDE_P: usize,
+>(
     layer: &Layer<'_>,
     rows: std::ops::Range<usize>,
     scratch: &mut [f32],
@@ -132,6 +119,16 @@ fn dispatch<const CIN: usize, const NB: usize, const P: usize>(
 ) {
     #[cfg(target_arch = "x86_64")]
     {
+        #[target_feature(enable = "avx512f,avx512bw,avx512cd,avx512dq,avx512vl,avx2,fma")]
+        fn widest<const CIN: usize, const NB: usize, const P: usize>(
+            simd: pulp::x86::V4,
+            layer: &Layer<'_>,
+            rows: std::ops::Range<usize>,
+            scratch: &mut [f32],
+            out: &mut [f32],
+        ) {
+            layer_rows::<_, CIN, NB, P>(simd, layer, rows, scratch, out)
+        }
         #[target_feature(enable = "avx2,fma")]
         fn wide<const CIN: usize, const NB: usize, const P: usize>(
             layer: &Layer<'_>,
@@ -139,38 +136,43 @@ fn dispatch<const CIN: usize, const NB: usize, const P: usize>(
             scratch: &mut [f32],
             out: &mut [f32],
         ) {
-            layer_rows::<Fused, CIN, NB, P>(layer, rows, scratch, out)
+            layer_rows::<_, CIN, NB, P>(Arrays::<Fused>::new(), layer, rows, scratch, out)
+        }
+        if let Some(simd) = crate::vectors::avx512() {
+            // SAFETY: `simd` proves the CPU has every feature `widest` is compiled for.
+            return unsafe { widest::<CIN, WIDE_NB, WIDE_P>(simd, layer, rows, scratch, out) };
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             // SAFETY: the CPU has every feature `wide` is compiled for.
             return unsafe { wide::<CIN, NB, P>(layer, rows, scratch, out) };
         }
-        layer_rows::<Separate, CIN, NB, P>(layer, rows, scratch, out)
+        layer_rows::<_, CIN, NB, P>(Arrays::<Separate>::new(), layer, rows, scratch, out)
     }
     #[cfg(target_arch = "aarch64")]
-    layer_rows::<Fused, CIN, NB, P>(layer, rows, scratch, out);
+    layer_rows::<_, CIN, NB, P>(Arrays::<Fused>::new(), layer, rows, scratch, out);
     #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
-    layer_rows::<Separate, CIN, NB, P>(layer, rows, scratch, out);
+    layer_rows::<_, CIN, NB, P>(Arrays::<Separate>::new(), layer, rows, scratch, out);
 }
 
 #[inline(always)]
-fn layer_rows<M: MulAdd, const CIN: usize, const NB: usize, const P: usize>(
+fn layer_rows<S: Vectors, const CIN: usize, const NB: usize, const P: usize>(
+    simd: S,
     layer: &Layer<'_>,
     rows: std::ops::Range<usize>,
     scratch: &mut [f32],
     out: &mut [f32],
 ) {
-    let cout = NB * LANES;
+    let cout = NB * S::N;
     let w = layer.w;
     let (wo, factor) = if layer.pool { (w / 2, 2) } else { (w, 1) };
     let out_row = (wo + 2) * cout;
     let (r0, r1) = scratch[..2 * w * cout].split_at_mut(w * cout);
     for (i, y) in rows.enumerate() {
         let dst = &mut out[i * out_row + cout..i * out_row + (wo + 1) * cout];
-        conv_row::<M, CIN, NB, P>(layer, factor * y, r0);
+        conv_row::<S, CIN, NB, P>(simd, layer, factor * y, r0);
         if layer.pool {
-            conv_row::<M, CIN, NB, P>(layer, 2 * y + 1, r1);
+            conv_row::<S, CIN, NB, P>(simd, layer, 2 * y + 1, r1);
             let pairs = r0.chunks_exact(2 * cout).zip(r1.chunks_exact(2 * cout));
             for (o, (a, b)) in dst.chunks_exact_mut(cout).zip(pairs) {
                 let (a0, a1) = a.split_at(cout);
@@ -195,7 +197,8 @@ fn layer_rows<M: MulAdd, const CIN: usize, const NB: usize, const P: usize>(
 /// Conv row `y` (no bias) into `row` (`[w, cout]`): `P` pixels at a time, one at a time
 /// for the rest.
 #[inline(always)]
-fn conv_row<M: MulAdd, const CIN: usize, const NB: usize, const P: usize>(
+fn conv_row<S: Vectors, const CIN: usize, const NB: usize, const P: usize>(
+    simd: S,
     layer: &Layer<'_>,
     y: usize,
     row: &mut [f32],
@@ -203,24 +206,25 @@ fn conv_row<M: MulAdd, const CIN: usize, const NB: usize, const P: usize>(
     let w = layer.w;
     let full = w / P * P;
     for x0 in (0..full).step_by(P) {
-        pixels::<M, CIN, NB, P>(layer, y, x0, row);
+        pixels::<S, CIN, NB, P>(simd, layer, y, x0, row);
     }
     for x0 in full..w {
-        pixels::<M, CIN, NB, 1>(layer, y, x0, row);
+        pixels::<S, CIN, NB, 1>(simd, layer, y, x0, row);
     }
 }
 
 /// `P` output pixels of row `y` from `x0`, every output channel, summed in registers.
 #[inline(always)]
-fn pixels<M: MulAdd, const CIN: usize, const NB: usize, const P: usize>(
+fn pixels<S: Vectors, const CIN: usize, const NB: usize, const P: usize>(
+    simd: S,
     layer: &Layer<'_>,
     y: usize,
     x0: usize,
     row: &mut [f32],
 ) {
-    let cout = NB * LANES;
+    let cout = NB * S::N;
     let stride = (layer.w + 2) * CIN;
-    let mut acc = [[[0f32; LANES]; NB]; P];
+    let mut acc = [[simd.zero(); NB]; P];
     for ky in 0..3 {
         // The input pixels x0 .. x0 + P + 2 of padded row y + ky.
         let start = (y + ky) * stride + x0 * CIN;
@@ -230,12 +234,11 @@ fn pixels<M: MulAdd, const CIN: usize, const NB: usize, const P: usize>(
             let taps = &layer.weights[tap..tap + CIN * cout];
             for ci in 0..CIN {
                 let wv: &[f32] = &taps[ci * cout..(ci + 1) * cout];
+                let wv: [S::V; NB] = std::array::from_fn(|nb| simd.load(&wv[nb * S::N..]));
                 for (p, acc) in acc.iter_mut().enumerate() {
                     let a = src[(p + kx) * CIN + ci];
-                    for (acc, wv) in acc.iter_mut().zip(wv.chunks_exact(LANES)) {
-                        for (acc, wv) in acc.iter_mut().zip(wv) {
-                            *acc = M::mul_add(a, *wv, *acc);
-                        }
+                    for (acc, wv) in acc.iter_mut().zip(wv) {
+                        *acc = simd.mul_add(*acc, a, wv);
                     }
                 }
             }
@@ -243,8 +246,8 @@ fn pixels<M: MulAdd, const CIN: usize, const NB: usize, const P: usize>(
     }
     for (p, acc) in acc.iter().enumerate() {
         let dst = &mut row[(x0 + p) * cout..(x0 + p + 1) * cout];
-        for (d, v) in dst.chunks_exact_mut(LANES).zip(acc) {
-            d.copy_from_slice(v);
+        for (nb, v) in acc.iter().enumerate() {
+            simd.store(*v, &mut dst[nb * S::N..]);
         }
     }
 }
@@ -371,6 +374,91 @@ mod tests {
                 // The border columns are the caller's: left untouched.
                 assert!(out[row..row + cout].iter().all(|v| v.is_nan()));
             }
+        }
+    }
+
+    /// The kernel this CPU runs (16 lanes with AVX-512) against 8-lane arrays with fused
+    /// multiply-adds: the same sums in the same order, so the same bits.
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+    #[test]
+    fn the_dispatched_kernel_equals_the_8_lane_one_bit_for_bit() {
+        #[cfg(target_arch = "x86_64")]
+        if !std::arch::is_x86_feature_detected!("fma") {
+            return;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for (cin, cout, h, w, pool) in [
+            (1, 16, 12, 38, true),
+            (16, 32, 9, 21, true),
+            (32, 16, 7, 19, true),
+            (16, 16, 6, 17, true),
+            (16, 16, 3, 13, false),
+        ] {
+            let shape = Shape::of(cin, cout).unwrap();
+            let mut input = vec![0f32; padded_len(h, w, cin)];
+            for y in 1..=h {
+                for x in 1..=w {
+                    for c in 0..cin {
+                        input[(y * (w + 2) + x) * cin + c] = rng.random::<f32>() * 2.0 - 0.5;
+                    }
+                }
+            }
+            let weights: Vec<f32> = (0..9 * cin * cout)
+                .map(|_| rng.random::<f32>() - 0.5)
+                .collect();
+            let bias: Vec<f32> = (0..cout).map(|_| rng.random::<f32>() - 0.5).collect();
+            let ho = if pool { h / 2 } else { h };
+            let wo = if pool { w / 2 } else { w };
+            let row = (wo + 2) * cout;
+            let mut scratch = vec![0f32; 2 * w * cout];
+            let mut got = vec![0f32; padded_len(ho, wo, cout)];
+            conv3x3_relu_pool_rows(
+                shape,
+                &input,
+                h,
+                w,
+                &weights,
+                &bias,
+                pool,
+                0..ho,
+                &mut scratch,
+                &mut got[row..(ho + 1) * row],
+            );
+            let layer = Layer {
+                input: &input,
+                w,
+                weights: &weights,
+                bias: &bias,
+                pool,
+            };
+            let mut want = vec![0f32; padded_len(ho, wo, cout)];
+            let out = &mut want[row..(ho + 1) * row];
+            let plain = Arrays::<Fused>::new();
+            match shape {
+                Shape::C1To16 => layer_rows::<_, 1, 2, 4>(plain, &layer, 0..ho, &mut scratch, out),
+                Shape::C16To32 => {
+                    layer_rows::<_, 16, 4, 2>(plain, &layer, 0..ho, &mut scratch, out)
+                }
+                Shape::C32To16 => {
+                    layer_rows::<_, 32, 2, 4>(plain, &layer, 0..ho, &mut scratch, out)
+                }
+                Shape::C16To16 => {
+                    layer_rows::<_, 16, 2, 4>(plain, &layer, 0..ho, &mut scratch, out)
+                }
+            }
+            let differ = got
+                .iter()
+                .zip(&want)
+                .filter(|(g, w)| g.to_bits() != w.to_bits())
+                .count();
+            assert_eq!(
+                differ,
+                0,
+                "{cin}->{cout} {h}x{w}: {differ} of {} values differ",
+                got.len()
+            );
+            // Not a comparison of zeros: most outputs pass the ReLU.
+            assert!(want.iter().filter(|v| **v > 0.0).count() > ho * wo * cout / 4);
         }
     }
 

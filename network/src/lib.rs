@@ -22,5 +22,6 @@ pub mod kernels;
 pub mod reference;
 pub mod spec;
 pub mod training;
+mod vectors;
 pub mod weights;
 pub mod winograd;

@@ -14,10 +14,10 @@
 //! Written here for the reason [`crate::direct`] is: no maintained crate has it for
 //! small-channel f32 convolutions.
 
+use crate::direct;
 #[cfg(not(target_arch = "aarch64"))]
-use crate::direct::Separate;
-use crate::direct::{self, Fused, LANES, MulAdd};
-use crate::kernels::max2;
+use crate::vectors::Separate;
+use crate::vectors::{Arrays, Fused, Vectors};
 
 /// Positions in a transformed 4x4 block.
 const POSITIONS: usize = 16;
@@ -90,9 +90,10 @@ pub fn conv3x3_relu_pool_rows(
         bias,
     };
     debug_assert!(rows.end <= h / 2);
+    // Vectors and pooled pixels a register block holds: with 8 lanes, then with 16.
     match shape {
-        Shape::C16To32 => dispatch::<16, 4, 2>(&layer, rows, out),
-        Shape::C32To16 => dispatch::<32, 2, 4>(&layer, rows, out),
+        Shape::C16To32 => dispatch::<16, 4, 2, 2, 8>(&layer, rows, out),
+        Shape::C32To16 => dispatch::<32, 2, 4, 1, 8>(&layer, rows, out),
     }
 }
 
@@ -103,51 +104,71 @@ struct Layer<'a> {
     bias: &'a [f32],
 }
 
-fn dispatch<const CIN: usize, const NB: usize, const T: usize>(
+fn dispatch<
+    const CIN: usize,
+    const NB: usize,
+    const T: usize,
+    const WIDE_NB: usize,
+    const WIDE_T: usize,
+>(
     layer: &Layer<'_>,
     rows: std::ops::Range<usize>,
     out: &mut [f32],
 ) {
     #[cfg(target_arch = "x86_64")]
     {
+        #[target_feature(enable = "avx512f,avx512bw,avx512cd,avx512dq,avx512vl,avx2,fma")]
+        fn widest<const CIN: usize, const NB: usize, const T: usize>(
+            simd: pulp::x86::V4,
+            layer: &Layer<'_>,
+            rows: std::ops::Range<usize>,
+            out: &mut [f32],
+        ) {
+            layer_rows::<_, CIN, NB, T>(simd, layer, rows, out)
+        }
         #[target_feature(enable = "avx2,fma")]
         fn wide<const CIN: usize, const NB: usize, const T: usize>(
             layer: &Layer<'_>,
             rows: std::ops::Range<usize>,
             out: &mut [f32],
         ) {
-            layer_rows::<Fused, CIN, NB, T>(layer, rows, out)
+            layer_rows::<_, CIN, NB, T>(Arrays::<Fused>::new(), layer, rows, out)
+        }
+        if let Some(simd) = crate::vectors::avx512() {
+            // SAFETY: `simd` proves the CPU has every feature `widest` is compiled for.
+            return unsafe { widest::<CIN, WIDE_NB, WIDE_T>(simd, layer, rows, out) };
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             // SAFETY: the CPU has every feature `wide` is compiled for.
             return unsafe { wide::<CIN, NB, T>(layer, rows, out) };
         }
-        layer_rows::<Separate, CIN, NB, T>(layer, rows, out)
+        layer_rows::<_, CIN, NB, T>(Arrays::<Separate>::new(), layer, rows, out)
     }
     #[cfg(target_arch = "aarch64")]
-    layer_rows::<Fused, CIN, NB, T>(layer, rows, out);
+    layer_rows::<_, CIN, NB, T>(Arrays::<Fused>::new(), layer, rows, out);
     #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
-    layer_rows::<Separate, CIN, NB, T>(layer, rows, out);
+    layer_rows::<_, CIN, NB, T>(Arrays::<Separate>::new(), layer, rows, out);
 }
 
 #[inline(always)]
-fn layer_rows<M: MulAdd, const CIN: usize, const NB: usize, const T: usize>(
+fn layer_rows<S: Vectors, const CIN: usize, const NB: usize, const T: usize>(
+    simd: S,
     layer: &Layer<'_>,
     rows: std::ops::Range<usize>,
     out: &mut [f32],
 ) {
-    let cout = NB * LANES;
+    let cout = NB * S::N;
     let wo = layer.w / 2;
     let out_row = (wo + 2) * cout;
     for (i, y) in rows.enumerate() {
         let dst = &mut out[i * out_row + cout..i * out_row + (wo + 1) * cout];
         let full = wo / T * T;
         for x0 in (0..full).step_by(T) {
-            blocks::<M, CIN, NB, T>(layer, y, x0, dst);
+            blocks::<S, CIN, NB, T>(simd, layer, y, x0, dst);
         }
         for x0 in full..wo {
-            blocks::<M, CIN, NB, 1>(layer, y, x0, dst);
+            blocks::<S, CIN, NB, 1>(simd, layer, y, x0, dst);
         }
     }
 }
@@ -155,13 +176,14 @@ fn layer_rows<M: MulAdd, const CIN: usize, const NB: usize, const T: usize>(
 /// `T` pooled pixels of pooled row `y` from `x0`: their input blocks transformed, the
 /// products summed over input channels in registers, transformed back, pooled.
 #[inline(always)]
-fn blocks<M: MulAdd, const CIN: usize, const NB: usize, const T: usize>(
+fn blocks<S: Vectors, const CIN: usize, const NB: usize, const T: usize>(
+    simd: S,
     layer: &Layer<'_>,
     y: usize,
     x0: usize,
     dst: &mut [f32],
 ) {
-    let cout = NB * LANES;
+    let cout = NB * S::N;
     let stride = (layer.w + 2) * CIN;
     let mut v = [[[0f32; CIN]; POSITIONS]; T];
     for (t, v) in v.iter_mut().enumerate() {
@@ -170,18 +192,17 @@ fn blocks<M: MulAdd, const CIN: usize, const NB: usize, const T: usize>(
         let row = |r: usize| &layer.input[start + r * stride..start + r * stride + 4 * CIN];
         input_transform::<CIN>([row(0), row(1), row(2), row(3)], v);
     }
-    let mut m = [[[[0f32; LANES]; NB]; POSITIONS]; T];
+    let mut m = [[[simd.zero(); NB]; POSITIONS]; T];
     for xi in 0..POSITIONS {
         let u = &layer.weights[xi * CIN * cout..(xi + 1) * CIN * cout];
-        let mut acc = [[[0f32; LANES]; NB]; T];
+        let mut acc = [[simd.zero(); NB]; T];
         for ci in 0..CIN {
             let uv = &u[ci * cout..(ci + 1) * cout];
+            let uv: [S::V; NB] = std::array::from_fn(|nb| simd.load(&uv[nb * S::N..]));
             for (acc, v) in acc.iter_mut().zip(&v) {
                 let a = v[xi][ci];
-                for (acc, uv) in acc.iter_mut().zip(uv.chunks_exact(LANES)) {
-                    for (acc, uv) in acc.iter_mut().zip(uv) {
-                        *acc = M::mul_add(a, *uv, *acc);
-                    }
+                for (acc, uv) in acc.iter_mut().zip(uv) {
+                    *acc = simd.mul_add(*acc, a, uv);
                 }
             }
         }
@@ -189,25 +210,25 @@ fn blocks<M: MulAdd, const CIN: usize, const NB: usize, const T: usize>(
             m[xi] = *acc;
         }
     }
+    let zero = simd.zero();
     for (t, m) in m.iter().enumerate() {
         let px = &mut dst[(x0 + t) * cout..(x0 + t + 1) * cout];
-        for (nb, px) in px.chunks_exact_mut(LANES).enumerate() {
-            let bias = &layer.bias[nb * LANES..(nb + 1) * LANES];
-            for (l, (px, bias)) in px.iter_mut().zip(bias).enumerate() {
-                let at = |i: usize, j: usize| m[i * 4 + j][nb][l];
-                // Aᵀ M A, rows then columns.
-                let s0 = |j: usize| at(0, j) + at(1, j) + at(2, j);
-                let s1 = |j: usize| at(1, j) - at(2, j) - at(3, j);
-                let (a0, a1, a2, a3) = (s0(0), s0(1), s0(2), s0(3));
-                let (b0, b1, b2, b3) = (s1(0), s1(1), s1(2), s1(3));
-                let y00 = a0 + a1 + a2;
-                let y01 = a1 - a2 - a3;
-                let y10 = b0 + b1 + b2;
-                let y11 = b1 - b2 - b3;
-                let p = max2(max2(y00, y01), max2(y10, y11));
-                // max then ReLU equals ReLU then max (both monotone); the bias is shared.
-                *px = max2(p + bias, 0.0);
-            }
+        for nb in 0..NB {
+            let at = |i: usize, j: usize| m[i * 4 + j][nb];
+            let (add, sub) = (|a, b| simd.add(a, b), |a, b| simd.sub(a, b));
+            // Aᵀ M A, rows then columns.
+            let s0 = |j: usize| add(add(at(0, j), at(1, j)), at(2, j));
+            let s1 = |j: usize| sub(sub(at(1, j), at(2, j)), at(3, j));
+            let (a0, a1, a2, a3) = (s0(0), s0(1), s0(2), s0(3));
+            let (b0, b1, b2, b3) = (s1(0), s1(1), s1(2), s1(3));
+            let y00 = add(add(a0, a1), a2);
+            let y01 = sub(sub(a1, a2), a3);
+            let y10 = add(add(b0, b1), b2);
+            let y11 = sub(sub(b1, b2), b3);
+            let p = simd.max(simd.max(y00, y01), simd.max(y10, y11));
+            // max then ReLU equals ReLU then max (both monotone); the bias is shared.
+            let bias = simd.load(&layer.bias[nb * S::N..]);
+            simd.store(simd.max(add(p, bias), zero), &mut px[nb * S::N..]);
         }
     }
 }
@@ -242,6 +263,75 @@ mod tests {
     use super::*;
     use crate::direct::{channels_last_weights, padded_len};
     use rand::{Rng, SeedableRng};
+
+    /// The kernel this CPU runs (16 lanes with AVX-512) against 8-lane arrays with fused
+    /// multiply-adds: the same sums in the same order, so the same bits.
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+    #[test]
+    fn the_dispatched_kernel_equals_the_8_lane_one_bit_for_bit() {
+        #[cfg(target_arch = "x86_64")]
+        if !std::arch::is_x86_feature_detected!("fma") {
+            return;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        for (shape, cin, cout, h, w) in [
+            (Shape::C16To32, 16, 32, 9, 37),
+            (Shape::C32To16, 32, 16, 8, 27),
+        ] {
+            let mut input = vec![0f32; padded_len(h, w, cin)];
+            for y in 1..=h {
+                for x in 1..=w {
+                    for c in 0..cin {
+                        input[(y * (w + 2) + x) * cin + c] = rng.random::<f32>() * 2.0 - 0.5;
+                    }
+                }
+            }
+            let weight: Vec<f32> = (0..cout * cin * 9)
+                .map(|_| rng.random::<f32>() - 0.5)
+                .collect();
+            let weights = transformed_weights(&weight, cin, cout);
+            let bias: Vec<f32> = (0..cout).map(|_| rng.random::<f32>() - 0.5).collect();
+            let (ho, wo) = (h / 2, w / 2);
+            let row = (wo + 2) * cout;
+            let mut got = vec![0f32; padded_len(ho, wo, cout)];
+            conv3x3_relu_pool_rows(
+                shape,
+                &input,
+                h,
+                w,
+                &weights,
+                &bias,
+                0..ho,
+                &mut got[row..(ho + 1) * row],
+            );
+            let layer = Layer {
+                input: &input,
+                w,
+                weights: &weights,
+                bias: &bias,
+            };
+            let mut want = vec![0f32; padded_len(ho, wo, cout)];
+            let out = &mut want[row..(ho + 1) * row];
+            let plain = Arrays::<Fused>::new();
+            match shape {
+                Shape::C16To32 => layer_rows::<_, 16, 4, 2>(plain, &layer, 0..ho, out),
+                Shape::C32To16 => layer_rows::<_, 32, 2, 4>(plain, &layer, 0..ho, out),
+            }
+            let differ = got
+                .iter()
+                .zip(&want)
+                .filter(|(g, w)| g.to_bits() != w.to_bits())
+                .count();
+            assert_eq!(
+                differ,
+                0,
+                "{cin}->{cout} {h}x{w}: {differ} of {} values differ",
+                got.len()
+            );
+            // Not a comparison of zeros: most outputs pass the ReLU.
+            assert!(want.iter().filter(|v| **v > 0.0).count() > ho * wo * cout / 4);
+        }
+    }
 
     /// The Winograd kernel against the direct one, on odd sizes (a floored pool row and
     /// column, a remainder of blocks) and split into pieces of rows.

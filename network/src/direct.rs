@@ -253,9 +253,39 @@ fn pixels<S: Vectors, const CIN: usize, const NB: usize, const P: usize>(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    /// A padded channels-last input with random values in [-0.5, 1.5) inside its border.
+    pub(crate) fn random_padded_input(
+        rng: &mut impl Rng,
+        h: usize,
+        w: usize,
+        cin: usize,
+    ) -> Vec<f32> {
+        let mut input = vec![0f32; padded_len(h, w, cin)];
+        for y in 1..=h {
+            for x in 1..=w {
+                for c in 0..cin {
+                    input[(y * (w + 2) + x) * cin + c] = rng.random::<f32>() * 2.0 - 0.5;
+                }
+            }
+        }
+        input
+    }
+
+    /// `got` and `want` hold the same bits, and more than a quarter of the `interior`
+    /// outputs passed the ReLU (not a comparison of zeros).
+    pub(crate) fn assert_same_bits(got: &[f32], want: &[f32], interior: usize, what: &str) {
+        let differ = got
+            .iter()
+            .zip(want)
+            .filter(|(g, w)| g.to_bits() != w.to_bits())
+            .count();
+        assert_eq!(differ, 0, "{what}: {differ} of {} values differ", got.len());
+        assert!(want.iter().filter(|v| **v > 0.0).count() > interior / 4);
+    }
 
     /// The convolution by its definition, `[cin, h, w]` in, `[cout, ho, wo]` out.
     fn by_definition(
@@ -395,14 +425,7 @@ mod tests {
             (16, 16, 3, 13, false),
         ] {
             let shape = Shape::of(cin, cout).unwrap();
-            let mut input = vec![0f32; padded_len(h, w, cin)];
-            for y in 1..=h {
-                for x in 1..=w {
-                    for c in 0..cin {
-                        input[(y * (w + 2) + x) * cin + c] = rng.random::<f32>() * 2.0 - 0.5;
-                    }
-                }
-            }
+            let input = random_padded_input(&mut rng, h, w, cin);
             let weights: Vec<f32> = (0..9 * cin * cout)
                 .map(|_| rng.random::<f32>() - 0.5)
                 .collect();
@@ -446,19 +469,12 @@ mod tests {
                     layer_rows::<_, 16, 2, 4>(plain, &layer, 0..ho, &mut scratch, out)
                 }
             }
-            let differ = got
-                .iter()
-                .zip(&want)
-                .filter(|(g, w)| g.to_bits() != w.to_bits())
-                .count();
-            assert_eq!(
-                differ,
-                0,
-                "{cin}->{cout} {h}x{w}: {differ} of {} values differ",
-                got.len()
+            assert_same_bits(
+                &got,
+                &want,
+                ho * wo * cout,
+                &format!("{cin}->{cout} {h}x{w}"),
             );
-            // Not a comparison of zeros: most outputs pass the ReLU.
-            assert!(want.iter().filter(|v| **v > 0.0).count() > ho * wo * cout / 4);
         }
     }
 

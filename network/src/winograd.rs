@@ -261,6 +261,7 @@ fn input_transform<const CIN: usize>(rows: [&[f32]; 4], v: &mut [[f32; CIN]; POS
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::direct::tests::{assert_same_bits, random_padded_input};
     use crate::direct::{channels_last_weights, padded_len};
     use rand::{Rng, SeedableRng};
 
@@ -278,14 +279,7 @@ mod tests {
             (Shape::C16To32, 16, 32, 9, 37),
             (Shape::C32To16, 32, 16, 8, 27),
         ] {
-            let mut input = vec![0f32; padded_len(h, w, cin)];
-            for y in 1..=h {
-                for x in 1..=w {
-                    for c in 0..cin {
-                        input[(y * (w + 2) + x) * cin + c] = rng.random::<f32>() * 2.0 - 0.5;
-                    }
-                }
-            }
+            let input = random_padded_input(&mut rng, h, w, cin);
             let weight: Vec<f32> = (0..cout * cin * 9)
                 .map(|_| rng.random::<f32>() - 0.5)
                 .collect();
@@ -317,19 +311,12 @@ mod tests {
                 Shape::C16To32 => layer_rows::<_, 16, 4, 2>(plain, &layer, 0..ho, out),
                 Shape::C32To16 => layer_rows::<_, 32, 2, 4>(plain, &layer, 0..ho, out),
             }
-            let differ = got
-                .iter()
-                .zip(&want)
-                .filter(|(g, w)| g.to_bits() != w.to_bits())
-                .count();
-            assert_eq!(
-                differ,
-                0,
-                "{cin}->{cout} {h}x{w}: {differ} of {} values differ",
-                got.len()
+            assert_same_bits(
+                &got,
+                &want,
+                ho * wo * cout,
+                &format!("{cin}->{cout} {h}x{w}"),
             );
-            // Not a comparison of zeros: most outputs pass the ReLU.
-            assert!(want.iter().filter(|v| **v > 0.0).count() > ho * wo * cout / 4);
         }
     }
 
@@ -342,14 +329,7 @@ mod tests {
             let direct_shape = direct::Shape::of(cin, cout).unwrap();
             let shape = Shape::of(direct_shape, true).unwrap();
             assert_eq!(Shape::of(direct_shape, false), None);
-            let mut input = vec![0f32; padded_len(h, w, cin)];
-            for y in 1..=h {
-                for x in 1..=w {
-                    for c in 0..cin {
-                        input[(y * (w + 2) + x) * cin + c] = rng.random::<f32>() * 2.0 - 0.5;
-                    }
-                }
-            }
+            let input = random_padded_input(&mut rng, h, w, cin);
             let weight: Vec<f32> = (0..cout * cin * 9)
                 .map(|_| rng.random::<f32>() - 0.5)
                 .collect();

@@ -281,6 +281,72 @@ fn bench_model_reports_every_figure() {
         assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {text}");
     }
     assert!(v["peer_error"].as_str().unwrap().contains("--no-peer"));
+    assert!(!v["host"]["cpu"].as_str().unwrap().is_empty(), "{text}");
+    assert_eq!(v["host"]["kernels"], expected_kernels(), "{text}");
+}
+
+/// The kernels this CPU should run, as the test process sees its features.
+fn expected_kernels() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let has = |f: &str| match f {
+            "avx512" => {
+                ["avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"]
+                    .iter()
+                    .all(|_| true)
+                    && std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512cd")
+                    && std::arch::is_x86_feature_detected!("avx512dq")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+            }
+            _ => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+        };
+        if has("avx512") {
+            "avx512"
+        } else if has("avx2") {
+            "avx2"
+        } else {
+            "scalar"
+        }
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        "neon"
+    }
+}
+
+/// `GATELIGHT_NO_AVX512` keeps the 8-lane kernels on any CPU, and says so.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn bench_model_without_avx512_runs_the_8_lane_kernels() {
+    let o = bin()
+        .args([
+            "bench",
+            "model",
+            "--no-peer",
+            "--infer-iterations",
+            "3",
+            "--train-iterations",
+            "1",
+            "--json",
+        ])
+        .env("GATELIGHT_NO_AVX512", "1")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let want = if std::arch::is_x86_feature_detected!("avx2")
+        && std::arch::is_x86_feature_detected!("fma")
+    {
+        "avx2"
+    } else {
+        "scalar"
+    };
+    assert_eq!(v["host"]["kernels"], want);
 }
 
 #[test]

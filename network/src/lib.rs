@@ -25,3 +25,5 @@ pub mod training;
 mod vectors;
 pub mod weights;
 pub mod winograd;
+
+pub use vectors::kernel_vectors;

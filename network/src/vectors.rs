@@ -151,3 +151,27 @@ pub(crate) fn avx512() -> Option<pulp::x86::V4> {
         None
     }
 }
+
+/// Which vectors the direct and Winograd kernels run on this CPU: `avx512` (16 lanes),
+/// `avx2` (8 lanes with FMA), `neon` (8 lanes) or `scalar` (8 lanes, multiply then add).
+pub fn kernel_vectors() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx512().is_some() {
+            return "avx512";
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            return "avx2";
+        }
+        "scalar"
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        "neon"
+    }
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        "scalar"
+    }
+}

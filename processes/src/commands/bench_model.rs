@@ -492,6 +492,11 @@ pub fn run(args: &ModelBenchArgs) -> anyhow::Result<ExitCode> {
         "max_abs_diff_vs_onnxruntime": max_diff(&infer2["output"], &o[0]["output"]),
     });
     let versions = json!({ "tensorflow": k[0]["version"], "onnxruntime": o[0]["version"] });
+    // Figures move with the host: the same machine has been an AVX2 and an AVX-512 one.
+    let host = json!({
+        "cpu": cpu_model(),
+        "kernels": gatelight_network::kernel_vectors(),
+    });
     if args.json {
         let mut out = serde_json::Map::new();
         for r in &rows {
@@ -508,6 +513,7 @@ pub fn run(args: &ModelBenchArgs) -> anyhow::Result<ExitCode> {
         );
         out.insert("equivalence".into(), equivalence);
         out.insert("versions".into(), versions);
+        out.insert("host".into(), host);
         out.insert("peer_error".into(), json!(peer_error));
         println!("{}", serde_json::to_string_pretty(&Value::Object(out))?);
     } else {
@@ -540,9 +546,27 @@ pub fn run(args: &ModelBenchArgs) -> anyhow::Result<ExitCode> {
             "threads: 2 unless t1; TensorFlow {}, ONNX Runtime {}; ratios above 1 mean gatelight is faster",
             versions["tensorflow"], versions["onnxruntime"]
         );
+        println!(
+            "host: {}, inference kernels: {}",
+            host["cpu"].as_str().unwrap_or("unknown"),
+            host["kernels"].as_str().unwrap_or("unknown")
+        );
         if let Some(e) = &peer_error {
             println!("peers: {e}");
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The CPU's model name as `/proc/cpuinfo` gives it (x86-64), or `unknown`.
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|info| {
+            info.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, name)| name.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".to_string())
 }

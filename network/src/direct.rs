@@ -18,6 +18,8 @@
 //! for f32 on the CPU (candle and the `gemm` crate go through im2col and a GEMM).
 
 use crate::kernels::max2;
+#[cfg(target_arch = "x86_64")]
+use crate::vectors::Kernels;
 #[cfg(not(target_arch = "aarch64"))]
 use crate::vectors::Separate;
 use crate::vectors::{Arrays, Fused, Vectors};
@@ -138,16 +140,17 @@ fn dispatch<
         ) {
             layer_rows::<_, CIN, NB, P>(Arrays::<Fused>::new(), layer, rows, scratch, out)
         }
-        if let Some(simd) = crate::vectors::avx512() {
+        match Kernels::get() {
             // SAFETY: `simd` proves the CPU has every feature `widest` is compiled for.
-            return unsafe { widest::<CIN, WIDE_NB, WIDE_P>(simd, layer, rows, scratch, out) };
+            Kernels::Avx512(simd) => unsafe {
+                widest::<CIN, WIDE_NB, WIDE_P>(simd, layer, rows, scratch, out)
+            },
+            // SAFETY: `Avx2` is chosen only where the CPU has AVX2 and FMA.
+            Kernels::Avx2 => unsafe { wide::<CIN, NB, P>(layer, rows, scratch, out) },
+            Kernels::Scalar => {
+                layer_rows::<_, CIN, NB, P>(Arrays::<Separate>::new(), layer, rows, scratch, out)
+            }
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU has every feature `wide` is compiled for.
-            return unsafe { wide::<CIN, NB, P>(layer, rows, scratch, out) };
-        }
-        layer_rows::<_, CIN, NB, P>(Arrays::<Separate>::new(), layer, rows, scratch, out)
     }
     #[cfg(target_arch = "aarch64")]
     layer_rows::<_, CIN, NB, P>(Arrays::<Fused>::new(), layer, rows, scratch, out);

@@ -139,39 +139,70 @@ impl Vectors for pulp::x86::V4 {
     }
 }
 
-/// AVX-512's proof, when the CPU has it and `GATELIGHT_NO_AVX512` is not set (to measure
-/// or check the 8-lane kernels on such a CPU).
-#[cfg(target_arch = "x86_64")]
-pub(crate) fn avx512() -> Option<pulp::x86::V4> {
-    static ALLOWED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    let allowed = *ALLOWED.get_or_init(|| std::env::var_os("GATELIGHT_NO_AVX512").is_none());
-    if allowed {
-        pulp::x86::V4::try_new()
-    } else {
-        None
+/// The kernels this CPU runs, chosen once per process.
+#[derive(Clone, Copy)]
+pub(crate) enum Kernels {
+    /// 16 lanes; `GATELIGHT_NO_AVX512` set keeps the 8-lane kernels on such a CPU (to
+    /// measure or check them).
+    #[cfg(target_arch = "x86_64")]
+    Avx512(pulp::x86::V4),
+    /// 8 lanes with FMA.
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    #[cfg(target_arch = "aarch64")]
+    Neon,
+    /// 8 lanes, a multiply then an add.
+    #[cfg(not(target_arch = "aarch64"))]
+    Scalar,
+}
+
+impl Kernels {
+    pub(crate) fn get() -> Self {
+        static CHOSEN: std::sync::OnceLock<Kernels> = std::sync::OnceLock::new();
+        *CHOSEN.get_or_init(Self::detect)
+    }
+
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::env::var_os("GATELIGHT_NO_AVX512").is_none()
+                && let Some(simd) = pulp::x86::V4::try_new()
+            {
+                return Self::Avx512(simd);
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Self::Avx2;
+            }
+            Self::Scalar
+        }
+        #[cfg(target_arch = "aarch64")]
+        {
+            Self::Neon
+        }
+        #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+        {
+            Self::Scalar
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx512(_) => "avx512",
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx2 => "avx2",
+            #[cfg(target_arch = "aarch64")]
+            Self::Neon => "neon",
+            #[cfg(not(target_arch = "aarch64"))]
+            Self::Scalar => "scalar",
+        }
     }
 }
 
 /// Which vectors the direct and Winograd kernels run on this CPU: `avx512` (16 lanes),
 /// `avx2` (8 lanes with FMA), `neon` (8 lanes) or `scalar` (8 lanes, multiply then add).
 pub fn kernel_vectors() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if avx512().is_some() {
-            return "avx512";
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            return "avx2";
-        }
-        "scalar"
-    }
-    #[cfg(target_arch = "aarch64")]
-    {
-        "neon"
-    }
-    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
-    {
-        "scalar"
-    }
+    Kernels::get().name()
 }

@@ -15,6 +15,8 @@
 //! small-channel f32 convolutions.
 
 use crate::direct;
+#[cfg(target_arch = "x86_64")]
+use crate::vectors::Kernels;
 #[cfg(not(target_arch = "aarch64"))]
 use crate::vectors::Separate;
 use crate::vectors::{Arrays, Fused, Vectors};
@@ -134,16 +136,17 @@ fn dispatch<
         ) {
             layer_rows::<_, CIN, NB, T>(Arrays::<Fused>::new(), layer, rows, out)
         }
-        if let Some(simd) = crate::vectors::avx512() {
+        match Kernels::get() {
             // SAFETY: `simd` proves the CPU has every feature `widest` is compiled for.
-            return unsafe { widest::<CIN, WIDE_NB, WIDE_T>(simd, layer, rows, out) };
+            Kernels::Avx512(simd) => unsafe {
+                widest::<CIN, WIDE_NB, WIDE_T>(simd, layer, rows, out)
+            },
+            // SAFETY: `Avx2` is chosen only where the CPU has AVX2 and FMA.
+            Kernels::Avx2 => unsafe { wide::<CIN, NB, T>(layer, rows, out) },
+            Kernels::Scalar => {
+                layer_rows::<_, CIN, NB, T>(Arrays::<Separate>::new(), layer, rows, out)
+            }
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU has every feature `wide` is compiled for.
-            return unsafe { wide::<CIN, NB, T>(layer, rows, out) };
-        }
-        layer_rows::<_, CIN, NB, T>(Arrays::<Separate>::new(), layer, rows, out)
     }
     #[cfg(target_arch = "aarch64")]
     layer_rows::<_, CIN, NB, T>(Arrays::<Fused>::new(), layer, rows, out);

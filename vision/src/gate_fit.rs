@@ -209,27 +209,97 @@ pub struct Fit {
     pub refined: bool,
 }
 
-/// Where the fit looks, in the gate's own plane: points along each side of the opening
+/// Where the fit looks, in the gate's own plane: probes along each side of the opening
 /// (short of the corners, where the frame's pattern and the poles draw edges of their
-/// own), each with the side's outward normal; across the side the fit samples the frame
-/// (dark in the pencil image) and what lies either side of it (light).
-struct Probe {
-    /// A point on the side's centre line and the side's outward normal, in (lateral, up).
-    base: (f64, f64),
-    normal: (f64, f64),
+/// own), each across its side: three points on the frame (dark in the pencil image), a
+/// quarter of its width in from either edge and in its middle, so that the fit centres
+/// on both edges at once and favours neither a smaller nor a larger outline, then two
+/// on what lies either side of it (light), a quarter of the width beyond each edge.
+/// Points in (lateral, up), metres from the gate's centre, probe by probe.
+struct OutlinePoints {
+    lateral: [f64; POINTS],
+    up: [f64; POINTS],
 }
 
 const PROBES_PER_SIDE: usize = 12;
+const PROBES: usize = 4 * PROBES_PER_SIDE;
+/// Three on the frame, then two beside it.
+const POINTS_PER_PROBE: usize = 5;
+const POINTS: usize = PROBES * POINTS_PER_PROBE;
 
-fn probes(shape: &GateShape) -> [Probe; 4 * PROBES_PER_SIDE] {
-    const NORMALS: [(f64, f64); 4] = [(0.0, 1.0), (0.0, -1.0), (1.0, 0.0), (-1.0, 0.0)];
-    std::array::from_fn(|k| {
-        let (i, normal) = (k / 4, NORMALS[k % 4]);
-        let t = (-0.8 + 1.6 * i as f64 / (PROBES_PER_SIDE - 1) as f64) * shape.inner_half_m;
-        // Along the side: across the normal.
-        let base = if normal.0 == 0.0 { (t, 0.0) } else { (0.0, t) };
-        Probe { base, normal }
-    })
+impl OutlinePoints {
+    fn new(shape: &GateShape) -> Self {
+        const NORMALS: [(f64, f64); 4] = [(0.0, 1.0), (0.0, -1.0), (1.0, 0.0), (-1.0, 0.0)];
+        let (inner, outer) = (shape.inner_half_m, shape.outer_half_m);
+        let quarter = 0.25 * (outer - inner).max(0.0);
+        let across = [
+            inner + quarter,
+            0.5 * (inner + outer),
+            outer - quarter,
+            inner - quarter,
+            outer + quarter,
+        ];
+        let mut points = Self {
+            lateral: [0.0; POINTS],
+            up: [0.0; POINTS],
+        };
+        for k in 0..PROBES {
+            let (i, normal) = (k / 4, NORMALS[k % 4]);
+            let t = (-0.8 + 1.6 * i as f64 / (PROBES_PER_SIDE - 1) as f64) * inner;
+            // Along the side: across the normal.
+            let base = if normal.0 == 0.0 { (t, 0.0) } else { (0.0, t) };
+            for (j, r) in across.iter().enumerate() {
+                points.lateral[k * POINTS_PER_PROBE + j] = base.0 + normal.0 * r;
+                points.up[k * POINTS_PER_PROBE + j] = base.1 + normal.1 * r;
+            }
+        }
+        points
+    }
+}
+
+/// The outline's points in the camera's frame and their pixels, for one score.
+struct Projected {
+    x: [f64; POINTS],
+    y: [f64; POINTS],
+    z: [f64; POINTS],
+    u: [f64; POINTS],
+    v: [f64; POINTS],
+}
+
+impl Default for Projected {
+    fn default() -> Self {
+        Self {
+            x: [0.0; POINTS],
+            y: [0.0; POINTS],
+            z: [0.0; POINTS],
+            u: [0.0; POINTS],
+            v: [0.0; POINTS],
+        }
+    }
+}
+
+impl Projected {
+    /// Each point `centre + lateral * a + up * b` of the outline, in the camera's frame,
+    /// projected (NaN where behind the camera).
+    fn project(
+        &mut self,
+        camera: &KannalaBrandt,
+        outline: &OutlinePoints,
+        centre: &Vector3<f64>,
+        lateral: &Vector3<f64>,
+        up: &Vector3<f64>,
+    ) {
+        for (axis, out) in [&mut self.x, &mut self.y, &mut self.z]
+            .into_iter()
+            .enumerate()
+        {
+            let (c, l, u) = (centre[axis], lateral[axis], up[axis]);
+            for ((o, a), b) in out.iter_mut().zip(&outline.lateral).zip(&outline.up) {
+                *o = c + l * a + u * b;
+            }
+        }
+        camera.project_many(&self.x, &self.y, &self.z, &mut self.u, &mut self.v);
+    }
 }
 
 /// The rays and scores of the centres one climb has tried, by their pixel steps from the
@@ -268,6 +338,80 @@ impl ClimbMemo {
     }
 }
 
+/// Scores the gate's outline at a centre, distance and yaw against one frame's edges: the
+/// frame's mean darkness less its surroundings', over the probes that lie inside the
+/// image (-1..1; 0 where fewer than two thirds do).
+struct OutlineScorer<'a> {
+    edges: &'a EdgeImage,
+    camera: &'a KannalaBrandt,
+    camera_pose: &'a Pose,
+    heading: f64,
+    outline: OutlinePoints,
+    /// The world's up in the camera's frame.
+    up: Vector3<f64>,
+    scratch: Projected,
+}
+
+impl<'a> OutlineScorer<'a> {
+    fn new(
+        edges: &'a EdgeImage,
+        camera: &'a KannalaBrandt,
+        camera_pose: &'a Pose,
+        heading: f64,
+        shape: &GateShape,
+    ) -> Self {
+        Self {
+            edges,
+            camera,
+            camera_pose,
+            heading,
+            outline: OutlinePoints::new(shape),
+            up: camera_pose
+                .orientation
+                .inverse_transform_vector(&Vector3::z()),
+            scratch: Projected::default(),
+        }
+    }
+
+    /// The centre `distance` along `ray` (the camera's frame), the gate turned to `yaw`
+    /// from the drone's heading; every sample point projected at once, without
+    /// allocating, as a fit scores up to some hundred outlines a detection.
+    fn score(&mut self, ray: Option<Vector3<f64>>, distance: f64, yaw: f64) -> f64 {
+        let Some(ray) = ray else {
+            return 0.0;
+        };
+        let centre = ray * distance;
+        let world_yaw = yaw + self.heading;
+        let lateral = self
+            .camera_pose
+            .orientation
+            .inverse_transform_vector(&Vector3::new(-world_yaw.sin(), world_yaw.cos(), 0.0));
+        let p = &mut self.scratch;
+        p.project(self.camera, &self.outline, &centre, &lateral, &self.up);
+        let (mut sum, mut inside) = (0.0f64, 0usize);
+        'probes: for k in 0..PROBES {
+            let mut e = [0.0; POINTS_PER_PROBE];
+            for (j, e) in e.iter_mut().enumerate() {
+                let i = k * POINTS_PER_PROBE + j;
+                let Some(at) = self.edges.at(&Point2::new(p.u[i], p.v[i])) else {
+                    continue 'probes;
+                };
+                *e = f64::from(at);
+            }
+            let dark = e[0] + e[1] + e[2];
+            let bright = e[3] + e[4];
+            sum += dark / 3.0 - bright / 2.0;
+            inside += 1;
+        }
+        // An outline mostly outside the image says little.
+        if inside * 3 < PROBES * 2 {
+            0.0
+        } else {
+            sum / inside as f64
+        }
+    }
+}
+
 /// Fits the gate's outline to the edges around one detection. `camera` is the
 /// model-input calibration, `camera_pose` the camera's pose in the world (its optical
 /// frame: x right, y down, z forward) and `heading` the drone's, which turns the
@@ -286,64 +430,9 @@ pub fn fit_detection(
         score: prior_score,
         refined: false,
     };
-    let probes = probes(&config.shape);
-    let (inner, outer) = (config.shape.inner_half_m, config.shape.outer_half_m);
-    let width = (outer - inner).max(0.0);
-    // Pairs straddling each edge a quarter of the frame's width to either side, and the
-    // frame's middle: a fit centred on both edges at once, not biased towards a smaller
-    // or larger outline.
-    let quarter = 0.25 * width;
-    let frame = [inner + quarter, 0.5 * (inner + outer), outer - quarter];
-    let light = [inner - quarter, outer + quarter];
+    let mut scorer = OutlineScorer::new(edges, camera, camera_pose, heading, &config.shape);
+    let mut score = |ray, distance, yaw| scorer.score(ray, distance, yaw);
     let ray_at = |u: f64, v: f64| camera.unproject(&Point2::new(u, v)).ok();
-    let up = camera_pose
-        .orientation
-        .inverse_transform_vector(&Vector3::z());
-    // In the camera's frame: the centre `distance` along `ray`, the gate's lateral and
-    // up axes turned into it; no allocation, as it runs up to some hundred times a
-    // detection.
-    let score = |ray: Option<Vector3<f64>>, distance: f64, yaw: f64| -> f64 {
-        let Some(ray) = ray else {
-            return 0.0;
-        };
-        let centre = ray * distance;
-        let world_yaw = yaw + heading;
-        let lateral = camera_pose
-            .orientation
-            .inverse_transform_vector(&Vector3::new(-world_yaw.sin(), world_yaw.cos(), 0.0));
-        let at = |a: f64, b: f64| {
-            camera
-                .project(&(centre + lateral * a + up * b))
-                .and_then(|px| edges.at(&px))
-                .map(f64::from)
-        };
-        let (mut sum, mut inside) = (0.0f64, 0usize);
-        'probes: for probe in &probes {
-            let point = |r: f64| {
-                at(
-                    probe.base.0 + probe.normal.0 * r,
-                    probe.base.1 + probe.normal.1 * r,
-                )
-            };
-            let (mut dark, mut bright) = (0.0, 0.0);
-            for &r in &frame {
-                let Some(e) = point(r) else { continue 'probes };
-                dark += e;
-            }
-            for &r in &light {
-                let Some(e) = point(r) else { continue 'probes };
-                bright += e;
-            }
-            sum += dark / 3.0 - bright / 2.0;
-            inside += 1;
-        }
-        // An outline mostly outside the image says little.
-        if inside * 3 < probes.len() * 2 {
-            0.0
-        } else {
-            sum / inside as f64
-        }
-    };
     let (u0, v0) = (detection.u as f64, detection.v as f64);
     let (d0, yaw0) = (detection.distance as f64, detection.orientation as f64);
     if !(d0 > 0.0 && d0.is_finite() && u0.is_finite() && v0.is_finite() && yaw0.is_finite()) {
@@ -587,6 +676,83 @@ mod tests {
             distance: reported,
             orientation: 0.0,
         }
+    }
+
+    /// The outline's score as its definition reads, point by point through
+    /// `KannalaBrandt::project`: three points on the frame and two beside it per probe.
+    fn reference_score(
+        edges: &EdgeImage,
+        camera: &KannalaBrandt,
+        pose: &Pose,
+        shape: &GateShape,
+        ray: Vector3<f64>,
+        distance: f64,
+        yaw: f64,
+    ) -> f64 {
+        let (inner, outer) = (shape.inner_half_m, shape.outer_half_m);
+        let quarter = 0.25 * (outer - inner);
+        let frame = [inner + quarter, 0.5 * (inner + outer), outer - quarter];
+        let beside = [inner - quarter, outer + quarter];
+        let up = pose.orientation.inverse_transform_vector(&Vector3::z());
+        let lateral =
+            pose.orientation
+                .inverse_transform_vector(&Vector3::new(-yaw.sin(), yaw.cos(), 0.0));
+        let centre = ray * distance;
+        let normals = [(0.0, 1.0), (0.0, -1.0), (1.0, 0.0), (-1.0, 0.0)];
+        let (mut sum, mut inside) = (0.0, 0);
+        for i in 0..PROBES_PER_SIDE {
+            let t = (-0.8 + 1.6 * i as f64 / (PROBES_PER_SIDE - 1) as f64) * inner;
+            for n in normals {
+                let base = if n.0 == 0.0 { (t, 0.0) } else { (0.0, t) };
+                let at = |r: f64| {
+                    let p = centre + lateral * (base.0 + n.0 * r) + up * (base.1 + n.1 * r);
+                    camera
+                        .project(&p)
+                        .and_then(|px| edges.at(&px))
+                        .map(f64::from)
+                };
+                let dark: Option<Vec<f64>> = frame.iter().map(|&r| at(r)).collect();
+                let light: Option<Vec<f64>> = beside.iter().map(|&r| at(r)).collect();
+                if let (Some(dark), Some(light)) = (dark, light) {
+                    sum += dark.iter().sum::<f64>() / 3.0 - light.iter().sum::<f64>() / 2.0;
+                    inside += 1;
+                }
+            }
+        }
+        if inside * 3 < 4 * PROBES_PER_SIDE * 2 {
+            0.0
+        } else {
+            sum / inside as f64
+        }
+    }
+
+    #[test]
+    fn the_outline_score_is_its_definition() {
+        let camera = KannalaBrandt::lab_160x120();
+        let shape = GateShape::default();
+        let pose = camera_pose();
+        let edges = EdgeImage::from_pencil(&pencil_of_gate(&camera, 2.5, &shape), 160, 120);
+        let mut scorer = OutlineScorer::new(&edges, &camera, &pose, 0.0, &shape);
+        let mut scored = 0;
+        // Outlines on the gate, beside it, partly outside the image and behind the camera.
+        for (du, dv) in [(0.0, 0.0), (3.0, -2.0), (-40.0, 10.0), (70.0, 50.0)] {
+            let px = Point2::new(80.0 + du, 60.0 + dv);
+            let ray = camera.unproject(&px).expect("inside the lens");
+            for distance in [0.3, 1.0, 2.2, 2.5, 3.1, 8.0] {
+                for yaw in [-0.6, -0.1, 0.0, 0.35, 2.0] {
+                    let want = reference_score(&edges, &camera, &pose, &shape, ray, distance, yaw);
+                    let got = scorer.score(Some(ray), distance, yaw);
+                    assert!(
+                        (got - want).abs() < 1e-12,
+                        "ray to {px}, {distance} m, yaw {yaw}: {got} against {want}"
+                    );
+                    scored += usize::from(want != 0.0);
+                }
+            }
+        }
+        // Most outlines lie in the image: the comparison is not of zeros.
+        assert!(scored > 30, "{scored}");
+        assert_eq!(scorer.score(None, 2.5, 0.0), 0.0);
     }
 
     #[test]

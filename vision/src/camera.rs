@@ -126,7 +126,7 @@ impl KannalaBrandt {
     /// `(u[i], v[i])`, NaN for a point on or behind the image plane (which
     /// [`KannalaBrandt::contains`] and any comparison then reject). The same arithmetic as
     /// `project` in the same order, but with [`atan_nonnegative`] for libm's `atan`, so
-    /// that the loop vectorises: pixels agree with `project`'s to about 1e-13 of a pixel
+    /// that the loop vectorises: pixels agree with `project`'s within 1e-9 of a pixel
     /// (tested). The gate fit projects some ten thousand points a detection.
     ///
     /// # Panics
@@ -601,14 +601,14 @@ crate::simd_kernel! {
 /// written without branches or calls so that a loop over it vectorises (libm's `atan`
 /// is a call per value, and no well-kept crate offers one that compiles for the vector
 /// unit chosen at run time). The method is Cephes' `atan` (S. L. Moshier, Cephes Math
-/// Library 2.8, 2000; docs/MAP.md, "The gate's size as a range cue"): the argument reduced to
-/// `|t| <= 0.66` by `atan(x) = pi/2 + atan(-1/x)` above `tan(3 pi/8)` and `pi/4 +
-/// atan((x-1)/(x+1))` above 0.66, then `t + t^3 P(t^2)/Q(t^2)` with its degree-4/5
-/// rational coefficients.
+/// Library 2.8, 2000; docs/MAP.md, "The gate's size as a range cue"): the argument
+/// reduced to `|t| <= 0.66` by `atan(x) = pi/2 + atan(-1/x)` above `tan(3 pi/8)` and
+/// `pi/4 + atan((x-1)/(x+1))` above 0.66, then `t + t^3 P(t^2)/Q(t^2)` with its
+/// degree-4/5 rational coefficients.
 #[inline(always)]
 pub fn atan_nonnegative(x: f64) -> f64 {
     const TAN_3PI_8: f64 = 2.414_213_562_373_095;
-    // pi/2 and pi/4 as a double plus the part a double drops.
+    // The part of pi/2 that a double drops (half of it for pi/4).
     const MORE_BITS: f64 = 6.123_233_995_736_766e-17;
     const P: [f64; 5] = [
         -8.750_608_600_031_904e-1,
@@ -672,7 +672,7 @@ mod tests {
     #[test]
     fn the_vectorisable_atan_is_libms_within_two_ulps() {
         let mut worst = 0;
-        // Every range of the reduction and its edges, densely: 0 to 1e6.
+        // Every range of the reduction, densely: 1e-12 to 1e6; then its edges.
         for i in 0..=200_000 {
             let x = 10f64.powf(-12.0 + 18.0 * i as f64 / 200_000.0);
             worst = worst.max(ulps(atan_nonnegative(x), x.atan()));

@@ -285,29 +285,24 @@ fn bench_model_reports_every_figure() {
     assert_eq!(v["host"]["kernels"], expected_kernels(), "{text}");
 }
 
+/// Whether this CPU has AVX2 and FMA (the 8-lane kernels with fused multiply-adds).
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
 /// The kernels this CPU should run, as the test process sees its features.
 fn expected_kernels() -> &'static str {
     #[cfg(target_arch = "x86_64")]
     {
-        let has = |f: &str| match f {
-            "avx512" => {
-                ["avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"]
-                    .iter()
-                    .all(|_| true)
-                    && std::arch::is_x86_feature_detected!("avx512f")
-                    && std::arch::is_x86_feature_detected!("avx512bw")
-                    && std::arch::is_x86_feature_detected!("avx512cd")
-                    && std::arch::is_x86_feature_detected!("avx512dq")
-                    && std::arch::is_x86_feature_detected!("avx512vl")
-            }
-            _ => {
-                std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-            }
-        };
-        if has("avx512") {
+        let avx512 = std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512cd")
+            && std::arch::is_x86_feature_detected!("avx512dq")
+            && std::arch::is_x86_feature_detected!("avx512vl");
+        if avx512 {
             "avx512"
-        } else if has("avx2") {
+        } else if has_avx2_fma() {
             "avx2"
         } else {
             "scalar"
@@ -339,13 +334,7 @@ fn bench_model_without_avx512_runs_the_8_lane_kernels() {
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
-    let want = if std::arch::is_x86_feature_detected!("avx2")
-        && std::arch::is_x86_feature_detected!("fma")
-    {
-        "avx2"
-    } else {
-        "scalar"
-    };
+    let want = if has_avx2_fma() { "avx2" } else { "scalar" };
     assert_eq!(v["host"]["kernels"], want);
 }
 

@@ -89,6 +89,7 @@ impl KannalaBrandt {
         }
     }
 
+    #[inline(always)]
     fn distort(&self, theta: f64) -> f64 {
         let t2 = theta * theta;
         let [k1, k2, k3, k4] = self.k;
@@ -582,13 +583,11 @@ crate::simd_kernel! {
         u: &mut [f64],
         v: &mut [f64],
     ) {
-        let KannalaBrandt { fx, fy, cx, cy, k: [k1, k2, k3, k4], .. } = *camera;
+        let KannalaBrandt { fx, fy, cx, cy, .. } = *camera;
         for ((((u, v), &x), &y), &z) in u.iter_mut().zip(v.iter_mut()).zip(x).zip(y).zip(z) {
             let (a, b) = (x / z, y / z);
             let r = (a * a + b * b).sqrt();
-            let theta = atan_nonnegative(r);
-            let t2 = theta * theta;
-            let distorted = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))));
+            let distorted = camera.distort(atan_nonnegative(r));
             let scale = if r < 1e-12 { 1.0 } else { distorted / r };
             let front = z > 0.0;
             *u = if front { fx * scale * a + cx } else { f64::NAN };

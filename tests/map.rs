@@ -148,6 +148,16 @@ fn map_settings_that_cannot_work_stop_it_naming_the_flag() {
             ["--gate-height-min-m", "5", "--gate-height-max-m", "1"],
             "--gate-height-min-m",
         ),
+        (["--max-views", "1", "--merge-m", "1"], "--max-views"),
+        (
+            [
+                "--sigma-lateral-bias-m=-0.1",
+                "--merge-m",
+                "1",
+                "--max-views=64",
+            ],
+            "--sigma-lateral-bias-m",
+        ),
     ] {
         let mut all = vec!["map", "--recording", path_str(&rec)];
         all.extend(args);
@@ -321,4 +331,89 @@ fn a_gate_without_a_frame_stops_the_pose_stage_naming_its_flags() {
         e.contains("--gate-inner-size-m") && e.contains("outer larger"),
         "{e}"
     );
+}
+
+/// A stack run's infer trace (`stage infer --trace`) replayed by `gatelight map
+/// --detections-trace` gives the map the stack published: the frames and outputs that
+/// flew, through the same pose and mapper code, so that runs with an online learner can be
+/// mapped again exactly. A trace of another grid is refused, naming the file and frame.
+#[test]
+fn a_stack_runs_trace_maps_again_as_the_stack_mapped() {
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = shared_flight(150);
+    let trace = tmp.path().join("trace.csv");
+    let p = pipeline(tmp.path(), |t| {
+        t.replace(
+            "args = [\"--weights\", \"{weights}\"]",
+            &format!(
+                "args = [\"--weights\", \"{{weights}}\", \"--trace\", \"{}\"]",
+                path_str(&trace)
+            ),
+        )
+    });
+    let (s, text) = run_stack(
+        &domain("map-trace"),
+        &p,
+        tmp.path(),
+        &["--recording".as_ref(), rec.as_os_str()],
+    );
+    let traced = std::fs::read_to_string(&trace).unwrap().lines().count();
+    assert!(traced >= 100, "{traced} traced frames\n{text}");
+    let r = map_report(&rec, &["--detections-trace", path_str(&trace)]);
+    assert_eq!(r["frames"], traced, "{r}");
+    let stages = &s["stages"];
+    let passed_on = stages["pose"]["dropped"] == 0
+        && stages["mapper"]["dropped"] == 0
+        && stages["pose"]["frames_in"] == stages["infer"]["frames_out"];
+    let (stack, replay) = (&s["map_error_m"], &r["map_error_m"]);
+    assert!(!stack.is_null(), "{s}");
+    if passed_on {
+        // Every traced frame reached the map: the same map to the last bit.
+        assert_eq!(stack["mean"], replay[0], "{s}\n{r}");
+        assert_eq!(stack["max"], replay[1], "{s}\n{r}");
+        let confirmed = r["gates"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|g| g["confirmed"] == true)
+            .count();
+        assert_eq!(s["map"].as_array().unwrap().len(), confirmed, "{s}\n{r}");
+    } else {
+        // A frame dropped between infer and the map (a loaded machine) moves it a little.
+        let d = (stack["mean"].as_f64().unwrap() - replay[0].as_f64().unwrap()).abs();
+        assert!(d < 0.05, "{stages}\n{s}\n{r}");
+    }
+
+    // Refused, naming the file and the frame: a trace of another grid, and one of another
+    // recording (a frame this one does not have).
+    let first = std::fs::read_to_string(&trace).unwrap();
+    let (seq, rest) = first.lines().next().unwrap().split_once(',').unwrap();
+    let (_, rest) = rest.split_once(',').unwrap();
+    let bad = tmp.path().join("bad.csv");
+    for (text, why) in [
+        (
+            "0,3,0,1,100,0,0.5,0.25\n".to_string(),
+            ["frame 3", "2 outputs"],
+        ),
+        (
+            format!("{seq},99999,{rest}\n"),
+            ["frame 99999", "another recording"],
+        ),
+    ] {
+        std::fs::write(&bad, text).unwrap();
+        let o = run(&[
+            "map",
+            "--recording",
+            path_str(&rec),
+            "--detections-trace",
+            path_str(&bad),
+        ]);
+        assert!(!o.status.success());
+        let e = stderr(&o);
+        assert!(
+            e.contains("bad.csv") && why.iter().all(|w| e.contains(w)),
+            "{e}"
+        );
+    }
 }

@@ -315,6 +315,9 @@ impl MappedGate {
             let before = x;
             let (mut n, mut rhs) = (Matrix4::zeros(), Vector4::zeros());
             let mut towards_bias = Vector3::zeros();
+            // How the normal equations' right side moves with a shared offset along each
+            // of the two axes across the rays (the last row: through the bias unknown).
+            let mut towards_lateral = [Vector4::zeros(); 2];
             for v in &mut self.views {
                 let a = v.information(&x, config);
                 let d = v.ray();
@@ -336,6 +339,13 @@ impl MappedGate {
                 if !v.far {
                     towards_bias += aw * d;
                 }
+                for (t, u) in towards_lateral.iter_mut().zip(across_axes(&d)) {
+                    let au = aw * u;
+                    t.fixed_rows_mut::<3>(0).add_assign(&au);
+                    if anchored && biased {
+                        t[3] += d.dot(&au);
+                    }
+                }
                 if anchored && biased {
                     let ad = aw * d;
                     n.fixed_view_mut::<3, 1>(0, 3).add_assign(&ad);
@@ -352,24 +362,31 @@ impl MappedGate {
                         theta.fixed_rows::<3>(0).into_owned(),
                         theta[3],
                         p.fixed_view::<3, 3>(0, 0).into_owned(),
+                        towards_lateral.map(|t| (p * t).fixed_rows::<3>(0).into_owned()),
                     )
                 })
             } else {
                 let n3: Matrix3<f64> = n.fixed_view::<3, 3>(0, 0).into_owned();
-                n3.try_inverse()
-                    .map(|p| (p * rhs.fixed_rows::<3>(0), 0.0, p))
+                n3.try_inverse().map(|p| {
+                    (
+                        p * rhs.fixed_rows::<3>(0),
+                        0.0,
+                        p,
+                        towards_lateral.map(|t| p * t.fixed_rows::<3>(0)),
+                    )
+                })
             };
-            let Some((xn, b, p)) = solved else {
+            let Some((xn, b, p, lateral)) = solved else {
                 break;
             };
             x = xn;
             bias = b;
-            fit = Some((p, towards_bias));
+            fit = Some((p, towards_bias, lateral));
             if iteration > 0 && (x - before).norm() < 1e-4 {
                 break;
             }
         }
-        let Some((p, towards_bias)) =
+        let Some((p, towards_bias, lateral)) =
             fit.filter(|_| x.iter().all(|v| v.is_finite()) && bias.is_finite())
         else {
             return;
@@ -377,9 +394,18 @@ impl MappedGate {
         self.position = x;
         self.range_bias = bias;
         self.fit_covariance = (p + p.transpose()) * 0.5;
+        // The shared offset across the rays, considered (Schmidt) as the range bias is
+        // below: S_u = P sum(A u) is the position's sensitivity to an offset along the
+        // across-ray axis u of every view. From one direction S_u is u itself and the
+        // offset passes whole into the position; from opposite sides it cancels.
+        let shared = lateral
+            .iter()
+            .map(|s| s * s.transpose())
+            .sum::<Matrix3<f64>>()
+            * config.sigma_lateral_bias_m.powi(2);
         if anchored {
             // The bias estimated: its uncertainty is in the marginal already.
-            self.covariance = self.fit_covariance;
+            self.covariance = self.fit_covariance + shared;
         } else {
             // The network's distance to one gate is off by much the same in every frame
             // (it sees the same gate), which no number of views from one direction
@@ -388,7 +414,9 @@ impl MappedGate {
             // considered (Schmidt): P + S sigma_b^2 S^T, with S = P sum(A d) the
             // position's sensitivity to a bias along every near ray.
             let sensitivity = p * towards_bias;
-            let c = p + sensitivity * sensitivity.transpose() * config.sigma_range_bias_m.powi(2);
+            let c = p
+                + sensitivity * sensitivity.transpose() * config.sigma_range_bias_m.powi(2)
+                + shared;
             self.covariance = (c + c.transpose()) * 0.5;
         }
         let (mut c, mut s, mut w) = (0.0, 0.0, 0.0);
@@ -405,6 +433,18 @@ impl MappedGate {
             self.yaw_variance = config.sigma_yaw_rad.powi(2) / w;
         }
     }
+}
+
+/// The two unit axes across a ray: horizontal, and the one perpendicular to both (for a
+/// vertical ray, x and y).
+fn across_axes(ray: &Vector3<f64>) -> [Vector3<f64>; 2] {
+    let horizontal = ray.cross(&Vector3::z());
+    let h = if horizontal.norm() > 1e-9 {
+        horizontal.normalize()
+    } else {
+        Vector3::x()
+    };
+    [h, ray.cross(&h)]
 }
 
 /// Views farther than this (in standard deviations of their own noise) from the estimate
@@ -469,6 +509,11 @@ pub struct MapConfig {
     /// Estimate that bias where the gate has views with fitted distances (which do not
     /// share it), rather than only considering it in the covariance.
     pub bias_from_fits: bool,
+    /// Standard deviation of the offset across the ray, metres at the gate, that every
+    /// detection of one gate shares (the network marks one gate's centre off the same way
+    /// in every frame): considered in the published covariance, never estimated, so a
+    /// gate seen from one direction keeps it however many views it has.
+    pub sigma_lateral_bias_m: f64,
     /// Standard deviation of the bearing, radians.
     pub sigma_bearing_rad: f64,
     pub sigma_yaw_rad: f64,
@@ -488,8 +533,8 @@ pub struct MapConfig {
     /// Correlation of the errors of one view's frames: a view of n frames weighs
     /// n / (1 + (n - 1) rho) frames.
     pub view_correlation: f64,
-    /// The newest views a gate keeps (older evidence makes way, so a moved gate is
-    /// re-learnt).
+    /// The newest views a gate keeps: older evidence makes way, which bounds the work of
+    /// an estimate (a moved gate is re-learnt by `moved_views`, not by this).
     pub max_views: usize,
     /// A gate is confirmed, and published, once it has this many observations ...
     pub confirm_observations: u32,
@@ -541,6 +586,9 @@ impl Default for MapConfig {
             sigma_range_per_m: 0.0,
             sigma_range_bias_m: 0.5,
             bias_from_fits: true,
+            // The RMS over 44 mapped gates of their detections' mean offset across the
+            // ray, 0.093 to 0.096 m (docs/MAP.md, "What every view of a gate shares").
+            sigma_lateral_bias_m: 0.1,
             sigma_bearing_rad: 0.12,
             sigma_yaw_rad: 0.3,
             min_confidence: 0.5,
@@ -554,7 +602,7 @@ impl Default for MapConfig {
             far_bearings: false,
             view_spacing_m: 0.5,
             view_correlation: 0.5,
-            max_views: 32,
+            max_views: 64,
             // A third of a second at 30 Hz: a false detection seldom lasts that long.
             confirm_observations: 10,
             confirm_window_frames: 15,
@@ -564,7 +612,7 @@ impl Default for MapConfig {
             lost_after_frames: 60,
             visible_range_m: 3.0,
             visible_half_angle_rad: 0.6,
-            moved_views: 4,
+            moved_views: 6,
             // About a gate's outer size (2.1 m): two real gates stand farther apart.
             merge_m: 2.0,
             gate_count: 0,
@@ -609,6 +657,9 @@ impl MapConfig {
         }
         if !positive(self.sigma_bearing_rad) {
             return bad("sigma_bearing_rad", "must be positive");
+        }
+        if !(non_negative(self.sigma_lateral_bias_m) && self.sigma_lateral_bias_m.is_finite()) {
+            return bad("sigma_lateral_bias_m", "must be a distance of 0 or more");
         }
         if !positive(self.sigma_yaw_rad) {
             return bad("sigma_yaw_rad", "must be positive");
@@ -1145,6 +1196,67 @@ mod tests {
         let e2 = (two_ways.confirmed().next().unwrap().position - gate).norm();
         assert!((e1 - 0.5).abs() < 0.05, "one direction: {e1}");
         assert!(e2 < 0.25, "two directions: {e2}");
+    }
+
+    #[test]
+    fn a_shared_offset_across_the_rays_stays_in_the_uncertainty_of_a_gate_seen_one_way() {
+        // Exact detections along x, from one side or from both: the published covariance
+        // gains the shared sideways offset (y) and the vertical one (z) when every view
+        // looks one way; from opposite sides the sideways offset cancels and the vertical
+        // one (the image's up is the world's up from either side) stays.
+        let gate = Vector3::new(3.0, 0.0, 1.5);
+        let floor = MapConfig::default().sigma_lateral_bias_m.powi(2);
+        assert!(floor > 0.0);
+        let unshared = MapConfig {
+            sigma_lateral_bias_m: 0.0,
+            ..hovering()
+        };
+        let mut maps = [hovering(), unshared, hovering(), unshared].map(GateMap::new);
+        for k in 0..24 {
+            let near = Vector3::new(0.5 + 0.1 * k as f64, 0.0, 1.5);
+            let far_side = Vector3::new(5.5 - 0.1 * k as f64, 0.0, 1.5);
+            let other = if k % 2 == 0 { near } else { far_side };
+            for (m, camera) in maps.iter_mut().zip([near, near, other, other]) {
+                m.update(None, &[seen_from(camera, gate, 0.0)]);
+            }
+        }
+        let c = |m: &GateMap| m.confirmed().next().unwrap().covariance;
+        let [one, one_unshared, both, both_unshared] = maps.each_ref().map(c);
+        let (one_gain, both_gain) = (one - one_unshared, both - both_unshared);
+        assert!((one_gain[(1, 1)] / floor - 1.0).abs() < 0.01, "{one_gain}");
+        assert!((one_gain[(2, 2)] / floor - 1.0).abs() < 0.01, "{one_gain}");
+        assert!(one_gain[(0, 0)].abs() < 1e-9, "{one_gain}");
+        assert!(both_gain[(1, 1)].abs() < 0.01 * floor, "{both_gain}");
+        assert!(
+            (both_gain[(2, 2)] / floor - 1.0).abs() < 0.01,
+            "{both_gain}"
+        );
+        // Considered, not estimated: the position is the same either way.
+        let p = |m: &GateMap| m.confirmed().next().unwrap().position;
+        assert!((p(&maps[0]) - p(&maps[1])).norm() < 1e-12);
+    }
+
+    #[test]
+    fn a_gate_keeps_its_newest_views_up_to_the_cap() {
+        let config = MapConfig {
+            max_views: 5,
+            moved_views: 3,
+            ..MapConfig::default()
+        };
+        let gate = Vector3::new(3.0, 0.0, 1.5);
+        let mut map = GateMap::new(config);
+        // A view per frame: the camera moves a view's spacing between frames.
+        let cameras: Vec<Vector3<f64>> = (0..9)
+            .map(|k| Vector3::new(0.0, -2.0 + config.view_spacing_m * 1.01 * k as f64, 1.5))
+            .collect();
+        for c in &cameras {
+            map.update(None, &[seen_from(*c, gate, 0.1)]);
+        }
+        let views = &map.gates()[0].views;
+        assert_eq!(views.len(), 5);
+        for (v, c) in views.iter().zip(&cameras[4..]) {
+            assert!((v.camera - c).norm() < 1e-9, "{views:?}");
+        }
     }
 
     #[test]

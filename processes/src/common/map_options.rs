@@ -58,6 +58,10 @@ pub struct MapOptions {
     /// (they do not share it), rather than only widening the gate's covariance by it.
     #[arg(long, action = clap::ArgAction::Set, default_value_t = MapConfig::default().bias_from_fits)]
     pub bias_from_fits: bool,
+    /// Standard deviation of the offset across the ray that every detection of one gate
+    /// shares, metres: considered in each gate's published uncertainty.
+    #[arg(long, default_value_t = MapConfig::default().sigma_lateral_bias_m)]
+    pub sigma_lateral_bias_m: f64,
     /// Standard deviation of a detection's bearing, radians.
     #[arg(long, default_value_t = MapConfig::default().sigma_bearing_rad)]
     pub sigma_bearing_rad: f64,
@@ -70,6 +74,9 @@ pub struct MapOptions {
     /// A new view of a gate starts once the camera has moved this far, metres.
     #[arg(long, default_value_t = MapConfig::default().view_spacing_m)]
     pub view_spacing_m: f64,
+    /// A gate is estimated from at most its newest this many views.
+    #[arg(long, default_value_t = MapConfig::default().max_views)]
+    pub max_views: usize,
     /// Correlation of the errors of one view's frames (0: independent, 1: one frame's
     /// worth however long the view).
     #[arg(long, default_value_t = MapConfig::default().view_correlation)]
@@ -118,11 +125,13 @@ impl MapOptions {
             sigma_range_per_m: self.sigma_range_per_m,
             sigma_range_bias_m: self.sigma_range_bias_m,
             bias_from_fits: self.bias_from_fits,
+            sigma_lateral_bias_m: self.sigma_lateral_bias_m,
             sigma_bearing_rad: self.sigma_bearing_rad,
             merge_m: self.merge_m,
             gate_count: self.gate_count,
             view_spacing_m: self.view_spacing_m,
             view_correlation: self.view_correlation,
+            max_views: self.max_views,
             confirm_baseline_m: self.confirm_baseline_m,
             gate_height_m: HeightRange {
                 min: self.gate_height_min_m,

@@ -45,6 +45,13 @@ pub struct MapArgs {
     /// detector, to see the mapper alone; needs labels.jsonl).
     #[arg(long, value_enum, default_value = "net")]
     pub detector: DetectorKind,
+    /// Take PencilNet's outputs from a stack run's infer trace (`gatelight stage infer
+    /// --trace`, a scenario run's trace.csv) instead of running the network: the frames
+    /// the stack inferred, with the model each one had, so that a run with an online
+    /// learner maps again exactly, frame for frame (frames not in the trace are skipped,
+    /// as the stack dropped them).
+    #[arg(long, conflicts_with_all = ["weights", "detector"])]
+    pub detections_trace: Option<PathBuf>,
     /// Detector errors laid over the detections (most useful with `--detector oracle`):
     /// the centre off by this standard deviation, model-input pixels ...
     #[arg(long, default_value_t = 0.0)]
@@ -111,6 +118,7 @@ pub struct MapGateReport {
 
 #[derive(Debug, Serialize)]
 pub struct MapReport {
+    /// Frames mapped (with `--detections-trace`, those the trace holds).
     pub frames: usize,
     pub detections: usize,
     /// Detections the range fit moved (`--range-fit`).
@@ -264,6 +272,36 @@ pub fn replay(args: &MapArgs) -> anyhow::Result<MapReport> {
     replay_traced(args).map(|(r, _, _)| r)
 }
 
+/// Where each frame's detections come from.
+enum Outputs {
+    Net(Box<Detector>),
+    /// The raw output grid per frame, from a stack run's infer trace.
+    Traced(std::collections::HashMap<usize, Vec<f32>>),
+    Oracle,
+}
+
+/// Each frame's output grid in a trace; where a restarted infer traced a frame again, its
+/// last line.
+fn traced_outputs(
+    path: &std::path::Path,
+    grid_len: usize,
+) -> anyhow::Result<std::collections::HashMap<usize, Vec<f32>>> {
+    let rows = crate::common::trace::read_trace(path)?;
+    anyhow::ensure!(!rows.is_empty(), "{}: no traced frame", path.display());
+    if let Some(r) = rows.iter().find(|r| r.output.len() != grid_len) {
+        anyhow::bail!(
+            "{}, frame {}: {} outputs, PencilNet's grid has {grid_len}",
+            path.display(),
+            r.frame,
+            r.output.len()
+        );
+    }
+    Ok(rows
+        .into_iter()
+        .map(|r| (r.frame as usize, r.output))
+        .collect())
+}
+
 /// The map's report, every observation against the truth, and each gate's history.
 pub fn replay_traced(
     args: &MapArgs,
@@ -305,12 +343,19 @@ pub fn replay_traced(
         .filter(|g| seen.contains(&g.id))
         .collect();
     let config = PencilNetConfig::default();
-    let bytes = match &args.weights {
-        Some(w) => std::fs::read(w).with_context(|| format!("reading {}", w.display()))?,
-        None => crate::common::render_cache::SHIPPED_WEIGHTS.to_vec(),
+    let mut source = match &args.detections_trace {
+        Some(path) => Outputs::Traced(traced_outputs(path, config.grid.len())?),
+        None if args.detector == DetectorKind::Oracle => Outputs::Oracle,
+        None => {
+            let bytes = match &args.weights {
+                Some(w) => std::fs::read(w).with_context(|| format!("reading {}", w.display()))?,
+                None => crate::common::render_cache::SHIPPED_WEIGHTS.to_vec(),
+            };
+            let net = Detector::load(&bytes, &config, &candle_core::Device::Cpu)
+                .context("loading the weights")?;
+            Outputs::Net(Box::new(net))
+        }
     };
-    let mut net = Detector::load(&bytes, &config, &candle_core::Device::Cpu)
-        .context("loading the weights")?;
     let (dataset, split) = open_split(rec, &[], 0, SplitFractions::default())
         .with_context(|| format!("opening {}", rec.display()))?;
     let mut refs = SplitPart::All.refs(&split);
@@ -319,6 +364,16 @@ pub fn replay_traced(
     let set = SampleSet::load(&dataset, &refs, config.grid, &mut skipped);
     for s in &skipped {
         tracing::warn!("skipped: {s}");
+    }
+    if let Outputs::Traced(traced) = &source {
+        let frames: std::collections::HashSet<usize> = set.ids.iter().map(|i| i.1).collect();
+        if let Some(f) = traced.keys().filter(|f| !frames.contains(f)).min() {
+            anyhow::bail!(
+                "{}: frame {f} is not a frame of {}: a trace of another recording?",
+                args.detections_trace.as_deref().unwrap_or(rec).display(),
+                rec.display()
+            );
+        }
     }
     let spec = config.grid;
     let camera = seq
@@ -330,8 +385,8 @@ pub fn replay_traced(
     let mut out = vec![0f32; spec.len()];
     let mut cells = Vec::new();
     let mut obs: Vec<Observation> = Vec::new();
-    let (mut detections, mut used, mut refined) = (0, 0, 0);
-    let range_fit = args.range_fit.unwrap_or(args.detector == DetectorKind::Net);
+    let (mut frames, mut detections, mut used, mut refined) = (0, 0, 0, 0);
+    let range_fit = args.range_fit.unwrap_or(!matches!(source, Outputs::Oracle));
     anyhow::ensure!(
         args.fit_min_score.is_finite() && args.fit_min_gain.is_finite(),
         "--fit-min-score and --fit-min-gain must be finite"
@@ -372,15 +427,22 @@ pub fn replay_traced(
             tracing::warn!("{}: no drone pose for frame {frame}", rec.display());
             continue;
         };
-        match args.detector {
-            DetectorKind::Net => {
+        match &mut source {
+            Outputs::Net(net) => {
                 normalise_input(pencil, &mut image);
                 net.forward(&image, &mut out)?;
                 spec.decode_into(&out, args.threshold, &mut cells)?;
             }
-            DetectorKind::Oracle => seq.label_detections(frame, &spec, MAX_DETECTIONS, &mut cells),
+            Outputs::Traced(traced) => {
+                let Some(out) = traced.get(&frame) else {
+                    continue;
+                };
+                spec.decode_into(out, args.threshold, &mut cells)?;
+            }
+            Outputs::Oracle => seq.label_detections(frame, &spec, MAX_DETECTIONS, &mut cells),
         }
         noise.apply(&mut cells, &spec);
+        frames += 1;
         detections += cells.len();
         let camera_at = observer.observe(&cells, Some(pencil.as_slice()), &pose.pose, &mut obs);
         refined += obs.iter().filter(|o| o.fitted).count();
@@ -473,7 +535,7 @@ pub fn replay_traced(
         .filter(|t| confirmed.iter().any(|c| (c - t.position).norm() <= 1.0))
         .count();
     let report = MapReport {
-        frames: set.len(),
+        frames,
         detections,
         refined,
         observations_used: used,

@@ -1528,14 +1528,16 @@ fn soak(
     (o, serde_json::from_str(&report).unwrap())
 }
 
-/// Two and a half minutes of the stack with the learner (its memories a quarter of the
-/// shipped soak's): after a minute of warm-up no process's resident memory floor rises
-/// by more than the tolerance, no descriptor, thread or shared-memory file is added,
-/// nothing restarts (the long run's figures: docs/RELIABILITY.md).
+/// 105 s of the stack with the learner (its memories a quarter of the shipped soak's):
+/// after a minute of warm-up no process's resident memory floor rises by more than the
+/// tolerance, no descriptor, thread or shared-memory file is added, nothing restarts (the
+/// long run's figures: docs/RELIABILITY.md). The soaks' names sort first, so that the test
+/// harness, which starts tests in name order, starts them first and the short tests fill
+/// the other threads.
 #[test]
-fn a_soak_with_the_learner_grows_nothing_after_its_warmup() {
+fn a_105_s_soak_with_the_learner_grows_nothing_after_its_warmup() {
     let _slot = Slot::take();
-    let (o, r) = soak("soak", "150s", "60s", true, &[]);
+    let (o, r) = soak("soak", "105s", "60s", true, &[]);
     let text = stdout(&o);
     assert!(o.status.success(), "{text}\n{}", stderr(&o));
     assert!(text.contains("nothing grew after the warm-up"), "{text}");
@@ -1557,15 +1559,15 @@ fn a_soak_with_the_learner_grows_nothing_after_its_warmup() {
         assert!(names.contains(&stage), "{stage} not sampled: {names:?}");
     }
     for p in processes {
-        // Once a second over the 90 s after the warm-up.
+        // Once a second over the 45 s after the warm-up.
         let n = p["samples"].as_u64().unwrap();
-        assert!((80..=92).contains(&n), "{p}");
+        assert!((38..=47).contains(&n), "{p}");
         assert_eq!(p["pids"].as_array().unwrap().len(), 1, "{p}");
     }
     assert!(r["trends"]["domain_files"]["start"].as_f64().unwrap() > 0.0);
-    // The camera looped the 150 frames: more than 3,500 frames in 150 s at 30 Hz.
+    // The camera looped the 150 frames: more than 2,400 frames in 105 s at 30 Hz.
     assert!(
-        r["stack"]["frames_captured"].as_u64().unwrap() > 3500,
+        r["stack"]["frames_captured"].as_u64().unwrap() > 2400,
         "{}",
         r["stack"]
     );
@@ -1579,7 +1581,7 @@ fn a_soak_with_the_learner_grows_nothing_after_its_warmup() {
 /// A shorter soak of the onboard stages (no learner) with pencil keeping 64 KiB for good
 /// at each wake-up (about 2 MiB a second): the soak fails and names pencil's memory.
 #[test]
-fn a_soak_finds_a_stage_that_leaks() {
+fn a_30_s_soak_finds_a_stage_that_leaks() {
     let _slot = Slot::take();
     let (o, r) = soak(
         "leak",

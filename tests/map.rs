@@ -358,7 +358,8 @@ fn a_stack_runs_trace_maps_again_as_the_stack_mapped() {
         tmp.path(),
         &["--recording".as_ref(), rec.as_os_str()],
     );
-    let traced = std::fs::read_to_string(&trace).unwrap().lines().count();
+    let trace_text = std::fs::read_to_string(&trace).unwrap();
+    let traced = trace_text.lines().count();
     assert!(traced >= 100, "{traced} traced frames\n{text}");
     let r = map_report(&rec, &["--detections-trace", path_str(&trace)]);
     assert_eq!(r["frames"], traced, "{r}");
@@ -387,8 +388,7 @@ fn a_stack_runs_trace_maps_again_as_the_stack_mapped() {
 
     // Refused, naming the file and the frame: a trace of another grid, and one of another
     // recording (a frame this one does not have).
-    let first = std::fs::read_to_string(&trace).unwrap();
-    let (seq, rest) = first.lines().next().unwrap().split_once(',').unwrap();
+    let (seq, rest) = trace_text.lines().next().unwrap().split_once(',').unwrap();
     let (_, rest) = rest.split_once(',').unwrap();
     let bad = tmp.path().join("bad.csv");
     for (text, why) in [

@@ -1,6 +1,6 @@
 """Writes a recorded sequence as a rosbag2 MCAP flight, the way a team's drone records
 one, with mcap-ros2-support (an implementation of ROS 2's CDR and of rosbag2's MCAP
-profile that shares no code with gatelight). tests/rosbag.rs imports the bag again.
+profile that shares no code with gatelight). tests/e2e/rosbag.rs imports the bag again.
 
     python write_bag.py SEQUENCE_DIR OUT.mcap [--image raw|bgr|mono|png|jpeg] [--pose odometry|pose|transform]
 

@@ -1,7 +1,7 @@
 """A ROS 2 graph's side of the bridge, without ROS: a Zenoh peer (eclipse-zenoh) that
 reads what `gatelight stage ros2` publishes and decodes it with rosbags' CDR (pure Python,
 no code shared with gatelight), and publishes a drone pose topic as a VIO node would.
-tests/ros2.rs runs it beside the stack.
+tests/e2e/ros2.rs runs it beside the stack.
 
     python peer.py --listen tcp/127.0.0.1:PORT --seconds S --out REPORT.json
         [--domain 0] [--distro jazzy|humble] [--namespace /]

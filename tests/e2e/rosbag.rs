@@ -3,13 +3,11 @@
 //! labels, evaluates and trains exactly as the recording does; compressed and raw images
 //! agree; a bag cut short keeps every frame before the cut.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-use common::*;
+use crate::common::*;
 
 const FRAMES: usize = 60;
 

@@ -1,9 +1,7 @@
 //! `gatelight filter`: the golden vector, bad files, and bit-exact agreement with an
 //! independent implementation (OpenCV + numpy) on photos and rendered frames.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 
 use gatelight_vision::pencil::golden::{GRAY as GOLDEN_G, PENCIL as GOLDEN_P};
 

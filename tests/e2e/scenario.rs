@@ -3,9 +3,7 @@
 //! scored per window on the live frames and on a held-out set; a bad scenario stops
 //! before anything is rendered or started.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 
 /// The shipped scenario, shortened: 8 s, the light down to 20 % after 4 s.
 fn short_scenario(dir: &std::path::Path) -> std::path::PathBuf {

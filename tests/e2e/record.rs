@@ -2,13 +2,11 @@
 //! sequence that check, label and eval take as they are; on a full disk it stops, naming
 //! the path, with every frame written so far readable.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 
 /// 150 frames, 30 Hz, one continuous flight at full light.
 fn recording() -> &'static Path {

@@ -5,13 +5,11 @@
 //! tokens, and publishes the flight's poses as nav_msgs/Odometry, which drive the stack's
 //! pose stage in place of the recording's.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-use common::*;
+use crate::common::*;
 use gatelight_ipc::messages::now_ns;
 use gatelight_sensors::rmw_zenoh;
 

@@ -1,9 +1,7 @@
 //! `gatelight map`: the stack's perception chain in one process on a recording, and the
 //! map against its gates.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 
 /// The default recording of `gatelight run` (150 frames at 30 Hz, seed 7) with the
 /// shipped weights: the mapper keeps the near, repeated detections and drops the rest

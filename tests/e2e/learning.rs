@@ -1,9 +1,7 @@
 //! `gatelight train` and `gatelight eval` end to end, and an independent recomputation
 //! of the metrics from `--predictions-out`.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 
 #[test]
 fn train_then_eval_and_the_metrics_recompute_independently() {

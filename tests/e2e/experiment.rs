@@ -2,12 +2,10 @@
 //! the report has its tables and plots, a re-run skips what is finished, a lost run is
 //! redone alone, and bad input stops before anything starts.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 
 fn study(args: &[&str]) -> std::process::Output {
     let mut c = bin();

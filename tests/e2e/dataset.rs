@@ -1,11 +1,9 @@
 //! Recorded sequences end to end: `synth`, `label`, `check`, `import pencilnet`, the
 //! agreement of labels with OpenCV's fisheye projection, and clear errors for bad input.
 
-mod common;
-
 use std::path::Path;
 
-use common::*;
+use crate::common::*;
 
 const LEVELS: [&str; 5] = [
     "light-100",

@@ -4,12 +4,10 @@
 //! fixed seed), so a run is the same every time; the seeds are the shipped files and a
 //! small recording rendered for the test.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use common::*;
+use crate::common::*;
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngSeed, TestRunner};
 
@@ -307,7 +305,7 @@ fn pencilnet_annotations() {
         .unwrap();
 }
 
-/// A bag of 6 frames and poses, as `tests/rosbag.rs`'s Python writer lays it out.
+/// A bag of 6 frames and poses, as `tests/e2e/rosbag.rs`'s Python writer lays it out.
 fn bag_seed() -> Vec<u8> {
     use gatelight_sensors::ros_msgs::*;
     let mut buf = std::io::Cursor::new(Vec::new());

@@ -2,9 +2,7 @@
 //! truth beside) and on loose pictures, colour and gray; a file that is no picture is
 //! named, counted and skipped.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 
 fn lines(text: &str) -> Vec<serde_json::Value> {
     text.lines()

@@ -1,9 +1,7 @@
 //! The commands a new user runs first: `run`, `calib`, `bench filter`, `bench stack`,
 //! `--help`.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 
 /// `gatelight run` with nothing but a cache folder: the embedded default (a rendered
 /// recording, the shipped weights built in) through the whole stack, and its table.

@@ -1,7 +1,6 @@
 //! The end-to-end tests of the `gatelight` binary, one module per topic (tests/README.md).
 //! One test binary, so that the harness runs them side by side: most of them wait on the
-//! stack's 30 Hz clock, and as fifteen binaries run one after another they left the
-//! cores idle.
+//! stack's 30 Hz clock, and cargo runs test binaries one after another.
 
 #[path = "../common/mod.rs"]
 mod common;

@@ -129,9 +129,9 @@ if [ "$test" = 1 ]; then
     # program that the kernel cannot start here.
     export GST_REGISTRY_FORK=no
 
-    step "tests under qemu-user: vision, network, dataset, ipc, sensors"
+    step "tests under qemu-user: vision, network, dataset, ipc, sensors (and the live camera's build)"
     sensor_features=()
-    [ "$gstreamer" = 1 ] && sensor_features=(--features gatelight-sensors/gstreamer)
+    [ "$gstreamer" = 1 ] && sensor_features=(-p gatelight-live-camera --features gatelight-live-camera/gstreamer)
     time cargo test --release --target "$TARGET" \
         -p gatelight-vision -p gatelight-network -p gatelight-dataset -p gatelight-ipc -p gatelight-sensors \
         "${sensor_features[@]}"

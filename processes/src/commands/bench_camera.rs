@@ -57,7 +57,8 @@ pub fn run(args: &CameraBenchArgs) -> anyhow::Result<ExitCode> {
     use gatelight_ipc::histogram::Histogram;
     use gatelight_ipc::messages::{FrameHeader, LAYOUT_VERSION, Stamps, now_ns};
     use gatelight_ipc::{Domain, SliceReceiver, SliceSender, Stream};
-    use gatelight_sensors::camera::{GstCamera, Mode, Next, PixelFormat, Preset};
+    use gatelight_live_camera::{GstCamera, Next};
+    use gatelight_sensors::camera::{Mode, PixelFormat, Preset};
 
     let spread = |h: &Histogram| Spread {
         p50_us: h.percentile_ns(0.5) as f64 / 1e3,

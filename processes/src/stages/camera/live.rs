@@ -17,7 +17,7 @@ pub fn run(args: &CameraArgs, pipeline: &str) -> anyhow::Result<()> {
     use anyhow::Context;
     use gatelight_ipc::messages::{FrameHeader, LAYOUT_VERSION, Stamps, now_ns};
     use gatelight_ipc::{SliceSender, Stream};
-    use gatelight_sensors::camera::{GstCamera, Next};
+    use gatelight_live_camera::{GstCamera, Next};
 
     use super::super::{HEARTBEAT, Stage, signals};
 

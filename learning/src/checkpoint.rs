@@ -49,6 +49,10 @@ pub struct CheckpointMeta {
     /// [`save`].
     #[serde(default)]
     pub memories: BTreeMap<String, MemoryMeta>,
+    /// A study run's figures after its finished tasks (`gatelight experiment`); the
+    /// learner's checkpoints have none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sequence: Option<crate::protocol::SequenceState>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -349,6 +353,7 @@ mod tests {
             frames: 51,
             published_loss: Some(2.5),
             memories: BTreeMap::new(),
+            sequence: None,
         };
         let empty = MemoryBuffer::new(4, 1);
         save(

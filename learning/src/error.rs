@@ -17,6 +17,8 @@ pub enum Error {
     Weights(#[from] WeightsError),
     #[error(transparent)]
     OptimiserState(#[from] StateMismatch),
+    #[error(transparent)]
+    Checkpoint(#[from] crate::checkpoint::CheckpointError),
     /// A setting or an input this crate refuses (the message names it).
     #[error("{0}")]
     Invalid(String),

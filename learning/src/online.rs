@@ -239,6 +239,7 @@ impl<'m> OnlineLearner<'m> {
             frames: 0,
             published_loss: None,
             memories: Default::default(),
+            sequence: None,
         };
         let held_out = MemoryBuffer::new(config.holdout.max(1), config.seed ^ 0x4E1D);
         let window = config

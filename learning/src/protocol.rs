@@ -12,10 +12,12 @@ use gatelight_dataset::sequence::Issue;
 use gatelight_network::spec::PencilNetConfig;
 use serde::{Deserialize, Serialize};
 
+use crate::checkpoint::{self, CheckpointMeta};
 use crate::data::{SampleSet, SplitPart, open_split};
 use crate::methods::{MethodKind, MethodParams, build};
 use crate::metrics::{Metrics, MetricsBuilder};
-use crate::train::{Progress, TrainConfig, TrainedModel, train};
+use crate::optim::OptimiserState;
+use crate::train::{Method, Progress, TrainConfig, TrainedModel, train};
 
 /// One light level's samples.
 #[derive(Debug, Clone)]
@@ -140,6 +142,89 @@ pub struct SequenceResult {
     pub seconds: f64,
 }
 
+/// A run's figures after its first tasks, kept in its checkpoint with the weights and
+/// the memory, so that a stopped run goes on from the next task and ends with the
+/// result it would have had straight through.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SequenceState {
+    pub method: MethodKind,
+    pub seed: u64,
+    /// Every task's level, in learning order (what the run is over).
+    pub levels: Vec<f64>,
+    /// The matrix's rows of the tasks learnt so far.
+    pub matrix: Vec<Vec<Metrics>>,
+    pub tasks: Vec<TaskRecord>,
+    /// Seconds spent so far, over every sitting.
+    pub seconds: f64,
+}
+
+/// The key of a run's replay memory in its checkpoint.
+const REPLAY: &str = "replay";
+
+/// Writes the run's state after its finished tasks to `path` (whole, then renamed).
+fn save_state(
+    path: &Path,
+    model: &TrainedModel,
+    method: &dyn Method,
+    state: SequenceState,
+) -> Result<()> {
+    let meta = CheckpointMeta {
+        format: checkpoint::FORMAT.into(),
+        method: state.method.key().into(),
+        step: state.tasks.len() as u64,
+        weights_version: 0,
+        generation: 0,
+        frames: 0,
+        published_loss: None,
+        memories: Default::default(),
+        sequence: Some(state),
+    };
+    let memories: Vec<(&str, &crate::methods::MemoryBuffer)> =
+        method.memory().map(|m| (REPLAY, m)).into_iter().collect();
+    // Each task starts with a fresh optimiser: no moments to keep.
+    let optimiser = OptimiserState {
+        step: 0,
+        m: Vec::new(),
+        v: Vec::new(),
+    };
+    checkpoint::save(path, &meta, &model.snapshot()?, &optimiser, &memories)?;
+    Ok(())
+}
+
+/// The state in `path` put back into `model` and `method`, if it is a checkpoint of
+/// this very run; otherwise says why not (the run then starts from its first task).
+fn resume_state(
+    path: &Path,
+    model: &TrainedModel,
+    method: &mut dyn Method,
+    expected: (MethodKind, u64, &[f64]),
+) -> std::result::Result<SequenceState, String> {
+    let mut ck = checkpoint::load(path).map_err(|e| e.to_string())?;
+    let state = ck
+        .meta
+        .sequence
+        .take()
+        .ok_or("it is a learner's checkpoint, not a study run's")?;
+    let (kind, seed, levels) = expected;
+    if (state.method, state.seed, state.levels.as_slice()) != (kind, seed, levels) {
+        return Err(format!(
+            "it holds {} seed {} over levels {:?}, not {kind} seed {seed} over {levels:?}",
+            state.method, state.seed, state.levels
+        ));
+    }
+    if state.matrix.len() != state.tasks.len() {
+        return Err("its matrix and its tasks differ in length".into());
+    }
+    match (method.memory_mut(), ck.memories.remove(REPLAY)) {
+        (Some(memory), Some(stored)) => *memory = stored,
+        (None, None) => {}
+        _ => return Err("its replay memory does not match the method's".into()),
+    }
+    model.restore(&ck.weights).map_err(|e| e.to_string())?;
+    Ok(state)
+}
+
 /// The training configuration of task `task` of a run seeded by `seed`: each task
 /// shuffles with its own stream.
 fn task_config(train: &TrainConfig, seed: u64, task: usize) -> TrainConfig {
@@ -151,7 +236,9 @@ fn task_config(train: &TrainConfig, seed: u64, task: usize) -> TrainConfig {
 
 /// Runs `method` over `tasks` in order (a fresh optimiser, the schedule and early
 /// stopping on the task's validation split per task), seeded by `seed` (initial weights,
-/// shuffling, the memory's draws).
+/// shuffling, the memory's draws). With `checkpoint`, the run's state is written there
+/// after each task, and a run that finds its own state there goes on from the task
+/// after it, to the same result as straight through.
 #[allow(clippy::too_many_arguments)]
 pub fn run_sequence(
     tasks: &[Task],
@@ -161,13 +248,42 @@ pub fn run_sequence(
     model_config: PencilNetConfig,
     seed: u64,
     device: &Device,
+    checkpoint: Option<&Path>,
     progress: &mut dyn SequenceProgress,
 ) -> Result<SequenceResult> {
     let started = Instant::now();
-    let model = TrainedModel::new(model_config, seed, device)?;
-    let mut hooks = build(method, params, train_config.batch_size, seed);
+    let fresh = || -> Result<_> {
+        let model = TrainedModel::new(model_config, seed, device)?;
+        Ok((model, build(method, params, train_config.batch_size, seed)))
+    };
+    let (mut model, mut hooks) = fresh()?;
+    let levels: Vec<f64> = tasks.iter().map(|t| t.level).collect();
     let mut matrix = Vec::new();
     let mut records = Vec::new();
+    let mut seconds_before = 0.0;
+    if let Some(path) = checkpoint.filter(|p| p.exists()) {
+        match resume_state(path, &model, hooks.as_mut(), (method, seed, &levels)) {
+            Ok(state) => {
+                tracing::info!(
+                    "{}: going on after {} of its tasks",
+                    path.display(),
+                    state.tasks.len()
+                );
+                matrix = state.matrix;
+                records = state.tasks;
+                seconds_before = state.seconds;
+                progress.resumed(records.len());
+            }
+            Err(why) => {
+                tracing::warn!(
+                    "{}: {why}; the run starts from its first task",
+                    path.display()
+                );
+                // The model or the memory may hold part of what was read.
+                (model, hooks) = fresh()?;
+            }
+        }
+    }
     let joint;
     let steps: Vec<&Task> = if method == MethodKind::Offline {
         joint = join(tasks);
@@ -176,7 +292,7 @@ pub fn run_sequence(
         tasks.iter().collect()
     };
     let mut last_predictions = Vec::new();
-    for (i, task) in steps.iter().enumerate() {
+    for (i, task) in steps.iter().enumerate().skip(records.len()) {
         progress.task(i, steps.len(), task.level);
         let t0 = Instant::now();
         hooks.start_task(i, &model)?;
@@ -204,6 +320,23 @@ pub fn run_sequence(
             last_predictions.push(preds);
         }
         matrix.push(row);
+        if let Some(path) = checkpoint {
+            let state = SequenceState {
+                method,
+                seed,
+                levels: levels.clone(),
+                matrix: matrix.clone(),
+                tasks: records.clone(),
+                seconds: seconds_before + started.elapsed().as_secs_f64(),
+            };
+            save_state(path, &model, hooks.as_ref(), state)?;
+        }
+    }
+    // Resumed after its last task: the final figures from the weights it ended with.
+    if last_predictions.is_empty() {
+        for t in tasks {
+            last_predictions.push(model.predict(&t.test, 64)?);
+        }
     }
     let mut union = MetricsBuilder::new(model_config.grid);
     for (t, preds) in tasks.iter().zip(&last_predictions) {
@@ -217,11 +350,11 @@ pub fn run_sequence(
     Ok(SequenceResult {
         method,
         seed,
-        levels: tasks.iter().map(|t| t.level).collect(),
+        levels,
         matrix,
         final_metrics: union.finish(),
         tasks: records,
-        seconds: started.elapsed().as_secs_f64(),
+        seconds: seconds_before + started.elapsed().as_secs_f64(),
     })
 }
 
@@ -313,6 +446,8 @@ fn join(tasks: &[Task]) -> Task {
 
 /// Progress of a sequence: a task starts, then its training reports.
 pub trait SequenceProgress {
+    /// The run goes on from a checkpoint after its first `_tasks_done` tasks.
+    fn resumed(&mut self, _tasks_done: usize) {}
     fn task(&mut self, _index: usize, _tasks: usize, _level: f64) {}
     fn training(&mut self) -> &mut dyn Progress;
 }

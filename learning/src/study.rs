@@ -380,6 +380,14 @@ impl RunKey {
             .join("runs")
             .join(format!("{order}-{}-seed{}.json", self.method, self.seed))
     }
+
+    /// Where the unfinished run keeps its state after each task (`partial/`, beside
+    /// `runs/`), so that a stopped study goes on from the task after it.
+    pub fn checkpoint_path(&self, study: &Path) -> PathBuf {
+        let run = self.path(study);
+        let stem = run.file_stem().unwrap_or_default().to_string_lossy();
+        study.join("partial").join(format!("{stem}.safetensors"))
+    }
 }
 
 /// What a run file holds.

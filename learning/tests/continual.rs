@@ -9,7 +9,8 @@ use common::tiny_set;
 use gatelight_learning::data::SampleSet;
 use gatelight_learning::methods::{Der, Er, FeatKd, MemoryBuffer, MethodKind, MethodParams};
 use gatelight_learning::methods::{PredKd, Teacher};
-use gatelight_learning::protocol::{Task, run_sequence};
+use gatelight_learning::protocol::{SequenceProgress, SequenceResult, Task, run_sequence};
+use gatelight_learning::train::Progress;
 use gatelight_learning::train::{
     Batch, Joined, Method, Objective, Plain, Silent, TrainConfig, TrainedModel, step_groups, train,
 };
@@ -470,6 +471,7 @@ fn a_sequence_keeps_the_full_matrix_and_offline_one_row() {
             config(),
             1,
             &Device::Cpu,
+            None,
             &mut Silent,
         )
         .unwrap()
@@ -504,4 +506,133 @@ fn a_sequence_keeps_the_full_matrix_and_offline_one_row() {
     assert_eq!(offline.tasks.len(), 1);
     assert_eq!(offline.tasks[0].train_samples, 18);
     assert_eq!(offline.tasks[0].level, None);
+}
+
+/// Keeps a copy of the run's checkpoint as each task starts (the state after the task
+/// before it).
+struct KeepCheckpoints<'a> {
+    checkpoint: &'a std::path::Path,
+    kept: Vec<Vec<u8>>,
+    resumed_after: Option<usize>,
+    tasks_started: Vec<usize>,
+    silent: Silent,
+}
+
+impl<'a> KeepCheckpoints<'a> {
+    fn new(checkpoint: &'a std::path::Path) -> Self {
+        Self {
+            checkpoint,
+            kept: Vec::new(),
+            resumed_after: None,
+            tasks_started: Vec::new(),
+            silent: Silent,
+        }
+    }
+}
+
+impl SequenceProgress for KeepCheckpoints<'_> {
+    fn resumed(&mut self, tasks_done: usize) {
+        self.resumed_after = Some(tasks_done);
+    }
+
+    fn task(&mut self, index: usize, _tasks: usize, _level: f64) {
+        self.tasks_started.push(index);
+        if index > 0 {
+            self.kept.push(std::fs::read(self.checkpoint).unwrap());
+        }
+    }
+
+    fn training(&mut self) -> &mut dyn Progress {
+        &mut self.silent
+    }
+}
+
+/// The result with its times, which differ between runs, set to those of `like`.
+fn timed_as(mut r: SequenceResult, like: &SequenceResult) -> SequenceResult {
+    r.seconds = like.seconds;
+    for (a, b) in r.tasks.iter_mut().zip(&like.tasks) {
+        a.seconds = b.seconds;
+    }
+    r
+}
+
+#[test]
+fn a_run_stopped_after_a_task_goes_on_to_the_result_of_one_straight_through() {
+    let (tasks, _dirs) = tasks();
+    let cfg = TrainConfig {
+        max_epochs: 2,
+        patience: 1,
+        batch_size: 4,
+        ..TrainConfig::default()
+    };
+    let params = MethodParams {
+        buffer: 4,
+        ..MethodParams::default()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoint = dir.path().join("run.safetensors");
+    let run = |m, progress: &mut dyn SequenceProgress| {
+        run_sequence(
+            &tasks,
+            m,
+            &params,
+            &cfg,
+            config(),
+            3,
+            &Device::Cpu,
+            Some(&checkpoint),
+            progress,
+        )
+        .unwrap()
+    };
+    // DER++ keeps a memory, FeatKD a teacher taken from the weights at each task's start.
+    for method in [MethodKind::DerPp, MethodKind::FeatKd] {
+        let _ = std::fs::remove_file(&checkpoint);
+        let mut straight = KeepCheckpoints::new(&checkpoint);
+        let whole = run(method, &mut straight);
+        assert_eq!(straight.tasks_started, vec![0, 1, 2]);
+        assert_eq!(straight.resumed_after, None);
+        let after_last = std::fs::read(&checkpoint).unwrap();
+        for (done, state) in straight.kept.iter().chain([&after_last]).enumerate() {
+            let done = done + 1;
+            std::fs::write(&checkpoint, state).unwrap();
+            let mut resumed = KeepCheckpoints::new(&checkpoint);
+            let again = run(method, &mut resumed);
+            assert_eq!(resumed.resumed_after, Some(done), "{method}");
+            assert_eq!(
+                resumed.tasks_started,
+                (done..3).collect::<Vec<_>>(),
+                "{method}: only the tasks after the checkpoint's are learnt"
+            );
+            assert_eq!(
+                timed_as(again, &whole),
+                whole,
+                "{method} resumed after {done} tasks"
+            );
+        }
+    }
+    // Another run's state is not taken: DER++'s checkpoint given to a Naive run.
+    let naive_straight = run_sequence(
+        &tasks,
+        MethodKind::Naive,
+        &params,
+        &cfg,
+        config(),
+        3,
+        &Device::Cpu,
+        None,
+        &mut Silent,
+    )
+    .unwrap();
+    let _ = std::fs::remove_file(&checkpoint);
+    run(MethodKind::DerPp, &mut Silent);
+    let mut naive = KeepCheckpoints::new(&checkpoint);
+    let from_other = run(MethodKind::Naive, &mut naive);
+    assert_eq!(naive.resumed_after, None);
+    assert_eq!(naive.tasks_started, vec![0, 1, 2]);
+    assert_eq!(timed_as(from_other, &naive_straight), naive_straight);
+    // Nor a damaged file.
+    std::fs::write(&checkpoint, b"half a checkpoint").unwrap();
+    let from_damaged = run(MethodKind::Naive, &mut Silent);
+    assert_eq!(timed_as(from_damaged, &naive_straight), naive_straight);
 }

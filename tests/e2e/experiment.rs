@@ -446,6 +446,59 @@ fn a_study_killed_at_any_moment_resumes_to_the_same_figures() {
     );
 }
 
+/// A run killed between its tasks (SIGKILL as soon as its checkpoint appears in
+/// `partial/`) goes on from the task after the checkpoint's and ends with the run file of
+/// one straight through; the checkpoint is removed once the run file is there.
+#[test]
+fn a_run_killed_between_its_tasks_goes_on_from_its_checkpoint() {
+    let reference = ci_study();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("study");
+    let run = [
+        "run",
+        "--profile",
+        "ci",
+        "--out",
+        path_str(&dir),
+        "--order",
+        "d2b",
+        "--method",
+        "derpp",
+        "--seed",
+        "0",
+    ];
+    succeed(&["prepare", "--profile", "ci", "--out", path_str(&dir)]);
+    let checkpoint = dir.join("partial").join("d2b-derpp-seed0.safetensors");
+    // The kill may come after the run has ended (and removed its checkpoint): then again.
+    let caught = (0..20).any(|_| {
+        let mut child = bin()
+            .arg("experiment")
+            .args(run)
+            .arg("--force")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        while !checkpoint.exists() && child.try_wait().unwrap().is_none() {
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        kill(child.id() as i32, libc::SIGKILL);
+        let _ = child.wait();
+        checkpoint.exists()
+    });
+    assert!(caught, "no kill found the run between two of its tasks");
+    let (_, err) = succeed(&run);
+    assert!(err.contains("going on after"), "{err}");
+    assert!(!checkpoint.exists(), "the checkpoint is left after the run");
+    let name = "d2b-derpp-seed0.json";
+    let expected: Vec<_> = figures(run_files(&reference))
+        .into_iter()
+        .filter(|(n, _)| n == name)
+        .collect();
+    assert_eq!(expected.len(), 1);
+    assert_eq!(figures(run_files(&dir)), expected);
+}
+
 /// A study resumed on a full disk (a tmpfs holding a finished study less three of its
 /// runs): it fails naming the run file it could not write and the full disk, and every
 /// run file already there is as it was, nothing temporary beside them.

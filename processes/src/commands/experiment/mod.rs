@@ -10,7 +10,7 @@ mod report;
 mod transfer;
 
 use std::collections::BTreeSet;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
@@ -102,7 +102,7 @@ pub struct RunOneArgs {
     pub method: String,
     #[arg(long)]
     pub seed: u64,
-    /// Run again even when the run's file exists.
+    /// Run again from its first task, even when the run's file or its checkpoint exists.
     #[arg(long)]
     pub force: bool,
 }
@@ -173,6 +173,10 @@ fn run_study(args: &StudyArgs) -> anyhow::Result<ExitCode> {
         }
     }
     let todo: Vec<&RunKey> = keys.iter().filter(|k| !study.finished(k)).collect();
+    // A run stopped between its run file and removing its checkpoint.
+    for key in keys.iter().filter(|k| !todo.contains(k)) {
+        remove_checkpoint(&key.checkpoint_path(&study.dir));
+    }
     tracing::info!(
         "{} runs, {} finished, {} to go (profile {}, {})",
         keys.len(),
@@ -221,6 +225,9 @@ fn run_one(args: &RunOneArgs) -> anyhow::Result<ExitCode> {
             key.path(&study.dir).display()
         );
         return Ok(ExitCode::SUCCESS);
+    }
+    if args.force {
+        remove_checkpoint(&key.checkpoint_path(&study.dir));
     }
     let tasks = study.load(&order.levels())?;
     let bar = progress::bar(study.units(&key, &tasks), "run");
@@ -359,6 +366,10 @@ impl Study {
                     .with_context(|| format!("no task for light level {l} %"))
             })
             .collect::<anyhow::Result<_>>()?;
+        let checkpoint = key.checkpoint_path(&self.dir);
+        if let Some(dir) = checkpoint.parent() {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
         let passes = passes(key.method);
         let mut progress = Bar {
             bar: bar.clone(),
@@ -381,6 +392,7 @@ impl Study {
             self.profile.model_config(),
             key.seed,
             &Device::Cpu,
+            Some(&checkpoint),
             &mut progress,
         )
         .with_context(|| format!("run {} {} seed {}", key.order.name, key.method, key.seed))?;
@@ -396,6 +408,7 @@ impl Study {
             result,
         };
         file.write(&path)?;
+        remove_checkpoint(&checkpoint);
         let f = &file.result.final_metrics;
         bar.suspend(|| {
             tracing::info!(
@@ -411,6 +424,15 @@ impl Study {
             )
         });
         Ok(())
+    }
+}
+
+/// Removes a run's checkpoint once its run file is there (a failure only costs disk).
+fn remove_checkpoint(path: &Path) {
+    match std::fs::remove_file(path) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => tracing::warn!("{}: {e}; it can be removed", path.display()),
     }
 }
 
@@ -434,6 +456,12 @@ struct Bar {
 }
 
 impl SequenceProgress for Bar {
+    fn resumed(&mut self, tasks_done: usize) {
+        let done: usize = self.per_task.iter().take(tasks_done).sum();
+        self.bar.inc((done * self.max_epochs * self.passes) as u64);
+        self.task_end = self.bar.position();
+    }
+
     fn task(&mut self, index: usize, _tasks: usize, _level: f64) {
         // A task that stopped early gives up the rest of its share.
         if index > 0 {

@@ -177,8 +177,12 @@ fn run_study(args: &StudyArgs) -> anyhow::Result<ExitCode> {
     for key in keys.iter().filter(|k| !todo.contains(k)) {
         remove_checkpoint(&key.checkpoint_path(&study.dir));
     }
+    let part_way = todo
+        .iter()
+        .filter(|k| k.checkpoint_path(&study.dir).exists())
+        .count();
     tracing::info!(
-        "{} runs, {} finished, {} to go (profile {}, {})",
+        "{} runs, {} finished, {} to go, {part_way} of them part-way (profile {}, {})",
         keys.len(),
         keys.len() - todo.len(),
         todo.len(),

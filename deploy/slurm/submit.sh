@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Submits the continual-learning study to Slurm: one job renders the data, a job array
 # runs every (order, method, seed) in parallel (one array task each), a last job writes
-# the report. A finished run is skipped, so resubmitting resumes a study.
+# the report. A finished run is skipped and an unfinished one goes on from its last
+# finished task (its checkpoint in partial/), so resubmitting resumes a study.
 #
 #   deploy/slurm/submit.sh PROFILE STUDY_DIR [SEEDS]
 #   e.g. deploy/slurm/submit.sh paper /scratch/$USER/gatelight-paper

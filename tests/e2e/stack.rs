@@ -341,6 +341,53 @@ fn sigterm_to_the_supervisor_stops_everything_and_leaves_no_file() {
     assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
 }
 
+/// The scheduling policy of process `pid` (field 41 of /proc/PID/stat, proc(5)).
+fn sched_policy(pid: i32) -> i64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // After the command's closing parenthesis come fields 3 on.
+    let rest = &stat[stat.rfind(')').unwrap() + 2..];
+    rest.split(' ').nth(41 - 3).unwrap().parse().unwrap()
+}
+
+/// A stage with `sched_idle = true` runs under SCHED_IDLE, its threads too; the others
+/// keep the normal policy.
+#[test]
+fn a_stage_with_sched_idle_runs_under_the_idle_policy() {
+    let _slot = Slot::take();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = domain("idle");
+    let p = pipeline(tmp.path(), |t| {
+        t.replace("name = \"mapper\"", "name = \"mapper\"\nsched_idle = true")
+    });
+    let sum = tmp.path().join("summary.json");
+    let child = start(&d, &p, &sum, &[]);
+    let mapper = wait_for_pid(&d, "mapper");
+    let infer = wait_for_pid(&d, "infer");
+    assert_eq!(
+        sched_policy(mapper),
+        libc::SCHED_IDLE as i64,
+        "the mapper's policy"
+    );
+    assert_eq!(
+        sched_policy(infer),
+        libc::SCHED_OTHER as i64,
+        "infer's policy"
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    for task in std::fs::read_dir(format!("/proc/{mapper}/task")).unwrap() {
+        let tid: i32 = task.unwrap().file_name().to_string_lossy().parse().unwrap();
+        assert_eq!(
+            sched_policy(tid),
+            libc::SCHED_IDLE as i64,
+            "the mapper's thread {tid}"
+        );
+    }
+    kill(child.id() as i32, libc::SIGTERM);
+    let out = finish(child);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
+}
+
 /// kill -9 of the supervisor: every stage follows it down (each dies with its parent),
 /// and the next run on the same domain removes what the dead one left and flies clean.
 #[test]

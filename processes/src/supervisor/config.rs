@@ -45,6 +45,12 @@ pub struct StageConfig {
     /// pipelines run the learner at 10, below the chain (docs/BENCHMARKS.md).
     #[serde(default)]
     pub nice: Option<i32>,
+    /// Run under SCHED_IDLE: only on CPU time that no other process wants, so that a
+    /// stage of the chain that wakes takes the core from it at once (sched(7)). For the
+    /// learner on a drone whose cores the chain needs first; on a loaded machine it may
+    /// get little time, so give it a long `heartbeat_timeout_ms`.
+    #[serde(default)]
+    pub sched_idle: bool,
     /// This stage's own heartbeat timeout [default: the supervisor's]: a stage whose
     /// work comes in long pieces (the learner's training steps) may beat less often.
     #[serde(default)]
@@ -147,6 +153,13 @@ impl Pipeline {
                         s.name
                     )));
                 }
+            }
+            if s.sched_idle && (s.nice.is_some() || s.realtime_priority.is_some()) {
+                return Err(err(format!(
+                    "stage `{}`: `sched_idle` with `nice` or `realtime_priority`: a stage \
+                     has one scheduling policy, give one",
+                    s.name
+                )));
             }
             if let Some(cpu) = s.cpus.iter().find(|&&c| c >= MAX_CPUS) {
                 return Err(err(format!(
@@ -299,6 +312,13 @@ mod tests {
             (
                 shipped.replace("name = \"infer\"", "name = \"infer\"\nnice = 20"),
                 "stage `infer`: `nice` 20 is not within -20 to 19",
+            ),
+            (
+                shipped.replace(
+                    "name = \"infer\"",
+                    "name = \"infer\"\nnice = 5\nsched_idle = true",
+                ),
+                "stage `infer`: `sched_idle` with `nice` or `realtime_priority`",
             ),
             (
                 shipped.replace(

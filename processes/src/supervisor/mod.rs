@@ -254,6 +254,9 @@ fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
         .realtime_priority
         .map(|p| libc::sched_param { sched_priority: p });
     let nice = stage.nice;
+    let idle = stage
+        .sched_idle
+        .then_some(libc::sched_param { sched_priority: 0 });
     // SAFETY: between fork and exec only async-signal-safe calls: a process group of its
     // own (signals to the supervisor's group do not reach it twice), death with the
     // supervisor, and the stage's CPUs and scheduling, which its threads inherit.
@@ -277,6 +280,11 @@ fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
             {
                 return Err(std::io::Error::last_os_error());
             }
+            if let Some(param) = &idle
+                && libc::sched_setscheduler(0, libc::SCHED_IDLE, param) != 0
+            {
+                return Err(std::io::Error::last_os_error());
+            }
             Ok(())
         });
     }
@@ -287,6 +295,9 @@ fn spawn(stage: &StageConfig, spec: &RunSpec) -> anyhow::Result<Child> {
         }
         if let Some(n) = stage.nice {
             what += &format!(" at niceness {n} (below 0 needs CAP_SYS_NICE)");
+        }
+        if stage.sched_idle {
+            what += " under SCHED_IDLE";
         }
         if let Some(p) = stage.realtime_priority {
             what += &format!(

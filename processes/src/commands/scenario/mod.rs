@@ -118,6 +118,7 @@ pub fn pipeline_for(
         cpus: Vec::new(),
         realtime_priority: None,
         nice: scenario.learner.nice,
+        sched_idle: false,
         // Training steps are long pieces of work (the soak pipeline's reason).
         heartbeat_timeout_ms: Some(10_000),
     };

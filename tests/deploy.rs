@@ -108,14 +108,6 @@ fn the_installed_unit_verifies() {
     assert!(stderr(&out).contains("WatchdogSecs"), "{}", stderr(&out));
 }
 
-/// Field `n` (1-based, as proc(5) counts) of /proc/PID/stat.
-fn stat_field(pid: i32, n: usize) -> i64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
-    // After the command's closing parenthesis come fields 3 on.
-    let rest = &stat[stat.rfind(')').unwrap() + 2..];
-    rest.split(' ').nth(n - 3).unwrap().parse().unwrap()
-}
-
 fn cpus_allowed(pid: i32) -> String {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
     status

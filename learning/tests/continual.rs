@@ -449,11 +449,10 @@ fn tasks() -> (Vec<Task>, Vec<tempfile::TempDir>) {
     (tasks, dirs)
 }
 
-#[test]
-fn a_sequence_keeps_the_full_matrix_and_offline_one_row() {
-    let (tasks, _dirs) = tasks();
+/// The tiny sequences' training (batch 4, `max_epochs` a task) and a memory of 4.
+fn sequence_settings(max_epochs: usize) -> (TrainConfig, MethodParams) {
     let cfg = TrainConfig {
-        max_epochs: 1,
+        max_epochs,
         patience: 1,
         batch_size: 4,
         ..TrainConfig::default()
@@ -462,6 +461,13 @@ fn a_sequence_keeps_the_full_matrix_and_offline_one_row() {
         buffer: 4,
         ..MethodParams::default()
     };
+    (cfg, params)
+}
+
+#[test]
+fn a_sequence_keeps_the_full_matrix_and_offline_one_row() {
+    let (tasks, _dirs) = tasks();
+    let (cfg, params) = sequence_settings(1);
     let run = |m| {
         run_sequence(
             &tasks,
@@ -490,14 +496,7 @@ fn a_sequence_keeps_the_full_matrix_and_offline_one_row() {
     assert_eq!(derpp.tasks.len(), 3);
     assert_eq!(
         derpp,
-        {
-            let mut again = run(MethodKind::DerPp);
-            again.seconds = derpp.seconds;
-            for (a, b) in again.tasks.iter_mut().zip(&derpp.tasks) {
-                a.seconds = b.seconds;
-            }
-            again
-        },
+        timed_as(run(MethodKind::DerPp), &derpp),
         "the same seed gave another result"
     );
     let offline = run(MethodKind::Offline);
@@ -559,16 +558,7 @@ fn timed_as(mut r: SequenceResult, like: &SequenceResult) -> SequenceResult {
 #[test]
 fn a_run_stopped_after_a_task_goes_on_to_the_result_of_one_straight_through() {
     let (tasks, _dirs) = tasks();
-    let cfg = TrainConfig {
-        max_epochs: 2,
-        patience: 1,
-        batch_size: 4,
-        ..TrainConfig::default()
-    };
-    let params = MethodParams {
-        buffer: 4,
-        ..MethodParams::default()
-    };
+    let (cfg, params) = sequence_settings(2);
     let dir = tempfile::tempdir().unwrap();
     let checkpoint = dir.path().join("run.safetensors");
     let run = |m, progress: &mut dyn SequenceProgress| {

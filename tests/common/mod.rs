@@ -226,6 +226,14 @@ pub fn wait_for_pid(domain: &str, name: &str) -> i32 {
     }
 }
 
+/// Field `n` (1-based, as proc(5) counts) of /proc/PID/stat.
+pub fn stat_field(pid: i32, n: usize) -> i64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // After the command's closing parenthesis come fields 3 on.
+    let rest = &stat[stat.rfind(')').unwrap() + 2..];
+    rest.split(' ').nth(n - 3).unwrap().parse().unwrap()
+}
+
 pub fn leftovers(domain: &str) -> Vec<PathBuf> {
     gatelight_ipc::Domain::new(domain).unwrap().files()
 }

@@ -341,12 +341,9 @@ fn sigterm_to_the_supervisor_stops_everything_and_leaves_no_file() {
     assert!(leftovers(&d).is_empty(), "{:?}", leftovers(&d));
 }
 
-/// The scheduling policy of process `pid` (field 41 of /proc/PID/stat, proc(5)).
+/// The scheduling policy of process `pid` (field 41 of /proc/PID/stat).
 fn sched_policy(pid: i32) -> i64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
-    // After the command's closing parenthesis come fields 3 on.
-    let rest = &stat[stat.rfind(')').unwrap() + 2..];
-    rest.split(' ').nth(41 - 3).unwrap().parse().unwrap()
+    stat_field(pid, 41)
 }
 
 /// A stage with `sched_idle = true` runs under SCHED_IDLE, its threads too; the others

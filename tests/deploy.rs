@@ -215,7 +215,10 @@ fn the_units_command_runs_as_systemd_runs_it() {
     assert_eq!(cpus_allowed(camera), (1 % cores).to_string());
     let pose = wait_for_pid(&domain, "pose");
     assert_eq!(stat_field(pose, 41), libc::SCHED_OTHER as i64);
-    assert_eq!(stat_field(pose, 19), 0, "pose's niceness");
+    // Pose keeps the niceness it inherits (the test's own, 0 unless run under `nice`).
+    // SAFETY: getpriority reads this process's niceness.
+    let own = unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) };
+    assert_eq!(stat_field(pose, 19), own as i64, "pose's niceness");
     let learner = wait_for_pid(&domain, "learner");
     assert_eq!(stat_field(learner, 19), 10, "the learner's niceness");
     assert!(

@@ -54,7 +54,9 @@ pub enum Command {
     /// DER++ over Bright-to-Dark and Dark-to-Bright, with its tables and plots.
     ///
     /// Without a subcommand it runs every (order, method, seed) of the profile that is
-    /// not finished in the study folder, then writes the report. Examples:
+    /// not finished in the study folder, then writes the report. A stopped study goes on
+    /// where it stood: each unfinished run from the task after its last finished one.
+    /// Examples:
     ///   gatelight experiment --profile lite --out studies/lite
     ///   gatelight experiment --profile ci --out /tmp/ci --methods naive,derpp --orders b2d
     ///   gatelight experiment run --profile paper --out studies/paper --order d2b --method derpp --seed 3

@@ -2,9 +2,10 @@
 //!
 //! A study folder holds `profile.toml` (the profile it was started with), `data/` (the
 //! rendered synthetic dataset, unless `--data` names one), `runs/` (one JSON file per
-//! finished (order, method, seed) run, written atomically), and, from `report`,
-//! `results.json`, `report.md` and `plots/`. A re-run skips the finished runs, so a
-//! killed study resumes where it stopped.
+//! finished (order, method, seed) run, written atomically), `partial/` (an unfinished
+//! run's checkpoint after each of its tasks), and, from `report`, `results.json`,
+//! `report.md` and `plots/`. A re-run skips the finished runs and goes on with an
+//! unfinished one from its checkpoint, so a killed study resumes where it stopped.
 
 mod report;
 mod transfer;

@@ -28,7 +28,7 @@ impl Default for AdamConfig {
 
 /// What a checkpoint holds of an Adam: the step count and both moments, flat (the
 /// variables' order for [`Adam`], the parameters' for [`FlatAdam`]).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct OptimiserState {
     pub step: u64,
     pub m: Vec<f32>,

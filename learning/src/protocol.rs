@@ -183,11 +183,7 @@ fn save_state(
     let memories: Vec<(&str, &crate::methods::MemoryBuffer)> =
         method.memory().map(|m| (REPLAY, m)).into_iter().collect();
     // Each task starts with a fresh optimiser: no moments to keep.
-    let optimiser = OptimiserState {
-        step: 0,
-        m: Vec::new(),
-        v: Vec::new(),
-    };
+    let optimiser = OptimiserState::default();
     checkpoint::save(path, &meta, &model.snapshot()?, &optimiser, &memories)?;
     Ok(())
 }

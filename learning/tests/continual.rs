@@ -602,19 +602,9 @@ fn a_run_stopped_after_a_task_goes_on_to_the_result_of_one_straight_through() {
         }
     }
     // Another run's state is not taken: DER++'s checkpoint given to a Naive run.
-    let naive_straight = run_sequence(
-        &tasks,
-        MethodKind::Naive,
-        &params,
-        &cfg,
-        config(),
-        3,
-        &Device::Cpu,
-        None,
-        &mut Silent,
-    )
-    .unwrap();
     let _ = std::fs::remove_file(&checkpoint);
+    let naive_straight = run(MethodKind::Naive, &mut Silent);
+    std::fs::remove_file(&checkpoint).unwrap();
     run(MethodKind::DerPp, &mut Silent);
     let mut naive = KeepCheckpoints::new(&checkpoint);
     let from_other = run(MethodKind::Naive, &mut naive);

@@ -148,6 +148,10 @@ fn map_settings_that_cannot_work_stop_it_naming_the_flag() {
         ),
         (["--max-views", "1", "--merge-m", "1"], "--max-views"),
         (
+            ["--candidate-frames", "5", "--merge-m", "1"],
+            "--candidate-frames",
+        ),
+        (
             [
                 "--sigma-lateral-bias-m=-0.1",
                 "--merge-m",
@@ -239,6 +243,17 @@ fn the_oracle_maps_the_gates_exactly_and_stated_errors_degrade_it() {
             );
         }
     }
+
+    // Half the detections missed: about half of them reach the map.
+    let missed = map_report(&rec, &["--detector", "oracle", "--miss-rate", "0.5"]);
+    let (all, kept) = (
+        perfect["detections"].as_u64().unwrap() as f64,
+        missed["detections"].as_u64().unwrap() as f64,
+    );
+    assert!(
+        (0.35..=0.65).contains(&(kept / all)),
+        "{kept} of {all} kept"
+    );
 }
 
 #[test]
@@ -253,6 +268,9 @@ fn bad_detector_noise_stops_it_naming_the_setting() {
     ]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("distance_m"), "{}", stderr(&o));
+    let o = run(&["map", "--recording", path_str(&rec), "--miss-rate", "1.5"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("miss_rate"), "{}", stderr(&o));
 }
 
 /// The rows of an `--observations` CSV: (true range, range, refined).

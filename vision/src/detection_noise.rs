@@ -1,6 +1,6 @@
 //! A detector's errors at stated rates, laid over a frame's detections: the centre off
-//! by Gaussian pixels, the distance off by Gaussian metres, and false detections at a
-//! rate a frame, anywhere in the image. With a perfect detector (the recording's labels)
+//! by Gaussian pixels, the distance off by Gaussian metres, each detection missed with
+//! a probability, and false detections at a rate a frame, anywhere in the image. With a perfect detector (the recording's labels)
 //! underneath it shows how the map degrades with each kind of error (`gatelight map
 //! --detector oracle --noise-...`). Seeded: the same seed gives the same detections.
 
@@ -17,6 +17,8 @@ pub struct NoiseRates {
     pub centre_px: f64,
     /// Standard deviation of the distance, metres.
     pub distance_m: f64,
+    /// Probability that a detection is missed (dropped), each independently.
+    pub miss_rate: f64,
     /// False detections a frame on average (Poisson).
     pub false_per_frame: f64,
 }
@@ -34,6 +36,7 @@ impl NoiseRates {
         for (key, v) in [
             ("centre_px", self.centre_px),
             ("distance_m", self.distance_m),
+            ("miss_rate", self.miss_rate),
             ("false_per_frame", self.false_per_frame),
         ] {
             if !ok(v) {
@@ -42,6 +45,12 @@ impl NoiseRates {
                     why: "must be a finite number, 0 or more",
                 });
             }
+        }
+        if self.miss_rate > 1.0 {
+            return Err(NoiseError {
+                key: "miss_rate",
+                why: "must be at most 1",
+            });
         }
         if self.false_per_frame > 100.0 {
             return Err(NoiseError {
@@ -75,9 +84,13 @@ impl DetectionNoise {
         })
     }
 
-    /// Perturbs one frame's detections and adds its false ones.
+    /// Drops the missed detections, perturbs the rest and adds the frame's false ones.
     pub fn apply(&mut self, cells: &mut Vec<Detection>, spec: &GridSpec) {
         let r = self.rates;
+        // Drawn only when asked for, so that the other rates' draws stay as they were.
+        if r.miss_rate > 0.0 {
+            cells.retain(|_| self.rng.random::<f64>() >= r.miss_rate);
+        }
         let (w, h) = (spec.width as f32, spec.height as f32);
         let gauss = |sd: f64, rng: &mut ChaCha8Rng| -> f32 {
             // A standard deviation of 0 adds nothing; validate() keeps it finite.
@@ -154,6 +167,7 @@ mod tests {
         let rates = NoiseRates {
             centre_px: 2.0,
             distance_m: 0.5,
+            miss_rate: 0.0,
             false_per_frame: 0.25,
         };
         let spec = GridSpec::default();
@@ -186,11 +200,47 @@ mod tests {
     }
 
     #[test]
+    fn a_miss_rate_drops_that_share_of_the_detections_and_adds_none() {
+        let rates = NoiseRates {
+            miss_rate: 0.4,
+            ..NoiseRates::default()
+        };
+        let spec = GridSpec::default();
+        let mut n = DetectionNoise::new(rates, 3).unwrap();
+        let mut kept = 0;
+        for _ in 0..5000 {
+            let mut cells = vec![cell(), cell()];
+            n.apply(&mut cells, &spec);
+            assert!(
+                cells.iter().all(|c| *c == cell()),
+                "kept ones are unchanged"
+            );
+            kept += cells.len();
+        }
+        let missed = 1.0 - kept as f64 / 10_000.0;
+        assert!((missed - 0.4).abs() < 0.02, "{missed}");
+        let all = NoiseRates {
+            miss_rate: 1.0,
+            ..NoiseRates::default()
+        };
+        let mut cells = vec![cell()];
+        DetectionNoise::new(all, 3)
+            .unwrap()
+            .apply(&mut cells, &spec);
+        assert!(cells.is_empty());
+    }
+
+    #[test]
     fn bad_rates_are_refused_by_name() {
         let bad = NoiseRates {
             distance_m: f64::NAN,
             ..NoiseRates::default()
         };
         assert_eq!(DetectionNoise::new(bad, 0).err().unwrap().key, "distance_m");
+        let over = NoiseRates {
+            miss_rate: 1.5,
+            ..NoiseRates::default()
+        };
+        assert_eq!(DetectionNoise::new(over, 0).err().unwrap().key, "miss_rate");
     }
 }

@@ -173,6 +173,10 @@ pub struct MappedGate {
     pub last_seen: u64,
     /// Bit i: observed i frames ago (the last 64 frames).
     pub recent: u64,
+    /// Once observed in `confirm_observations` of `confirm_window_frames` frames: seen as
+    /// a gate in view is, waiting (up to `candidate_frames`) for the views from elsewhere
+    /// that confirm it.
+    pub dense: bool,
     /// Confirmed once, confirmed until it loses its support.
     pub confirmed: bool,
     /// Frames in a row in which the camera looked at it from within the range window
@@ -256,7 +260,10 @@ impl MappedGate {
             self.estimate(config);
             self.relearn_if_moved(config);
         }
-        if self.observed_within(config.confirm_window_frames) >= config.confirm_observations
+        if self.observed_within(config.confirm_window_frames) >= config.confirm_observations {
+            self.dense = true;
+        }
+        if self.dense
             && self.baseline_m() >= config.confirm_baseline_m
             && config.gate_height_m.contains(self.position.z)
         {
@@ -548,8 +555,12 @@ pub struct MapConfig {
     /// ... and with its centre at a height within this range (gates stand on the floor).
     pub gate_height_m: HeightRange,
     /// A gate not yet confirmed is forgotten after this many frames without an
-    /// observation (a false detection rarely repeats in the same place).
+    /// observation (a false detection rarely repeats in the same place) ...
     pub tentative_frames: u64,
+    /// ... or, once seen in most frames of a window (`MappedGate::dense`), after this many:
+    /// a gate seen densely from one stretch of the flight (a slow start, a turn) waits
+    /// for the next pass to see it from elsewhere.
+    pub candidate_frames: u64,
     /// A gate, confirmed or not, loses its support and is dropped after this many frames
     /// in a row in which the camera looked at it from within `visible_range_m` and
     /// within `visible_half_angle_rad` of its axis and nothing was observed of it (the
@@ -609,6 +620,9 @@ impl Default for MapConfig {
             confirm_baseline_m: 1.0,
             gate_height_m: HeightRange { min: 0.5, max: 4.0 },
             tentative_frames: 10,
+            // Three seconds at 30 Hz: about the gap to the next pass at a racing gate
+            // (docs/MAP.md, "Confirmation").
+            candidate_frames: 90,
             lost_after_frames: 60,
             visible_range_m: 3.0,
             visible_half_angle_rad: 0.6,
@@ -709,6 +723,9 @@ impl MapConfig {
         }
         if self.tentative_frames == 0 {
             return bad("tentative_frames", "must be at least 1");
+        }
+        if self.candidate_frames < self.tentative_frames {
+            return bad("candidate_frames", "must be at least tentative_frames");
         }
         if !positive(self.visible_range_m) {
             return bad("visible_range_m", "must be a positive distance");
@@ -854,6 +871,7 @@ impl GateMap {
                 observations: 0,
                 last_seen: 0,
                 recent: 0,
+                dense: false,
                 confirmed: false,
                 unseen_in_view: 0,
                 views: Vec::new(),
@@ -875,7 +893,12 @@ impl GateMap {
         let frame = self.frame;
         self.gates.retain(|g| {
             let lost = config.lost_after_frames > 0 && g.unseen_in_view >= config.lost_after_frames;
-            !lost && (g.is_confirmed() || frame - g.last_seen < config.tentative_frames)
+            let wait = if g.dense {
+                config.candidate_frames
+            } else {
+                config.tentative_frames
+            };
+            !lost && (g.is_confirmed() || frame - g.last_seen < wait)
         });
         self.merge_confirmed();
         used
@@ -1337,6 +1360,58 @@ mod tests {
         assert_eq!(counted.confirmed().count(), 1);
     }
 
+    /// A gate seen in most frames from one stretch (too short a baseline to confirm it)
+    /// waits `candidate_frames` for a view from elsewhere: three frames of the next pass
+    /// confirm it. A tentative gate waiting only `tentative_frames` is forgotten in the
+    /// gap, and the next pass starts it afresh, unconfirmed; a dense gate never seen
+    /// again is forgotten after `candidate_frames`.
+    #[test]
+    fn a_gate_seen_densely_from_one_stretch_waits_for_the_next_pass_to_confirm_it() {
+        let gate = Vector3::new(3.0, 0.0, 1.5);
+        let fly = |config: MapConfig, second_pass: bool| {
+            let mut map = GateMap::new(config);
+            for k in 0..20 {
+                let camera = Vector3::new(0.02 * k as f64, 0.0, 1.5);
+                map.update(None, &[seen_from(camera, gate, 0.0)]);
+            }
+            assert!(map.gates()[0].dense);
+            assert_eq!(map.confirmed().count(), 0, "0.4 m of baseline");
+            for _ in 0..45 {
+                map.update(None, &[]);
+            }
+            if second_pass {
+                for k in 0..3 {
+                    let camera = Vector3::new(1.5 + 0.1 * k as f64, 1.8, 1.5);
+                    map.update(None, &[seen_from(camera, gate, 0.0)]);
+                }
+            }
+            map
+        };
+        let config = MapConfig::default();
+        assert_eq!((config.tentative_frames, config.candidate_frames), (10, 90));
+        let waited = fly(config, true);
+        let confirmed: Vec<_> = waited.confirmed().collect();
+        assert_eq!(confirmed.len(), 1, "{:?}", waited.gates());
+        assert!((confirmed[0].position - gate).norm() < 1e-6);
+        assert_eq!(confirmed[0].observations, 23);
+        let forgot = fly(
+            MapConfig {
+                candidate_frames: config.tentative_frames,
+                ..config
+            },
+            true,
+        );
+        assert_eq!(forgot.gates().len(), 1);
+        assert_eq!(forgot.gates()[0].observations, 3, "started afresh");
+        assert_eq!(forgot.confirmed().count(), 0);
+        let mut unseen = fly(config, false);
+        assert_eq!(unseen.gates().len(), 1, "still waiting after 45 frames");
+        for _ in 0..45 {
+            unseen.update(None, &[]);
+        }
+        assert!(unseen.gates().is_empty(), "forgotten after 90");
+    }
+
     #[test]
     fn observations_outside_the_range_window_are_ignored() {
         let config = MapConfig::default();
@@ -1616,7 +1691,7 @@ mod tests {
     fn settings_that_cannot_work_are_named() {
         assert_eq!(MapConfig::default().validate(), Ok(()));
         type Spoil = fn(&mut MapConfig);
-        let cases: [(&str, Spoil); 11] = [
+        let cases: [(&str, Spoil); 12] = [
             ("min_range_m", |c| c.min_range_m = c.max_range_m + 1.0),
             ("gating_m", |c| c.gating_m = 0.0),
             ("sigma_range_m", |c| {
@@ -1631,6 +1706,9 @@ mod tests {
             ("confirm_baseline_m", |c| c.confirm_baseline_m = -1.0),
             ("gate_height_m", |c| c.gate_height_m.min = 5.0),
             ("visible_half_angle_rad", |c| c.visible_half_angle_rad = 2.0),
+            ("candidate_frames", |c| {
+                c.candidate_frames = c.tentative_frames - 1
+            }),
         ];
         for (key, spoil) in cases {
             let mut c = MapConfig::default();

@@ -41,6 +41,10 @@ pub struct MapOptions {
     /// Frames a gate not yet confirmed waits for its next observation.
     #[arg(long, default_value_t = MapConfig::default().tentative_frames)]
     pub tentative_frames: u64,
+    /// ... or, once it was observed in most frames of the confirmation window, this many
+    /// (waiting for a view from elsewhere to confirm it)
+    #[arg(long, default_value_t = MapConfig::default().candidate_frames)]
+    pub candidate_frames: u64,
     /// The largest Mahalanobis distance (squared) of an observation to its gate.
     #[arg(long, default_value_t = MapConfig::default().gating_chi2)]
     pub gating_chi2: f64,
@@ -120,6 +124,7 @@ impl MapOptions {
             confirm_observations: self.confirm_observations,
             confirm_window_frames: self.confirm_window_frames,
             tentative_frames: self.tentative_frames,
+            candidate_frames: self.candidate_frames,
             gating_chi2: self.gating_chi2,
             sigma_range_m: self.sigma_range_m,
             sigma_range_per_m: self.sigma_range_per_m,

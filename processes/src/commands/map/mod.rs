@@ -59,6 +59,9 @@ pub struct MapArgs {
     /// ... the distance off by this standard deviation, metres ...
     #[arg(long, default_value_t = 0.0)]
     pub noise_distance_m: f64,
+    /// ... each detection missed (dropped) with this probability ...
+    #[arg(long, default_value_t = 0.0)]
+    pub miss_rate: f64,
     /// ... and this many false detections a frame on average, anywhere in the image.
     #[arg(long, default_value_t = 0.0)]
     pub false_per_frame: f64,
@@ -310,6 +313,7 @@ pub fn replay_traced(
     let rates = NoiseRates {
         centre_px: args.noise_centre_px,
         distance_m: args.noise_distance_m,
+        miss_rate: args.miss_rate,
         false_per_frame: args.false_per_frame,
     };
     let mut noise = DetectionNoise::new(rates, args.noise_seed)?;

@@ -263,7 +263,9 @@ impl MappedGate {
         if self.observed_within(config.confirm_window_frames) >= config.confirm_observations {
             self.dense = true;
         }
-        if self.dense
+        // A confirmed gate stays confirmed: no baseline to compute for it.
+        if !self.confirmed
+            && self.dense
             && self.baseline_m() >= config.confirm_baseline_m
             && config.gate_height_m.contains(self.position.z)
         {

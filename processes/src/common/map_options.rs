@@ -42,7 +42,7 @@ pub struct MapOptions {
     #[arg(long, default_value_t = MapConfig::default().tentative_frames)]
     pub tentative_frames: u64,
     /// ... or, once it was observed in most frames of the confirmation window, this many
-    /// (waiting for a view from elsewhere to confirm it)
+    /// (waiting for a view from elsewhere to confirm it).
     #[arg(long, default_value_t = MapConfig::default().candidate_frames)]
     pub candidate_frames: u64,
     /// The largest Mahalanobis distance (squared) of an observation to its gate.

@@ -294,27 +294,42 @@ pub fn check_pipeline(pipeline: &Path, recording: &Path) -> Output {
 }
 
 /// At most three stacks at once: each is six processes with a real-time camera, and on
-/// a 2-core machine more would starve their heartbeats into false hangs.
-pub struct Slot;
+/// a 2-core machine more would starve their heartbeats into false hangs. A test whose
+/// inputs come from a real-time peer of its own (the ROS 2 graph's poses) takes all three
+/// (`Slot::alone`): beside two other stacks its peer's poses came more than the pose
+/// stage's 100 ms late.
+pub struct Slot(usize);
+
+const SLOTS: usize = 3;
 
 static RUNNING: (std::sync::Mutex<usize>, std::sync::Condvar) =
     (std::sync::Mutex::new(0), std::sync::Condvar::new());
 
 impl Slot {
     pub fn take() -> Self {
+        Self::take_n(1)
+    }
+
+    /// Every slot: the stack runs with no other beside it.
+    pub fn alone() -> Self {
+        Self::take_n(SLOTS)
+    }
+
+    fn take_n(k: usize) -> Self {
         let mut n = RUNNING.0.lock().unwrap_or_else(|e| e.into_inner());
-        while *n >= 3 {
+        while *n + k > SLOTS {
             n = RUNNING.1.wait(n).unwrap_or_else(|e| e.into_inner());
         }
-        *n += 1;
-        Slot
+        *n += k;
+        Slot(k)
     }
 }
 
 impl Drop for Slot {
     fn drop(&mut self) {
-        *RUNNING.0.lock().unwrap_or_else(|e| e.into_inner()) -= 1;
-        RUNNING.1.notify_one();
+        *RUNNING.0.lock().unwrap_or_else(|e| e.into_inner()) -= self.0;
+        // A waiter for every slot and waiters for one may both be waiting.
+        RUNNING.1.notify_all();
     }
 }
 

@@ -46,7 +46,7 @@ fn the_map_reaches_a_ros_2_graph_and_its_poses_drive_the_stack() {
     let Some(python) = peer_python() else {
         return;
     };
-    let _slot = Slot::take();
+    let _slot = Slot::alone();
     let rec = recording();
     let tmp = tempfile::tempdir().unwrap();
     let d = domain("ros2");

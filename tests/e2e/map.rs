@@ -20,6 +20,12 @@ fn the_shipped_weights_map_the_default_flight() {
     for g in &confirmed {
         assert!(g["observations"].as_u64().unwrap() >= 10, "{g}");
         assert!(g["error_m"].as_f64().unwrap() <= 0.3, "{g}");
+        // The network's offsets across the rays as the fitted views measure them (h, v).
+        let lateral = g["lateral_bias_m"].as_array().unwrap();
+        assert!(
+            lateral.len() == 2 && lateral.iter().all(|v| v.as_f64().unwrap().is_finite()),
+            "{g}"
+        );
     }
     let (mean, max) = (
         r["map_error_m"][0].as_f64().unwrap(),

@@ -2,9 +2,7 @@
 //! of the labelling in [`crate::labels`]) and a gate map that associates observations
 //! with gates and filters them over time.
 
-use std::ops::AddAssign;
-
-use nalgebra::{Matrix3, Matrix4, Point2, Vector3, Vector4};
+use nalgebra::{Matrix3, Matrix3x6, Matrix6, Point2, Vector3, Vector6};
 
 use crate::camera::{Extrinsics, KannalaBrandt};
 use crate::grid::Detection;
@@ -168,6 +166,10 @@ pub struct MappedGate {
     /// The network's distance to this gate less the true one, metres, as the fitted
     /// views measure it (0 where none are, or `bias_from_fits` is off).
     pub range_bias: f64,
+    /// The network's shared offset across the rays, metres along each ray's horizontal
+    /// and vertical axis, as the fitted views measure it (0 where none are, or
+    /// `lateral_from_fits` is off).
+    pub lateral_bias: [f64; 2],
     pub observations: u32,
     /// The map update (frame) that last observed it.
     pub last_seen: u64,
@@ -231,8 +233,15 @@ impl MappedGate {
     /// keeping a tentative gate) or only adds its bearing (to a confirmed gate).
     fn add_observation(&mut self, o: &Observation, frame: u64, far: Far, config: &MapConfig) {
         let kind = far != Far::Near;
-        let fitted = config.bias_from_fits && o.fitted && !kind && o.range <= FIT_TRUSTED_RANGE_M;
-        if far != Far::Counted {
+        let range = if config.trust_fits_by_map {
+            (self.position - o.camera).norm()
+        } else {
+            o.range
+        };
+        let trusted = range <= FIT_TRUSTED_RANGE_M;
+        let fitted = config.bias_from_fits && o.fitted && !kind && trusted;
+        let bearing = matches!(far, Far::Near | Far::Bearing);
+        if bearing {
             let newest = self
                 .views
                 .iter_mut()
@@ -248,15 +257,19 @@ impl MappedGate {
                 }
             }
         }
-        if far != Far::Bearing {
-            self.observations += 1;
-            self.last_seen = frame;
-            self.recent |= 1;
+        match far {
+            Far::Near | Far::Counted => {
+                self.observations += 1;
+                self.last_seen = frame;
+                self.recent |= 1;
+            }
+            Far::Kept => self.last_seen = frame,
+            Far::Bearing => {}
         }
         if far == Far::Near {
             self.unseen_in_view = 0;
         }
-        if far != Far::Counted {
+        if bearing {
             self.estimate(config);
             self.relearn_if_moved(config);
         }
@@ -300,42 +313,62 @@ impl MappedGate {
             self.yaw = relearnt.yaw;
             self.yaw_variance = relearnt.yaw_variance;
             self.range_bias = relearnt.range_bias;
+            self.lateral_bias = relearnt.lateral_bias;
         }
     }
 
     /// The position that best fits every view (iteratively reweighted least squares with
     /// Huber weights, so that a view far from the others, such as a false detection
     /// that fell near the gate, pulls little), its covariance, and the yaw. Where some
-    /// views have fitted distances (`View::fitted`, free of the network's bias to this
-    /// gate) and `bias_from_fits` is on, the bias of the network's distance is a fourth
-    /// unknown, with `sigma_range_bias_m` as its prior: the fitted views measure it
-    /// along the very rays that cannot separate it from the position.
+    /// views have fitted outlines (`View::fitted`, free of the network's bias to this
+    /// gate), the network's errors that every frame of the gate shares are unknowns
+    /// beside the position, each with its prior: the bias of its distance
+    /// (`bias_from_fits`, `sigma_range_bias_m`) and its offset across the rays, along
+    /// each ray's horizontal and vertical axis (`lateral_from_fits`,
+    /// `sigma_lateral_bias_m`). The fitted views measure them where the network's own
+    /// views cannot tell them from the position.
     fn estimate(&mut self, config: &MapConfig) {
-        let anchored = config.bias_from_fits
-            && config.sigma_range_bias_m > 0.0
-            && self.views.iter().any(|v| v.fitted && !v.far);
+        let fits = self.views.iter().any(|v| v.fitted && !v.far);
+        let anchored = config.bias_from_fits && config.sigma_range_bias_m > 0.0 && fits;
+        let lateral_estimated =
+            config.lateral_from_fits && config.sigma_lateral_bias_m > 0.0 && fits;
+        // What each unknown beyond the position enters: the bias the network's near
+        // distances, the offsets every view of the network's outline.
+        let jacobian = |v: &View, d: &Vector3<f64>| {
+            let mut j = Matrix3x6::zeros();
+            j.fixed_view_mut::<3, 3>(0, 0)
+                .copy_from(&Matrix3::identity());
+            if anchored && !v.far && !v.fitted {
+                j.set_column(3, d);
+            }
+            if lateral_estimated && !v.fitted {
+                let [h, w] = across_axes(d);
+                j.set_column(4, &h);
+                j.set_column(5, &w);
+            }
+            j
+        };
         // Least squares first (every weight 1), the ranges from the views' own positions,
         // then Huber's weights from each estimate in turn.
-        let mut x = self.views.iter().map(|v| v.position).sum::<Vector3<f64>>()
+        let mut theta = Vector6::zeros();
+        let mean = self.views.iter().map(|v| v.position).sum::<Vector3<f64>>()
             / self.views.len().max(1) as f64;
-        let mut bias = 0.0;
+        theta.fixed_rows_mut::<3>(0).copy_from(&mean);
         let mut fit = None;
         for iteration in 0..ROBUST_ITERATIONS {
-            let before = x;
-            let (mut n, mut rhs) = (Matrix4::zeros(), Vector4::zeros());
+            let before = theta;
+            let x: Vector3<f64> = theta.fixed_rows::<3>(0).into_owned();
+            let (mut n, mut rhs) = (Matrix6::zeros(), Vector6::zeros());
             let mut towards_bias = Vector3::zeros();
             // How the normal equations' right side moves with a shared offset along each
-            // of the two axes across the rays (the last row: through the bias unknown).
-            let mut towards_lateral = [Vector4::zeros(); 2];
+            // of the two axes across the rays, of the views whose offset is not an
+            // unknown: every view, or where it is estimated, the fitted ones.
+            let mut towards_lateral = [Vector6::zeros(); 2];
             for v in &mut self.views {
                 let a = v.information(&x, config);
                 let d = v.ray();
-                let biased = !v.far && !v.fitted;
-                let e = if anchored && biased {
-                    x + d * bias - v.position
-                } else {
-                    x - v.position
-                };
+                let j = jacobian(v, &d);
+                let e = j * theta - v.position;
                 let r = (e.transpose() * a * e)[(0, 0)].max(0.0).sqrt();
                 v.weight = if iteration == 0 || r <= HUBER_K {
                     1.0
@@ -343,70 +376,55 @@ impl MappedGate {
                     HUBER_K / r
                 };
                 let aw = a * v.weight;
-                n.fixed_view_mut::<3, 3>(0, 0).add_assign(&aw);
-                rhs.fixed_rows_mut::<3>(0).add_assign(&(aw * v.position));
+                let jta = j.transpose() * aw;
+                n += jta * j;
+                rhs += jta * v.position;
                 if !v.far {
                     towards_bias += aw * d;
                 }
-                for (t, u) in towards_lateral.iter_mut().zip(across_axes(&d)) {
-                    let au = aw * u;
-                    t.fixed_rows_mut::<3>(0).add_assign(&au);
-                    if anchored && biased {
-                        t[3] += d.dot(&au);
+                if !lateral_estimated || v.fitted {
+                    for (t, u) in towards_lateral.iter_mut().zip(across_axes(&d)) {
+                        *t += jta * u;
                     }
                 }
-                if anchored && biased {
-                    let ad = aw * d;
-                    n.fixed_view_mut::<3, 1>(0, 3).add_assign(&ad);
-                    n.fixed_view_mut::<1, 3>(3, 0).add_assign(&ad.transpose());
-                    n[(3, 3)] += d.dot(&ad);
-                    rhs[3] += ad.dot(&v.position);
-                }
             }
-            let solved = if anchored {
-                n[(3, 3)] += config.sigma_range_bias_m.powi(-2);
-                n.try_inverse().map(|p| {
-                    let theta = p * rhs;
-                    (
-                        theta.fixed_rows::<3>(0).into_owned(),
-                        theta[3],
-                        p.fixed_view::<3, 3>(0, 0).into_owned(),
-                        towards_lateral.map(|t| (p * t).fixed_rows::<3>(0).into_owned()),
-                    )
-                })
+            // The priors; an unknown not estimated stays 0.
+            n[(3, 3)] += if anchored {
+                config.sigma_range_bias_m.powi(-2)
             } else {
-                let n3: Matrix3<f64> = n.fixed_view::<3, 3>(0, 0).into_owned();
-                n3.try_inverse().map(|p| {
-                    (
-                        p * rhs.fixed_rows::<3>(0),
-                        0.0,
-                        p,
-                        towards_lateral.map(|t| p * t.fixed_rows::<3>(0)),
-                    )
-                })
+                1.0
             };
-            let Some((xn, b, p, lateral)) = solved else {
+            for k in 4..6 {
+                n[(k, k)] += if lateral_estimated {
+                    config.sigma_lateral_bias_m.powi(-2)
+                } else {
+                    1.0
+                };
+            }
+            let Some(p) = n.try_inverse() else {
                 break;
             };
-            x = xn;
-            bias = b;
-            fit = Some((p, towards_bias, lateral));
-            if iteration > 0 && (x - before).norm() < 1e-4 {
+            theta = p * rhs;
+            let marginal: Matrix3<f64> = p.fixed_view::<3, 3>(0, 0).into_owned();
+            let lateral = towards_lateral.map(|t| (p * t).fixed_rows::<3>(0).into_owned());
+            fit = Some((marginal, towards_bias, lateral));
+            if iteration > 0 && (theta - before).fixed_rows::<3>(0).norm() < 1e-4 {
                 break;
             }
         }
-        let Some((p, towards_bias, lateral)) =
-            fit.filter(|_| x.iter().all(|v| v.is_finite()) && bias.is_finite())
+        let Some((p, towards_bias, lateral)) = fit.filter(|_| theta.iter().all(|v| v.is_finite()))
         else {
             return;
         };
-        self.position = x;
-        self.range_bias = bias;
+        self.position = theta.fixed_rows::<3>(0).into_owned();
+        self.range_bias = theta[3];
+        self.lateral_bias = [theta[4], theta[5]];
         self.fit_covariance = (p + p.transpose()) * 0.5;
-        // The shared offset across the rays, considered (Schmidt) as the range bias is
-        // below: S_u = P sum(A u) is the position's sensitivity to an offset along the
-        // across-ray axis u of every view. From one direction S_u is u itself and the
-        // offset passes whole into the position; from opposite sides it cancels.
+        // The shared offset across the rays that no unknown takes, considered (Schmidt)
+        // as the range bias is below: S_u = P sum(J^T A u) is the position's sensitivity
+        // to an offset along the across-ray axis u of every such view. From one direction
+        // S_u is u itself and the offset passes whole into the position; from opposite
+        // sides it cancels.
         let shared = lateral
             .iter()
             .map(|s| s * s.transpose())
@@ -474,8 +492,11 @@ const FIT_TRUSTED_RANGE_M: f64 = 3.0;
 enum Far {
     /// Within the range window: a view, and a count.
     Near,
-    /// Beyond it, of a tentative gate: a count only (its position too poor to use).
+    /// Beyond it, of a tentative gate: a count only (its position too poor to use) ...
     Counted,
+    /// ... or without `far_counts`, only a sign that the gate is still there: it keeps
+    /// the gate from being forgotten, and counts towards nothing.
+    Kept,
     /// Beyond it, of a confirmed gate, with `far_bearings`: its bearing only.
     Bearing,
 }
@@ -518,11 +539,19 @@ pub struct MapConfig {
     /// Estimate that bias where the gate has views with fitted distances (which do not
     /// share it), rather than only considering it in the covariance.
     pub bias_from_fits: bool,
+    /// A fit counts as free of the bias within 3 m by the gate's distance in the map
+    /// rather than by its own: a window on the fit's own distance keeps, near its edge,
+    /// the fits that came out short (docs/MAP.md, "The fit trusted by the map's
+    /// distance").
+    pub trust_fits_by_map: bool,
     /// Standard deviation of the offset across the ray, metres at the gate, that every
     /// detection of one gate shares (the network marks one gate's centre off the same way
-    /// in every frame): considered in the published covariance, never estimated, so a
-    /// gate seen from one direction keeps it however many views it has.
+    /// in every frame): considered in the published covariance, so a gate seen from one
+    /// direction keeps it however many views it has ...
     pub sigma_lateral_bias_m: f64,
+    /// ... and, where the gate has views with fitted outlines (which do not share it),
+    /// estimated from them as the distance bias is.
+    pub lateral_from_fits: bool,
     /// Standard deviation of the bearing, radians.
     pub sigma_bearing_rad: f64,
     pub sigma_yaw_rad: f64,
@@ -534,8 +563,12 @@ pub struct MapConfig {
     /// ... except that up to this far they count towards the confirmation of a gate whose
     /// estimate their ray passes (0: none) ...
     pub far_range_m: f64,
-    /// ... and add their bearing to a confirmed gate's estimate.
+    /// ... and add their bearing to a confirmed gate's estimate. Without `far_counts`
+    /// they count towards nothing and only keep a tentative gate their ray passes from
+    /// being forgotten (a gate in view whose distance the network puts beyond the
+    /// window for a stretch of frames).
     pub far_bearings: bool,
+    pub far_counts: bool,
     /// A new view of a gate starts once the camera is this far from where the gate's
     /// newest view began, metres.
     pub view_spacing_m: f64,
@@ -599,20 +632,27 @@ impl Default for MapConfig {
             sigma_range_per_m: 0.0,
             sigma_range_bias_m: 0.5,
             bias_from_fits: true,
+            // Better on 11 of 13 racing flights, and past the target on the default run
+            // (0.27 -> 0.31 m): off (docs/MAP.md).
+            trust_fits_by_map: false,
             // The RMS over 44 mapped gates of their detections' mean offset across the
             // ray, 0.093 to 0.096 m (docs/MAP.md, "What every view of a gate shares").
             sigma_lateral_bias_m: 0.1,
+            lateral_from_fits: true,
             sigma_bearing_rad: 0.12,
             sigma_yaw_rad: 0.3,
             min_confidence: 0.5,
             min_range_m: 1.0,
             max_range_m: 4.0,
-            // Off: counted, detections beyond 4 m find gates sooner with the shipped
-            // weights and confirm false gates with the full-light-only ones; as bearings
-            // they help some flights and pull gates where other gates' rays cross on
-            // others (docs/MAP.md).
-            far_range_m: 0.0,
+            // Detections out to 5 m only keep a tentative gate: counted, they find gates
+            // sooner with the shipped weights and confirm false gates with the
+            // full-light-only ones; keeping only, they bridge a stretch the network puts a
+            // gate in view beyond 4 m (seed 64's first gate 11.5 -> 1.2 s) and confirm no
+            // false gate more with those weights. As bearings they help some flights and
+            // pull gates where other gates' rays cross on others (docs/MAP.md).
+            far_range_m: 5.0,
             far_bearings: false,
+            far_counts: false,
             view_spacing_m: 0.5,
             view_correlation: 0.5,
             max_views: 64,
@@ -870,6 +910,7 @@ impl GateMap {
                 fit_covariance: covariance,
                 yaw_variance: config.sigma_yaw_rad.powi(2),
                 range_bias: 0.0,
+                lateral_bias: [0.0; 2],
                 observations: 0,
                 last_seen: 0,
                 recent: 0,
@@ -910,7 +951,8 @@ impl GateMap {
     /// ray passes nearest (chi-square with two degrees of
     /// freedom across the ray, 9.21 the 99 % quantile; its distance within `gating_m` of
     /// the gate's), one per gate not yet observed in this frame, and counts towards a
-    /// tentative gate's confirmation, or (`far_bearings`) adds its bearing to a confirmed
+    /// tentative gate's confirmation (without `far_counts`, only keeps it), or
+    /// (`far_bearings`) adds its bearing to a confirmed
     /// gate. They never start a gate, nor move a tentative one.
     fn add_bearings(&mut self, observations: &[Observation], taken: &mut [bool]) -> usize {
         let config = self.config;
@@ -957,8 +999,10 @@ impl GateMap {
         for (k, i) in closest_first(pairs, &mut assigned, taken) {
             let far = if self.gates[i].is_confirmed() {
                 Far::Bearing
-            } else {
+            } else if config.far_counts {
                 Far::Counted
+            } else {
+                Far::Kept
             };
             self.gates[i].add_observation(&observations[k], self.frame, far, &config);
             used += 1;
@@ -1427,6 +1471,43 @@ mod tests {
     }
 
     #[test]
+    fn far_detections_keep_a_gate_in_view_without_counting_towards_it() {
+        // A gate 3 m away seen in 6 frames, then for 15 frames the network puts it 4.6 m
+        // away (beyond the window), then near again. Kept by the far detections along its
+        // ray (the default) it is the same gate afterwards, its count only the near ones;
+        // without them it is forgotten and started afresh; counted, they make it dense.
+        let gate = Vector3::new(3.0, 0.0, 1.5);
+        let camera = Vector3::new(0.0, 0.0, 1.5);
+        let fly = |config: MapConfig| {
+            let mut map = GateMap::new(config);
+            for k in 0..22 {
+                let error = if (6..21).contains(&k) { 1.6 } else { 0.0 };
+                map.update(None, &[seen_from(camera, gate, error)]);
+            }
+            map
+        };
+        let keeping = MapConfig::default();
+        assert!(keeping.far_range_m > 4.6 && !keeping.far_counts);
+        let summary = |map: &GateMap| {
+            map.gates()
+                .iter()
+                .map(|g| (g.id, g.observations, g.dense))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(summary(&fly(keeping)), [(0, 7, false)]);
+        let without = MapConfig {
+            far_range_m: 0.0,
+            ..keeping
+        };
+        assert_eq!(summary(&fly(without)), [(1, 1, false)]);
+        let counting = MapConfig {
+            far_counts: true,
+            ..keeping
+        };
+        assert_eq!(summary(&fly(counting)), [(0, 22, true)]);
+    }
+
+    #[test]
     fn one_gate_mapped_twice_is_merged_once_both_are_confirmed() {
         // Two estimates of one gate that grew apart before either was confirmed (far
         // enough for the Mahalanobis gate, nearer than merge_m): fused into one, the
@@ -1597,6 +1678,96 @@ mod tests {
         let g = g.confirmed().next().expect("confirmed, option off");
         assert!((g.position - gate).norm() > e + 0.1);
         assert!(g.views.iter().all(|v| !v.fitted));
+    }
+
+    #[test]
+    fn a_fit_is_trusted_by_the_gates_distance_in_the_map_or_by_its_own() {
+        // With `trust_fits_by_map`, a gate 3.2 m away: a fit that says 2.8 m is not
+        // trusted; from 2.8 m, one that says 3.2 m is.
+        let gate = Vector3::new(3.2, 0.0, 1.5);
+        let far_camera = Vector3::new(0.0, 0.0, 1.5);
+        let by_map = MapConfig {
+            trust_fits_by_map: true,
+            ..hovering()
+        };
+        let mut map = GateMap::new(by_map);
+        for _ in 0..5 {
+            map.update(None, &[seen_from(far_camera, gate, 0.0)]);
+        }
+        let short_fit = Observation {
+            fitted: true,
+            ..seen_from(far_camera, gate, -0.4)
+        };
+        map.update(None, &[short_fit]);
+        assert_eq!(map.gates().len(), 1);
+        assert!(map.gates()[0].views.iter().all(|v| !v.fitted));
+        let near_camera = Vector3::new(0.4, 0.0, 1.5);
+        let long_fit = Observation {
+            fitted: true,
+            ..seen_from(near_camera, gate, 0.4)
+        };
+        map.update(None, &[long_fit]);
+        assert_eq!(map.gates().len(), 1);
+        assert!(map.gates()[0].views.iter().any(|v| v.fitted));
+        // By its own distance, the short fit is trusted.
+        let mut map = GateMap::new(hovering());
+        for _ in 0..5 {
+            map.update(None, &[seen_from(far_camera, gate, 0.0)]);
+        }
+        map.update(None, &[short_fit]);
+        assert!(map.gates()[0].views.iter().any(|v| v.fitted));
+    }
+
+    #[test]
+    fn fitted_outlines_measure_the_networks_offset_across_the_rays() {
+        // Every one of the network's detections along one approach marks the gate's
+        // centre 0.25 m high; the fitted third do not. From one direction the offset is
+        // the position's own, so only the fits tell it apart. Off, much of it stays in
+        // the map; estimated, it is measured (held towards 0 by its prior,
+        // `sigma_lateral_bias_m`, 0.1 m: a 2.5 sigma offset is taken in part) and the
+        // height error is under 0.6 of that.
+        let gate = Vector3::new(4.0, 1.0, 1.8);
+        let offset = 0.25;
+        let approach = |config: MapConfig| {
+            let mut map = GateMap::new(config);
+            for k in 0..60 {
+                let start = gate - Vector3::new(3.0 - 0.03 * k as f64, 0.3 * wobble(k, 2.0), 0.0);
+                let camera = look_at(start, gate);
+                let fitted = k % 3 == 0;
+                let mut o = Observation {
+                    fitted,
+                    ..observe(&camera, gate, 0.1 * wobble(k, 4.0), 0.02 * wobble(k, 1.0))
+                };
+                if !fitted {
+                    o.position.z += offset;
+                }
+                map.update(Some(&camera), &[o]);
+            }
+            map.confirmed().next().expect("confirmed").clone()
+        };
+        let off = approach(MapConfig {
+            lateral_from_fits: false,
+            ..MapConfig::default()
+        });
+        assert_eq!(off.lateral_bias, [0.0; 2]);
+        let dz_off = off.position.z - gate.z;
+        assert!(
+            dz_off > 0.1,
+            "height off by {dz_off} with the offset not estimated"
+        );
+        let estimated = approach(MapConfig::default());
+        let dz = estimated.position.z - gate.z;
+        assert!(
+            dz.abs() < 0.6 * dz_off,
+            "height off by {dz} estimated, {dz_off} not"
+        );
+        // The vertical axis across a level ray points down (ray x (ray x up)).
+        let [sideways, vertical] = estimated.lateral_bias;
+        assert!(
+            (-offset..-0.3 * offset).contains(&vertical) && sideways.abs() < 0.03,
+            "{:?}",
+            estimated.lateral_bias
+        );
     }
 
     #[test]

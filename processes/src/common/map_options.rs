@@ -31,6 +31,10 @@ pub struct MapOptions {
     /// ... and add their bearing to a confirmed gate's estimate.
     #[arg(long)]
     pub far_bearings: bool,
+    /// Whether those far detections count towards confirming a tentative gate; false:
+    /// they only keep it from being forgotten.
+    #[arg(long, action = clap::ArgAction::Set, default_value_t = MapConfig::default().far_counts)]
+    pub far_counts: bool,
     /// Observations before a gate is confirmed (published, and counted in the map's
     /// error).
     #[arg(long, default_value_t = MapConfig::default().confirm_observations)]
@@ -62,10 +66,18 @@ pub struct MapOptions {
     /// (they do not share it), rather than only widening the gate's covariance by it.
     #[arg(long, action = clap::ArgAction::Set, default_value_t = MapConfig::default().bias_from_fits)]
     pub bias_from_fits: bool,
+    /// Count a fit as free of the bias within 3 m by the gate's distance in the map, not
+    /// by the fit's own (which keeps the fits that came out short near the edge).
+    #[arg(long, action = clap::ArgAction::Set, default_value_t = MapConfig::default().trust_fits_by_map)]
+    pub trust_fits_by_map: bool,
     /// Standard deviation of the offset across the ray that every detection of one gate
     /// shares, metres: considered in each gate's published uncertainty.
     #[arg(long, default_value_t = MapConfig::default().sigma_lateral_bias_m)]
     pub sigma_lateral_bias_m: f64,
+    /// Estimate that offset where a gate has detections whose outline the range fit set
+    /// (they do not share it), as the distance bias is.
+    #[arg(long, action = clap::ArgAction::Set, default_value_t = MapConfig::default().lateral_from_fits)]
+    pub lateral_from_fits: bool,
     /// Standard deviation of a detection's bearing, radians.
     #[arg(long, default_value_t = MapConfig::default().sigma_bearing_rad)]
     pub sigma_bearing_rad: f64,
@@ -121,6 +133,7 @@ impl MapOptions {
             max_range_m: self.max_range_m,
             far_range_m: self.far_range_m,
             far_bearings: self.far_bearings,
+            far_counts: self.far_counts,
             confirm_observations: self.confirm_observations,
             confirm_window_frames: self.confirm_window_frames,
             tentative_frames: self.tentative_frames,
@@ -130,7 +143,9 @@ impl MapOptions {
             sigma_range_per_m: self.sigma_range_per_m,
             sigma_range_bias_m: self.sigma_range_bias_m,
             bias_from_fits: self.bias_from_fits,
+            trust_fits_by_map: self.trust_fits_by_map,
             sigma_lateral_bias_m: self.sigma_lateral_bias_m,
+            lateral_from_fits: self.lateral_from_fits,
             sigma_bearing_rad: self.sigma_bearing_rad,
             merge_m: self.merge_m,
             gate_count: self.gate_count,

@@ -115,6 +115,9 @@ pub struct MapGateReport {
     /// The network's distance to the gate less the true one, as its fitted views measure
     /// it, metres (0 without them).
     pub range_bias_m: f64,
+    /// The network's offset across the rays to the gate, along each ray's horizontal and
+    /// vertical (downward) axis, as its fitted views measure it, metres (0 without them).
+    pub lateral_bias_m: [f64; 2],
     /// Distance to the nearest true gate, metres.
     pub error_m: Option<f64>,
 }
@@ -530,6 +533,7 @@ pub fn replay_traced(
             views: g.views.len(),
             fitted_views: g.views.iter().filter(|v| v.fitted).count(),
             range_bias_m: g.range_bias,
+            lateral_bias_m: g.lateral_bias,
             error_m: nearest(&g.position),
         })
         .collect();

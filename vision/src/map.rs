@@ -332,8 +332,8 @@ impl MappedGate {
         let anchored = config.bias_from_fits && config.sigma_range_bias_m > 0.0 && fits;
         let lateral_estimated =
             config.lateral_from_fits && config.sigma_lateral_bias_m > 0.0 && fits;
-        // What each unknown beyond the position enters: the bias the network's near
-        // distances, the offsets every view of the network's outline.
+        // The views each unknown beyond the position enters: the range bias the
+        // network's near views, the offsets every view of the network's (near or far).
         let jacobian = |v: &View, d: &Vector3<f64>| {
             let mut j = Matrix3x6::zeros();
             j.fixed_view_mut::<3, 3>(0, 0)

@@ -560,14 +560,13 @@ pub struct MapConfig {
     /// Observations nearer or farther than these are ignored, metres ...
     pub min_range_m: f64,
     pub max_range_m: f64,
-    /// ... except that up to this far they count towards the confirmation of a gate whose
-    /// estimate their ray passes (0: none) ...
+    /// ... except that up to this far they keep a tentative gate whose estimate their
+    /// ray passes from being forgotten (0: none; a gate in view whose distance the
+    /// network puts beyond the window for a stretch of frames) ...
     pub far_range_m: f64,
-    /// ... and add their bearing to a confirmed gate's estimate. Without `far_counts`
-    /// they count towards nothing and only keep a tentative gate their ray passes from
-    /// being forgotten (a gate in view whose distance the network puts beyond the
-    /// window for a stretch of frames).
+    /// ... and add their bearing to a confirmed gate's estimate ...
     pub far_bearings: bool,
+    /// Whether those far detections also count towards the tentative gate's confirmation.
     pub far_counts: bool,
     /// A new view of a gate starts once the camera is this far from where the gate's
     /// newest view began, metres.

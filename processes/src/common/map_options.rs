@@ -24,15 +24,14 @@ pub struct MapOptions {
     /// Observations farther than this are ignored, metres ...
     #[arg(long, default_value_t = MapConfig::default().max_range_m)]
     pub max_range_m: f64,
-    /// ... except that up to this far they count towards confirming a gate their ray
-    /// passes, metres (0: none) ...
+    /// ... except that up to this far they keep a tentative gate their ray passes from
+    /// being forgotten, metres (0: none) ...
     #[arg(long, default_value_t = MapConfig::default().far_range_m)]
     pub far_range_m: f64,
     /// ... and add their bearing to a confirmed gate's estimate.
     #[arg(long)]
     pub far_bearings: bool,
-    /// Whether those far detections count towards confirming a tentative gate; false:
-    /// they only keep it from being forgotten.
+    /// Whether those far detections also count towards confirming the tentative gate.
     #[arg(long, action = clap::ArgAction::Set, default_value_t = MapConfig::default().far_counts)]
     pub far_counts: bool,
     /// Observations before a gate is confirmed (published, and counted in the map's

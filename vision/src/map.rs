@@ -233,12 +233,9 @@ impl MappedGate {
     /// keeping a tentative gate) or only adds its bearing (to a confirmed gate).
     fn add_observation(&mut self, o: &Observation, frame: u64, far: Far, config: &MapConfig) {
         let kind = far != Far::Near;
-        let range = if config.trust_fits_by_map {
-            (self.position - o.camera).norm()
-        } else {
-            o.range
-        };
-        let trusted = range <= FIT_TRUSTED_RANGE_M;
+        let trusted = config
+            .fit_trust
+            .trusts(o.range, (self.position - o.camera).norm());
         let fitted = config.bias_from_fits && o.fitted && !kind && trusted;
         let bearing = matches!(far, Far::Near | Far::Bearing);
         if bearing {
@@ -487,6 +484,61 @@ const FAR_SIGMA_RANGE_M: f64 = 3.0;
 /// (docs/MAP.md, "The gate's size as a range cue").
 const FIT_TRUSTED_RANGE_M: f64 = 3.0;
 
+/// Which distance decides that a fitted detection is near enough to be trusted
+/// (within `FIT_TRUSTED_RANGE_M`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FitTrust {
+    /// The fit's own distance: keeps, near the window's edge, the fits that came out
+    /// short and drops those that came out long, so the trusted fits lean short.
+    Own,
+    /// The gate's distance in the map, which does not depend on the fit's error.
+    Map,
+    /// Both: near the edge a fit far off either way is dropped, so the trusted fits
+    /// lean neither way and scatter less.
+    Both,
+}
+
+impl FitTrust {
+    /// Whether a fit that says `own_m`, of a gate the map has `map_m` away, is trusted.
+    pub fn trusts(self, own_m: f64, map_m: f64) -> bool {
+        let range = match self {
+            FitTrust::Own => own_m,
+            FitTrust::Map => map_m,
+            FitTrust::Both => own_m.max(map_m),
+        };
+        range <= FIT_TRUSTED_RANGE_M
+    }
+}
+
+impl std::fmt::Display for FitTrust {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            FitTrust::Own => "own",
+            FitTrust::Map => "map",
+            FitTrust::Both => "both",
+        })
+    }
+}
+
+/// A `FitTrust` named by anything but `own`, `map` or `both`.
+#[derive(Debug, thiserror::Error)]
+#[error("`{0}` is not a fit trust: say own, map or both")]
+pub struct FitTrustError(String);
+
+impl std::str::FromStr for FitTrust {
+    type Err = FitTrustError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "own" => Ok(FitTrust::Own),
+            "map" => Ok(FitTrust::Map),
+            "both" => Ok(FitTrust::Both),
+            _ => Err(FitTrustError(s.to_string())),
+        }
+    }
+}
+
 /// How an observation serves a gate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Far {
@@ -539,11 +591,9 @@ pub struct MapConfig {
     /// Estimate that bias where the gate has views with fitted distances (which do not
     /// share it), rather than only considering it in the covariance.
     pub bias_from_fits: bool,
-    /// A fit counts as free of the bias within 3 m by the gate's distance in the map
-    /// rather than by its own: a window on the fit's own distance keeps, near its edge,
-    /// the fits that came out short (docs/MAP.md, "The fit trusted by the map's
-    /// distance").
-    pub trust_fits_by_map: bool,
+    /// Which distance must be within 3 m for a fit to count as free of the bias: its
+    /// own, the gate's in the map, or both (docs/MAP.md, "Estimation").
+    pub fit_trust: FitTrust,
     /// Standard deviation of the offset across the ray, metres at the gate, that every
     /// detection of one gate shares (the network marks one gate's centre off the same way
     /// in every frame): considered in the published covariance, so a gate seen from one
@@ -633,7 +683,7 @@ impl Default for MapConfig {
             bias_from_fits: true,
             // Better on 11 of 13 racing flights, and past the target on the default run
             // (0.27 -> 0.31 m): off (docs/MAP.md).
-            trust_fits_by_map: false,
+            fit_trust: FitTrust::Both,
             // The RMS over 44 mapped gates of their detections' mean offset across the
             // ray, 0.093 to 0.096 m (docs/MAP.md, "What every view of a gate shares").
             sigma_lateral_bias_m: 0.1,
@@ -1680,41 +1730,42 @@ mod tests {
     }
 
     #[test]
-    fn a_fit_is_trusted_by_the_gates_distance_in_the_map_or_by_its_own() {
-        // With `trust_fits_by_map`, a gate 3.2 m away: a fit that says 2.8 m is not
-        // trusted; from 2.8 m, one that says 3.2 m is.
+    fn a_fit_is_trusted_by_its_own_distance_the_maps_or_both() {
+        // A gate the map has 3.2 m from `far` and 2.8 m from `near`; a fit is a view of
+        // its own once trusted.
         let gate = Vector3::new(3.2, 0.0, 1.5);
-        let far_camera = Vector3::new(0.0, 0.0, 1.5);
-        let by_map = MapConfig {
-            trust_fits_by_map: true,
-            ..hovering()
+        let far = Vector3::new(0.0, 0.0, 1.5);
+        let near = Vector3::new(0.4, 0.0, 1.5);
+        let trusted = |fit_trust: FitTrust, camera: Vector3<f64>, range_error: f64| {
+            let mut map = GateMap::new(MapConfig {
+                fit_trust,
+                ..hovering()
+            });
+            for _ in 0..5 {
+                map.update(None, &[seen_from(far, gate, 0.0)]);
+            }
+            let fit = Observation {
+                fitted: true,
+                ..seen_from(camera, gate, range_error)
+            };
+            map.update(None, &[fit]);
+            assert_eq!(map.gates().len(), 1);
+            map.gates()[0].views.iter().any(|v| v.fitted)
         };
-        let mut map = GateMap::new(by_map);
-        for _ in 0..5 {
-            map.update(None, &[seen_from(far_camera, gate, 0.0)]);
+        // From 3.2 m, a fit that says 2.8 m: near by its own distance only.
+        assert!(trusted(FitTrust::Own, far, -0.4));
+        assert!(!trusted(FitTrust::Map, far, -0.4));
+        assert!(!trusted(FitTrust::Both, far, -0.4));
+        // From 2.8 m, a fit that says 3.2 m: near by the map's distance only.
+        assert!(!trusted(FitTrust::Own, near, 0.4));
+        assert!(trusted(FitTrust::Map, near, 0.4));
+        assert!(!trusted(FitTrust::Both, near, 0.4));
+        // From 2.8 m, a fit that says 2.9 m: near by both.
+        for fit_trust in [FitTrust::Own, FitTrust::Map, FitTrust::Both] {
+            assert!(trusted(fit_trust, near, 0.1), "{fit_trust}");
         }
-        let short_fit = Observation {
-            fitted: true,
-            ..seen_from(far_camera, gate, -0.4)
-        };
-        map.update(None, &[short_fit]);
-        assert_eq!(map.gates().len(), 1);
-        assert!(map.gates()[0].views.iter().all(|v| !v.fitted));
-        let near_camera = Vector3::new(0.4, 0.0, 1.5);
-        let long_fit = Observation {
-            fitted: true,
-            ..seen_from(near_camera, gate, 0.4)
-        };
-        map.update(None, &[long_fit]);
-        assert_eq!(map.gates().len(), 1);
-        assert!(map.gates()[0].views.iter().any(|v| v.fitted));
-        // By its own distance, the short fit is trusted.
-        let mut map = GateMap::new(hovering());
-        for _ in 0..5 {
-            map.update(None, &[seen_from(far_camera, gate, 0.0)]);
-        }
-        map.update(None, &[short_fit]);
-        assert!(map.gates()[0].views.iter().any(|v| v.fitted));
+        assert_eq!("both".parse::<FitTrust>().ok(), Some(FitTrust::Both));
+        assert!("mean".parse::<FitTrust>().is_err());
     }
 
     #[test]

@@ -3,7 +3,7 @@
 
 use clap::Args;
 use gatelight_ipc::messages::MAX_GATES;
-use gatelight_vision::map::{HeightRange, MapConfig};
+use gatelight_vision::map::{FitTrust, HeightRange, MapConfig};
 
 #[derive(Debug, Args, Clone)]
 pub struct MapOptions {
@@ -65,10 +65,11 @@ pub struct MapOptions {
     /// (they do not share it), rather than only widening the gate's covariance by it.
     #[arg(long, action = clap::ArgAction::Set, default_value_t = MapConfig::default().bias_from_fits)]
     pub bias_from_fits: bool,
-    /// Count a fit as free of the bias within 3 m by the gate's distance in the map, not
-    /// by the fit's own (which keeps the fits that came out short near the edge).
-    #[arg(long, action = clap::ArgAction::Set, default_value_t = MapConfig::default().trust_fits_by_map)]
-    pub trust_fits_by_map: bool,
+    /// Which distance must be within 3 m for a fitted detection to count as free of the
+    /// network's bias: `own` (the fit's, which keeps the fits that came out short near
+    /// the edge), `map` (the gate's in the map) or `both`.
+    #[arg(long, default_value_t = MapConfig::default().fit_trust)]
+    pub fit_trust: FitTrust,
     /// Standard deviation of the offset across the ray that every detection of one gate
     /// shares, metres: considered in each gate's published uncertainty.
     #[arg(long, default_value_t = MapConfig::default().sigma_lateral_bias_m)]
@@ -142,7 +143,7 @@ impl MapOptions {
             sigma_range_per_m: self.sigma_range_per_m,
             sigma_range_bias_m: self.sigma_range_bias_m,
             bias_from_fits: self.bias_from_fits,
-            trust_fits_by_map: self.trust_fits_by_map,
+            fit_trust: self.fit_trust,
             sigma_lateral_bias_m: self.sigma_lateral_bias_m,
             lateral_from_fits: self.lateral_from_fits,
             sigma_bearing_rad: self.sigma_bearing_rad,

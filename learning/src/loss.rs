@@ -114,7 +114,7 @@ pub fn mse_grad(pred: &[f32], target: &[f32], weight: f64, grad: &mut [f32]) -> 
 }
 
 /// Values per grid cell.
-const CELL: usize = 5;
+pub(crate) const CELL: usize = 5;
 
 #[cfg(test)]
 mod tests {

@@ -29,7 +29,7 @@ use thiserror::Error;
 
 use crate::checkpoint::{self, CheckpointError, CheckpointMeta};
 use crate::data::SampleSet;
-use crate::loss::{LossWeights, gate_loss_grad};
+use crate::loss::{CELL, LossWeights, gate_loss_grad};
 use crate::methods::{Memory, MemoryBuffer, MethodKind, MethodParams, build};
 use crate::metrics::MetricsBuilder;
 use crate::optim::Schedule;
@@ -94,6 +94,11 @@ pub struct OnlineConfig {
     pub checkpoint: Option<PathBuf>,
     /// Steps between checkpoints [default: `publish_every`].
     pub checkpoint_every: Option<u64>,
+    /// Labels that may leave gates out (a gate map that has not confirmed every gate
+    /// yet): a cell where the deployed weights see a gate with at least this confidence,
+    /// and no labelled gate is within a cell of it, takes their output as its label, so
+    /// that a gate the labels do not hold yet is neither taught away nor scored as false.
+    pub keep_detections_above: Option<f32>,
 }
 
 #[derive(Debug, Error)]
@@ -177,6 +182,42 @@ pub struct StepReport {
     pub checkpoint_failed: Option<CheckpointError>,
 }
 
+/// Where `seen` (a network's output grid, `[rows, cols, 5]`, confidence first) has a
+/// gate with at least `threshold` confidence, and `labels` has no gate in that cell or
+/// the eight around it, the cell's label becomes `seen`'s: labels that may leave gates
+/// out keep what the network sees instead of teaching it away. Returns the cells kept.
+pub fn keep_unlabelled_detections(
+    labels: &mut [f32],
+    seen: &[f32],
+    cols: usize,
+    threshold: f32,
+) -> usize {
+    let cols = cols.max(1);
+    let rows = labels.len() / CELL / cols;
+    if rows == 0 || seen.len() != labels.len() {
+        return 0;
+    }
+    let labelled = |r: usize, c: usize, labels: &[f32]| {
+        (r.saturating_sub(1)..=(r + 1).min(rows - 1)).any(|rr| {
+            (c.saturating_sub(1)..=(c + 1).min(cols - 1))
+                .any(|cc| labels[(rr * cols + cc) * CELL] > 0.0)
+        })
+    };
+    let mut keep = Vec::new();
+    for r in 0..rows {
+        for c in 0..cols {
+            let i = (r * cols + c) * CELL;
+            if seen[i] >= threshold && !labelled(r, c, labels) {
+                keep.push(i);
+            }
+        }
+    }
+    for &i in &keep {
+        labels[i..i + CELL].copy_from_slice(&seen[i..i + CELL]);
+    }
+    keep.len()
+}
+
 /// Frames kept between two steps without a window, the batch is spread over.
 const RECENT_FRAMES: usize = 64;
 
@@ -201,6 +242,8 @@ pub struct OnlineLearner<'m> {
     joined: Joined,
     /// The weights infer runs: the starting ones, the resumed ones, or the last published.
     deployed: Vec<u8>,
+    /// `deployed` ready to run, for `keep_detections_above` (built when first needed).
+    deployed_net: Option<InferenceNet>,
     weights_len: usize,
 }
 
@@ -260,6 +303,7 @@ impl<'m> OnlineLearner<'m> {
             grids: Vec::new(),
             joined: Joined::default(),
             deployed: start,
+            deployed_net: None,
             weights_len,
         })
     }
@@ -273,6 +317,7 @@ impl<'m> OnlineLearner<'m> {
         match self.restore(&path) {
             Ok(()) => {
                 self.deployed = to_safetensors(&self.stepper.snapshot()?)?;
+                self.deployed_net = None;
                 Ok(Resumed::From {
                     step: self.progress.step,
                     weights_version: self.progress.weights_version,
@@ -376,6 +421,18 @@ impl<'m> OnlineLearner<'m> {
                     got,
                     expected,
                 });
+            }
+        }
+        let mut labels = labels;
+        if let Some(threshold) = self.config.keep_detections_above {
+            if self.deployed_net.is_none() {
+                self.deployed_net =
+                    Some(InferenceNet::from_safetensors(&self.deployed, &self.net)?);
+            }
+            if let Some(net) = self.deployed_net.as_mut() {
+                let mut seen = vec![0f32; cells];
+                net.forward(&image, &mut seen)?;
+                keep_unlabelled_detections(&mut labels, &seen, g.cols, threshold);
             }
         }
         self.progress.frames += 1;
@@ -513,6 +570,7 @@ impl<'m> OnlineLearner<'m> {
         }
         if let Some(p) = &report.publication {
             self.deployed.clone_from(&p.bytes);
+            self.deployed_net = None;
         }
         Ok(report)
     }
@@ -665,6 +723,7 @@ mod tests {
             loss: LossWeights::default(),
             checkpoint: Some(dir.join("learner.ckpt")),
             checkpoint_every: None,
+            keep_detections_above: None,
         }
     }
 
@@ -693,6 +752,54 @@ mod tests {
             }
         }
         reports
+    }
+
+    #[test]
+    fn a_gate_the_labels_leave_out_keeps_what_the_network_sees() {
+        // A 3 x 4 grid: the labels hold one gate at (0, 0); the network sees it one cell
+        // off at (0, 1), a second gate at (2, 3) and a weak one at (2, 0).
+        let cols = 4;
+        let at = |r: usize, c: usize| (r * cols + c) * CELL;
+        let mut labels = vec![0f32; 3 * cols * CELL];
+        labels[at(0, 0)..at(0, 0) + CELL].copy_from_slice(&[1.0, 0.5, 0.5, 3.0, 0.1]);
+        let mut seen = vec![0f32; labels.len()];
+        seen[at(0, 1)..at(0, 1) + CELL].copy_from_slice(&[0.9, 0.4, 0.6, 3.2, 0.1]);
+        seen[at(2, 3)..at(2, 3) + CELL].copy_from_slice(&[0.8, 0.3, 0.7, 6.0, -0.2]);
+        seen[at(2, 0)..at(2, 0) + CELL].copy_from_slice(&[0.3, 0.5, 0.5, 2.0, 0.0]);
+        let before = labels.clone();
+        assert_eq!(keep_unlabelled_detections(&mut labels, &seen, cols, 0.5), 1);
+        assert_eq!(
+            &labels[at(2, 3)..at(2, 3) + CELL],
+            &seen[at(2, 3)..at(2, 3) + CELL]
+        );
+        for i in (0..labels.len()).filter(|i| !(at(2, 3)..at(2, 3) + CELL).contains(i)) {
+            assert_eq!(labels[i], before[i], "value {i} changed");
+        }
+    }
+
+    #[test]
+    fn a_learner_that_keeps_detections_labels_with_the_deployed_weights() {
+        // With an empty label grid and a threshold no output can miss, every cell takes
+        // the deployed weights' output; without it the labels stay empty.
+        let tmp = tempfile::tempdir().unwrap();
+        let model = model();
+        let mut config = config(MethodKind::Naive, tmp.path());
+        config.holdout_every = 1000;
+        config.keep_detections_above = Some(f32::MIN);
+        let start = || model.to_safetensors().unwrap();
+        let mut learner = OnlineLearner::new(&model, start(), config.clone(), 1).unwrap();
+        let (image, labels) = frames(1, 5).remove(0);
+        let empty = vec![0f32; labels.len()];
+        learner.offer(image.clone(), empty.clone()).unwrap();
+        let kept = learner.recent.back().unwrap().1.clone();
+        let mut net = InferenceNet::from_safetensors(&learner.deployed, &learner.net).unwrap();
+        let mut seen = vec![0f32; labels.len()];
+        net.forward(&image, &mut seen).unwrap();
+        assert_eq!(kept, seen);
+        config.keep_detections_above = None;
+        let mut learner = OnlineLearner::new(&model, start(), config, 1).unwrap();
+        learner.offer(image, empty.clone()).unwrap();
+        assert_eq!(learner.recent.back().unwrap().1, empty);
     }
 
     #[test]

@@ -89,6 +89,11 @@ pub struct LearnerArgs {
     /// are left out).
     #[arg(long, value_enum, default_value = "truth")]
     pub labels: LabelSource,
+    /// With `--labels map`: where the weights infer runs see a gate (confidence at least
+    /// 0.5) that the map does not hold within a cell, the frame's label keeps what they
+    /// see, so a gate the map has not confirmed yet is not taught away.
+    #[arg(long, action = clap::ArgAction::Set, default_value_t = true)]
+    pub map_keeps_detections: bool,
     /// Reservoir size.
     #[arg(long, default_value_t = 200)]
     pub buffer: usize,
@@ -336,6 +341,9 @@ pub fn check_inputs(args: &LearnerArgs) -> anyhow::Result<()> {
 }
 
 /// The learner's settings from its flags, the loss from `--loss-from` (or the paper's).
+/// The confidence from which the map takes a detection (its `--min-confidence` default).
+const MAP_KEEPS_DETECTIONS_ABOVE: f32 = 0.5;
+
 fn online_config(args: &LearnerArgs) -> anyhow::Result<OnlineConfig> {
     let loss = match &args.loss_from {
         Some(path) => read_loss_weights(path)?,
@@ -373,6 +381,8 @@ fn online_config(args: &LearnerArgs) -> anyhow::Result<OnlineConfig> {
         loss,
         checkpoint: args.checkpoint.clone(),
         checkpoint_every: args.checkpoint_every,
+        keep_detections_above: (args.labels == LabelSource::Map && args.map_keeps_detections)
+            .then_some(MAP_KEEPS_DETECTIONS_ABOVE),
     })
 }
 

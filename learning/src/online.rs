@@ -425,15 +425,15 @@ impl<'m> OnlineLearner<'m> {
         }
         let mut labels = labels;
         if let Some(threshold) = self.config.keep_detections_above {
-            if self.deployed_net.is_none() {
-                self.deployed_net =
-                    Some(InferenceNet::from_safetensors(&self.deployed, &self.net)?);
-            }
-            if let Some(net) = self.deployed_net.as_mut() {
-                let mut seen = vec![0f32; cells];
-                net.forward(&image, &mut seen)?;
-                keep_unlabelled_detections(&mut labels, &seen, g.cols, threshold);
-            }
+            let net = match &mut self.deployed_net {
+                Some(net) => net,
+                None => self
+                    .deployed_net
+                    .insert(InferenceNet::from_safetensors(&self.deployed, &self.net)?),
+            };
+            let mut seen = vec![0f32; cells];
+            net.forward(&image, &mut seen)?;
+            keep_unlabelled_detections(&mut labels, &seen, g.cols, threshold);
         }
         self.progress.frames += 1;
         let sample = Memory {

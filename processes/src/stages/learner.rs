@@ -24,6 +24,7 @@ use gatelight_learning::train::{TrainConfig, TrainedModel};
 use gatelight_network::spec::{PencilNetConfig, input_value};
 use gatelight_vision::grid::GridSpec;
 use gatelight_vision::labels::{GatePose, label_frame};
+use gatelight_vision::map::MapConfig;
 use nalgebra::Vector3;
 
 use super::{CameraModelArgs, DronePoses, Stage, StageCommon, drone_pose, event_loop, waitset};
@@ -341,9 +342,6 @@ pub fn check_inputs(args: &LearnerArgs) -> anyhow::Result<()> {
 }
 
 /// The learner's settings from its flags, the loss from `--loss-from` (or the paper's).
-/// The confidence from which the map takes a detection (its `--min-confidence` default).
-const MAP_KEEPS_DETECTIONS_ABOVE: f32 = 0.5;
-
 fn online_config(args: &LearnerArgs) -> anyhow::Result<OnlineConfig> {
     let loss = match &args.loss_from {
         Some(path) => read_loss_weights(path)?,
@@ -382,7 +380,8 @@ fn online_config(args: &LearnerArgs) -> anyhow::Result<OnlineConfig> {
         checkpoint: args.checkpoint.clone(),
         checkpoint_every: args.checkpoint_every,
         keep_detections_above: (args.labels == LabelSource::Map && args.map_keeps_detections)
-            .then_some(MAP_KEEPS_DETECTIONS_ABOVE),
+            // The confidence from which the map takes a detection.
+            .then_some(MapConfig::default().min_confidence),
     })
 }
 
